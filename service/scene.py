@@ -1,0 +1,251 @@
+"""Obstacles: primitives and meshes (ground truth, tests) or occupied voxels (perception).
+
+A :class:`Scene` is an immutable list of obstacles in Baxter's base frame
+(metres). It turns itself into an FCL broadphase manager for collision checks
+and into one trimesh for ray casting (rendering, visualisation).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Union
+
+import fcl
+import numpy as np
+import trimesh
+
+
+class SceneError(ValueError):
+    """An obstacle is malformed (non-positive size, NaN pose, empty mesh...)."""
+
+
+def _check_pose(pose: np.ndarray) -> np.ndarray:
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+        raise SceneError("obstacle pose must be a finite 4x4 matrix")
+    return pose
+
+
+def _positive(name: str, *values: float) -> None:
+    for v in values:
+        if not (np.isfinite(v) and v > 0):
+            raise SceneError(f"{name} must be positive and finite, got {v}")
+
+
+def translation(xyz) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, 3] = xyz
+    return pose
+
+
+@dataclass(frozen=True)
+class Box:
+    """Axis-aligned in its own frame; ``size`` = full extents (x, y, z) in metres."""
+
+    size: tuple[float, float, float]
+    pose: np.ndarray = field(default_factory=lambda: np.eye(4), repr=False)
+    color: tuple[int, int, int] = (150, 150, 150)
+    name: str = "box"
+
+    def __post_init__(self) -> None:
+        _positive("box size", *self.size)
+        object.__setattr__(self, "pose", _check_pose(self.pose))
+
+    def fcl_geometry(self):
+        return fcl.Box(*self.size)
+
+    def mesh(self) -> trimesh.Trimesh:
+        return trimesh.creation.box(extents=self.size, transform=self.pose)
+
+
+@dataclass(frozen=True)
+class Sphere:
+    radius: float
+    pose: np.ndarray = field(default_factory=lambda: np.eye(4), repr=False)
+    color: tuple[int, int, int] = (150, 150, 150)
+    name: str = "sphere"
+
+    def __post_init__(self) -> None:
+        _positive("sphere radius", self.radius)
+        object.__setattr__(self, "pose", _check_pose(self.pose))
+
+    def fcl_geometry(self):
+        return fcl.Sphere(self.radius)
+
+    def mesh(self) -> trimesh.Trimesh:
+        m = trimesh.creation.icosphere(subdivisions=2, radius=self.radius)
+        m.apply_transform(self.pose)
+        return m
+
+
+@dataclass(frozen=True)
+class Capsule:
+    """Cylinder of ``length`` along its local z with hemispherical caps of ``radius``."""
+
+    radius: float
+    length: float
+    pose: np.ndarray = field(default_factory=lambda: np.eye(4), repr=False)
+    color: tuple[int, int, int] = (150, 150, 150)
+    name: str = "capsule"
+
+    def __post_init__(self) -> None:
+        _positive("capsule radius/length", self.radius, self.length)
+        object.__setattr__(self, "pose", _check_pose(self.pose))
+
+    def fcl_geometry(self):
+        return fcl.Capsule(self.radius, self.length)
+
+    def mesh(self) -> trimesh.Trimesh:
+        m = trimesh.creation.capsule(height=self.length, radius=self.radius, count=[16, 8])
+        m.apply_transform(self.pose)
+        return m
+
+
+@dataclass(frozen=True)
+class Cylinder:
+    radius: float
+    length: float
+    pose: np.ndarray = field(default_factory=lambda: np.eye(4), repr=False)
+    color: tuple[int, int, int] = (150, 150, 150)
+    name: str = "cylinder"
+
+    def __post_init__(self) -> None:
+        _positive("cylinder radius/length", self.radius, self.length)
+        object.__setattr__(self, "pose", _check_pose(self.pose))
+
+    def fcl_geometry(self):
+        return fcl.Cylinder(self.radius, self.length)
+
+    def mesh(self) -> trimesh.Trimesh:
+        m = trimesh.creation.cylinder(radius=self.radius, height=self.length, sections=16)
+        m.apply_transform(self.pose)
+        return m
+
+
+@dataclass(frozen=True)
+class MeshObstacle:
+    """A triangle mesh; vertices (V, 3) in the obstacle frame, faces (F, 3)."""
+
+    vertices: np.ndarray = field(repr=False)
+    faces: np.ndarray = field(repr=False)
+    pose: np.ndarray = field(default_factory=lambda: np.eye(4), repr=False)
+    color: tuple[int, int, int] = (150, 150, 150)
+    name: str = "mesh"
+
+    def __post_init__(self) -> None:
+        v = np.asarray(self.vertices, np.float64)
+        f = np.asarray(self.faces, np.int64)
+        if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0 or not np.all(np.isfinite(v)):
+            raise SceneError("mesh vertices must be a finite (V>0, 3) array")
+        if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0 or f.min() < 0 or f.max() >= len(v):
+            raise SceneError("mesh faces must be (F>0, 3) indices into the vertices")
+        object.__setattr__(self, "vertices", v)
+        object.__setattr__(self, "faces", f)
+        object.__setattr__(self, "pose", _check_pose(self.pose))
+
+    def fcl_geometry(self):
+        bvh = fcl.BVHModel()
+        bvh.beginModel(len(self.vertices), len(self.faces))
+        bvh.addSubModel(self.vertices, self.faces)
+        bvh.endModel()
+        return bvh
+
+    def mesh(self) -> trimesh.Trimesh:
+        m = trimesh.Trimesh(self.vertices, self.faces, process=False)
+        m.apply_transform(self.pose)
+        return m
+
+
+@dataclass(frozen=True)
+class VoxelOccupancy:
+    """Occupied voxel centres (N, 3) in the base frame, cubes of edge ``voxel_size`` metres."""
+
+    centers: np.ndarray = field(repr=False)
+    voxel_size: float
+    name: str = "occupancy"
+    color: tuple[int, int, int] = (200, 60, 60)
+
+    def __post_init__(self) -> None:
+        c = np.asarray(self.centers, np.float64).reshape(-1, 3)
+        if not np.all(np.isfinite(c)):
+            raise SceneError("voxel centres must be finite")
+        _positive("voxel size", self.voxel_size)
+        object.__setattr__(self, "centers", c)
+
+    def __len__(self) -> int:
+        return len(self.centers)
+
+    def mesh(self) -> trimesh.Trimesh:
+        if len(self.centers) == 0:
+            return trimesh.Trimesh()
+        box = trimesh.creation.box(extents=[self.voxel_size] * 3)
+        n = len(self.centers)
+        verts = (box.vertices[None] + self.centers[:, None]).reshape(-1, 3)
+        faces = (box.faces[None] + (np.arange(n) * len(box.vertices))[:, None, None]).reshape(-1, 3)
+        return trimesh.Trimesh(verts, faces, process=False)
+
+
+Primitive = Union[Box, Sphere, Capsule, Cylinder, MeshObstacle]
+Obstacle = Union[Box, Sphere, Capsule, Cylinder, MeshObstacle, VoxelOccupancy]
+
+
+def _fcl_transform(pose: np.ndarray) -> fcl.Transform:
+    return fcl.Transform(pose[:3, :3], pose[:3, 3])
+
+
+@dataclass(frozen=True)
+class Scene:
+    """An immutable collection of obstacles in the robot's base frame."""
+
+    obstacles: tuple[Obstacle, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "obstacles", tuple(self.obstacles))
+
+    def __len__(self) -> int:
+        return len(self.obstacles)
+
+    def with_obstacles(self, *more: Obstacle) -> "Scene":
+        return Scene(self.obstacles + tuple(more))
+
+    def fcl_objects(self) -> list[fcl.CollisionObject]:
+        """One FCL object per primitive, one per voxel (a box each) for occupancies."""
+        objs: list[fcl.CollisionObject] = []
+        for ob in self.obstacles:
+            if isinstance(ob, VoxelOccupancy):
+                geom = fcl.Box(ob.voxel_size, ob.voxel_size, ob.voxel_size)
+                for c in ob.centers:
+                    objs.append(fcl.CollisionObject(geom, fcl.Transform(c)))
+            else:
+                objs.append(fcl.CollisionObject(ob.fcl_geometry(), _fcl_transform(ob.pose)))
+        return objs
+
+    def fcl_manager(self) -> tuple[fcl.DynamicAABBTreeCollisionManager, list[fcl.CollisionObject]]:
+        """A set-up broadphase manager; the object list is returned to keep it alive."""
+        objs = self.fcl_objects()
+        manager = fcl.DynamicAABBTreeCollisionManager()
+        if objs:
+            manager.registerObjects(objs)
+        manager.setup()
+        return manager, objs
+
+    def bounds(self) -> np.ndarray | None:
+        """(2, 3) axis-aligned bounds of all obstacles, or None for an empty scene."""
+        meshes = [m for m in (ob.mesh() for ob in self.obstacles) if len(m.vertices)]
+        if not meshes:
+            return None
+        pts = np.concatenate([m.vertices for m in meshes])
+        return np.stack([pts.min(0), pts.max(0)])
+
+    def to_trimesh(self) -> trimesh.Trimesh:
+        """All obstacles as one mesh (per-face colours set), for ray casting."""
+        parts = []
+        for ob in self.obstacles:
+            m = ob.mesh()
+            if len(m.faces) == 0:
+                continue
+            m.visual.face_colors = np.array([*ob.color, 255], dtype=np.uint8)
+            parts.append(m)
+        if not parts:
+            return trimesh.Trimesh()
+        return trimesh.util.concatenate(parts)
