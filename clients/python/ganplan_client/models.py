@@ -1,0 +1,295 @@
+"""Wire models of the GANPlan HTTP API (v1): the single source of the schema.
+
+The service imports these models for its request validation and its responses;
+the client uses them to build requests and parse answers. Field names follow
+MoveIt 2 messages (``MotionPlanRequest``, ``MoveItErrorCodes``,
+``trajectory_msgs/JointTrajectory``). Units: radians for joints, metres for
+positions, seconds for times.
+
+Requests forbid unknown fields; every model rejects NaN and infinities. Responses
+ignore unknown fields (a newer server stays readable by an older client), and
+``SamplerStats``, ``ModelCard``, ``Problem`` and ``Health`` keep them.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import math
+from enum import IntEnum
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+__all__ = [
+    "DEFAULT_JOINT_NAMES",
+    "MAX_JOINTS",
+    "CameraInfo",
+    "DepthEncoding",
+    "ErrorCode",
+    "Health",
+    "ImageData",
+    "ImageEncoding",
+    "JointState",
+    "JointTrajectory",
+    "ModelCard",
+    "MoveItErrorCode",
+    "PlanRequest",
+    "PlanResponse",
+    "PlannerName",
+    "Pose",
+    "Problem",
+    "SamplerName",
+    "SamplerStats",
+    "TrajectoryPoint",
+]
+
+#: Joint order used when a ``JointState`` omits ``name`` (Baxter's right arm).
+DEFAULT_JOINT_NAMES: tuple[str, ...] = (
+    "right_s0",
+    "right_s1",
+    "right_e0",
+    "right_e1",
+    "right_w0",
+    "right_w1",
+    "right_w2",
+)
+#: Upper bound on joints in one state (the robot's own count is checked by the service).
+MAX_JOINTS = 64
+
+ImageEncoding = Literal["png", "jpeg", "png16_mm", "npy_f32_m"]
+DepthEncoding = Literal["png16_mm", "npy_f32_m"]
+PlannerName = Literal["rrt", "rrtstar", "rrtconnect"]
+SamplerName = Literal["learned", "uniform"]
+
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Quat = Annotated[list[float], Field(min_length=4, max_length=4)]
+Mat3 = Annotated[list[float], Field(min_length=9, max_length=9)]
+
+
+class _Request(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class _Response(BaseModel):
+    model_config = ConfigDict(extra="ignore", allow_inf_nan=False)
+
+
+class _Open(BaseModel):
+    model_config = ConfigDict(extra="allow", allow_inf_nan=False)
+
+
+class MoveItErrorCode(IntEnum):
+    """Outcome of a plan, with the values of ``moveit_msgs/MoveItErrorCodes``."""
+
+    SUCCESS = 1
+    PLANNING_FAILED = -1
+    TIMED_OUT = -6
+    START_STATE_IN_COLLISION = -10
+    GOAL_IN_COLLISION = -12
+    INVALID_ROBOT_STATE = -17
+    START_STATE_INVALID = -26
+    GOAL_STATE_INVALID = -27
+
+
+# --------------------------------------------------------------------------- requests
+
+
+class JointState(_Request):
+    """Joint positions in radians; ``name`` omitted means ``DEFAULT_JOINT_NAMES`` order."""
+
+    name: Annotated[list[str], Field(min_length=1, max_length=MAX_JOINTS)] | None = None
+    position: Annotated[list[float], Field(min_length=1, max_length=MAX_JOINTS)]
+
+    @model_validator(mode="after")
+    def _names_match_positions(self) -> JointState:
+        if self.name is not None:
+            if len(self.name) != len(self.position):
+                raise ValueError(
+                    f"name has {len(self.name)} entries but position has {len(self.position)}"
+                )
+            if len(set(self.name)) != len(self.name):
+                raise ValueError("name contains duplicate joint names")
+        return self
+
+
+class ImageData(_Request):
+    """One image, base64-encoded (standard alphabet, padded).
+
+    Encodings: ``png``/``jpeg`` (8-bit RGB), ``png16_mm`` (16-bit grey PNG,
+    millimetres, 0 = no reading), ``npy_f32_m`` (``numpy.save`` of an (H, W)
+    float32 array in metres, NaN or 0 = no reading).
+    """
+
+    encoding: ImageEncoding
+    data: Annotated[str, Field(min_length=1)]
+
+    @classmethod
+    def from_bytes(cls, encoding: ImageEncoding, raw: bytes) -> ImageData:
+        """Wrap raw file bytes (PNG, JPEG or .npy) as base64."""
+        return cls(encoding=encoding, data=base64.b64encode(raw).decode("ascii"))
+
+    def to_bytes(self) -> bytes:
+        """The raw file bytes; raises ``ValueError`` on malformed base64."""
+        try:
+            return base64.b64decode(self.data, validate=True)
+        except (binascii.Error, ValueError) as exc:
+            raise ValueError(f"data is not valid base64: {exc}") from None
+
+
+class Pose(_Request):
+    """Position (metres) and orientation quaternion (x, y, z, w) of a frame."""
+
+    position: Vec3
+    orientation: Quat
+
+    @model_validator(mode="after")
+    def _unit_quaternion(self) -> Pose:
+        norm = math.sqrt(sum(v * v for v in self.orientation))
+        if abs(norm - 1.0) > 1e-2:
+            raise ValueError(
+                f"orientation must be a unit quaternion (x, y, z, w); its norm is {norm:.4g}"
+            )
+        return self
+
+
+class CameraInfo(_Request):
+    """Pinhole camera: image size in pixels, intrinsics K (row-major 3x3, pixels),
+    pose of the optical frame (z forward, x right, y down) in the robot base frame."""
+
+    width: Annotated[int, Field(gt=0, le=16384)]
+    height: Annotated[int, Field(gt=0, le=16384)]
+    k: Mat3
+    pose: Pose
+
+    @model_validator(mode="after")
+    def _valid_intrinsics(self) -> CameraInfo:
+        fx, _, _, r1, fy, _, r20, r21, r22 = self.k
+        if fx <= 0 or fy <= 0:
+            raise ValueError("k: focal lengths k[0] (fx) and k[4] (fy) must be positive")
+        if r1 != 0 or r20 != 0 or r21 != 0 or r22 != 1:
+            raise ValueError("k must be [fx, s, cx, 0, fy, cy, 0, 0, 1]")
+        return self
+
+
+class PlanRequest(_Request):
+    """Body of ``POST /v1/plan``: one RGB-D frame plus start and goal states."""
+
+    start_state: JointState
+    goal_state: JointState
+    rgb: ImageData
+    depth: ImageData
+    camera: CameraInfo | None = None
+    planner: PlannerName = "rrt"
+    sampler: SamplerName = "learned"
+    allowed_planning_time: Annotated[float, Field(gt=0, le=60)] = 0.5
+    seed: Annotated[int, Field(ge=0, le=2**32 - 1)] | None = None
+    simplify: bool = True
+    time_parameterization: bool = True
+
+    @model_validator(mode="after")
+    def _image_encodings(self) -> PlanRequest:
+        if self.rgb.encoding not in ("png", "jpeg"):
+            raise ValueError(f"rgb.encoding must be 'png' or 'jpeg', not {self.rgb.encoding!r}")
+        if self.depth.encoding not in ("png16_mm", "npy_f32_m"):
+            raise ValueError(
+                f"depth.encoding must be 'png16_mm' or 'npy_f32_m', not {self.depth.encoding!r}"
+            )
+        return self
+
+
+# -------------------------------------------------------------------------- responses
+
+
+class ErrorCode(_Response):
+    """MoveIt-style outcome: ``{val, name}``."""
+
+    val: int
+    name: str
+
+    @classmethod
+    def from_enum(cls, code: MoveItErrorCode) -> ErrorCode:
+        return cls(val=int(code), name=code.name)
+
+
+class TrajectoryPoint(_Response):
+    """One waypoint: positions in radians, optional time from start in seconds."""
+
+    positions: list[float]
+    time_from_start: float | None = None
+
+
+class JointTrajectory(_Response):
+    joint_names: list[str]
+    points: list[TrajectoryPoint]
+
+
+class SamplerStats(_Open):
+    """What the sampler did (Algorithm 1): exemplars, sigma levels, fallback."""
+
+    sampler: str
+    proposals: int = 0
+    exemplars: int = 0
+    levels: int = 0
+    level_reached: int = 0
+    fell_back: bool = False
+    samples_per_level: list[int] = Field(default_factory=list)
+    valid_per_level: list[int] = Field(default_factory=list)
+    learned_samples: int = 0
+    uniform_samples: int = 0
+    goal_samples: int = 0
+
+
+class PlanResponse(_Response):
+    """Body of a 200 answer to ``POST /v1/plan``.
+
+    ``timings`` keys (seconds): decode, perception, encoding, inference,
+    planning, total. ``path_length`` is in radians (sum of joint-space segment norms).
+    """
+
+    error_code: ErrorCode
+    trajectory: JointTrajectory | None = None
+    planning_time: Annotated[float, Field(ge=0)] = 0.0
+    path_length: float | None = None
+    stats: SamplerStats | None = None
+    model: str | None = None
+    request_id: str | None = None
+    timings: dict[str, float] = Field(default_factory=dict)
+
+
+class ModelCard(_Open):
+    """Body of ``GET /v1/model``: what the served generator was trained for."""
+
+    model_config = ConfigDict(extra="allow", allow_inf_nan=False, protected_namespaces=())
+
+    name: str
+    version: str
+    created: str | None = None
+    joint_names: list[str]
+    joint_limits: list[Annotated[list[float], Field(min_length=2, max_length=2)]]
+    k: int
+    input_shape: list[int]
+    diffusion_t: int | float | None = None
+    beta_hat_t: float | None = None
+    camera: dict[str, Any] | None = None
+    depth_range: list[float] | None = None
+    dataset: dict[str, Any] = Field(default_factory=dict)
+    hyperparameters: dict[str, Any] = Field(default_factory=dict)
+    metrics: dict[str, Any] = Field(default_factory=dict)
+
+
+class Problem(_Open):
+    """RFC 9457 problem details (``application/problem+json``) for 4xx/5xx answers."""
+
+    type: str = "about:blank"
+    title: str
+    status: int
+    detail: str | None = None
+    errors: list[dict[str, Any]] | None = None
+    request_id: str | None = None
+
+
+class Health(_Open):
+    """Body of ``GET /healthz`` and ``GET /readyz``."""
+
+    status: str
