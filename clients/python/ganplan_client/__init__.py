@@ -1,7 +1,76 @@
-"""GANPlan client: wire models (the single source of the schema) and HTTP clients."""
+"""GANPlan client: ``Client``/``AsyncClient`` for the motion-planning service, and the
+wire models (``ganplan_client.models``, the single source of the HTTP schema)."""
 
-from .models import *  # noqa: F403
-from .models import __all__ as _models_all
+from ._client import AsyncClient, Client, PlanResult, build_plan_request, encode_depth, encode_rgb
+from ._exceptions import (
+    APIError,
+    BadRequest,
+    GanplanError,
+    ServerError,
+    ServiceUnavailable,
+    TransportError,
+    Unauthorized,
+)
+from ._version import __version__
+from .models import (
+    DEFAULT_JOINT_NAMES,
+    MAX_JOINTS,
+    CameraInfo,
+    DepthEncoding,
+    ErrorCode,
+    Health,
+    ImageData,
+    ImageEncoding,
+    JointState,
+    JointTrajectory,
+    ModelCard,
+    MoveItErrorCode,
+    PlannerName,
+    PlanRequest,
+    PlanResponse,
+    Pose,
+    Problem,
+    SamplerName,
+    SamplerStats,
+    TrajectoryPoint,
+)
 
-__all__ = [*_models_all]
-__version__ = "0.1.0"
+__all__ = [
+    "__version__",
+    # clients
+    "AsyncClient",
+    "Client",
+    "PlanResult",
+    "build_plan_request",
+    "encode_depth",
+    "encode_rgb",
+    # errors
+    "APIError",
+    "BadRequest",
+    "GanplanError",
+    "ServerError",
+    "ServiceUnavailable",
+    "TransportError",
+    "Unauthorized",
+    # wire models
+    "DEFAULT_JOINT_NAMES",
+    "MAX_JOINTS",
+    "CameraInfo",
+    "DepthEncoding",
+    "ErrorCode",
+    "Health",
+    "ImageData",
+    "ImageEncoding",
+    "JointState",
+    "JointTrajectory",
+    "ModelCard",
+    "MoveItErrorCode",
+    "PlanRequest",
+    "PlanResponse",
+    "PlannerName",
+    "Pose",
+    "Problem",
+    "SamplerName",
+    "SamplerStats",
+    "TrajectoryPoint",
+]
