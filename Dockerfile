@@ -1,0 +1,64 @@
+# GANPlan serving image: the HTTP service with the shipped generator, no torch, non-root.
+#
+#   docker build -t ganplan .                       # base: the official slim Python image
+#   docker run -p 8000:8000 ganplan                 # then: curl localhost:8000/readyz
+#
+# Without a registry (podman + a debootstrap base): scripts/container_build.sh all
+# The base must provide python3 with venv (python:3.11-slim, or Debian's python3 + python3-venv).
+# pip settings (index URLs, find-links, CA bundle) can be passed as build args; they stay
+# in the build stage and never reach the final image.
+ARG BASE_IMAGE=python:3.11-slim
+
+# ---------------------------------------------------------------- build: venv with deps
+FROM ${BASE_IMAGE} AS build
+ARG PIP_INDEX_URL=""
+ARG PIP_EXTRA_INDEX_URL=""
+ARG PIP_FIND_LINKS=""
+ARG PIP_TRUSTED_HOST=""
+ARG PIP_CERT=""
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DEFAULT_TIMEOUT=180
+# pip reads unset and empty variables differently: drop the empty ones before each install.
+RUN printf '%s\n' '#!/bin/sh' \
+      'for v in PIP_INDEX_URL PIP_EXTRA_INDEX_URL PIP_FIND_LINKS PIP_TRUSTED_HOST PIP_CERT; do' \
+      '  eval "[ -n \"\${$v}\" ]" || unset "$v"; done' \
+      'exec /opt/ganplan/bin/pip install "$@"' > /usr/local/bin/venv-pip \
+ && chmod +x /usr/local/bin/venv-pip \
+ && python3 -m venv /opt/ganplan
+WORKDIR /src
+# The client first: its pinned deps form a layer that survives service edits.
+COPY clients/python/ clients/python/
+RUN venv-pip ./clients/python
+# The service without extras (no torch, no trainer package copied in).
+COPY pyproject.toml README.m[d] ./
+COPY service/ service/
+RUN venv-pip . \
+ && rm -f /opt/ganplan/bin/ganplan-train \
+ && find /opt/ganplan -name '__pycache__' -prune -exec rm -rf {} + \
+ && /opt/ganplan/bin/python -m compileall -q /opt/ganplan/lib \
+ && /opt/ganplan/bin/python -c "import service, ganplan_client.models; import importlib.util as u; assert u.find_spec('torch') is None"
+
+# ---------------------------------------------------------------- runtime
+FROM ${BASE_IMAGE}
+LABEL org.opencontainers.image.title="ganplan" \
+      org.opencontainers.image.description="GANPlan learned motion-planning service (WGAN-GP sampler + OMPL RRT)" \
+      org.opencontainers.image.licenses="BSD-3-Clause"
+RUN (groupadd --system --gid 10001 ganplan && useradd --system --uid 10001 --gid 10001 \
+        --home-dir /nonexistent --no-create-home --shell /usr/sbin/nologin ganplan) \
+    || (echo 'ganplan:x:10001:' >> /etc/group \
+        && echo 'ganplan:x:10001:10001::/nonexistent:/usr/sbin/nologin' >> /etc/passwd)
+COPY --from=build /opt/ganplan /opt/ganplan
+ENV PATH=/opt/ganplan/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
+    GANPLAN_HOST=0.0.0.0 \
+    GANPLAN_PORT=8000 \
+    GANPLAN_LOG_LEVEL=info \
+    OMP_NUM_THREADS=1
+USER 10001:10001
+WORKDIR /tmp
+EXPOSE 8000
+HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
+    CMD python3 -c "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/healthz' % os.environ.get('GANPLAN_PORT', '8000'), timeout=2)" || exit 1
+CMD ["ganplan", "serve"]
