@@ -30,11 +30,15 @@ WORKDIR /src
 # The client first: its pinned deps form a layer that survives service edits.
 COPY clients/python/ clients/python/
 RUN venv-pip ./clients/python
-# The service without extras (no torch, no trainer package copied in).
+# The service without extras (no torch, no trainer package copied in). Then drop what
+# serving never imports: build tools (Cython comes in through python-fcl), test suites.
 COPY pyproject.toml README.m[d] ./
 COPY service/ service/
 RUN venv-pip . \
  && rm -f /opt/ganplan/bin/ganplan-train \
+ && /opt/ganplan/bin/pip uninstall -q -y Cython pip setuptools wheel 2>/dev/null; \
+    SP=$(echo /opt/ganplan/lib/python3*/site-packages) \
+ && find "$SP/scipy" "$SP/numpy" -type d -name tests -prune -exec rm -rf {} + \
  && find /opt/ganplan -name '__pycache__' -prune -exec rm -rf {} + \
  && /opt/ganplan/bin/python -m compileall -q /opt/ganplan/lib \
  && /opt/ganplan/bin/python -c "import service, ganplan_client.models; import importlib.util as u; assert u.find_spec('torch') is None"

@@ -1,0 +1,57 @@
+# GANPlan next to a robot controller.  From the repository root:
+#   docker compose -f deploy/compose.yaml up --build        (or: podman-compose ...)
+# The controller starts only once the planner reports ready (/readyz).
+name: ganplan
+
+services:
+  planner:
+    build:
+      context: ..
+      dockerfile: Dockerfile
+    image: ${GANPLAN_IMAGE:-ganplan:latest}
+    environment:
+      GANPLAN_HOST: 0.0.0.0
+      GANPLAN_PORT: "8000"
+      GANPLAN_TOKEN: ${GANPLAN_TOKEN:-}        # empty = auth off
+      GANPLAN_WORKERS: ${GANPLAN_WORKERS:-2}   # planning processes (one per core)
+      GANPLAN_LOG_LEVEL: info
+    ports:
+      - "127.0.0.1:8000:8000"                  # loopback only; the controller uses the compose network
+    read_only: true
+    tmpfs:
+      - /tmp
+    security_opt:
+      - no-new-privileges:true
+    cap_drop: [ALL]
+    ulimits:
+      nofile: { soft: 20000, hard: 20000 }
+      nproc: { soft: 32768, hard: 32768 }
+    cpus: 2
+    mem_limit: 2g
+    healthcheck:                               # ready = model loaded and warmed
+      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=2)"]
+      interval: 5s
+      timeout: 3s
+      retries: 5
+      start_period: 60s
+    restart: unless-stopped
+
+  controller:
+    image: ${GANPLAN_IMAGE:-ganplan:latest}     # the serving image ships ganplan_client too
+    command: ["python3", "/deploy/controller.py"]
+    depends_on:
+      planner:
+        condition: service_healthy
+    environment:
+      GANPLAN_URL: http://planner:8000
+      GANPLAN_TOKEN: ${GANPLAN_TOKEN:-}
+      GANPLAN_TIMEOUT: "10"
+      GANPLAN_FRAME: /examples/sample_frame.npz
+      CONTROLLER_PERIOD: "2"
+    volumes:
+      - ./controller.py:/deploy/controller.py:ro
+      - ../examples:/examples:ro
+    read_only: true
+    healthcheck:
+      disable: true
+    restart: unless-stopped

@@ -1,0 +1,77 @@
+# GANPlan planner: stateless replicas; planning is CPU-bound (one worker process per core).
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: ganplan
+  labels: { app.kubernetes.io/name: ganplan, app.kubernetes.io/component: planner }
+spec:
+  replicas: 2
+  revisionHistoryLimit: 5
+  selector:
+    matchLabels: { app.kubernetes.io/name: ganplan }
+  strategy:
+    type: RollingUpdate
+    rollingUpdate: { maxSurge: 1, maxUnavailable: 0 }   # a new model is ready before an old pod leaves
+  template:
+    metadata:
+      labels: { app.kubernetes.io/name: ganplan, app.kubernetes.io/component: planner }
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "8000"
+        prometheus.io/path: /metrics
+    spec:
+      automountServiceAccountToken: false
+      terminationGracePeriodSeconds: 30                 # > the hard per-plan cap, so in-flight plans finish
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        seccompProfile: { type: RuntimeDefault }
+      containers:
+        - name: ganplan
+          image: ganplan:0.1.0                          # set to your registry's tag (kustomize images:)
+          imagePullPolicy: IfNotPresent
+          ports:
+            - { name: http, containerPort: 8000 }
+          env:
+            - { name: GANPLAN_HOST, value: "0.0.0.0" }
+            - { name: GANPLAN_PORT, value: "8000" }
+            - { name: GANPLAN_LOG_LEVEL, value: info }
+            - name: GANPLAN_WORKERS                     # one planning process per CPU of the limit
+              valueFrom:
+                resourceFieldRef: { resource: limits.cpu, divisor: "1" }
+            - name: GANPLAN_TOKEN                       # auth on when the Secret exists
+              valueFrom:
+                secretKeyRef: { name: ganplan-token, key: token, optional: true }
+          resources:
+            requests: { cpu: "2", memory: 1Gi }
+            limits: { cpu: "2", memory: 2Gi }
+          startupProbe:                                 # model load + warm-up
+            httpGet: { path: /readyz, port: http }
+            periodSeconds: 2
+            failureThreshold: 60
+          readinessProbe:                               # out of the Service while not ready / overloaded
+            httpGet: { path: /readyz, port: http }
+            periodSeconds: 5
+            timeoutSeconds: 2
+            failureThreshold: 2
+          livenessProbe:                                # restart only a dead process
+            httpGet: { path: /healthz, port: http }
+            periodSeconds: 10
+            timeoutSeconds: 3
+            failureThreshold: 3
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities: { drop: [ALL] }
+          volumeMounts:
+            - { name: tmp, mountPath: /tmp }
+      volumes:
+        - name: tmp
+          emptyDir: { medium: Memory, sizeLimit: 64Mi }
+      topologySpreadConstraints:
+        - maxSkew: 1
+          topologyKey: kubernetes.io/hostname
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels: { app.kubernetes.io/name: ganplan }
