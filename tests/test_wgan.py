@@ -1,0 +1,197 @@
+"""trainer.wgan: models, gradient penalty on interpolates, training steps, fit/resume, shard loading."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from service import encoding  # noqa: E402
+from trainer import wgan  # noqa: E402
+from trainer.wgan import (  # noqa: E402
+    Critic,
+    DatasetError,
+    ExemplarGenerator,
+    ResumeMismatch,
+    Trainer,
+    WGANConfig,
+    count_parameters,
+    diffuse_batch,
+    fit,
+    gradient_penalty,
+    interpolate,
+    load_generator,
+    load_shards,
+    split_by_world,
+    synthetic_data,
+    write_shards,
+)
+
+K = encoding.EXEMPLAR_ROWS
+TINY = dict(width=4, hidden=16, batch_size=16, n_critic=2, val_proposals=3, keep_checkpoints=2)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return synthetic_data(n_worlds=4, per_world=12, seed=0)
+
+
+def test_models_shapes_and_size():
+    g, d = ExemplarGenerator(), Critic()
+    assert 200_000 <= count_parameters(g) <= 1_000_000
+    y = torch.rand(3, 5, 32, 32)
+    with torch.no_grad():
+        x = g(y)
+    assert x.shape == (3, K, 7) and float(x.min()) >= 0 and float(x.max()) <= 1
+    with torch.no_grad():
+        assert d(y, x).shape == (3,)
+
+
+def test_generator_reads_the_condition_cells_directly():
+    g = ExemplarGenerator(width=4, hidden=16)
+    y = torch.rand(2, 5, 32, 32, requires_grad=True)
+    g(y).sum().backward()
+    grad = y.grad[:, 4].reshape(2, -1)
+    assert torch.all(grad[:, : encoding.CONDITION_LENGTH].abs().sum(dim=0) > 0)
+    # the condition cells carry far more weight than a typical image cell (MLP + skip paths)
+    assert grad[:, :14].abs().mean() > 3 * y.grad[:, :4].abs().mean()
+
+
+def test_interpolate_between_real_and_fake():
+    real, fake = torch.zeros(4, K, 7), torch.ones(4, K, 7)
+    alpha = torch.tensor([0.0, 0.25, 0.5, 1.0])
+    x = interpolate(real, fake, alpha)
+    np.testing.assert_allclose(x[:, 0, 0].numpy(), [1.0, 0.75, 0.5, 0.0])
+
+
+def test_gradient_penalty_uses_interpolates():
+    torch.manual_seed(0)
+    real, fake = torch.rand(8, K, 7), torch.rand(8, K, 7)
+    cond = torch.rand(8, 5, 32, 32)
+    seen = []
+
+    def critic(c, x):
+        assert c is cond
+        seen.append(x.detach().clone())
+        return (x * 1.0).sum(dim=(1, 2))
+
+    gradient_penalty(critic, cond, real, fake, generator=torch.Generator().manual_seed(1))
+    (x_hat,) = seen
+    # each x_hat = a*real + (1-a)*fake for a per-sample a in [0, 1], strictly between for random a
+    d = (real - fake).reshape(8, -1)
+    a = ((x_hat - fake).reshape(8, -1) * d).sum(1) / (d * d).sum(1)
+    assert torch.all((a > 0) & (a < 1))
+    np.testing.assert_allclose(interpolate(real, fake, a).numpy(), x_hat.numpy(), atol=1e-5)
+    assert not torch.allclose(x_hat, real) and not torch.allclose(x_hat, fake)
+
+
+def test_gradient_penalty_zero_for_unit_lipschitz_linear_critic():
+    torch.manual_seed(0)
+    w = torch.randn(K, 7)
+    w_unit = w / w.norm()
+    real, fake, cond = torch.rand(16, K, 7), torch.rand(16, K, 7), torch.rand(16, 5, 32, 32)
+    gp = gradient_penalty(lambda c, x: (x * w_unit).sum(dim=(1, 2)), cond, real, fake)
+    assert float(gp) == pytest.approx(0.0, abs=1e-10)
+    gp2 = gradient_penalty(lambda c, x: (x * 2 * w_unit).sum(dim=(1, 2)), cond, real, fake)
+    assert float(gp2) == pytest.approx(1.0, rel=1e-5)  # (||grad|| - 1)^2 = (2 - 1)^2
+
+
+def test_gradient_penalty_is_differentiable_wrt_critic():
+    d = Critic(width=4, hidden=16)
+    real, fake, cond = torch.rand(4, K, 7), torch.rand(4, K, 7), torch.rand(4, 5, 32, 32)
+    gradient_penalty(d, cond, real, fake).backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in d.parameters())
+
+
+def test_training_steps_change_both_models(data):
+    cfg = WGANConfig(**TINY)
+    tr = Trainer(cfg)
+    g0 = [p.detach().clone() for p in tr.generator.parameters()]
+    d0 = [p.detach().clone() for p in tr.critic.parameters()]
+    rng, tg = np.random.default_rng(0), torch.Generator().manual_seed(0)
+    logs = [tr.train_step(data["y0"][:16], data["exemplars"][:16], rng, tg) for _ in range(4)]
+    assert sum("generator_loss" in log for log in logs) == 2  # n_critic = 2
+    assert all(np.isfinite(log["critic_loss"]) and log["gradient_penalty"] >= 0 for log in logs)
+    assert any(not torch.equal(a, b) for a, b in zip(g0, tr.generator.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(d0, tr.critic.parameters()))
+
+
+def test_paper_settings_are_the_documented_defaults():
+    cfg = WGANConfig()
+    assert (cfg.gp_lambda, cfg.n_critic, cfg.batch_size, cfg.betas) == (10.0, 5, 128, (0.5, 0.9))
+    assert wgan.PAPER_LR == 4e-5 and cfg.lr == wgan.DEFAULT_LR
+    assert cfg.t_max == encoding.DIFFUSION_T_MAX and cfg.inference_t == 25
+
+
+def test_diffuse_batch_is_the_encoding_diffusion():
+    y0 = np.random.default_rng(0).uniform(0, 1, (3, 5, 32, 32)).astype(np.float32)
+    t = np.array([1, 50, 100])
+    got = diffuse_batch(y0, t, np.random.default_rng(9))
+    eps = np.random.default_rng(9).standard_normal(y0.shape, dtype=np.float32)
+    want = encoding.diffuse(y0, encoding.beta_hat(t).reshape(-1, 1, 1, 1), eps)
+    np.testing.assert_array_equal(got, want)
+
+
+def test_shards_round_trip_and_split_by_world(tmp_path, data):
+    write_shards(data, tmp_path / "ds", shard_size=20)
+    assert len(list((tmp_path / "ds").glob("shard-*.npz"))) == 3
+    back = load_shards(tmp_path / "ds")
+    for k in wgan.DATA_KEYS:
+        np.testing.assert_array_equal(back[k], data[k])
+    assert wgan.dataset_digest(tmp_path / "ds").startswith("sha256:")
+    train, val = split_by_world(back, val_fraction=0.25, seed=0)
+    assert set(train["world"]).isdisjoint(val["world"])
+    assert len(train["y0"]) + len(val["y0"]) == len(data["y0"]) and len(val["y0"]) > 0
+
+
+def test_load_shards_rejects_bad_data(tmp_path, data):
+    with pytest.raises(DatasetError):
+        load_shards(tmp_path)
+    bad = dict(data)
+    del bad["world"]
+    with pytest.raises(DatasetError):
+        write_shards(bad, tmp_path / "x")
+    bad = dict(data, start=data["start"][:, :6])
+    with pytest.raises(DatasetError):
+        write_shards(bad, tmp_path / "y")
+
+
+def test_fit_writes_curves_checkpoints_and_resumes_exactly(tmp_path, data):
+    train, val = split_by_world(data, val_fraction=0.25, seed=0)
+    calls = []
+
+    def validate_fn(gen_fn):
+        out = gen_fn(val["y0"][:2], 3, np.random.default_rng(0))
+        calls.append(out.shape)
+        return {"collision_free": 0.5}
+
+    full = fit(WGANConfig(epochs=2, **TINY), train, val, tmp_path / "a", validate_fn=validate_fn, progress=False)
+    assert calls == [(2, 3, K, 7)] * 2
+    assert [r["epoch"] for r in full.history] == [1, 2]
+    with open(tmp_path / "a" / "losses.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2
+    for col in ("critic_loss", "generator_loss", "gradient_penalty", "wasserstein", "val_l2",
+                "val_best_of_n_l2", "val_collision_free"):
+        assert col in rows[0]
+    assert float(rows[1]["val_best_of_n_l2"]) <= float(rows[1]["val_l2"])
+    assert (tmp_path / "a" / "curves.png").stat().st_size > 1000
+    assert full.last_checkpoint.name == "checkpoint-0002.pt" and full.best_checkpoint.exists()
+
+    # interrupted after one epoch, then resumed: identical weights to the uninterrupted run
+    fit(WGANConfig(epochs=1, **TINY), train, val, tmp_path / "b", progress=False)
+    resumed = fit(WGANConfig(epochs=2, **TINY), train, val, tmp_path / "b", progress=False)
+    assert resumed.resumed_from == 1 and len(resumed.history) == 2
+    for a, b in zip(full.generator.state_dict().values(), resumed.generator.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+
+    g, ck = load_generator(full.last_checkpoint)
+    y = torch.rand(2, 5, 32, 32)
+    torch.testing.assert_close(g(y), full.generator(y))
+    assert ck["epoch"] == 2
+
+    with pytest.raises(ResumeMismatch):
+        fit(WGANConfig(epochs=3, **dict(TINY, n_critic=3)), train, val, tmp_path / "b", progress=False)

@@ -1,0 +1,654 @@
+"""Generator, critic and the WGAN-GP training loop (paper, Sec. Methodology / Experiments).
+
+The generator maps the forward-diffused RGB-D+ image y_t (N, 5, 32, 32) to an
+exemplar matrix (N, K, 7) in [0, 1]; the randomness of a proposal is the eps of
+the diffusion step, so the ONNX graph has the single input y_t. The critic is
+conditional: it scores (y0, matrix) pairs.
+
+Training (Gulrajani et al. 2017, the paper's settings): lambda = 10, n_critic
+= 5, batch 128, Adam(betas=(0.5, 0.9)); the paper's learning rate is 4e-5
+(:data:`PAPER_LR`), which is slow on two CPU cores, so the default here is
+:data:`DEFAULT_LR`. During training each sample gets its own diffusion step
+t ~ U{1..encoding.DIFFUSION_T_MAX}; inference uses the fixed
+``inference_t`` that goes into the model card.
+
+Beyond the paper, the generator loss may add an auxiliary supervised L1 term
+to the ground-truth matrix (``aux_l1_weight``, mean absolute error over the
+K x 7 entries). It steadies training on small datasets; set it to 0 for the
+pure adversarial objective.
+
+Dataset on disk (written by ``trainer/dataset.py``): a folder with
+``manifest.json`` and ``shard-00000.npz``... each holding ``y0`` (N, 5, 32, 32)
+float32, ``exemplars`` (N, K, 7) float32 in [0, 1], ``start``/``goal`` (N, 7)
+float64 rad, ``world`` (N,) int64, ``path_length`` (N,) float64.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Final
+
+import numpy as np
+import torch
+from torch import nn
+
+from service import encoding
+
+PAPER_LR: Final = 4e-5
+DEFAULT_LR: Final = 2e-4
+DATA_KEYS: Final = ("y0", "exemplars", "start", "goal", "world", "path_length")
+CHECKPOINT_RE: Final = re.compile(r"^checkpoint-(\d{4,})\.pt$")
+
+# generator_callable(y0 (B, 5, 32, 32), n, rng) -> (B, n, K, 7) matrices in [0, 1]
+GeneratorCallable = Callable[[np.ndarray, int, np.random.Generator], np.ndarray]
+
+
+class DatasetError(ValueError):
+    """A dataset folder or array dict does not follow the shard contract."""
+
+
+class ResumeMismatch(ValueError):
+    """out_dir holds checkpoints of a run with a different configuration."""
+
+
+# --------------------------------------------------------------------------- data
+
+
+def read_manifest(folder: str | os.PathLike) -> dict[str, Any]:
+    """The dataset's ``manifest.json`` (seed, counts, digest, ...)."""
+    p = Path(folder) / "manifest.json"
+    if not p.is_file():
+        raise DatasetError(f"no manifest.json in {Path(folder).name}")
+    return json.loads(p.read_text())
+
+
+def check_data(data: dict[str, np.ndarray]) -> int:
+    """Validate an array dict against the shard contract; returns the sample count."""
+    missing = [k for k in DATA_KEYS if k not in data]
+    if missing:
+        raise DatasetError(f"dataset lacks arrays {missing}")
+    n = len(data["y0"])
+    shapes = {
+        "y0": (n, encoding.CHANNELS, encoding.IMAGE_SIZE, encoding.IMAGE_SIZE),
+        "start": (n, encoding.N_JOINTS),
+        "goal": (n, encoding.N_JOINTS),
+        "world": (n,),
+        "path_length": (n,),
+    }
+    for key, shape in shapes.items():
+        if data[key].shape != shape:
+            raise DatasetError(f"{key} has shape {data[key].shape}, expected {shape}")
+    ex = data["exemplars"]
+    if ex.ndim != 3 or ex.shape[0] != n or ex.shape[2] != encoding.N_JOINTS:
+        raise DatasetError(f"exemplars has shape {ex.shape}, expected ({n}, K, 7)")
+    return n
+
+
+def load_shards(folder: str | os.PathLike) -> dict[str, np.ndarray]:
+    """All ``shard-*.npz`` of a dataset folder, concatenated in shard order.
+
+    Returns {y0 (N,5,32,32) f32, exemplars (N,K,7) f32, start/goal (N,7) f64 rad,
+    world (N,) i64, path_length (N,) f64}.
+    """
+    folder = Path(folder)
+    shards = sorted(folder.glob("shard-*.npz"))
+    if not shards:
+        raise DatasetError(f"no shard-*.npz in {folder.name}")
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in DATA_KEYS}
+    for s in shards:
+        with np.load(s) as z:
+            for k in DATA_KEYS:
+                if k not in z:
+                    raise DatasetError(f"{s.name} lacks {k!r}")
+                parts[k].append(z[k])
+    dtypes = {"y0": np.float32, "exemplars": np.float32, "start": np.float64, "goal": np.float64,
+              "world": np.int64, "path_length": np.float64}
+    data = {k: np.concatenate(v).astype(dtypes[k], copy=False) for k, v in parts.items()}
+    check_data(data)
+    return data
+
+
+def dataset_digest(folder: str | os.PathLike) -> str:
+    """The manifest's digest if it has one, else sha256 over the shard files (sorted)."""
+    folder = Path(folder)
+    try:
+        d = read_manifest(folder).get("digest")
+        if d:
+            return str(d)
+    except DatasetError:
+        pass
+    h = hashlib.sha256()
+    for s in sorted(folder.glob("shard-*.npz")):
+        h.update(s.name.encode())
+        h.update(s.read_bytes())
+    return "sha256:" + h.hexdigest()
+
+
+def subset(data: dict[str, np.ndarray], index: np.ndarray) -> dict[str, np.ndarray]:
+    return {k: v[index] for k, v in data.items()}
+
+
+def split_by_world(
+    data: dict[str, np.ndarray], val_fraction: float = 0.1, seed: int = 0
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Hold out whole workspaces: (train, val), no world appears in both.
+
+    At least one world goes to validation (and one stays for training).
+    """
+    check_data(data)
+    worlds = np.unique(data["world"])
+    if len(worlds) < 2:
+        raise DatasetError("need at least two worlds to hold some out")
+    rng = np.random.default_rng(seed)
+    n_val = int(np.clip(round(val_fraction * len(worlds)), 1, len(worlds) - 1))
+    val_worlds = rng.choice(worlds, size=n_val, replace=False)
+    is_val = np.isin(data["world"], val_worlds)
+    return subset(data, np.flatnonzero(~is_val)), subset(data, np.flatnonzero(is_val))
+
+
+def synthetic_data(n_worlds: int = 4, per_world: int = 8, k: int = encoding.EXEMPLAR_ROWS, seed: int = 0,
+                   joint_limits: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """A tiny learnable fake dataset in the shard format (for tests and smoke runs).
+
+    Each world is a random image with a 'blob' whose position bends the path;
+    the ground-truth matrix is the start->goal line plus that bend.
+    """
+    rng = np.random.default_rng(seed)
+    lim = np.tile([[-1.0, 1.0]], (encoding.N_JOINTS, 1)) if joint_limits is None else np.asarray(joint_limits)
+    n = n_worlds * per_world
+    y0 = np.empty((n, encoding.CHANNELS, encoding.IMAGE_SIZE, encoding.IMAGE_SIZE), np.float32)
+    ex = np.empty((n, k, encoding.N_JOINTS), np.float32)
+    start = np.empty((n, encoding.N_JOINTS))
+    goal = np.empty((n, encoding.N_JOINTS))
+    world = np.repeat(np.arange(n_worlds, dtype=np.int64), per_world)
+    s = np.linspace(0.0, 1.0, k)[:, None]
+    for w in range(n_worlds):
+        img = rng.uniform(0.2, 0.4, (4, encoding.IMAGE_SIZE, encoding.IMAGE_SIZE))
+        cx, cy = rng.integers(4, 28, 2)
+        img[:, cy - 3:cy + 3, cx - 3:cx + 3] = 0.9
+        bend = (np.array([cx, cy, cx, cy, cx, cy, cx]) / 32.0 - 0.5) * 0.4
+        for j in range(per_world):
+            i = w * per_world + j
+            u0, u1 = rng.uniform(0.2, 0.8, (2, encoding.N_JOINTS))
+            start[i] = encoding.unscale_joints(u0, lim)
+            goal[i] = encoding.unscale_joints(u1, lim)
+            y0[i, :4] = img
+            y0[i, 4] = encoding.condition_channel(start[i], goal[i], lim)
+            m = (1 - s) * u0 + s * u1 + np.sin(np.pi * s) * bend
+            ex[i] = np.clip(m, 0.0, 1.0)
+    path_length = np.linalg.norm(goal - start, axis=1)
+    return {"y0": y0, "exemplars": ex, "start": start, "goal": goal, "world": world, "path_length": path_length}
+
+
+def write_shards(data: dict[str, np.ndarray], folder: str | os.PathLike, shard_size: int = 1024,
+                 manifest: dict[str, Any] | None = None) -> Path:
+    """Write an array dict in the shard format (used for tests; trainer/dataset.py writes real ones)."""
+    n = check_data(data)
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, lo in enumerate(range(0, n, shard_size)):
+        np.savez(folder / f"shard-{i:05d}.npz", **{k: v[lo:lo + shard_size] for k, v in data.items()})
+    (folder / "manifest.json").write_text(json.dumps({"count": n, **(manifest or {})}, indent=2))
+    return folder
+
+
+# --------------------------------------------------------------------------- models
+
+
+def _condition(y: torch.Tensor) -> torch.Tensor:
+    """The 14 condition cells of channel 4 (start then goal, scaled): (N, 14)."""
+    return y[:, 4].reshape(y.shape[0], -1)[:, : encoding.CONDITION_LENGTH]
+
+
+class _ImageEncoder(nn.Module):
+    """(N, 5, 32, 32) -> (N, out) with three stride-2 convolutions (32 -> 16 -> 8 -> 4)."""
+
+    def __init__(self, width: int, out: int) -> None:
+        super().__init__()
+        w = width
+        self.net = nn.Sequential(
+            nn.Conv2d(encoding.CHANNELS, w, 4, 2, 1), nn.LeakyReLU(0.2),
+            nn.Conv2d(w, 2 * w, 4, 2, 1), nn.LeakyReLU(0.2),
+            nn.Conv2d(2 * w, 4 * w, 4, 2, 1), nn.LeakyReLU(0.2),
+            nn.Conv2d(4 * w, 2 * w, 1), nn.LeakyReLU(0.2),
+            nn.Flatten(),
+            nn.Linear(2 * w * 16, out), nn.LeakyReLU(0.2),
+        )
+
+    def forward(self, y: torch.Tensor) -> torch.Tensor:
+        return self.net(y)
+
+
+class ExemplarGenerator(nn.Module):
+    """f_omega: y_t (N, 5, 32, 32) -> exemplar matrix (N, K, 7) in [0, 1] (sigmoid).
+
+    Convolutions read the image; the 14 condition cells of channel 4 also go
+    straight into an MLP (and a linear skip to the output logits), so the
+    start/goal need not be dug out of a convolution. Both come from y_t, so
+    the model's only input is y_t.
+    """
+
+    def __init__(self, k: int = encoding.EXEMPLAR_ROWS, width: int = 32, hidden: int = 256) -> None:
+        super().__init__()
+        self.k = int(k)
+        self.hparams = {"k": int(k), "width": int(width), "hidden": int(hidden)}
+        out = self.k * encoding.N_JOINTS
+        self.image = _ImageEncoder(width, 192)
+        self.cond = nn.Sequential(nn.Linear(encoding.CONDITION_LENGTH, 128), nn.LeakyReLU(0.2),
+                                  nn.Linear(128, 128), nn.LeakyReLU(0.2))
+        self.head = nn.Sequential(nn.Linear(192 + 128, hidden), nn.LeakyReLU(0.2), nn.Linear(hidden, out))
+        self.skip = nn.Linear(encoding.CONDITION_LENGTH, out)
+
+    def forward(self, y_t: torch.Tensor) -> torch.Tensor:
+        c = _condition(y_t)
+        h = torch.cat([self.image(y_t), self.cond(c)], dim=1)
+        logits = self.head(h) + self.skip(c)
+        return torch.sigmoid(logits).reshape(-1, self.k, encoding.N_JOINTS)
+
+
+class Critic(nn.Module):
+    """Conditional critic D(y, x): image (N, 5, 32, 32) and matrix (N, K, 7) -> (N,) score.
+
+    No normalisation layers (the gradient penalty is per sample).
+    """
+
+    def __init__(self, k: int = encoding.EXEMPLAR_ROWS, width: int = 32, hidden: int = 256) -> None:
+        super().__init__()
+        self.k = int(k)
+        self.hparams = {"k": int(k), "width": int(width), "hidden": int(hidden)}
+        m = self.k * encoding.N_JOINTS
+        self.image = _ImageEncoder(width, 192)
+        self.cond = nn.Sequential(nn.Linear(encoding.CONDITION_LENGTH, 128), nn.LeakyReLU(0.2))
+        self.matrix = nn.Sequential(nn.Linear(m, hidden), nn.LeakyReLU(0.2), nn.Linear(hidden, hidden), nn.LeakyReLU(0.2))
+        self.head = nn.Sequential(nn.Linear(192 + 128 + hidden, hidden), nn.LeakyReLU(0.2), nn.Linear(hidden, 1))
+
+    def forward(self, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        h = torch.cat([self.image(y), self.cond(_condition(y)), self.matrix(x.reshape(x.shape[0], -1))], dim=1)
+        return self.head(h).squeeze(1)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+# --------------------------------------------------------------------------- WGAN-GP
+
+
+def interpolate(real: torch.Tensor, fake: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+    """x_hat = alpha * real + (1 - alpha) * fake, alpha (N,) in [0, 1] per sample."""
+    a = alpha.reshape(-1, *([1] * (real.dim() - 1)))
+    return a * real + (1.0 - a) * fake
+
+
+def gradient_penalty(
+    critic: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    cond: torch.Tensor,
+    real: torch.Tensor,
+    fake: torch.Tensor,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """E[(||grad_x D(cond, x_hat)||_2 - 1)^2] on random interpolates x_hat between real and fake.
+
+    cond: (N, 5, 32, 32); real, fake: (N, K, 7). The gradient is taken w.r.t. the
+    matrix only (the condition is given). Returns a scalar (not yet times lambda).
+    """
+    alpha = torch.rand(real.shape[0], generator=generator, dtype=real.dtype)
+    x_hat = interpolate(real.detach(), fake.detach(), alpha).requires_grad_(True)
+    score = critic(cond, x_hat)
+    (grad,) = torch.autograd.grad(score.sum(), x_hat, create_graph=True)
+    norm = grad.reshape(grad.shape[0], -1).norm(2, dim=1)
+    return ((norm - 1.0) ** 2).mean()
+
+
+@dataclass
+class WGANConfig:
+    """Training settings. ``lr`` defaults to :data:`DEFAULT_LR`; the paper used :data:`PAPER_LR`."""
+
+    epochs: int = 50
+    batch_size: int = 128
+    lr: float = DEFAULT_LR
+    betas: tuple[float, float] = (0.5, 0.9)
+    n_critic: int = 5
+    gp_lambda: float = 10.0
+    aux_l1_weight: float = 1.0
+    t_min: int = 1
+    t_max: int = encoding.DIFFUSION_T_MAX
+    inference_t: int = 25
+    k: int = encoding.EXEMPLAR_ROWS
+    width: int = 32
+    hidden: int = 256
+    critic_condition: str = "y0"  # "y0" (clean image) or "y_t" (the generator's own input)
+    seed: int = 0
+    val_proposals: int = 8
+    val_max_samples: int = 512
+    keep_checkpoints: int = 3
+    threads: int | None = None
+
+    def __post_init__(self) -> None:
+        self.betas = tuple(float(b) for b in self.betas)  # type: ignore[assignment]
+        if self.critic_condition not in ("y0", "y_t"):
+            raise ValueError("critic_condition must be 'y0' or 'y_t'")
+        if not 1 <= self.t_min <= self.t_max <= encoding.DIFFUSION_STEPS:
+            raise ValueError("need 1 <= t_min <= t_max <= DIFFUSION_STEPS")
+        if not 1 <= self.inference_t <= encoding.DIFFUSION_STEPS:
+            raise ValueError("inference_t outside the diffusion schedule")
+        if self.batch_size < 1 or self.n_critic < 1 or self.epochs < 0:
+            raise ValueError("batch_size, n_critic must be >= 1 and epochs >= 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["betas"] = list(self.betas)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "WGANConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+
+# Config fields that may change between a run and its resumption.
+_RESUMABLE_CHANGES: Final = {"epochs", "val_max_samples", "keep_checkpoints", "threads"}
+
+
+def make_models(config: WGANConfig) -> tuple[ExemplarGenerator, Critic]:
+    torch.manual_seed(config.seed)
+    return (ExemplarGenerator(config.k, config.width, config.hidden), Critic(config.k, config.width, config.hidden))
+
+
+def make_optimizers(g: nn.Module, d: nn.Module, config: WGANConfig) -> tuple[torch.optim.Adam, torch.optim.Adam]:
+    return (torch.optim.Adam(g.parameters(), lr=config.lr, betas=config.betas),
+            torch.optim.Adam(d.parameters(), lr=config.lr, betas=config.betas))
+
+
+def diffuse_batch(y0: np.ndarray, t: np.ndarray | int, rng: np.random.Generator) -> np.ndarray:
+    """y_t for a batch through ``encoding.diffuse`` (the serving code path). y0: (N, 5, 32, 32); t: (N,) or int."""
+    t = np.broadcast_to(np.asarray(t), (y0.shape[0],))
+    b = encoding.beta_hat(t).reshape(-1, 1, 1, 1)
+    eps = rng.standard_normal(y0.shape, dtype=np.float32)
+    return encoding.diffuse(y0, b, eps)
+
+
+class Trainer:
+    """One WGAN-GP run: models, optimisers and the update steps (no I/O)."""
+
+    def __init__(self, config: WGANConfig) -> None:
+        self.config = config
+        self.generator, self.critic = make_models(config)
+        self.opt_g, self.opt_d = make_optimizers(self.generator, self.critic, config)
+        self.step = 0  # critic steps taken
+
+    def _batch(self, y0: np.ndarray, rng: np.random.Generator):
+        c = self.config
+        t = rng.integers(c.t_min, c.t_max + 1, size=y0.shape[0])
+        y_t = torch.from_numpy(diffuse_batch(y0, t, rng))
+        cond = torch.from_numpy(np.ascontiguousarray(y0)) if c.critic_condition == "y0" else y_t
+        return y_t, cond
+
+    def train_step(self, y0: np.ndarray, real: np.ndarray, rng: np.random.Generator,
+                   torch_gen: torch.Generator) -> dict[str, float]:
+        """One critic update, and a generator update every ``n_critic``-th call.
+
+        y0: (N, 5, 32, 32); real: (N, K, 7) ground-truth matrices. Returns the losses.
+        """
+        c = self.config
+        g, d = self.generator, self.critic
+        real_t = torch.from_numpy(np.ascontiguousarray(real, dtype=np.float32))
+        y_t, cond = self._batch(y0, rng)
+        with torch.no_grad():
+            fake = g(y_t)
+        d_real, d_fake = d(cond, real_t).mean(), d(cond, fake).mean()
+        gp = gradient_penalty(d, cond, real_t, fake, generator=torch_gen)
+        loss_d = d_fake - d_real + c.gp_lambda * gp
+        self.opt_d.zero_grad(set_to_none=True)
+        loss_d.backward()
+        self.opt_d.step()
+        self.step += 1
+        out = {"critic_loss": loss_d.item(), "gradient_penalty": gp.item(), "wasserstein": (d_real - d_fake).item()}
+        if self.step % c.n_critic == 0:
+            y_t, cond = self._batch(y0, rng)
+            fake = g(y_t)
+            adv = -d(cond, fake).mean()
+            aux = (fake - real_t).abs().mean()
+            loss_g = adv + c.aux_l1_weight * aux
+            self.opt_g.zero_grad(set_to_none=True)
+            loss_g.backward()
+            self.opt_g.step()
+            out.update(generator_loss=loss_g.item(), aux_l1=aux.item())
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"generator": self.generator.state_dict(), "critic": self.critic.state_dict(),
+                "opt_g": self.opt_g.state_dict(), "opt_d": self.opt_d.state_dict(), "step": self.step}
+
+    def load_state_dict(self, s: dict[str, Any]) -> None:
+        self.generator.load_state_dict(s["generator"])
+        self.critic.load_state_dict(s["critic"])
+        self.opt_g.load_state_dict(s["opt_g"])
+        self.opt_d.load_state_dict(s["opt_d"])
+        self.step = int(s["step"])
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def make_callable(generator: nn.Module, t: int, batch: int = 1024) -> GeneratorCallable:
+    """Wrap a torch generator like the service does: (y0 (B,5,32,32), n, rng) -> (B, n, K, 7) in [0, 1]."""
+    b = float(encoding.beta_hat(t))
+
+    def call(y0: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+        y0 = np.asarray(y0, dtype=np.float32)
+        big = np.repeat(y0, n, axis=0)
+        eps = rng.standard_normal(big.shape, dtype=np.float32)
+        y_t = encoding.diffuse(big, b, eps)
+        was_training = generator.training
+        generator.eval()
+        with torch.no_grad():
+            out = torch.cat([generator(torch.from_numpy(y_t[i:i + batch])) for i in range(0, len(y_t), batch)])
+        generator.train(was_training)
+        out = np.clip(out.numpy(), 0.0, 1.0)
+        return out.reshape(y0.shape[0], n, *out.shape[1:])
+
+    return call
+
+
+def matrix_distance(generated: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Mean over the K rows of the L2 distance in scaled joint space.
+
+    generated: (..., n, K, 7); truth: (..., K, 7). Returns (..., n).
+    """
+    return np.linalg.norm(generated - truth[..., None, :, :], axis=-1).mean(axis=-1)
+
+
+def validation_metrics(gen_fn: GeneratorCallable, val_data: dict[str, np.ndarray], n: int,
+                       rng: np.random.Generator, max_samples: int | None = None) -> dict[str, float]:
+    """val_l2: mean matrix distance over samples and n proposals; val_best_of_n_l2: mean of the best proposal."""
+    y0, truth = val_data["y0"], val_data["exemplars"]
+    if max_samples is not None and len(y0) > max_samples:
+        idx = np.random.default_rng(0).choice(len(y0), max_samples, replace=False)
+        y0, truth = y0[idx], truth[idx]
+    dist = matrix_distance(gen_fn(y0, n, rng), truth)
+    return {"val_l2": float(dist.mean()), "val_best_of_n_l2": float(dist.min(axis=1).mean())}
+
+
+# --------------------------------------------------------------------------- fit
+
+
+@dataclass
+class FitResult:
+    generator: ExemplarGenerator
+    history: list[dict[str, float]]
+    out_dir: Path
+    last_checkpoint: Path | None
+    best_checkpoint: Path | None
+    best_epoch: int | None
+    resumed_from: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _checkpoints(out_dir: Path) -> list[tuple[int, Path]]:
+    found = [(int(m.group(1)), p) for p in out_dir.glob("checkpoint-*.pt") if (m := CHECKPOINT_RE.match(p.name))]
+    return sorted(found)
+
+
+def _atomic_save(obj: Any, path: Path) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    return torch.load(path, map_location="cpu", weights_only=False)
+
+
+def load_generator(path: str | os.PathLike) -> tuple[ExemplarGenerator, dict[str, Any]]:
+    """The generator of a checkpoint (eval mode) and the checkpoint dict (config, history, ...)."""
+    ck = load_checkpoint(path)
+    g = ExemplarGenerator(**ck["generator_hparams"])
+    g.load_state_dict(ck["trainer"]["generator"])
+    return g.eval(), ck
+
+
+def _write_csv(history: list[dict[str, float]], path: Path) -> None:
+    cols: list[str] = []
+    for row in history:
+        cols += [k for k in row if k not in cols]
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        w.writerows(history)
+
+
+def plot_history(history: list[dict[str, float]], path: str | os.PathLike) -> None:
+    """Loss and validation curves as a PNG (matplotlib Agg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [r["epoch"] for r in history]
+    panels = [("critic_loss", "generator_loss"), ("wasserstein", "gradient_penalty"),
+              ("val_l2", "val_best_of_n_l2", "aux_l1")]
+    extra = [k for k in history[-1] if k.startswith("val_") and k not in panels[2]] if history else []
+    if extra:
+        panels.append(tuple(extra))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4))
+    for ax, keys in zip(np.atleast_1d(axes), panels):
+        for k in keys:
+            ys = [r.get(k, math.nan) for r in history]
+            if any(isinstance(y, (int, float)) and math.isfinite(y) for y in ys):
+                ax.plot(ep, ys, marker=".", label=k)
+        ax.set_xlabel("epoch")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def fit(
+    config: WGANConfig,
+    train_data: dict[str, np.ndarray],
+    val_data: dict[str, np.ndarray],
+    out_dir: str | os.PathLike,
+    validate_fn: Callable[[GeneratorCallable], dict[str, float]] | None = None,
+    progress: bool = True,
+) -> FitResult:
+    """Train for ``config.epochs`` epochs, resuming from the last checkpoint in out_dir.
+
+    Each epoch: shuffled batches, one critic step per batch and a generator
+    step every n_critic batches; then validation (:func:`validation_metrics`
+    at ``config.inference_t`` plus ``validate_fn(generator_callable)``, whose
+    dict keys are prefixed ``val_`` if they are not already), a checkpoint
+    ``checkpoint-NNNN.pt`` (the last ``keep_checkpoints`` are kept, plus
+    ``best.pt`` by lowest val_l2), ``losses.csv`` and ``curves.png``.
+    Randomness is seeded from (seed, epoch), so a resumed run equals an
+    uninterrupted one.
+    """
+    from tqdm.auto import tqdm
+
+    n_train = check_data(train_data)
+    check_data(val_data)
+    if train_data["exemplars"].shape[1] != config.k:
+        raise DatasetError(f"dataset K={train_data['exemplars'].shape[1]} but config.k={config.k}")
+    if config.threads:
+        torch.set_num_threads(int(config.threads))
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    trainer = Trainer(config)
+    history: list[dict[str, float]] = []
+    best = (math.inf, None)
+    start_epoch = 0
+    ckpts = _checkpoints(out)
+    if ckpts:
+        ck = load_checkpoint(ckpts[-1][1])
+        old = {k: v for k, v in ck["config"].items() if k not in _RESUMABLE_CHANGES}
+        new = {k: v for k, v in config.to_dict().items() if k not in _RESUMABLE_CHANGES}
+        if old != new:
+            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+            raise ResumeMismatch(f"{out.name} holds a run with other settings ({diff}); use another out_dir")
+        trainer.load_state_dict(ck["trainer"])
+        history = ck["history"]
+        start_epoch = int(ck["epoch"])
+        best = (ck.get("best_val_l2", math.inf), ck.get("best_epoch"))
+    g = trainer.generator
+    batches = max(1, n_train // config.batch_size)  # drop the ragged last batch (fixed batch statistics)
+    bs = min(config.batch_size, n_train)
+    for epoch in range(start_epoch + 1, config.epochs + 1):
+        rng = np.random.default_rng([config.seed, epoch])
+        torch_gen = torch.Generator().manual_seed(config.seed * 100003 + epoch)
+        perm = rng.permutation(n_train)
+        t0 = time.perf_counter()
+        sums: dict[str, list[float]] = {}
+        bar = tqdm(range(batches), desc=f"epoch {epoch}/{config.epochs}", disable=not progress, leave=False)
+        g.train()
+        for b in bar:
+            idx = np.sort(perm[b * bs:(b + 1) * bs])
+            losses = trainer.train_step(train_data["y0"][idx], train_data["exemplars"][idx], rng, torch_gen)
+            for k, v in losses.items():
+                sums.setdefault(k, []).append(v)
+            bar.set_postfix(d=f"{losses['critic_loss']:.3f}", w=f"{losses['wasserstein']:.3f}")
+        row: dict[str, float] = {"epoch": epoch, "steps": trainer.step}
+        for k in ("critic_loss", "generator_loss", "gradient_penalty", "wasserstein", "aux_l1"):
+            row[k] = float(np.mean(sums[k])) if k in sums else math.nan
+        row["train_s"] = time.perf_counter() - t0
+        gen_fn = make_callable(g, config.inference_t)
+        row.update(validation_metrics(gen_fn, val_data, config.val_proposals,
+                                      np.random.default_rng([config.seed, 7919]), config.val_max_samples))
+        if validate_fn is not None:
+            for k, v in validate_fn(gen_fn).items():
+                row[k if k.startswith("val_") else f"val_{k}"] = float(v)
+        g.train()
+        history.append(row)
+        if row["val_l2"] < best[0]:
+            best = (row["val_l2"], epoch)
+        state = {"epoch": epoch, "config": config.to_dict(), "trainer": trainer.state_dict(),
+                 "generator_hparams": g.hparams, "history": history, "best_val_l2": best[0], "best_epoch": best[1]}
+        path = out / f"checkpoint-{epoch:04d}.pt"
+        _atomic_save(state, path)
+        if best[1] == epoch:
+            _atomic_save(state, out / "best.pt")
+        for _, old_path in _checkpoints(out)[: -max(1, config.keep_checkpoints)]:
+            old_path.unlink(missing_ok=True)
+        _write_csv(history, out / "losses.csv")
+        plot_history(history, out / "curves.png")
+        if progress:
+            tqdm.write(f"epoch {epoch}: " + ", ".join(f"{k}={v:.4g}" for k, v in row.items() if k != "epoch"))
+    ckpts = _checkpoints(out)
+    return FitResult(
+        generator=g.eval(),
+        history=history,
+        out_dir=out,
+        last_checkpoint=ckpts[-1][1] if ckpts else None,
+        best_checkpoint=(out / "best.pt") if (out / "best.pt").exists() else None,
+        best_epoch=best[1],
+        resumed_from=start_epoch,
+    )
