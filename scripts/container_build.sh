@@ -85,7 +85,10 @@ cmd_base() {
         --include=python3,python3-venv,python3-pip,ca-certificates,libgomp1 \
         bookworm "$dir" "$mirror" >"$WORK/debootstrap.log" 2>&1 \
         || { tail -20 "$WORK/debootstrap.log" >&2; die "debootstrap failed"; }
-    rm -rf "$dir"/var/cache/apt/archives/*.deb "$dir"/var/lib/apt/lists/*
+    # a smaller base: no apt caches, man pages, translations; docs but their copyright files
+    rm -rf "$dir"/var/cache/apt/archives/*.deb "$dir"/var/lib/apt/lists/* \
+        "$dir"/usr/share/man/* "$dir"/usr/share/locale/* "$dir"/usr/share/info/*
+    find "$dir"/usr/share/doc -type f ! -name copyright -delete
     tar -C "$dir" -c . | podman_ import \
         --change 'CMD ["/bin/bash"]' --change 'ENV PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin' \
         - "$LOCAL_BASE" >/dev/null
