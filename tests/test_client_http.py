@@ -1,0 +1,318 @@
+"""The client against a real uvicorn server (no mocks): plans, typed errors, retries.
+
+Uses ``live_server`` (tests/conftest.py: base URL of the service on a free port) and,
+for auth and overload, its own ``ganplan serve`` processes configured through the
+environment (GANPLAN_HOST, GANPLAN_PORT, GANPLAN_TOKEN, GANPLAN_WORKERS,
+GANPLAN_QUEUE_SIZE).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import anyio
+import httpx
+import numpy as np
+import pytest
+
+from ganplan_client import (
+    AsyncClient,
+    BadRequest,
+    Client,
+    ImageData,
+    JointState,
+    MoveItErrorCode,
+    PlanRequest,
+    Problem,
+    ServiceUnavailable,
+    Unauthorized,
+    build_plan_request,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "examples" / "sample_frame.npz"
+START = np.array([0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0])
+GOAL = np.array([0.6, -0.3, 0.2, 1.0, -0.2, 0.9, 0.3])
+TIMING_KEYS = {"decode", "perception", "encoding", "inference", "planning", "total"}
+
+
+def empty_frame(h: int = 480, w: int = 640) -> tuple[np.ndarray, np.ndarray]:
+    """A workspace with nothing in reach: a far wall at 5 m."""
+    return np.full((h, w, 3), 90, np.uint8), np.full((h, w), 5.0, np.float32)
+
+
+@pytest.fixture
+def anyio_backend():
+    return "asyncio"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def serve(**env: str) -> Iterator[str]:
+    """Run ``ganplan serve`` with extra GANPLAN_* settings; yield its base URL once ready."""
+    port = _free_port()
+    exe = Path(sys.executable).with_name("ganplan")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "service.cli"]
+    full_env = {**os.environ, "GANPLAN_HOST": "127.0.0.1", "GANPLAN_PORT": str(port), **env}
+    proc = subprocess.Popen([*cmd, "serve"], env=full_env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 120
+        with Client(url, timeout=2, max_retries=0) as probe:
+            while not probe.ready():
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    proc.kill()
+                    pytest.fail(f"ganplan serve did not get ready:\n{proc.stdout.read()[-4000:]}")
+                time.sleep(0.3)
+        yield url
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+# ----------------------------------------------------------------------- planning
+
+
+def _check_success(result, start, goal) -> None:
+    assert result.error_code is MoveItErrorCode.SUCCESS, result.response
+    assert result.ok
+    assert result.positions.ndim == 2 and result.positions.shape[1] == 7
+    assert len(result.positions) >= 2
+    assert np.allclose(result.positions[0], start, atol=1e-6)
+    assert np.allclose(result.positions[-1], goal, atol=1e-6)
+    assert result.joint_names[0] == "right_s0" and len(result.joint_names) == 7
+    if result.times is not None:
+        assert result.times[0] == 0 and np.all(np.diff(result.times) > 0)
+    assert result.planning_time > 0 and result.path_length is not None
+    steps = np.linalg.norm(np.diff(result.positions, axis=0), axis=1).sum()
+    assert math.isclose(result.path_length, steps, rel_tol=1e-6)
+    assert set(result.timings) <= TIMING_KEYS and "total" in result.timings
+    assert result.stats is not None and result.model and result.request_id
+
+
+def test_sync_plan(live_server):
+    rgb, depth = empty_frame()
+    with Client(live_server, timeout=60) as client:
+        assert client.health().status and client.ready()
+        card = client.model()
+        result = client.plan(rgb, depth, START, GOAL, time=5.0, seed=1)
+    _check_success(result, START, GOAL)
+    assert card.name in result.model or card.version in result.model
+    assert result.stats.sampler == "learned"
+
+
+def test_sync_plan_sample_frame_uint16_depth(live_server):
+    if SAMPLE.is_file():
+        with np.load(SAMPLE) as f:
+            rgb, depth, start, goal = f["rgb"], f["depth"], f["start"], f["goal"]
+    else:
+        (rgb, depth), start, goal = empty_frame(), START, GOAL
+    depth_mm = np.nan_to_num(depth * 1000.0, nan=0.0).clip(0, 65535).astype(np.uint16)
+    with Client(live_server, timeout=60) as client:
+        result = client.plan(rgb, depth_mm, start, goal, planner="rrtconnect", time=5.0, seed=2)
+    _check_success(result, start, goal)
+
+
+@pytest.mark.anyio
+async def test_async_plan(live_server):
+    rgb, depth = empty_frame()
+    async with AsyncClient(live_server, timeout=60) as client:
+        assert (await client.health()).status and await client.ready()
+        card = await client.model()
+        results = await _gather(
+            client.plan(rgb, depth, START, GOAL, time=5.0, seed=3),
+            client.plan(rgb, depth, GOAL, START, sampler="uniform", time=5.0, seed=4),
+        )
+    _check_success(results[0], START, GOAL)
+    _check_success(results[1], GOAL, START)
+    assert results[1].stats.sampler == "uniform"
+    assert len(card.joint_names) == 7
+
+
+async def _gather(*coros):
+    out: list = [None] * len(coros)
+
+    async def run(i, c):
+        out[i] = await c
+
+    async with anyio.create_task_group() as tg:
+        for i, c in enumerate(coros):
+            tg.start_soon(run, i, c)
+    return out
+
+
+def test_same_seed_same_path(live_server):
+    rgb, depth = empty_frame()
+    with Client(live_server, timeout=60) as client:
+        a = client.plan(rgb, depth, START, GOAL, time=5.0, seed=11)
+        b = client.plan(rgb, depth, START, GOAL, time=5.0, seed=11)
+    assert a.ok and b.ok and np.array_equal(a.positions, b.positions)
+
+
+# ------------------------------------------------------------------ refused input
+
+
+def _assert_problem(err: BadRequest, statuses: tuple[int, ...]) -> None:
+    assert err.status in statuses, err
+    assert err.problem.status == err.status and err.problem.title
+    assert err.problem.type
+
+
+def test_wrong_size_depth_refused(live_server):
+    rgb, _ = empty_frame()
+    _, small_depth = empty_frame(240, 320)  # the client sends it as it is
+    with Client(live_server, max_retries=0) as client:
+        with pytest.raises(BadRequest) as info:
+            client.plan(rgb, small_depth, START, GOAL)
+    _assert_problem(info.value, (400, 422))
+    assert "depth" in (str(info.value) + str(info.value.errors)).lower()
+
+
+def test_depth_not_matching_camera_refused(live_server):
+    rgb, depth = empty_frame()
+    camera = {"width": 320, "height": 240, "k": [300.0, 0, 160, 0, 300.0, 120, 0, 0, 1],
+              "pose": {"position": [1.5, 0, 0.6], "orientation": [0, 0, 0, 1]}}
+    with Client(live_server, max_retries=0) as client:
+        with pytest.raises(BadRequest) as info:
+            client.plan(rgb, depth, START, GOAL, camera=camera)
+    _assert_problem(info.value, (400, 422))
+
+
+@pytest.mark.parametrize(
+    "mutate",
+    [
+        pytest.param(lambda r: r.model_copy(update={"start_state": JointState(position=[0.0] * 6)}),
+                     id="wrong-length"),
+        pytest.param(lambda r: r.model_copy(update={"goal_state": JointState(position=[3.0] + [0.0] * 6)}),
+                     id="joint-outside-limits"),
+        pytest.param(lambda r: r.model_copy(update={"goal_state": JointState(
+            name=["right_s0", "right_s1", "right_e0", "right_e1", "right_w0", "right_w1", "nope"],
+            position=[0.0] * 7)}), id="unknown-joint-name"),
+        pytest.param(lambda r: r.model_copy(update={"rgb": ImageData(encoding="png", data="!!!!")}),
+                     id="bad-base64"),
+        pytest.param(lambda r: r.model_copy(update={"rgb": ImageData.from_bytes("png", b"not a png")}),
+                     id="bad-png"),
+        pytest.param(lambda r: r.model_copy(update={"depth": ImageData.from_bytes("npy_f32_m", b"\x93NUMPY junk")}),
+                     id="bad-npy"),
+    ],
+)
+def test_bad_fields_are_typed_4xx(live_server, mutate):
+    rgb, depth = empty_frame()
+    request: PlanRequest = mutate(build_plan_request(rgb, depth, START, GOAL))
+    with Client(live_server, max_retries=0) as client:
+        with pytest.raises(BadRequest) as info:
+            client.plan_request(request)
+    _assert_problem(info.value, (400, 422))
+
+
+def _raw_post(url: str, **kwargs) -> httpx.Response:
+    with httpx.Client(base_url=url, timeout=30) as http:
+        return http.post("/v1/plan", **kwargs)
+
+
+def test_nan_and_extra_fields_refused_as_problem_json(live_server):
+    rgb, depth = empty_frame()
+    body = build_plan_request(rgb, depth, START, GOAL).model_dump_json(exclude_none=True)
+    nan_body = body.replace('"position":[0.0,', '"position":[NaN,', 1)
+    assert nan_body != body
+    for content in (nan_body, body[:-1] + ',"surprise":1}', "{not json"):
+        resp = _raw_post(live_server, content=content, headers={"content-type": "application/json"})
+        assert resp.status_code in (400, 422), resp.text[:300]
+        assert resp.headers["content-type"].startswith("application/problem+json")
+        problem = Problem.model_validate(resp.json())
+        assert problem.status == resp.status_code
+
+
+def test_wrong_content_type_415(live_server):
+    resp = _raw_post(live_server, content=b"hello", headers={"content-type": "text/plain"})
+    assert resp.status_code == 415
+    assert resp.headers["content-type"].startswith("application/problem+json")
+    assert Problem.model_validate(resp.json()).status == 415
+
+
+def test_body_too_large_413(live_server):
+    rgb, depth = empty_frame()
+    request = build_plan_request(rgb, depth, START, GOAL).model_copy(
+        update={"rgb": ImageData(encoding="png", data="A" * (64 << 20))}
+    )
+    with Client(live_server, max_retries=0, timeout=60) as client:
+        with pytest.raises(BadRequest) as info:
+            client.plan_request(request)
+    _assert_problem(info.value, (413,))
+
+
+def test_unknown_route_404(live_server):
+    with httpx.Client(base_url=live_server) as http:
+        resp = http.get("/v1/nope")
+    assert resp.status_code == 404
+
+
+# ----------------------------------------------------------------- auth, overload
+
+
+def test_token_required_when_set():
+    rgb, depth = empty_frame()
+    with serve(GANPLAN_TOKEN="t0ken-for-test") as url:
+        with Client(url, token="", max_retries=0) as anon:
+            assert anon.health().status  # probes stay open
+            with pytest.raises(Unauthorized) as info:
+                anon.model()
+            assert info.value.status == 401
+        with Client(url, token="wrong", max_retries=0) as wrong:
+            with pytest.raises(Unauthorized):
+                wrong.plan(rgb, depth, START, GOAL)
+        with Client(url, token="t0ken-for-test", timeout=60) as good:
+            assert good.model().name
+            assert good.plan(rgb, depth, START, GOAL, time=5.0, seed=5).ok
+
+
+@pytest.mark.anyio
+async def test_overload_503_retry_after_then_stop():
+    """One worker, a queue of one: concurrent RRT* plans (they use all their time) overflow it."""
+    rgb, depth = empty_frame()
+    with serve(GANPLAN_WORKERS="1", GANPLAN_QUEUE_SIZE="1") as url:
+        waits: list[float] = []
+
+        class Recording(AsyncClient):
+            async def _sleep(self, seconds: float) -> None:
+                waits.append(seconds)
+                await super()._sleep(seconds)
+
+        async def one(client: AsyncClient, seed: int):
+            try:
+                return await client.plan(rgb, depth, START, GOAL, planner="rrtstar", time=2.0, seed=seed)
+            except ServiceUnavailable as exc:
+                return exc
+
+        async with AsyncClient(url, timeout=60, max_retries=0) as no_retry, \
+                Recording(url, timeout=60, max_retries=1, max_retry_wait=1.0) as retrying:
+            outcomes = await _gather(*(one(no_retry, s) for s in range(4)), one(retrying, 9))
+
+        refused = [o for o in outcomes[:4] if isinstance(o, ServiceUnavailable)]
+        assert refused, "no 503 from an overloaded service"
+        for exc in refused:
+            assert exc.status == 503 and exc.retry_after is not None and exc.retry_after >= 0
+        served = [o for o in outcomes if not isinstance(o, Exception)]
+        assert served and all(o.error_code in set(MoveItErrorCode) for o in served)
+        # the retrying client waited what the service said (capped), at most max_retries times
+        assert len(waits) <= 1 and all(0 <= w <= 1.0 for w in waits)
+        if isinstance(outcomes[4], ServiceUnavailable):
+            assert len(waits) == 1  # it retried once, then stopped
