@@ -1,0 +1,534 @@
+"""State and motion validity: the right arm's meshes vs scene, fixed robot bodies and itself.
+
+Two layers give one verdict:
+
+* exact: python-fcl on the vendored collision meshes (BVH per body) against a
+  broadphase manager of the scene, the four fixed robot bodies (torso, pedestal,
+  head, left arm at rest) and the arm's own non-adjacent bodies (allowed-
+  collision matrix from Baxter's SRDF, never disabling arm vs fixed bodies).
+* fast path: every arm body is covered by a few bounding spheres (each sphere
+  contains whole triangles, so the cover is conservative) and every obstacle
+  by a KD-tree of voxel centres with a covering margin. A body whose spheres
+  are all certainly clear skips FCL; only bodies (and self pairs) that might
+  touch go to FCL. The fast path never changes a verdict, it only skips work
+  whose answer is certainly "free" (tests compare it with exact FCL).
+
+All functions take batches: q (N, 7) radians -> (N,) bool.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from dataclasses import dataclass, field
+
+import fcl
+import numpy as np
+import trimesh
+from scipy.cluster.vq import kmeans2
+from scipy.spatial import cKDTree
+
+from .robot import Robot
+from .scene import Scene, VoxelOccupancy
+
+SQRT3_2 = np.sqrt(3.0) / 2.0
+
+
+class CollisionInputError(ValueError):
+    """Malformed input to a validity query (shape, NaN)."""
+
+
+def _bvh(mesh: trimesh.Trimesh) -> fcl.BVHModel:
+    m = fcl.BVHModel()
+    m.beginModel(len(mesh.vertices), len(mesh.faces))
+    m.addSubModel(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
+    m.endModel()
+    return m
+
+
+def bounding_spheres(mesh: trimesh.Trimesh, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Cover a mesh with n spheres, each containing every vertex of its triangles.
+
+    A sphere is convex, so containing a triangle's 3 vertices means containing the
+    triangle: the union covers the whole surface. Returns centres (n, 3), radii (n,).
+    """
+    # Small triangles make compact clusters (a long sliver would stretch its sphere).
+    v, f = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=0.015, max_iter=20)
+    tri = v[f]  # (F, 3, 3)
+    cent = tri.mean(axis=1)
+    n = max(1, min(n, len(cent)))
+    rng = np.random.default_rng(seed)
+    _, label = kmeans2(cent, n, minit="++", seed=rng)
+    centres, radii = [], []
+    for k in range(n):
+        sel = tri[label == k].reshape(-1, 3)
+        if len(sel) == 0:
+            continue
+        c = 0.5 * (sel.min(0) + sel.max(0))
+        centres.append(c)
+        radii.append(np.linalg.norm(sel - c, axis=1).max() + 1e-4)
+    return np.asarray(centres), np.asarray(radii)
+
+
+def _surface_cover(mesh: trimesh.Trimesh, max_edge: float) -> tuple[np.ndarray, float]:
+    """Vertices of the mesh subdivided to ``max_edge``: every surface point is within
+    max_edge / sqrt(3) of one. Covers the surface only, not the inside: used for the
+    fixed robot bodies, which the arm chain (attached outside them) cannot reach
+    without crossing their surface, where the crossing body is then checked exactly.
+    """
+    v, _ = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=max_edge, max_iter=30)
+    return np.unique(np.round(v, 5), axis=0), max_edge / np.sqrt(3.0) + 1e-4
+
+
+def _cover_points(mesh: trimesh.Trimesh, pitch: float) -> tuple[np.ndarray, float]:
+    """Centres of a filled voxelisation and the margin that makes them a conservative cover.
+
+    Every point of the solid lies within ``margin`` of some returned centre.
+    """
+    if len(mesh.faces) == 0:
+        return np.zeros((0, 3)), 0.0
+    vox = mesh.voxelized(pitch)
+    try:
+        vox = vox.fill()
+    except Exception:  # noqa: BLE001 - non-watertight meshes: surface voxels still cover the surface
+        pass
+    return np.asarray(vox.points), pitch * (1.0 + SQRT3_2)
+
+
+@dataclass(frozen=True)
+class _Cover:
+    """A KD-tree of points; anything of the geometry lies within ``margin`` of a point."""
+
+    tree: cKDTree | None
+    margin: float
+    lo: np.ndarray
+    hi: np.ndarray
+
+    def clear(self, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+        """(M, 3) sphere centres, (M,) radii -> (M,) True where certainly clear of the geometry."""
+        out = np.ones(len(centres), bool)
+        if self.tree is None or len(centres) == 0:
+            return out
+        bound = radii + self.margin
+        # Only spheres reaching the cover's bounding box need the tree.
+        gap = np.maximum(self.lo - centres, 0.0) + np.maximum(centres - self.hi, 0.0)
+        near = np.einsum("ij,ij->i", gap, gap) <= bound * bound
+        if near.any():
+            b = bound[near]
+            d, _ = self.tree.query(centres[near], k=1, distance_upper_bound=float(b.max()) + 1e-9)
+            out[near] = d > b
+        return out
+
+
+def _make_cover(points: np.ndarray, margin: float) -> _Cover:
+    if len(points) == 0:
+        return _Cover(None, margin, np.zeros(3), np.zeros(3))
+    return _Cover(cKDTree(points), margin, points.min(0), points.max(0))
+
+
+GRID_PAD = 0.2  # grids reach this far beyond their geometry; beyond, every sphere is clear
+
+
+@dataclass(frozen=True, eq=False)
+class GridCover:
+    """Lower bounds on the distance to a fixed geometry, on a regular grid.
+
+    ``lower[i, j, k]`` (metres) is at most the distance from *any* point within
+    half a cell of node (i, j, k) to the geometry's surface, so a sphere whose
+    centre rounds to that node and whose radius is below it cannot touch the
+    surface. Outside the grid everything is at least GRID_PAD - cell away.
+    """
+
+    lo: np.ndarray
+    h: float
+    lower: np.ndarray = field(repr=False)
+
+    def clear(self, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+        idx = np.rint((centres - self.lo) / self.h).astype(np.int64)
+        shape = np.asarray(self.lower.shape)
+        inside = np.all((idx >= 0) & (idx < shape), axis=1)
+        out = radii < GRID_PAD - self.h
+        ii = idx[inside]
+        out[inside] = self.lower[ii[:, 0], ii[:, 1], ii[:, 2]] > radii[inside]
+        return out
+
+
+def surface_distance_grid(mesh: trimesh.Trimesh, h: float = 0.01) -> GridCover:
+    """Conservative surface-distance grid of a mesh (exact Euclidean transform of its rasterised surface).
+
+    Surface cells are those holding a vertex of the mesh subdivided to edges <= h;
+    every surface point is within h/sqrt(3) of such a vertex and each vertex within
+    h*sqrt(3)/2 of its cell's node; a query point is within h*sqrt(3)/2 of its
+    node. Hence lower = EDT - h*(sqrt(3) + 1/sqrt(3)).
+    """
+    from scipy import ndimage
+
+    v, _ = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=h, max_iter=40)
+    lo = v.min(0) - GRID_PAD
+    shape = np.ceil((v.max(0) + GRID_PAD - lo) / h).astype(int) + 1
+    occ = np.zeros(shape, bool)
+    idx = np.rint((v - lo) / h).astype(int)
+    occ[tuple(idx.T)] = True
+    edt = ndimage.distance_transform_edt(~occ) * h
+    lower = (edt - h * (np.sqrt(3.0) + 1.0 / np.sqrt(3.0))).astype(np.float32)
+    return GridCover(lo=lo, h=h, lower=lower)
+
+
+def save_grids(path, grids: dict[str, GridCover]) -> None:
+    arrays = {}
+    for name, g in grids.items():
+        arrays[f"{name}.lo"] = g.lo
+        arrays[f"{name}.h"] = np.array(g.h)
+        # millimetres, floored (a smaller bound stays conservative), clipped to uint16
+        arrays[f"{name}.lower_mm"] = np.clip(np.floor(g.lower * 1000.0), 0, 65535).astype(np.uint16)
+    np.savez_compressed(path, **arrays)
+
+
+def load_grids(path) -> dict[str, GridCover]:
+    data = np.load(path)
+    names = {k.split(".")[0] for k in data.files}
+    return {
+        n: GridCover(lo=data[f"{n}.lo"], h=float(data[f"{n}.h"]), lower=data[f"{n}.lower_mm"].astype(np.float32) / 1000.0)
+        for n in names
+    }
+
+
+@dataclass(frozen=True, eq=False)
+class ClearanceTable:
+    """Exact lower bounds on the distance between a proximal arm body and a fixed body.
+
+    Body ``link`` moves with joints 0..link only, so its clearance to a fixed
+    body is a function of q[:link+1]; FCL distances on a grid of step ``step``
+    (rad) minus ``lipschitz * step / 2`` (``lipschitz``: metres a body vertex can
+    move per radian of max-norm motion of those joints) bound the clearance of
+    every state whose nearest node is that grid node.
+    """
+
+    link: int
+    fixed: str
+    lo: np.ndarray  # (link+1,) joint lower limits
+    step: np.ndarray  # (link+1,)
+    lower: np.ndarray = field(repr=False)  # clearance lower bound per node, metres
+
+    def clear(self, qs: np.ndarray) -> np.ndarray:
+        """(N, 7) -> (N,) True where this body certainly clears the fixed body."""
+        k = self.link + 1
+        idx = np.rint((qs[:, :k] - self.lo) / self.step).astype(np.int64)
+        idx = np.clip(idx, 0, np.asarray(self.lower.shape) - 1)
+        return self.lower[tuple(idx.T)] > 0.0
+
+
+def body_lipschitz(robot: Robot, link: int, rng: np.random.Generator | None = None, n: int = 500) -> float:
+    """Metres a vertex of body ``link`` moves per radian of max-norm motion of joints 0..link (sampled bound x 1.2)."""
+    rng = rng or np.random.default_rng(0)
+    poses = robot.fk(robot.sample_uniform(rng, n))
+    v = np.asarray(robot.link_meshes[link].vertices)
+    world = np.einsum("nij,vj->nvi", poses[:, link, :3, :3], v) + poses[:, link, None, :3, 3]
+    total = 0.0
+    for j in range(link + 1):
+        rel = world - poses[:, j, None, :3, 3]
+        axis = poses[:, j, None, :3, 2]
+        along = np.einsum("nvi,nvi->nv", rel, np.broadcast_to(axis, rel.shape))
+        total += float(np.linalg.norm(rel - along[..., None] * axis, axis=-1).max())
+    return 1.2 * total
+
+
+def clearance_table(robot: Robot, link: int, fixed: str, step: float) -> ClearanceTable:
+    lim = robot.joint_limits[: link + 1]
+    counts = np.ceil((lim[:, 1] - lim[:, 0]) / step).astype(int) + 1
+    steps = (lim[:, 1] - lim[:, 0]) / (counts - 1)
+    axes = [lim[j, 0] + steps[j] * np.arange(counts[j]) for j in range(link + 1)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, link + 1)
+    q = np.zeros((len(grid), robot.dof))
+    q[:, : link + 1] = grid
+    poses = robot.fk(q)[:, link]
+    body = fcl.CollisionObject(_bvh(robot.link_meshes[link]), fcl.Transform())
+    other = fcl.CollisionObject(_bvh(robot.fixed_meshes[fixed]), fcl.Transform())
+    dist = np.empty(len(grid))
+    for i, pose in enumerate(poses):
+        body.setTransform(fcl.Transform(pose[:3, :3], pose[:3, 3]))
+        dist[i] = fcl.distance(body, other, fcl.DistanceRequest(), fcl.DistanceResult())
+    margin = body_lipschitz(robot, link) * float(steps.max()) / 2.0
+    return ClearanceTable(link, fixed, lim[:, 0].copy(), steps, (dist - margin).reshape(tuple(counts)).astype(np.float32))
+
+
+def save_tables(path, tables: list[ClearanceTable]) -> None:
+    arrays = {}
+    for t in tables:
+        key = f"{t.link}:{t.fixed}"
+        arrays[key + ".lo"], arrays[key + ".step"], arrays[key + ".lower"] = t.lo, t.step, t.lower
+    np.savez_compressed(path, **arrays)
+
+
+def load_tables(path) -> list[ClearanceTable]:
+    data = np.load(path)
+    keys = sorted({k.rsplit(".", 1)[0] for k in data.files})
+    out = []
+    for key in keys:
+        link, fixed = key.split(":")
+        out.append(ClearanceTable(int(link), fixed, data[key + ".lo"], data[key + ".step"], data[key + ".lower"]))
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class RobotGeometry:
+    """Per-robot collision data, built once and shared by every scene's checker."""
+
+    robot: Robot
+    link_bvh: tuple = field(repr=False)
+    sphere_centres: np.ndarray = field(repr=False)  # (S, 3) in link frames
+    sphere_radii: np.ndarray = field(repr=False)  # (S,)
+    sphere_link: np.ndarray = field(repr=False)  # (S,) body index
+    fixed_objects: dict = field(repr=False)  # name -> fcl.CollisionObject
+    fixed_covers: dict = field(repr=False)  # name -> GridCover
+    tables: dict = field(default_factory=dict, repr=False)  # (link, fixed name) -> ClearanceTable
+    self_pairs: tuple = ()  # body index pairs that are checked
+    fixed_pairs: tuple = ()  # (body index, fixed name) pairs that are checked
+
+
+SPHERES_PER_BODY = (14, 8, 12, 8, 12, 8, 12)
+
+
+@functools.lru_cache(maxsize=4)
+def robot_geometry(robot: Robot) -> RobotGeometry:
+    centres, radii, link = [], [], []
+    for i, mesh in enumerate(robot.link_meshes):
+        c, r = bounding_spheres(mesh, SPHERES_PER_BODY[i % len(SPHERES_PER_BODY)])
+        centres.append(c)
+        radii.append(r)
+        link.append(np.full(len(r), i))
+    fixed_objects = {name: fcl.CollisionObject(_bvh(m), fcl.Transform()) for name, m in robot.fixed_meshes.items()}
+    grid_file = robot.robot_dir / "fixed_distance.npz"
+    if grid_file.exists():
+        fixed_covers = load_grids(grid_file)
+    else:  # made by scripts/vendor_baxter.py; computing takes a few seconds
+        fixed_covers = {name: surface_distance_grid(m) for name, m in robot.fixed_meshes.items()}
+    table_file = robot.robot_dir / "proximal_clearance.npz"
+    tables = {(t.link, t.fixed): t for t in load_tables(table_file)} if table_file.exists() else {}
+    n = len(robot.link_meshes)
+    self_pairs = tuple((i, j) for i in range(n) for j in range(i + 1, n) if (i, j) not in robot.allowed_pairs)
+    fixed_pairs = tuple(
+        (i, name) for i in range(n) for name in robot.fixed_meshes if (i, name) not in robot.allowed_fixed
+    )
+    return RobotGeometry(
+        robot=robot,
+        link_bvh=tuple(_bvh(m) for m in robot.link_meshes),
+        sphere_centres=np.concatenate(centres),
+        sphere_radii=np.concatenate(radii),
+        sphere_link=np.concatenate(link),
+        fixed_objects=fixed_objects,
+        fixed_covers=fixed_covers,
+        tables=tables,
+        self_pairs=self_pairs,
+        fixed_pairs=fixed_pairs,
+    )
+
+
+@dataclass
+class CheckStats:
+    states: int = 0
+    exact_states: int = 0
+    fcl_calls: int = 0
+    seconds: float = 0.0
+
+    def as_dict(self) -> dict:
+        return dict(states=self.states, exact_states=self.exact_states, fcl_calls=self.fcl_calls, seconds=self.seconds)
+
+
+class CollisionChecker:
+    """Validity of arm states against one scene. Build once per scene; not thread-safe.
+
+    fast=False turns the sphere pre-pass off (every state goes to FCL): the
+    reference the fast path is tested against.
+    """
+
+    def __init__(self, robot: Robot, scene: Scene | None = None, *, fast: bool = True, scene_pitch: float = 0.02):
+        self.robot = robot
+        self.geometry = robot_geometry(robot)
+        self.scene = scene if scene is not None else Scene()
+        self.fast = fast
+        self.stats = CheckStats()
+        self._manager, self._scene_objs = self.scene.fcl_manager()
+        self._has_scene = len(self._scene_objs) > 0
+        self._links = [fcl.CollisionObject(b, fcl.Transform()) for b in self.geometry.link_bvh]
+        self._request = fcl.CollisionRequest()
+        # Conservative covers of the scene: voxels are their own cover.
+        covers = []
+        prim_meshes = []
+        for ob in self.scene.obstacles:
+            if isinstance(ob, VoxelOccupancy):
+                covers.append(_make_cover(ob.centers, ob.voxel_size * SQRT3_2))
+            else:
+                prim_meshes.append(ob.mesh())
+        if prim_meshes:
+            pts, margin = _cover_points(trimesh.util.concatenate(prim_meshes), scene_pitch)
+            covers.append(_make_cover(pts, margin))
+        self._scene_covers = covers
+
+    # ------------------------------------------------------------------ exact
+    def _set_link(self, i: int, pose: np.ndarray) -> fcl.CollisionObject:
+        obj = self._links[i]
+        obj.setTransform(fcl.Transform(pose[:3, :3], pose[:3, 3]))
+        return obj
+
+    def _collide_pair(self, a: fcl.CollisionObject, b: fcl.CollisionObject) -> bool:
+        self.stats.fcl_calls += 1
+        return fcl.collide(a, b, self._request, fcl.CollisionResult()) > 0
+
+    def _collide_scene(self, obj: fcl.CollisionObject) -> bool:
+        if not self._has_scene:
+            return False
+        self.stats.fcl_calls += 1
+        data = fcl.CollisionData(request=self._request)
+        self._manager.collide(obj, data, fcl.defaultCollisionCallback)
+        return bool(data.result.is_collision)
+
+    def _exact_one(self, poses: np.ndarray, scene_links, self_pairs, fixed_pairs) -> bool:
+        """FCL verdict for one state restricted to the given bodies/pairs. poses: (7, 4, 4)."""
+        touched = set(scene_links) | {i for p in self_pairs for i in p} | {i for i, _ in fixed_pairs}
+        for i in touched:
+            self._set_link(i, poses[i])
+        for i in scene_links:
+            if self._collide_scene(self._links[i]):
+                return True
+        for i, name in fixed_pairs:
+            if self._collide_pair(self._links[i], self.geometry.fixed_objects[name]):
+                return True
+        for i, j in self_pairs:
+            if self._collide_pair(self._links[i], self._links[j]):
+                return True
+        return False
+
+    # ------------------------------------------------------------------ batch
+    def check(self, qs: np.ndarray) -> np.ndarray:
+        """Validity of states. qs: (N, 7) radians -> (N,) bool, True = collision-free."""
+        t0 = time.perf_counter()
+        qs = np.asarray(qs, dtype=np.float64)
+        if qs.ndim == 1:
+            qs = qs[None]
+        if qs.ndim != 2 or qs.shape[1] != self.robot.dof:
+            raise CollisionInputError(f"states must be (N, {self.robot.dof}), got {qs.shape}")
+        if not np.all(np.isfinite(qs)):
+            raise CollisionInputError("states contain NaN or inf")
+        n = len(qs)
+        poses = self.robot.fk(qs)  # (N, 7, 4, 4)
+        g = self.geometry
+        nb = self.robot.dof
+        if self.fast:
+            # Sphere centres in the base frame: (N, S, 3).
+            sp = poses[:, g.sphere_link]
+            rot = sp[:, :, :3, :3]
+            trans = sp[:, :, :3, 3]
+            centres = np.einsum("nsij,sj->nsi", rot, g.sphere_centres) + trans
+            flat = centres.reshape(-1, 3)
+            radii = np.tile(g.sphere_radii, n)
+            body = np.tile(g.sphere_link, n)
+            state = np.repeat(np.arange(n), len(g.sphere_radii))
+            # scene: (N, 7) body possibly touching the scene
+            near_scene = np.zeros((n, nb), bool)
+            for cover in self._scene_covers:
+                hit = ~cover.clear(flat, radii)
+                np.logical_or.at(near_scene, (state[hit], body[hit]), True)
+            near_fixed = {}
+            for name, cover in g.fixed_covers.items():
+                hit = ~cover.clear(flat, radii)
+                m = np.zeros((n, nb), bool)
+                np.logical_or.at(m, (state[hit], body[hit]), True)
+                near_fixed[name] = m
+            for (link, name), table in g.tables.items():
+                # exact joint-space bound beats the sphere bound for bodies next to the torso
+                near_fixed[name][:, link] &= ~table.clear(qs)
+            # self pairs: any sphere pair overlapping
+            near_self = {}
+            for i, j in g.self_pairs:
+                si, sj = g.sphere_link == i, g.sphere_link == j
+                d = np.linalg.norm(centres[:, si, None, :] - centres[:, None, sj, :], axis=-1)
+                rr = g.sphere_radii[si][:, None] + g.sphere_radii[sj][None, :]
+                near_self[(i, j)] = (d <= rr).any(axis=(1, 2))
+        valid = np.ones(n, bool)
+        for k in range(n):
+            if self.fast:
+                scene_links = np.nonzero(near_scene[k])[0].tolist()
+                fixed_pairs = [(i, nm) for i, nm in g.fixed_pairs if near_fixed[nm][k, i]]
+                self_pairs = [p for p in g.self_pairs if near_self[p][k]]
+                if not scene_links and not fixed_pairs and not self_pairs:
+                    continue
+            else:
+                scene_links = list(range(nb))
+                fixed_pairs = list(g.fixed_pairs)
+                self_pairs = list(g.self_pairs)
+            self.stats.exact_states += 1
+            valid[k] = not self._exact_one(poses[k], scene_links, self_pairs, fixed_pairs)
+        self.stats.states += n
+        self.stats.seconds += time.perf_counter() - t0
+        return valid
+
+    def is_valid(self, q: np.ndarray) -> bool:
+        """One state (7,) -> True if collision-free."""
+        return bool(self.check(np.asarray(q, float)[None])[0])
+
+    def motion_valid(self, q0: np.ndarray, q1: np.ndarray, resolution: float) -> bool:
+        """Straight joint-space segment q0 -> q1 checked at steps of at most ``resolution`` rad (max-norm).
+
+        The end state q1 is checked too; q0 is assumed valid (it is in the tree).
+        """
+        q0 = np.asarray(q0, float)
+        q1 = np.asarray(q1, float)
+        steps = max(1, int(np.ceil(np.max(np.abs(q1 - q0)) / resolution)))
+        # Check in an order that finds collisions early: end first, then midpoints outward (van der Corput).
+        ts = np.arange(1, steps + 1) / steps
+        order = np.argsort(_van_der_corput(steps))
+        qs = q0 + ts[order, None] * (q1 - q0)
+        chunk = 16
+        for s in range(0, len(qs), chunk):
+            if not self.check(qs[s : s + chunk]).all():
+                return False
+        return True
+
+    def path_valid(self, path: np.ndarray, resolution: float) -> bool:
+        """Every state and every segment of a (M, 7) path at ``resolution`` rad."""
+        path = np.asarray(path, float)
+        if not self.check(path[:1]).all():
+            return False
+        return all(self.motion_valid(a, b, resolution) for a, b in zip(path[:-1], path[1:]))
+
+
+def _van_der_corput(n: int) -> np.ndarray:
+    """A permutation key for 0..n-1: the last index first, then bisection order."""
+    keys = np.empty(n)
+    for i in range(n):
+        x, f, k = 0.0, 0.5, i + 1
+        while k:
+            x += f * (k & 1)
+            k >>= 1
+            f *= 0.5
+        keys[i] = x
+    keys[-1] = -1.0
+    return keys
+
+
+def max_link_speed(robot: Robot, rng: np.random.Generator | None = None, n: int = 2000) -> float:
+    """Largest displacement (m) of any collision-mesh vertex per radian of max-norm joint motion.
+
+    Estimated as the sum over joints of the farthest vertex distance from that
+    joint's axis over sampled states (a joint moves every point downstream of it
+    by at most its distance to the axis per radian). Used to choose the motion
+    check resolution.
+    """
+    rng = rng or np.random.default_rng(0)
+    qs = robot.sample_uniform(rng, n)
+    poses = robot.fk(qs)
+    verts = [np.asarray(m.vertices) for m in robot.link_meshes]
+    total = 0.0
+    for j in range(robot.dof):
+        axis_p = poses[:, j, :3, 3]
+        axis_d = poses[:, j, :3, 2]
+        best = 0.0
+        for b in range(j, robot.dof):
+            world = np.einsum("nij,vj->nvi", poses[:, b, :3, :3], verts[b][::20]) + poses[:, b, None, :3, 3]
+            rel = world - axis_p[:, None]
+            along = np.einsum("nvi,ni->nv", rel, axis_d)
+            dist = np.linalg.norm(rel - along[..., None] * axis_d[:, None], axis=-1)
+            best = max(best, float(dist.max()))
+        total += best
+    return total
