@@ -26,8 +26,8 @@ import fcl
 import numpy as np
 import trimesh
 from scipy.cluster.vq import kmeans2
-from scipy.spatial import cKDTree
 
+from ._prepass import pack_grids, pack_tables, prepass
 from .robot import Robot
 from .scene import Scene, VoxelOccupancy
 
@@ -70,16 +70,6 @@ def bounding_spheres(mesh: trimesh.Trimesh, n: int, seed: int = 0) -> tuple[np.n
     return np.asarray(centres), np.asarray(radii)
 
 
-def _surface_cover(mesh: trimesh.Trimesh, max_edge: float) -> tuple[np.ndarray, float]:
-    """Vertices of the mesh subdivided to ``max_edge``: every surface point is within
-    max_edge / sqrt(3) of one. Covers the surface only, not the inside: used for the
-    fixed robot bodies, which the arm chain (attached outside them) cannot reach
-    without crossing their surface, where the crossing body is then checked exactly.
-    """
-    v, _ = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=max_edge, max_iter=30)
-    return np.unique(np.round(v, 5), axis=0), max_edge / np.sqrt(3.0) + 1e-4
-
-
 def _cover_points(mesh: trimesh.Trimesh, pitch: float) -> tuple[np.ndarray, float]:
     """Centres of a filled voxelisation and the margin that makes them a conservative cover.
 
@@ -93,37 +83,6 @@ def _cover_points(mesh: trimesh.Trimesh, pitch: float) -> tuple[np.ndarray, floa
     except Exception:  # noqa: BLE001 - non-watertight meshes: surface voxels still cover the surface
         pass
     return np.asarray(vox.points), pitch * (1.0 + SQRT3_2)
-
-
-@dataclass(frozen=True)
-class _Cover:
-    """A KD-tree of points; anything of the geometry lies within ``margin`` of a point."""
-
-    tree: cKDTree | None
-    margin: float
-    lo: np.ndarray
-    hi: np.ndarray
-
-    def clear(self, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
-        """(M, 3) sphere centres, (M,) radii -> (M,) True where certainly clear of the geometry."""
-        out = np.ones(len(centres), bool)
-        if self.tree is None or len(centres) == 0:
-            return out
-        bound = radii + self.margin
-        # Only spheres reaching the cover's bounding box need the tree.
-        gap = np.maximum(self.lo - centres, 0.0) + np.maximum(centres - self.hi, 0.0)
-        near = np.einsum("ij,ij->i", gap, gap) <= bound * bound
-        if near.any():
-            b = bound[near]
-            d, _ = self.tree.query(centres[near], k=1, distance_upper_bound=float(b.max()) + 1e-9)
-            out[near] = d > b
-        return out
-
-
-def _make_cover(points: np.ndarray, margin: float) -> _Cover:
-    if len(points) == 0:
-        return _Cover(None, margin, np.zeros(3), np.zeros(3))
-    return _Cover(cKDTree(points), margin, points.min(0), points.max(0))
 
 
 GRID_PAD = 0.2  # grids reach this far beyond their geometry; beyond, every sphere is clear
@@ -142,12 +101,13 @@ class GridCover:
     lo: np.ndarray
     h: float
     lower: np.ndarray = field(repr=False)
+    pad: float = GRID_PAD
 
     def clear(self, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
         idx = np.rint((centres - self.lo) / self.h).astype(np.int64)
         shape = np.asarray(self.lower.shape)
         inside = np.all((idx >= 0) & (idx < shape), axis=1)
-        out = radii < GRID_PAD - self.h
+        out = radii < self.pad - self.h
         ii = idx[inside]
         out[inside] = self.lower[ii[:, 0], ii[:, 1], ii[:, 2]] > radii[inside]
         return out
@@ -170,8 +130,34 @@ def surface_distance_grid(mesh: trimesh.Trimesh, h: float = 0.01) -> GridCover:
     idx = np.rint((v - lo) / h).astype(int)
     occ[tuple(idx.T)] = True
     edt = ndimage.distance_transform_edt(~occ) * h
-    lower = (edt - h * (np.sqrt(3.0) + 1.0 / np.sqrt(3.0))).astype(np.float32)
+    lower = np.maximum(edt - h * (np.sqrt(3.0) + 1.0 / np.sqrt(3.0)), 0.0).astype(np.float32)
     return GridCover(lo=lo, h=h, lower=lower)
+
+
+def points_distance_grid(points: np.ndarray, h: float, point_margin: float, pad: float = GRID_PAD) -> GridCover:
+    """Conservative distance grid of a geometry known to lie within ``point_margin`` of ``points``.
+
+    The grid lattice (spacing h) is aligned with the points when they lie on an
+    h-lattice (voxel centres), so each point is a node; otherwise a point is
+    within h*sqrt(3)/2 of its node and that is added to the margin.
+    lower = EDT(node) - h*sqrt(3)/2 (query to node) - [h*sqrt(3)/2] - point_margin.
+    """
+    from scipy import ndimage
+
+    pts = np.asarray(points, float).reshape(-1, 3)
+    if len(pts) == 0:
+        raise ValueError("no points")
+    n_pad = int(np.ceil(pad / h))
+    lo = pts.min(0) - n_pad * h
+    rel = (pts - lo) / h
+    idx = np.rint(rel).astype(np.int64)
+    on_lattice = bool(np.all(np.abs(rel - idx) < 1e-3))
+    shape = idx.max(0) + n_pad + 1
+    occ = np.zeros(shape, bool)
+    occ[tuple(idx.T)] = True
+    edt = ndimage.distance_transform_edt(~occ) * h
+    margin = h * SQRT3_2 + (0.0 if on_lattice else h * SQRT3_2) + point_margin
+    return GridCover(lo=lo, h=h, lower=np.maximum(edt - margin, 0.0).astype(np.float32), pad=n_pad * h)
 
 
 def save_grids(path, grids: dict[str, GridCover]) -> None:
@@ -284,6 +270,7 @@ class RobotGeometry:
     tables: dict = field(default_factory=dict, repr=False)  # (link, fixed name) -> ClearanceTable
     self_pairs: tuple = ()  # body index pairs that are checked
     fixed_pairs: tuple = ()  # (body index, fixed name) pairs that are checked
+    packed: dict = field(default_factory=dict, repr=False)  # arrays for the compiled pre-pass
 
 
 SPHERES_PER_BODY = (14, 8, 12, 8, 12, 8, 12)
@@ -310,7 +297,19 @@ def robot_geometry(robot: Robot) -> RobotGeometry:
     fixed_pairs = tuple(
         (i, name) for i in range(n) for name in robot.fixed_meshes if (i, name) not in robot.allowed_fixed
     )
+    fixed_names = list(fixed_covers)
+    body_index = {name: k for k, name in enumerate(fixed_names)}
+    fd, fm, fg, fp = pack_grids([fixed_covers[nm] for nm in fixed_names])
+    td, tm, tg = pack_tables(list(tables.values()), body_index)
+    packed = dict(
+        base=np.ascontiguousarray(robot.base_to_mount), origins=np.ascontiguousarray(robot.joint_origins),
+        sc=np.ascontiguousarray(np.concatenate(centres)), sr=np.concatenate(radii), sl=np.concatenate(link).astype(np.int64),
+        fixed_data=fd, fixed_meta=fm, fixed_geo=fg, fixed_pad=fp, tab_data=td, tab_meta=tm, tab_geo=tg,
+        fixed_pairs=np.array([(i, body_index[nm]) for i, nm in fixed_pairs], np.int64).reshape(-1, 2),
+        self_pairs=np.array(self_pairs, np.int64).reshape(-1, 2),
+    )
     return RobotGeometry(
+        packed=packed,
         robot=robot,
         link_bvh=tuple(_bvh(m) for m in robot.link_meshes),
         sphere_centres=np.concatenate(centres),
@@ -352,18 +351,26 @@ class CollisionChecker:
         self._has_scene = len(self._scene_objs) > 0
         self._links = [fcl.CollisionObject(b, fcl.Transform()) for b in self.geometry.link_bvh]
         self._request = fcl.CollisionRequest()
-        # Conservative covers of the scene: voxels are their own cover.
-        covers = []
+        g = self.geometry
+        nb = robot.dof
+        # Every exact test there is: (0, link, None) scene, (1, link, fixed body), (2, link, link).
+        self._checks = (
+            [(0, i, None) for i in range(nb)] + [(1, i, name) for i, name in g.fixed_pairs] + [(2, i, j) for i, j in g.self_pairs]
+        )
+        # Conservative distance grids of the scene for the pre-pass.
+        grids = []
         prim_meshes = []
         for ob in self.scene.obstacles:
             if isinstance(ob, VoxelOccupancy):
-                covers.append(_make_cover(ob.centers, ob.voxel_size * SQRT3_2))
+                if len(ob):
+                    grids.append(points_distance_grid(ob.centers, ob.voxel_size, ob.voxel_size * SQRT3_2))
             else:
                 prim_meshes.append(ob.mesh())
         if prim_meshes:
             pts, margin = _cover_points(trimesh.util.concatenate(prim_meshes), scene_pitch)
-            covers.append(_make_cover(pts, margin))
-        self._scene_covers = covers
+            grids.append(points_distance_grid(pts, scene_pitch, margin))
+        self._scene_grids = grids
+        self._scene_packed = pack_grids(grids)
 
     # ------------------------------------------------------------------ exact
     def _set_link(self, i: int, pose: np.ndarray) -> fcl.CollisionObject:
@@ -383,23 +390,26 @@ class CollisionChecker:
         self._manager.collide(obj, data, fcl.defaultCollisionCallback)
         return bool(data.result.is_collision)
 
-    def _exact_one(self, poses: np.ndarray, scene_links, self_pairs, fixed_pairs) -> bool:
-        """FCL verdict for one state restricted to the given bodies/pairs. poses: (7, 4, 4)."""
-        touched = set(scene_links) | {i for p in self_pairs for i in p} | {i for i, _ in fixed_pairs}
-        for i in touched:
-            self._set_link(i, poses[i])
-        for i in scene_links:
-            if self._collide_scene(self._links[i]):
-                return True
-        for i, name in fixed_pairs:
-            if self._collide_pair(self._links[i], self.geometry.fixed_objects[name]):
-                return True
-        for i, j in self_pairs:
-            if self._collide_pair(self._links[i], self._links[j]):
-                return True
-        return False
-
     # ------------------------------------------------------------------ batch
+    def _need(self, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Body poses (N, 7, 4, 4) and (N, C) True where check c (``self._checks``) might find a contact."""
+        n = len(qs)
+        need = np.empty((n, len(self._checks)), np.bool_)
+        poses = np.empty((n, self.robot.dof, 4, 4))
+        p = self.geometry.packed
+        sd, sm, sg, spad = self._scene_packed
+        prepass(
+            qs, p["base"], p["origins"], p["sc"], p["sr"], p["sl"],
+            p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"],
+            sd, sm, sg, spad, p["tab_data"], p["tab_meta"], p["tab_geo"],
+            p["fixed_pairs"], p["self_pairs"], need, poses,
+        )
+        if not self.fast:
+            need[:] = True
+        if not self._has_scene:
+            need[:, : self.robot.dof] = False
+        return poses, need
+
     def check(self, qs: np.ndarray) -> np.ndarray:
         """Validity of states. qs: (N, 7) radians -> (N,) bool, True = collision-free."""
         t0 = time.perf_counter()
@@ -411,54 +421,30 @@ class CollisionChecker:
         if not np.all(np.isfinite(qs)):
             raise CollisionInputError("states contain NaN or inf")
         n = len(qs)
-        poses = self.robot.fk(qs)  # (N, 7, 4, 4)
-        g = self.geometry
-        nb = self.robot.dof
-        if self.fast:
-            # Sphere centres in the base frame: (N, S, 3).
-            sp = poses[:, g.sphere_link]
-            rot = sp[:, :, :3, :3]
-            trans = sp[:, :, :3, 3]
-            centres = np.einsum("nsij,sj->nsi", rot, g.sphere_centres) + trans
-            flat = centres.reshape(-1, 3)
-            radii = np.tile(g.sphere_radii, n)
-            body = np.tile(g.sphere_link, n)
-            state = np.repeat(np.arange(n), len(g.sphere_radii))
-            # scene: (N, 7) body possibly touching the scene
-            near_scene = np.zeros((n, nb), bool)
-            for cover in self._scene_covers:
-                hit = ~cover.clear(flat, radii)
-                np.logical_or.at(near_scene, (state[hit], body[hit]), True)
-            near_fixed = {}
-            for name, cover in g.fixed_covers.items():
-                hit = ~cover.clear(flat, radii)
-                m = np.zeros((n, nb), bool)
-                np.logical_or.at(m, (state[hit], body[hit]), True)
-                near_fixed[name] = m
-            for (link, name), table in g.tables.items():
-                # exact joint-space bound beats the sphere bound for bodies next to the torso
-                near_fixed[name][:, link] &= ~table.clear(qs)
-            # self pairs: any sphere pair overlapping
-            near_self = {}
-            for i, j in g.self_pairs:
-                si, sj = g.sphere_link == i, g.sphere_link == j
-                d = np.linalg.norm(centres[:, si, None, :] - centres[:, None, sj, :], axis=-1)
-                rr = g.sphere_radii[si][:, None] + g.sphere_radii[sj][None, :]
-                near_self[(i, j)] = (d <= rr).any(axis=(1, 2))
+        poses, need = self._need(np.ascontiguousarray(qs))
         valid = np.ones(n, bool)
-        for k in range(n):
-            if self.fast:
-                scene_links = np.nonzero(near_scene[k])[0].tolist()
-                fixed_pairs = [(i, nm) for i, nm in g.fixed_pairs if near_fixed[nm][k, i]]
-                self_pairs = [p for p in g.self_pairs if near_self[p][k]]
-                if not scene_links and not fixed_pairs and not self_pairs:
-                    continue
-            else:
-                scene_links = list(range(nb))
-                fixed_pairs = list(g.fixed_pairs)
-                self_pairs = list(g.self_pairs)
+        checks = self._checks
+        fixed_objects = self.geometry.fixed_objects
+        for k in np.nonzero(need.any(axis=1))[0]:
             self.stats.exact_states += 1
-            valid[k] = not self._exact_one(poses[k], scene_links, self_pairs, fixed_pairs)
+            placed = set()
+            for c in np.nonzero(need[k])[0]:
+                kind, i, other = checks[c]
+                if i not in placed:
+                    self._set_link(i, poses[k, i])
+                    placed.add(i)
+                if kind == 0:
+                    hit = self._collide_scene(self._links[i])
+                elif kind == 1:
+                    hit = self._collide_pair(self._links[i], fixed_objects[other])
+                else:
+                    if other not in placed:
+                        self._set_link(other, poses[k, other])
+                        placed.add(other)
+                    hit = self._collide_pair(self._links[i], self._links[other])
+                if hit:
+                    valid[k] = False
+                    break
         self.stats.states += n
         self.stats.seconds += time.perf_counter() - t0
         return valid
@@ -479,10 +465,12 @@ class CollisionChecker:
         ts = np.arange(1, steps + 1) / steps
         order = np.argsort(_van_der_corput(steps))
         qs = q0 + ts[order, None] * (q1 - q0)
-        chunk = 16
-        for s in range(0, len(qs), chunk):
+        s, chunk = 0, 8
+        while s < len(qs):  # small first chunk for early exits, then larger ones to amortise overhead
             if not self.check(qs[s : s + chunk]).all():
                 return False
+            s += chunk
+            chunk = min(chunk * 2, 64)
         return True
 
     def path_valid(self, path: np.ndarray, resolution: float) -> bool:

@@ -32,6 +32,13 @@ def _positive(name: str, *values: float) -> None:
             raise SceneError(f"{name} must be positive and finite, got {v}")
 
 
+# Polygonal meshes of round primitives are scaled to circumscribe the true shape,
+# so a mesh-based collision check never misses a contact with the primitive.
+_SEG = 24
+_CIRCUM = 1.0 / np.cos(np.pi / _SEG) / np.cos(np.pi / _SEG)  # around the axis and along the caps
+_ICO2_SCALE = 1.025
+
+
 def translation(xyz) -> np.ndarray:
     pose = np.eye(4)
     pose[:3, 3] = xyz
@@ -73,7 +80,8 @@ class Sphere:
         return fcl.Sphere(self.radius)
 
     def mesh(self) -> trimesh.Trimesh:
-        m = trimesh.creation.icosphere(subdivisions=2, radius=self.radius)
+        # Circumscribed: the icosphere's faces stay outside the true sphere.
+        m = trimesh.creation.icosphere(subdivisions=2, radius=self.radius * _ICO2_SCALE)
         m.apply_transform(self.pose)
         return m
 
@@ -96,7 +104,7 @@ class Capsule:
         return fcl.Capsule(self.radius, self.length)
 
     def mesh(self) -> trimesh.Trimesh:
-        m = trimesh.creation.capsule(height=self.length, radius=self.radius, count=[16, 8])
+        m = trimesh.creation.capsule(height=self.length, radius=self.radius * _CIRCUM, count=[_SEG, _SEG // 2])
         m.apply_transform(self.pose)
         return m
 
@@ -117,7 +125,7 @@ class Cylinder:
         return fcl.Cylinder(self.radius, self.length)
 
     def mesh(self) -> trimesh.Trimesh:
-        m = trimesh.creation.cylinder(radius=self.radius, height=self.length, sections=16)
+        m = trimesh.creation.cylinder(radius=self.radius * _CIRCUM, height=self.length, sections=_SEG)
         m.apply_transform(self.pose)
         return m
 
@@ -189,6 +197,14 @@ Primitive = Union[Box, Sphere, Capsule, Cylinder, MeshObstacle]
 Obstacle = Union[Box, Sphere, Capsule, Cylinder, MeshObstacle, VoxelOccupancy]
 
 
+def _bvh_of(mesh: trimesh.Trimesh) -> fcl.BVHModel:
+    bvh = fcl.BVHModel()
+    bvh.beginModel(len(mesh.vertices), len(mesh.faces))
+    bvh.addSubModel(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
+    bvh.endModel()
+    return bvh
+
+
 def _fcl_transform(pose: np.ndarray) -> fcl.Transform:
     return fcl.Transform(pose[:3, :3], pose[:3, 3])
 
@@ -213,11 +229,14 @@ class Scene:
         objs: list[fcl.CollisionObject] = []
         for ob in self.obstacles:
             if isinstance(ob, VoxelOccupancy):
+                # One FCL box per voxel: box-vs-mesh is as fast as mesh-vs-mesh in FCL,
+                # and the broadphase tree keeps the candidate count small.
                 geom = fcl.Box(ob.voxel_size, ob.voxel_size, ob.voxel_size)
-                for c in ob.centers:
-                    objs.append(fcl.CollisionObject(geom, fcl.Transform(c)))
-            else:
+                objs.extend(fcl.CollisionObject(geom, fcl.Transform(c)) for c in ob.centers)
+            elif isinstance(ob, Box):
                 objs.append(fcl.CollisionObject(ob.fcl_geometry(), _fcl_transform(ob.pose)))
+            else:
+                objs.append(fcl.CollisionObject(_bvh_of(ob.mesh()), fcl.Transform()))
         return objs
 
     def fcl_manager(self) -> tuple[fcl.DynamicAABBTreeCollisionManager, list[fcl.CollisionObject]]:

@@ -1,0 +1,185 @@
+"""Compiled (numba) kernel of the collision fast path: FK + bounding spheres vs distance grids.
+
+For each state it computes the 7 body poses and, per exact FCL test the checker
+could run (body vs scene, body vs fixed body, body vs body), whether that test
+might find a contact. A test is skipped only when a conservative bound proves
+"free": sphere radius below a grid's lower distance bound, a joint-space
+clearance table above zero, or two bodies' spheres apart. Pure function of
+arrays; see collision.py for how the arrays are built.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _lookup(data, offset, nx, ny, nz, lox, loy, loz, h, x, y, z):
+    """Lower distance bound (>= 0) at the grid node nearest (x, y, z); -1 when outside the grid."""
+    i = int(np.floor((x - lox) / h + 0.5))
+    j = int(np.floor((y - loy) / h + 0.5))
+    k = int(np.floor((z - loz) / h + 0.5))
+    if i < 0 or j < 0 or k < 0 or i >= nx or j >= ny or k >= nz:
+        return -1.0
+    return data[offset + (i * ny + j) * nz + k]
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def prepass(
+    qs, base, origins,
+    sc, sr, sl,
+    fixed_data, fixed_meta, fixed_geo, fixed_pad,
+    scene_data, scene_meta, scene_geo, scene_pad,
+    tab_data, tab_meta, tab_geo,
+    fixed_pairs, self_pairs,
+    need, poses,
+):
+    n = qs.shape[0]
+    nb = origins.shape[0]
+    ns = sc.shape[0]
+    nfix = fixed_meta.shape[0]
+    nscene = scene_meta.shape[0]
+    ntab = tab_meta.shape[0]
+    wc = np.empty((ns, 3))
+    near_fixed = np.zeros((nfix, nb), np.bool_)
+    tf = np.empty((4, 4))
+    tmp = np.empty((4, 4))
+    for s_i in range(n):
+        # forward kinematics: tf = base * prod(origin_i * Rz(q_i))
+        for a in range(4):
+            for b in range(4):
+                tf[a, b] = base[a, b]
+        for i in range(nb):
+            o = origins[i]
+            for a in range(4):
+                for b in range(4):
+                    acc = 0.0
+                    for c in range(4):
+                        acc += tf[a, c] * o[c, b]
+                    tmp[a, b] = acc
+            cq = np.cos(qs[s_i, i])
+            sq = np.sin(qs[s_i, i])
+            for a in range(4):
+                c0 = tmp[a, 0]
+                c1 = tmp[a, 1]
+                tf[a, 0] = c0 * cq + c1 * sq
+                tf[a, 1] = -c0 * sq + c1 * cq
+                tf[a, 2] = tmp[a, 2]
+                tf[a, 3] = tmp[a, 3]
+            for a in range(4):
+                for b in range(4):
+                    poses[s_i, i, a, b] = tf[a, b]
+        for c in range(need.shape[1]):
+            need[s_i, c] = False
+        near_fixed[:, :] = False
+        # spheres vs scene and fixed-body grids
+        for k in range(ns):
+            L = sl[k]
+            p = poses[s_i, L]
+            x = p[0, 0] * sc[k, 0] + p[0, 1] * sc[k, 1] + p[0, 2] * sc[k, 2] + p[0, 3]
+            y = p[1, 0] * sc[k, 0] + p[1, 1] * sc[k, 1] + p[1, 2] * sc[k, 2] + p[1, 3]
+            z = p[2, 0] * sc[k, 0] + p[2, 1] * sc[k, 1] + p[2, 2] * sc[k, 2] + p[2, 3]
+            wc[k, 0] = x
+            wc[k, 1] = y
+            wc[k, 2] = z
+            r = sr[k]
+            for g in range(nscene):
+                if need[s_i, L]:
+                    break
+                lb = _lookup(scene_data, scene_meta[g, 0], scene_meta[g, 1], scene_meta[g, 2], scene_meta[g, 3],
+                             scene_geo[g, 0], scene_geo[g, 1], scene_geo[g, 2], scene_geo[g, 3], x, y, z)
+                if lb < 0.0:
+                    if r >= scene_pad[g]:
+                        need[s_i, L] = True
+                elif lb <= r:
+                    need[s_i, L] = True
+            for g in range(nfix):
+                if near_fixed[g, L]:
+                    continue
+                lb = _lookup(fixed_data, fixed_meta[g, 0], fixed_meta[g, 1], fixed_meta[g, 2], fixed_meta[g, 3],
+                             fixed_geo[g, 0], fixed_geo[g, 1], fixed_geo[g, 2], fixed_geo[g, 3], x, y, z)
+                if lb < 0.0:
+                    if r >= fixed_pad[g]:
+                        near_fixed[g, L] = True
+                elif lb <= r:
+                    near_fixed[g, L] = True
+        # joint-space clearance tables override the sphere bound for proximal bodies
+        for t in range(ntab):
+            L = tab_meta[t, 0]
+            g = tab_meta[t, 1]
+            if not near_fixed[g, L]:
+                continue
+            off = tab_meta[t, 2]
+            idx = 0
+            for d in range(L + 1):
+                cnt = tab_meta[t, 3 + d]
+                v = int(np.floor((qs[s_i, d] - tab_geo[t, d]) / tab_geo[t, 3 + d] + 0.5))
+                if v < 0:
+                    v = 0
+                if v >= cnt:
+                    v = cnt - 1
+                idx = idx * cnt + v
+            if tab_data[off + idx] > 0.0:
+                near_fixed[g, L] = False
+        col = nb
+        for f in range(fixed_pairs.shape[0]):
+            need[s_i, col] = near_fixed[fixed_pairs[f, 1], fixed_pairs[f, 0]]
+            col += 1
+        for pidx in range(self_pairs.shape[0]):
+            a = self_pairs[pidx, 0]
+            b = self_pairs[pidx, 1]
+            hit = False
+            for k1 in range(ns):
+                if sl[k1] != a:
+                    continue
+                for k2 in range(ns):
+                    if sl[k2] != b:
+                        continue
+                    dx = wc[k1, 0] - wc[k2, 0]
+                    dy = wc[k1, 1] - wc[k2, 1]
+                    dz = wc[k1, 2] - wc[k2, 2]
+                    rr = sr[k1] + sr[k2]
+                    if dx * dx + dy * dy + dz * dz <= rr * rr:
+                        hit = True
+                        break
+                if hit:
+                    break
+            need[s_i, col] = hit
+            col += 1
+
+
+def pack_grids(grids) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """GridCover list -> (flat float32 data, (G, 4) int64 offset/shape, (G, 4) lo/h, (G,) pad)."""
+    from .collision import GRID_PAD
+
+    data, meta, geo, pad = [], [], [], []
+    offset = 0
+    for g in grids:
+        arr = np.ascontiguousarray(g.lower, np.float32)
+        data.append(arr.reshape(-1))
+        meta.append([offset, *arr.shape])
+        geo.append([*g.lo, g.h])
+        pad.append(getattr(g, "pad", GRID_PAD) - g.h)
+        offset += arr.size
+    if not data:
+        return np.zeros(1, np.float32), np.zeros((0, 4), np.int64), np.zeros((0, 4)), np.zeros(0)
+    return np.concatenate(data), np.asarray(meta, np.int64), np.asarray(geo, float), np.asarray(pad, float)
+
+
+def pack_tables(tables, body_index: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ClearanceTable list -> (flat float32 data, (T, 6) int64 link/body/offset/counts, (T, 6) lo/step)."""
+    data, meta, geo = [], [], []
+    offset = 0
+    for t in tables:
+        arr = np.ascontiguousarray(t.lower, np.float32)
+        counts = list(arr.shape) + [1] * (3 - arr.ndim)
+        lo = list(t.lo) + [0.0] * (3 - len(t.lo))
+        st = list(t.step) + [1.0] * (3 - len(t.step))
+        data.append(arr.reshape(-1))
+        meta.append([t.link, body_index[t.fixed], offset] + counts)
+        geo.append(lo + st)
+        offset += arr.size
+    if not data:
+        return np.zeros(1, np.float32), np.zeros((0, 6), np.int64), np.zeros((0, 6))
+    return np.concatenate(data), np.asarray(meta, np.int64), np.asarray(geo, float)

@@ -1,0 +1,442 @@
+"""plan(problem, settings, rng) -> PlanResult: OMPL RRT / RRT* / RRTConnect with Algorithm 1.
+
+* RRT and RRT* are OMPL's own. OMPL 2.0.1's Python bindings never call a
+  Python state sampler from RRT/RRT*, so Algorithm 1 enters through the goal:
+  a ``GoalSampleableRegion`` whose ``distanceGoal`` is the true goal test and
+  whose ``sampleGoal`` is :class:`~service.sampler.ExemplarSampler`, with the
+  goal bias at 1 so every sample the tree grows towards comes from it (the
+  ordinary 5% true-goal bias is applied inside the sampler).
+* RRTConnect grows two trees and would treat goal samples as new roots, so the
+  learned variant is our own RRT-Connect over the same checker; the uniform
+  variant is OMPL's RRTConnect.
+* Every planner uses the same validity checker and a motion validator that
+  checks segments in batches at ``motion_resolution``. The returned path is
+  re-checked at the finer ``validation_resolution``; an approximate solution is
+  a failure.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from enum import Enum, IntEnum
+
+import numpy as np
+from ompl import base as ob
+from ompl import geometric as og
+from ompl import util as ou
+
+from .collision import CollisionChecker
+from .robot import InvalidRobotState, JointLimitError
+from .sampler import ExemplarSampler, SamplerSettings, SamplerStats
+
+ou.setLogLevel(ou.LOG_WARN)
+
+
+class PlanStatus(IntEnum):
+    """Outcome of a plan, with MoveIt's MoveItErrorCodes values."""
+
+    SUCCESS = 1
+    PLANNING_FAILED = -1
+    TIMED_OUT = -6
+    START_STATE_IN_COLLISION = -10
+    GOAL_IN_COLLISION = -12
+    INVALID_ROBOT_STATE = -17
+    START_STATE_INVALID = -26
+    GOAL_STATE_INVALID = -27
+
+
+class PlannerKind(str, Enum):
+    RRT = "rrt"
+    RRTSTAR = "rrtstar"
+    RRTCONNECT = "rrtconnect"
+
+
+class SamplerKind(str, Enum):
+    LEARNED = "learned"
+    UNIFORM = "uniform"
+
+
+# Collision meshes are padded by >= 5 mm and a link point moves at most
+# ~2.1 m per radian of joint-space (L2) motion (see collision.max_link_speed and
+# the README): 0.01 rad keeps the worst-case gap between two checked states at
+# ~2 cm, the typical one (links near the shoulder) well under 1 cm.
+DEFAULT_MOTION_RESOLUTION = 0.01
+DEFAULT_VALIDATION_RESOLUTION = 0.004
+
+
+@dataclass(frozen=True)
+class PlanSettings:
+    planner: PlannerKind = PlannerKind.RRT
+    sampler: SamplerKind = SamplerKind.LEARNED
+    time_limit: float = 0.5  # seconds, for the whole call (setup + solve + simplify + validation)
+    range: float = 0.6  # max extension per step, rad (L2)
+    motion_resolution: float = DEFAULT_MOTION_RESOLUTION
+    validation_resolution: float = DEFAULT_VALIDATION_RESOLUTION
+    simplify: bool = True
+    time_parameterize: bool = True
+    velocity_scale: float = 0.5  # fraction of Baxter's joint velocity limits used for timing
+    sampler_settings: SamplerSettings = SamplerSettings()
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.time_limit <= 120.0):
+            raise ValueError("time_limit must be in (0, 120] s")
+        if not (0.0 < self.motion_resolution <= 0.2 and 0.0 < self.validation_resolution <= self.motion_resolution):
+            raise ValueError("need 0 < validation_resolution <= motion_resolution <= 0.2 rad")
+        if not (0.0 < self.velocity_scale <= 1.0):
+            raise ValueError("velocity_scale must be in (0, 1]")
+        object.__setattr__(self, "planner", PlannerKind(self.planner))
+        object.__setattr__(self, "sampler", SamplerKind(self.sampler))
+
+
+@dataclass(frozen=True)
+class PlanningProblem:
+    """start, goal: (7,) radians; checker: validity against one scene; exemplars: (K, 7) or (P, K, 7) radians."""
+
+    start: np.ndarray
+    goal: np.ndarray
+    checker: CollisionChecker
+    exemplars: np.ndarray | None = None
+
+
+@dataclass
+class PlanResult:
+    status: PlanStatus
+    path: np.ndarray | None = None  # (M, 7) radians
+    times: np.ndarray | None = None  # (M,) seconds from start
+    planning_time: float = 0.0
+    path_length: float | None = None  # sum of joint-space segment norms, rad
+    sampler: SamplerStats | None = None
+    message: str = ""
+    timings: dict = field(default_factory=dict)
+    collision: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.status is PlanStatus.SUCCESS
+
+
+def path_length(path: np.ndarray) -> float:
+    """Sum of joint-space segment norms of a (M, 7) path, radians."""
+    return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()) if len(path) > 1 else 0.0
+
+
+def time_parameterize(path: np.ndarray, velocity_limits: np.ndarray, scale: float) -> np.ndarray:
+    """Times (M,) such that no joint exceeds scale x its velocity limit on any segment (constant speed per segment)."""
+    dq = np.abs(np.diff(path, axis=0))
+    dt = np.max(dq / (scale * np.asarray(velocity_limits)), axis=1)
+    return np.concatenate([[0.0], np.cumsum(dt)])
+
+
+# ----------------------------------------------------------------------------- OMPL adapters
+
+
+def _to_np(state, dof: int) -> np.ndarray:
+    return np.fromiter((state[i] for i in range(dof)), float, dof)
+
+
+def _assign(state, q: np.ndarray) -> None:
+    for i, v in enumerate(q):
+        state[i] = float(v)
+
+
+class _ValidityChecker(ob.StateValidityChecker):
+    def __init__(self, si, checker: CollisionChecker):
+        super().__init__(si)
+        self.checker = checker
+        self.dof = checker.robot.dof
+        self.calls = 0
+
+    def isValid(self, state) -> bool:  # noqa: N802 (OMPL's name)
+        self.calls += 1
+        return self.checker.is_valid(_to_np(state, self.dof))
+
+
+class _MotionValidator(ob.MotionValidator):
+    """Batched segment checks at a fixed joint-space resolution."""
+
+    def __init__(self, si, checker: CollisionChecker, resolution: float):
+        super().__init__(si)
+        self.checker = checker
+        self.resolution = resolution
+        self.dof = checker.robot.dof
+        self.calls = 0
+
+    def checkMotion(self, s1, s2, *rest) -> bool:  # noqa: N802
+        self.calls += 1
+        return self.checker.motion_valid(_to_np(s1, self.dof), _to_np(s2, self.dof), self.resolution)
+
+
+class _LearnedGoal(ob.GoalSampleableRegion):
+    """True goal test, Algorithm-1 samples. Counts its calls (tests prove the planner draws from it)."""
+
+    def __init__(self, si, goal: np.ndarray, sampler: ExemplarSampler, threshold: float = 1e-6):
+        super().__init__(si)
+        self.goal = goal
+        self.sampler = sampler
+        self.sample_calls = 0
+        self.setThreshold(threshold)
+
+    def distanceGoal(self, state) -> float:  # noqa: N802
+        return float(np.linalg.norm(_to_np(state, len(self.goal)) - self.goal))
+
+    def sampleGoal(self, state) -> None:  # noqa: N802
+        self.sample_calls += 1
+        q, _ = self.sampler.sample()
+        _assign(state, q)
+
+    def maxSampleCount(self) -> int:  # noqa: N802
+        return 1 << 30
+
+
+def _space(limits: np.ndarray):
+    dof = len(limits)
+    space = ob.RealVectorStateSpace(dof)
+    bounds = ob.RealVectorBounds(dof)
+    for i, (lo, hi) in enumerate(limits):
+        bounds.setLow(i, float(lo))
+        bounds.setHigh(i, float(hi))
+    space.setBounds(bounds)
+    return space
+
+
+# ----------------------------------------------------------------------------- plan
+
+
+def _validate_endpoints(problem: PlanningProblem) -> PlanResult | None:
+    robot = problem.checker.robot
+    for q, name, invalid in (
+        (problem.start, "start", PlanStatus.START_STATE_INVALID),
+        (problem.goal, "goal", PlanStatus.GOAL_STATE_INVALID),
+    ):
+        try:
+            robot.validate(q, what=f"{name} state")
+        except JointLimitError as exc:
+            return PlanResult(invalid, message=str(exc))
+        except InvalidRobotState as exc:
+            return PlanResult(PlanStatus.INVALID_ROBOT_STATE, message=str(exc))
+    if not problem.checker.is_valid(problem.start):
+        return PlanResult(PlanStatus.START_STATE_IN_COLLISION, message="start state is in collision")
+    if not problem.checker.is_valid(problem.goal):
+        return PlanResult(PlanStatus.GOAL_IN_COLLISION, message="goal state is in collision")
+    return None
+
+
+def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Generator) -> PlanResult:
+    """Plan a collision-free joint path from problem.start to problem.goal.
+
+    The whole call (checks, solve, simplification, dense validation) stays within
+    settings.time_limit plus a few milliseconds. Seeded ``rng`` -> reproducible
+    result (OMPL's own RNG is seeded from it too).
+    """
+    t0 = time.perf_counter()
+    deadline = t0 + settings.time_limit
+    checker = problem.checker
+    robot = checker.robot
+    stats0 = checker.stats.as_dict()
+    bad = _validate_endpoints(problem)
+    if bad is not None:
+        bad.planning_time = time.perf_counter() - t0
+        return bad
+    start = np.asarray(problem.start, float)
+    goal = np.asarray(problem.goal, float)
+    learned = settings.sampler is SamplerKind.LEARNED
+    if learned and problem.exemplars is None:
+        raise ValueError("the learned sampler needs exemplars")
+
+    sampler = ExemplarSampler(
+        problem.exemplars if learned else None, robot.joint_limits, checker.is_valid,
+        settings.sampler_settings, rng, goal=goal,
+    )
+    # Leave time for simplification and dense validation of the result.
+    reserve = min(0.25 * settings.time_limit, 0.05) if settings.simplify else min(0.1 * settings.time_limit, 0.02)
+    solve_budget = max(1e-3, deadline - time.perf_counter() - reserve)
+    t_solve = time.perf_counter()
+    if settings.planner is PlannerKind.RRTCONNECT and learned:
+        raw = _rrt_connect(start, goal, checker, sampler, settings, solve_budget)
+        si = None
+    else:
+        raw, si = _solve_ompl(start, goal, checker, sampler if learned else None, settings, solve_budget)
+    solve_time = time.perf_counter() - t_solve
+    timings = {"solve": solve_time}
+    if raw is None:
+        timed_out = time.perf_counter() - t0 >= settings.time_limit - reserve - 1e-3
+        return _finish(
+            PlanResult(PlanStatus.TIMED_OUT if timed_out else PlanStatus.PLANNING_FAILED,
+                       message="no exact solution within the time limit" if timed_out else "no exact solution",
+                       sampler=sampler.stats, timings=timings),
+            t0, checker, stats0,
+        )
+    path = raw
+    if settings.simplify and len(path) > 2:
+        t_s = time.perf_counter()
+        path = _shortcut(path, checker, settings.motion_resolution, rng, deadline - reserve * 0.4)
+        timings["simplify"] = time.perf_counter() - t_s
+    t_v = time.perf_counter()
+    ok = checker.path_valid(path, settings.validation_resolution)
+    if not ok and path is not raw:
+        path = raw
+        ok = checker.path_valid(path, settings.validation_resolution)
+    timings["validate"] = time.perf_counter() - t_v
+    if not ok:
+        return _finish(
+            PlanResult(PlanStatus.PLANNING_FAILED, message="path failed dense re-validation", sampler=sampler.stats,
+                       timings=timings), t0, checker, stats0)
+    result = PlanResult(PlanStatus.SUCCESS, path=path, path_length=path_length(path), sampler=sampler.stats,
+                        timings=timings)
+    if settings.time_parameterize:
+        result.times = time_parameterize(path, robot.velocity_limits, settings.velocity_scale)
+    return _finish(result, t0, checker, stats0)
+
+
+def _finish(result: PlanResult, t0: float, checker: CollisionChecker, stats0: dict) -> PlanResult:
+    result.planning_time = time.perf_counter() - t0
+    now = checker.stats.as_dict()
+    result.collision = {k: now[k] - stats0[k] for k in now}
+    return result
+
+
+def _solve_ompl(start, goal, checker, sampler, settings: PlanSettings, budget: float):
+    robot = checker.robot
+    space = _space(robot.joint_limits)
+    si = ob.SpaceInformation(space)
+    svc = _ValidityChecker(si, checker)
+    si.setStateValidityChecker(svc)
+    mv = _MotionValidator(si, checker, settings.motion_resolution)
+    si.setMotionValidator(mv)
+    si.setup()
+    pdef = ob.ProblemDefinition(si)
+    s = si.allocState()
+    _assign(s, start)
+    pdef.addStartState(s)
+    if sampler is not None:
+        goal_obj = _LearnedGoal(si, goal, sampler)
+    else:
+        goal_obj = ob.GoalState(si)
+        g = si.allocState()
+        _assign(g, goal)
+        goal_obj.setState(g)
+        goal_obj.setThreshold(1e-6)
+    pdef.setGoal(goal_obj)
+    if settings.planner is PlannerKind.RRT:
+        planner = og.RRT(si)
+    elif settings.planner is PlannerKind.RRTSTAR:
+        planner = og.RRTstar(si)
+    else:
+        planner = og.RRTConnect(si)
+    planner.setRange(settings.range)
+    if sampler is not None:
+        planner.setGoalBias(1.0)  # every sample comes from Algorithm 1 (which applies the true-goal bias)
+    elif settings.planner is not PlannerKind.RRTCONNECT:
+        planner.setGoalBias(settings.sampler_settings.goal_bias)
+    planner.setProblemDefinition(pdef)
+    planner.setup()
+    status = planner.solve(budget)
+    # keep adapters alive until here (nanobind holds them weakly)
+    _keep = (svc, mv, goal_obj)
+    if not pdef.hasExactSolution():
+        return None, si
+    p = pdef.getSolutionPath()
+    path = np.array([_to_np(p.getState(i), robot.dof) for i in range(p.getStateCount())])
+    del _keep, status
+    return path, si
+
+
+def _shortcut(path: np.ndarray, checker: CollisionChecker, resolution: float, rng: np.random.Generator,
+              deadline: float, rounds: int = 60) -> np.ndarray:
+    """Random shortcutting: join two random points of the path when the straight segment is free."""
+    path = np.asarray(path, float)
+    # Greedy pass first: from each waypoint jump to the farthest directly reachable one.
+    out = [path[0]]
+    i = 0
+    while i < len(path) - 1 and time.perf_counter() < deadline:
+        j = len(path) - 1
+        while j > i + 1 and not checker.motion_valid(path[i], path[j], resolution):
+            j -= 1
+        out.append(path[j])
+        i = j
+    if i < len(path) - 1:
+        return path
+    path = np.array(out)
+    for _ in range(rounds):
+        if len(path) < 3 or time.perf_counter() >= deadline:
+            break
+        seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        a, b = np.sort(rng.uniform(0, cum[-1], 2))
+        ia, ib = np.searchsorted(cum, a) - 1, np.searchsorted(cum, b) - 1
+        ia, ib = max(ia, 0), min(max(ib, 0), len(seg) - 1)
+        if ib <= ia:
+            continue
+        qa = path[ia] + (a - cum[ia]) / max(seg[ia], 1e-12) * (path[ia + 1] - path[ia])
+        qb = path[ib] + (b - cum[ib]) / max(seg[ib], 1e-12) * (path[ib + 1] - path[ib])
+        if np.linalg.norm(qa - qb) + 1e-9 >= b - a:
+            continue
+        if checker.motion_valid(qa, qb, resolution):
+            path = np.concatenate([path[: ia + 1], [qa, qb], path[ib + 1 :]])
+    return path
+
+
+def _rrt_connect(start, goal, checker, sampler: ExemplarSampler, settings: PlanSettings, budget: float):
+    """RRT-Connect (Kuffner & LaValle 2000) drawing from Algorithm 1; returns (M, 7) or None."""
+    deadline = time.perf_counter() + budget
+    dof = len(start)
+    cap = 4096
+    trees = []
+    for root in (start, goal):
+        nodes = np.empty((cap, dof))
+        nodes[0] = root
+        trees.append({"nodes": nodes, "parent": [-1], "n": 1})
+    step = settings.range
+    res = settings.motion_resolution
+
+    def add(tree, q, parent):
+        if tree["n"] == len(tree["nodes"]):
+            tree["nodes"] = np.concatenate([tree["nodes"], np.empty_like(tree["nodes"])])
+        tree["nodes"][tree["n"]] = q
+        tree["parent"].append(parent)
+        tree["n"] += 1
+        return tree["n"] - 1
+
+    def nearest(tree, q):
+        d = np.linalg.norm(tree["nodes"][: tree["n"]] - q, axis=1)
+        i = int(np.argmin(d))
+        return i, d[i]
+
+    def extend(tree, q):
+        """One step towards q: returns (index of new node or None, reached)."""
+        i, d = nearest(tree, q)
+        near = tree["nodes"][i]
+        new = q if d <= step else near + (q - near) * (step / d)
+        if checker.motion_valid(near, new, res):
+            return add(tree, new, i), d <= step
+        return None, False
+
+    def trace(tree, i):
+        out = []
+        while i != -1:
+            out.append(tree["nodes"][i].copy())
+            i = tree["parent"][i]
+        return out
+
+    a, b = 0, 1
+    while time.perf_counter() < deadline:
+        q_rand, _ = sampler.sample()
+        new_a, _ = extend(trees[a], q_rand)
+        if new_a is None:
+            a, b = b, a
+            continue
+        target = trees[a]["nodes"][new_a]
+        while time.perf_counter() < deadline:
+            new_b, reached = extend(trees[b], target)
+            if new_b is None:
+                break
+            if reached:
+                pa, pb = trace(trees[a], new_a), trace(trees[b], new_b)
+                if a == 0:
+                    path = pa[::-1] + pb[1:]
+                else:
+                    path = pb[::-1] + pa[1:]
+                return np.array(path)
+        a, b = b, a
+    return None
