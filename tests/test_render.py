@@ -1,0 +1,135 @@
+"""trainer.render: simulated RealSense RGB-D by Embree ray casting (small cameras for speed)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from service.camera import DEFAULT_CAMERA, look_at, realsense_d435
+from service.robot import InvalidRobotState, load_robot
+from service.scene import Box, translation
+from trainer import render
+from trainer.render import (
+    LABEL_ARM,
+    LABEL_NONE,
+    LABEL_OBSTACLE,
+    EmbreeMissing,
+    Frame,
+    RenderError,
+    render_depth_only,
+    render_rgbd,
+)
+from trainer.worlds import RIGHT_ARM_REST, World, random_world
+
+pytest.importorskip("embreex")
+
+SMALL = realsense_d435(160, 120, DEFAULT_CAMERA.pose)
+REST = np.asarray(RIGHT_ARM_REST)
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return load_robot()
+
+
+@pytest.fixture(scope="module")
+def box_scene():
+    """A 1 x 0.2 x 1 m box whose front face (y = -1.6) is 1.4 m straight ahead of the camera."""
+    world = World(seed=0, obstacles=(Box(size=(1.0, 0.2, 1.0), pose=translation([3.0, -1.5, 0.3]), name="box"),))
+    cam = realsense_d435(160, 120, look_at(np.array([3.0, -3.0, 0.3]), np.array([3.0, 0.0, 0.3])))
+    return world, cam
+
+
+def test_shapes_and_dtypes(robot):
+    w = World(seed=0)
+    f = render_rgbd(w, robot, REST, SMALL, np.random.default_rng(0))
+    assert isinstance(f, Frame) and f.camera is SMALL
+    assert f.rgb.shape == (120, 160, 3) and f.rgb.dtype == np.uint8
+    assert f.depth.shape == (120, 160) and f.depth.dtype == np.float32
+    assert f.labels.shape == (120, 160) and f.labels.dtype == np.uint8
+    np.testing.assert_array_equal(f.q_start, REST)
+    assert np.all(f.depth >= 0) and np.all(f.depth <= 6.0)
+
+
+def test_box_depth_is_z_along_the_optical_axis(robot, box_scene):
+    world, cam = box_scene
+    f = render_rgbd(world, robot, REST, cam, noise=False)
+    on_box = f.labels == LABEL_OBSTACLE
+    assert on_box[40:80, 60:100].all()  # the box fills the image centre
+    # every pixel on the flat face has the same z (a ray length would grow off-axis)
+    np.testing.assert_allclose(f.depth[on_box], 1.4, atol=1e-4)
+    # with noise: sigma ~ 2 cm * (1.4 / 3)^2 = 4.4 mm, 1 % dropouts
+    noisy = render_rgbd(world, robot, REST, cam, np.random.default_rng(0)).depth[on_box]
+    read = noisy[noisy > 0]
+    assert abs(np.median(read) - 1.4) < 0.002
+    assert 0.6 * 0.0044 < read.std() < 1.5 * 0.0044
+    assert 0.002 < np.mean(noisy == 0) < 0.03
+
+
+def test_robot_appears_where_its_mesh_is(robot):
+    w = World(seed=0)
+    q = np.zeros(7)
+    f = render_rgbd(w, robot, q, SMALL, noise=False)
+    mask = f.robot_mask
+    assert mask.sum() > 500 and (f.labels == LABEL_ARM).sum() > 100
+    # Independent ray cast of robot.meshes_at(q) alone through trimesh's own intersector.
+    mesh = robot.meshes_at(q)
+    d_cam = SMALL.ray_directions().reshape(-1, 3)
+    dirs = d_cam @ SMALL.pose[:3, :3].T
+    origins = np.broadcast_to(SMALL.pose[:3, 3], dirs.shape)
+    loc, idx_ray, _ = trimesh.ray.ray_pyembree.RayMeshIntersector(mesh).intersects_location(
+        origins, dirs, multiple_hits=False
+    )
+    ref = np.zeros(len(dirs))
+    ref[idx_ray] = (loc - SMALL.pose[:3, 3]) @ SMALL.pose[:3, 2]
+    ref = ref.reshape(SMALL.height, SMALL.width)
+    np.testing.assert_allclose(f.depth[mask], ref[mask], atol=2e-3)
+    assert np.mean(ref[mask] > 0) == 1.0
+    # robot colours: the arm's red covers are redder than they are green
+    arm_rgb = f.rgb[f.labels == LABEL_ARM].astype(float)
+    assert arm_rgb[:, 0].mean() > 1.3 * arm_rgb[:, 1].mean()
+    # moving the arm moves its pixels
+    g = render_rgbd(w, robot, REST, SMALL, noise=False)
+    assert np.any((g.labels == LABEL_ARM) != (f.labels == LABEL_ARM))
+
+
+def test_human_is_seen(robot):
+    w = random_world(3, robot=robot)
+    f = render_rgbd(w, robot, REST, SMALL, noise=False)
+    assert (f.labels == LABEL_OBSTACLE).sum() > 300
+
+
+def test_deterministic_and_noise_free(robot):
+    w = random_world(5, robot=robot)
+    a = render_rgbd(w, robot, REST, SMALL, noise=False)
+    b = render_rgbd(w, robot, REST, SMALL, noise=False)
+    np.testing.assert_array_equal(a.rgb, b.rgb)
+    np.testing.assert_array_equal(a.depth, b.depth)
+    # no dropouts without noise: every ray that hits something within range has a reading
+    assert np.all((a.depth > 0) == (a.labels != LABEL_NONE))
+    np.testing.assert_array_equal(render_depth_only(w, robot, REST, SMALL), a.depth)
+    n1 = render_rgbd(w, robot, REST, SMALL, np.random.default_rng(7))
+    n2 = render_rgbd(w, robot, REST, SMALL, np.random.default_rng(7))
+    n3 = render_rgbd(w, robot, REST, SMALL, np.random.default_rng(8))
+    np.testing.assert_array_equal(n1.depth, n2.depth)
+    np.testing.assert_array_equal(n1.rgb, n2.rgb)
+    assert not np.array_equal(n1.depth, n3.depth)
+
+
+def test_bad_inputs(robot):
+    w = World(seed=0)
+    with pytest.raises(InvalidRobotState):
+        render_rgbd(w, robot, np.zeros(6), SMALL)
+    with pytest.raises(RenderError):
+        render_rgbd("world", robot, REST, SMALL)
+    with pytest.raises(RenderError):
+        render_rgbd(w, robot, REST, "camera")
+    with pytest.raises(RenderError):
+        render_rgbd(w, robot, REST, SMALL, rng=3)
+
+
+def test_missing_embree_is_a_clear_error(robot, monkeypatch):
+    monkeypatch.setattr(render, "_rtcs", None)
+    with pytest.raises(EmbreeMissing, match="embreex"):
+        render_depth_only(World(seed=0), robot, REST, SMALL)

@@ -1,0 +1,423 @@
+"""Simulated RealSense D435-like RGB-D frames of a world, by ray casting with Embree.
+
+One ray per pixel centre from the camera's optical centre (pose: optical frame,
+z forward, x right, y down, in Baxter's base frame). The scene is the robot as
+a real sensor sees it (fixed bodies plus the right arm at the start state),
+the world's obstacles, a floor and, optionally, a back wall; nothing else, so
+rays that miss everything give no reading. Colour = the hit triangle's colour
+with Lambertian shading (a light at the camera plus a little light from above).
+Depth = distance along the optical axis (REP 118), float32 metres, 0 = no
+reading. The sensor model adds depth noise with sigma growing as z^2 (2 cm at
+3 m), random dropouts, no reading beyond max range or at grazing angles.
+
+Speed: Embree scenes are built once per robot (fixed bodies + floor; each arm
+body in its own link frame) and once per world; per frame only rays are cast,
+the arm bodies' rays restricted to the pixels their bounding boxes cover.
+About 0.1-0.2 s for 640x480 on one core. The embree backend (``embreex``) is
+required: trimesh's numpy ray engine takes minutes per frame.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+
+from service.camera import DEFAULT_CAMERA, Camera
+from service.robot import Robot
+
+from .worlds import FLOOR_Z, World
+
+try:  # the embree backend trimesh uses; checked again (with a clear error) at render time
+    from embreex import rtcore_scene as _rtcs
+    from embreex.mesh_construction import TriangleMesh as _EmbreeTriangleMesh
+except ImportError:  # pragma: no cover - exercised only where embreex is missing
+    _rtcs = None
+    _EmbreeTriangleMesh = None
+
+
+class RenderError(RuntimeError):
+    """Rendering cannot run (missing backend) or got bad input."""
+
+
+class EmbreeMissing(RenderError):
+    """The embree ray backend (``embreex``) is not installed."""
+
+
+# Pixel labels (Frame.labels): what the first hit along each pixel's ray was.
+LABEL_NONE, LABEL_ROBOT_FIXED, LABEL_ARM, LABEL_OBSTACLE, LABEL_FLOOR, LABEL_WALL = 0, 1, 2, 3, 4, 5
+
+# Baxter: red arm covers, dark grey joints/torso, black pedestal and head screen.
+BAXTER_RED = (170, 30, 35)
+BAXTER_DARK = (55, 55, 60)
+ROBOT_COLORS = {
+    "fixed_torso": (70, 70, 75),
+    "fixed_pedestal": (35, 35, 40),
+    "fixed_head": (25, 25, 28),
+    "fixed_left_arm": BAXTER_RED,
+    "right_upper_shoulder": BAXTER_DARK,
+    "right_lower_shoulder": BAXTER_RED,
+    "right_upper_elbow": BAXTER_RED,
+    "right_lower_elbow": BAXTER_DARK,
+    "right_upper_forearm": BAXTER_RED,
+    "right_lower_forearm": BAXTER_DARK,
+    "right_wrist": (120, 120, 125),
+}
+FLOOR_COLOR = (150, 148, 140)
+WALL_COLOR = (215, 210, 196)
+BACKGROUND_COLOR = (0, 0, 0)
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """RealSense-like depth sensor. Lengths in metres.
+
+    sigma_at_3m: depth noise standard deviation at z = 3 m (it grows as z^2);
+    dropout: fraction of pixels randomly without a reading; grazing_cos: no
+    reading where |cos(angle between ray and surface normal)| is below this;
+    rgb_sigma: colour noise (8-bit levels). Range limits apply to z.
+    """
+
+    min_range: float = 0.2
+    max_range: float = 6.0
+    sigma_at_3m: float = 0.02
+    dropout: float = 0.01
+    grazing_cos: float = 0.12
+    rgb_sigma: float = 2.0
+
+    def sigma(self, z: np.ndarray) -> np.ndarray:
+        return self.sigma_at_3m * (np.asarray(z) / 3.0) ** 2
+
+
+DEFAULT_SENSOR = SensorModel()
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """One RGB-D frame. rgb (H, W, 3) uint8; depth (H, W) float32 metres, 0 = no reading;
+    labels (H, W) uint8 (LABEL_*, ground truth of the first hit, before dropouts);
+    camera: the camera it was taken with; q_start: (7,) the arm state shown."""
+
+    rgb: np.ndarray = field(repr=False)
+    depth: np.ndarray = field(repr=False)
+    camera: Camera = field(repr=False)
+    labels: np.ndarray = field(repr=False)
+    q_start: np.ndarray = field(repr=False)
+
+    @property
+    def robot_mask(self) -> np.ndarray:
+        """(H, W) bool: pixels whose ray first hits the robot (fixed bodies or arm)."""
+        return (self.labels == LABEL_ROBOT_FIXED) | (self.labels == LABEL_ARM)
+
+
+def require_embree() -> None:
+    """Raise EmbreeMissing unless the embree backend is importable."""
+    if _rtcs is None or not trimesh.ray.has_embree:
+        raise EmbreeMissing(
+            "ray casting needs the embree backend: install the 'embreex' package "
+            "(extra [train]); trimesh's numpy ray engine takes minutes per frame"
+        )
+
+
+# ----------------------------------------------------------------------------- embree sources
+
+
+class _Source:
+    """One embree scene in its own frame, with per-face colours, normals and labels."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, labels: np.ndarray):
+        mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)
+        self.normals = np.asarray(mesh.face_normals, np.float64)
+        self.colors = np.asarray(colors, np.float64).reshape(-1, 3)
+        self.labels = np.asarray(labels, np.uint8).reshape(-1)
+        self.box = np.stack([mesh.vertices.min(0), mesh.vertices.max(0)]) if len(mesh.vertices) else None
+        self.scene = _rtcs.EmbreeScene()
+        self._geom = _EmbreeTriangleMesh(
+            scene=self.scene,
+            vertices=np.ascontiguousarray(mesh.vertices, np.float32),
+            indices=np.ascontiguousarray(mesh.faces, np.int32),
+        )
+
+    def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(prim ids (n,) int, -1 = miss; distances (n,) float64) for rays in this source's frame."""
+        out = self.scene.run(
+            np.ascontiguousarray(origins, np.float32), np.ascontiguousarray(directions, np.float32), output=1
+        )
+        return out["primID"].astype(np.int64), out["tfar"].astype(np.float64)
+
+
+def _quad(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return np.asarray(corners, float), np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def _static_parts(robot: Robot, wall_x: float | None):
+    verts, faces, colors, labels = [], [], [], []
+    offset = 0
+
+    def add(v, f, color, label):
+        nonlocal offset
+        verts.append(np.asarray(v, float))
+        faces.append(np.asarray(f, np.int64) + offset)
+        colors.append(np.tile(np.asarray(color, float), (len(f), 1)))
+        labels.append(np.full(len(f), label, np.uint8))
+        offset += len(v)
+
+    for name, mesh in robot.fixed_meshes.items():
+        add(mesh.vertices, mesh.faces, ROBOT_COLORS.get(name, BAXTER_DARK), LABEL_ROBOT_FIXED)
+    big = 12.0
+    add(*_quad([[-big, -big, FLOOR_Z], [big, -big, FLOOR_Z], [big, big, FLOOR_Z], [-big, big, FLOOR_Z]]),
+        FLOOR_COLOR, LABEL_FLOOR)
+    if wall_x is not None:
+        top = FLOOR_Z + 3.0
+        add(*_quad([[wall_x, -big, FLOOR_Z], [wall_x, big, FLOOR_Z], [wall_x, big, top], [wall_x, -big, top]]),
+            WALL_COLOR, LABEL_WALL)
+    return np.concatenate(verts), np.concatenate(faces), np.concatenate(colors), np.concatenate(labels)
+
+
+@functools.lru_cache(maxsize=4)
+def _robot_sources(robot: Robot, wall_x: float | None) -> tuple[_Source, tuple[_Source, ...]]:
+    """(static source: fixed bodies + floor (+ wall), base frame; one source per arm body, link frame)."""
+    require_embree()
+    static = _Source(*_static_parts(robot, wall_x))
+    links = tuple(
+        _Source(m.vertices, m.faces, np.tile(ROBOT_COLORS.get(n, BAXTER_RED), (len(m.faces), 1)),
+                np.full(len(m.faces), LABEL_ARM, np.uint8))
+        for n, m in zip(robot.link_names, robot.link_meshes)
+    )
+    return static, links
+
+
+_WORLD_CACHE: OrderedDict[int, tuple[World, _Source | None]] = OrderedDict()
+
+
+def _world_source(world: World) -> _Source | None:
+    """Embree source of a world's obstacles (base frame), cached for the last few worlds."""
+    key = id(world)
+    hit = _WORLD_CACHE.get(key)
+    if hit is not None and hit[0] is world:
+        _WORLD_CACHE.move_to_end(key)
+        return hit[1]
+    mesh = world.to_scene().to_trimesh()
+    src = None
+    if len(mesh.faces):
+        src = _Source(mesh.vertices, mesh.faces, mesh.visual.face_colors[:, :3],
+                      np.full(len(mesh.faces), LABEL_OBSTACLE, np.uint8))
+    _WORLD_CACHE[key] = (world, src)
+    while len(_WORLD_CACHE) > 8:
+        _WORLD_CACHE.popitem(last=False)
+    return src
+
+
+def _rotate(v: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """v (N, 3) -> v @ r.T, written out (numpy's (N,3)@(3,3) matmul is several times slower)."""
+    return v[:, 0:1] * r[:, 0] + v[:, 1:2] * r[:, 1] + v[:, 2:3] * r[:, 2]
+
+
+@dataclass(frozen=True)
+class _Rays:
+    cam_z: np.ndarray  # (N,) optical-axis component of each unit ray (camera frame)
+    world: np.ndarray  # (N, 3) float32 unit directions, base frame
+    origins: np.ndarray  # (N, 3) float32, the camera centre repeated
+    eye: np.ndarray  # (3,)
+
+
+@functools.lru_cache(maxsize=4)
+def _camera_rays(width: int, height: int, k_bytes: bytes, pose_bytes: bytes) -> _Rays:
+    k = np.frombuffer(k_bytes, np.float64).reshape(3, 3)
+    pose = np.frombuffer(pose_bytes, np.float64).reshape(4, 4)
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    d = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u)], axis=-1).reshape(-1, 3)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    world = np.ascontiguousarray(_rotate(d, pose[:3, :3]), np.float32)
+    origins = np.ascontiguousarray(np.broadcast_to(pose[:3, 3], world.shape), np.float32)
+    for a in (d, world, origins):
+        a.setflags(write=False)
+    return _Rays(cam_z=d[:, 2].copy(), world=world, origins=origins, eye=pose[:3, 3].copy())
+
+
+def _rays_of(camera: Camera) -> _Rays:
+    return _camera_rays(camera.width, camera.height, camera.k.tobytes(), camera.pose.tobytes())
+
+
+def _pixel_window(camera: Camera, world_from_obj: np.ndarray, box: np.ndarray) -> tuple[int, int, int, int] | None:
+    """Pixel rectangle (u0, u1, v0, v1) covering an object's bounding box, None if unseen; full frame if it straddles the camera."""
+    corners = np.array([[box[i, 0], box[j, 1], box[k, 2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+    cam_from_world = np.linalg.inv(camera.pose)
+    pts = corners @ (cam_from_world @ world_from_obj)[:3, :3].T + (cam_from_world @ world_from_obj)[:3, 3]
+    if np.all(pts[:, 2] <= 0):
+        return None
+    if np.any(pts[:, 2] <= 1e-3):
+        return 0, camera.width, 0, camera.height
+    u = camera.k[0, 0] * pts[:, 0] / pts[:, 2] + camera.k[0, 2]
+    v = camera.k[1, 1] * pts[:, 1] / pts[:, 2] + camera.k[1, 2]
+    u0, u1 = int(np.clip(np.floor(u.min()) - 1, 0, camera.width)), int(np.clip(np.ceil(u.max()) + 1, 0, camera.width))
+    v0, v1 = int(np.clip(np.floor(v.min()) - 1, 0, camera.height)), int(np.clip(np.ceil(v.max()) + 1, 0, camera.height))
+    if u0 >= u1 or v0 >= v1:
+        return None
+    return u0, u1, v0, v1
+
+
+# ----------------------------------------------------------------------------- rendering
+
+
+@dataclass
+class _Hits:
+    """First hits of all N rays; per-hit arrays are over ``rows`` (the rays that hit)."""
+
+    t: np.ndarray  # (N,) ray length (metres), inf = miss
+    label: np.ndarray  # (N,) uint8
+    rows: np.ndarray  # (M,) indices of rays that hit
+    normal: np.ndarray  # (M, 3) unit face normals, base frame
+    color: np.ndarray | None  # (M, 3) float 0..255
+
+
+def _cast(world: World, robot: Robot, q: np.ndarray, camera: Camera, wall_x: float | None, colors: bool) -> tuple[_Hits, _Rays]:
+    require_embree()
+    static, links = _robot_sources(robot, wall_x)
+    rays = _rays_of(camera)
+    n = len(rays.world)
+    best_t = np.full(n, np.inf)
+    best_src = np.full(n, -1, np.int8)
+    best_prim = np.full(n, -1, np.int64)
+    sources: list[tuple[_Source, np.ndarray | None]] = []
+
+    def cast(src: _Source, pose: np.ndarray | None, idx: np.ndarray | None) -> None:
+        s = len(sources)
+        sources.append((src, pose))
+        if idx is None:
+            origins, dirs = rays.origins, rays.world
+        else:
+            origins, dirs = rays.origins[: len(idx)], rays.world[idx]
+        if pose is not None:  # into the body's frame
+            r = pose[:3, :3].astype(np.float32)
+            origins = np.broadcast_to(((rays.eye - pose[:3, 3]) @ pose[:3, :3]).astype(np.float32), dirs.shape)
+            dirs = _rotate(dirs, r.T)
+        prim, t = src.cast(origins, dirs)
+        better = (prim >= 0) & (t < (best_t if idx is None else best_t[idx]))
+        tgt = np.nonzero(better)[0] if idx is None else idx[better]
+        best_t[tgt], best_src[tgt], best_prim[tgt] = t[better], s, prim[better]
+
+    cast(static, None, None)
+    wsrc = _world_source(world)
+    if wsrc is not None:
+        window = _pixel_window(camera, np.eye(4), wsrc.box)
+        if window is not None:
+            cast(wsrc, None, _window_indices(camera.width, *window))
+    for src, pose in zip(links, robot.fk(q)):
+        window = _pixel_window(camera, pose, src.box)
+        if window is not None:
+            cast(src, pose, _window_indices(camera.width, *window))
+
+    rows = np.nonzero(best_src >= 0)[0]
+    src_of = best_src[rows]
+    prim_of = best_prim[rows]
+    normal = np.empty((len(rows), 3))
+    color = np.empty((len(rows), 3)) if colors else None
+    label = np.zeros(n, np.uint8)
+    for s, (src, pose) in enumerate(sources):
+        sel = np.nonzero(src_of == s)[0]
+        if not len(sel):
+            continue
+        prim = prim_of[sel]
+        nrm = src.normals[prim]
+        normal[sel] = nrm if pose is None else _rotate(nrm, pose[:3, :3])
+        label[rows[sel]] = src.labels[prim]
+        if colors:
+            color[sel] = src.colors[prim]
+    return _Hits(best_t, label, rows, normal, color), rays
+
+
+def _window_indices(width: int, u0: int, u1: int, v0: int, v1: int) -> np.ndarray:
+    vv, uu = np.meshgrid(np.arange(v0, v1), np.arange(u0, u1), indexing="ij")
+    return (vv * width + uu).reshape(-1)
+
+
+def _check_inputs(world, robot, q_start, camera, rng) -> np.ndarray:
+    if not isinstance(world, World):
+        raise RenderError(f"world must be a trainer.worlds.World, got {type(world).__name__}")
+    if not isinstance(camera, Camera):
+        raise RenderError(f"camera must be a service.camera.Camera, got {type(camera).__name__}")
+    if rng is not None and not isinstance(rng, np.random.Generator):
+        raise RenderError(f"rng must be a numpy Generator or None, got {type(rng).__name__}")
+    return robot.validate(q_start, what="start state")
+
+
+def _depth(hits: _Hits, rays: _Rays, sensor: SensorModel, rng: np.random.Generator | None,
+           noise: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(depth (N,) float32 metres, 0 = none; normal . ray over hits.rows (M,), signed)."""
+    rows = hits.rows
+    dots = np.einsum("ij,ij->i", hits.normal, rays.world[rows])
+    cos = np.abs(dots)
+    zr = hits.t[rows] * rays.cam_z[rows]
+    if noise:
+        zr = zr + rng.standard_normal(len(zr)) * sensor.sigma(zr)
+        zr[cos < sensor.grazing_cos] = 0.0
+    zr[(zr < sensor.min_range) | (zr > sensor.max_range)] = 0.0
+    z = np.zeros(len(hits.t), np.float32)
+    z[rows] = zr
+    if noise and sensor.dropout > 0:
+        z[rng.random(len(z)) < sensor.dropout] = 0.0
+    return z, dots
+
+
+def render_rgbd(
+    world: World,
+    robot: Robot,
+    q_start,
+    camera: Camera = DEFAULT_CAMERA,
+    rng: np.random.Generator | None = None,
+    *,
+    noise: bool = True,
+    sensor: SensorModel = DEFAULT_SENSOR,
+    wall_x: float | None = -1.6,
+) -> Frame:
+    """Render the world with the robot's arm at ``q_start`` (7,) radians as the camera sees it.
+
+    noise: apply the sensor model's depth noise, dropouts, grazing-angle loss
+    and colour noise (drawn from ``rng``; None = a fresh unseeded Generator).
+    Without noise, depth is the exact z of the first hit wherever it lies
+    within the sensor's range. wall_x: a back wall at this base-frame x
+    (metres; None = open space behind the robot).
+    Raises RenderError (bad inputs), EmbreeMissing, InvalidRobotState.
+    """
+    q = _check_inputs(world, robot, q_start, camera, rng)
+    if noise and rng is None:
+        rng = np.random.default_rng()
+    hits, rays = _cast(world, robot, q, camera, wall_x, colors=True)
+    depth, dots = _depth(hits, rays, sensor, rng, noise)
+    # Lambertian: a light at the camera (cos incidence), ambient, a little light from above
+    # (on the side of the surface that faces the camera).
+    up = np.clip(-np.sign(dots) * hits.normal[:, 2], 0.0, 1.0)
+    shade = np.minimum(0.25 + 0.6 * np.abs(dots) + 0.2 * up, 1.0)
+    n = len(hits.t)
+    rgb = np.empty((n, 3), np.float32)
+    rgb[:] = BACKGROUND_COLOR
+    rgb[hits.rows] = hits.color * shade[:, None]
+    if noise and sensor.rgb_sigma > 0:
+        rgb += rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(sensor.rgb_sigma)
+    h, w = camera.height, camera.width
+    rgb8 = np.clip(np.rint(rgb), 0, 255).astype(np.uint8).reshape(h, w, 3)
+    return Frame(rgb=rgb8, depth=depth.reshape(h, w), camera=camera, labels=hits.label.reshape(h, w), q_start=q)
+
+
+def render_depth_only(
+    world: World,
+    robot: Robot,
+    q_start,
+    camera: Camera = DEFAULT_CAMERA,
+    rng: np.random.Generator | None = None,
+    *,
+    noise: bool = False,
+    sensor: SensorModel = DEFAULT_SENSOR,
+    wall_x: float | None = -1.6,
+) -> np.ndarray:
+    """Depth image only, (H, W) float32 metres (0 = none); same geometry and sensor model as ``render_rgbd``."""
+    q = _check_inputs(world, robot, q_start, camera, rng)
+    if noise and rng is None:
+        rng = np.random.default_rng()
+    hits, rays = _cast(world, robot, q, camera, wall_x, colors=False)
+    depth, _ = _depth(hits, rays, sensor, rng, noise)
+    return depth.reshape(camera.height, camera.width)
