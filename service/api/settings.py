@@ -1,0 +1,96 @@
+"""Service settings: environment variables ``GANPLAN_*`` (or arguments), read at start-up.
+
+Nothing here runs at import: ``Settings()`` is built by ``create_app`` or by
+``ganplan serve``. Every field is also a ``ganplan serve`` option.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+LogLevel = Literal["critical", "error", "warning", "info", "debug"]
+
+
+def default_workers() -> int:
+    """One planning worker per core this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+class Settings(BaseSettings):
+    """GANPlan HTTP service configuration (env prefix ``GANPLAN_``, case-insensitive)."""
+
+    model_config = SettingsConfigDict(env_prefix="GANPLAN_", extra="ignore", case_sensitive=False)
+
+    host: str = Field("127.0.0.1", description="interface to listen on (0.0.0.0 = all)")
+    port: Annotated[int, Field(ge=1, le=65535)] = Field(8000, description="TCP port")
+    workers: Annotated[int, Field(ge=1, le=256)] = Field(
+        default_factory=default_workers, description="planning worker processes (default: one per core)"
+    )
+    queue_size: Annotated[int, Field(ge=0, le=10_000)] | None = Field(
+        None, description="requests that may wait for a worker before 503 (default: 2 x workers)"
+    )
+    model_path: Path | None = Field(None, description="ONNX generator (default: the shipped service/models model)")
+    ort_threads: Annotated[int, Field(ge=0, le=64)] = Field(1, description="ONNX Runtime threads per worker")
+    max_body_bytes: Annotated[int, Field(ge=1024)] = Field(20 * 1024 * 1024, description="request body cap (bytes)")
+    max_image_pixels: Annotated[int, Field(ge=1)] = Field(1920 * 1200, description="pixel cap per image")
+    max_planning_time: Annotated[float, Field(gt=0, le=60)] = Field(
+        10.0, description="cap on allowed_planning_time (seconds)"
+    )
+    request_timeout: Annotated[float, Field(gt=0, le=3600)] | None = Field(
+        None, description="hard wall-clock cap per plan request, queueing included (default: max_planning_time + 5 s)"
+    )
+    worker_start_timeout: Annotated[float, Field(gt=0)] = Field(
+        300.0, description="seconds a worker may take to load and warm its pipeline"
+    )
+    token: SecretStr | None = Field(None, description="bearer token required on /v1/* (unset = no auth)")
+    log_level: LogLevel = Field("info", description="log level")
+
+    @field_validator("queue_size", "model_path", "request_timeout", "token", mode="before")
+    @classmethod
+    def _empty_is_unset(cls, value: Any) -> Any:
+        if isinstance(value, str) and value.strip() == "":
+            return None
+        return value
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _lower_level(cls, value: Any) -> Any:
+        return value.strip().lower() if isinstance(value, str) else value
+
+    @model_validator(mode="after")
+    def _derived_defaults(self) -> Settings:
+        if self.queue_size is None:
+            self.queue_size = 2 * self.workers
+        if self.request_timeout is None:
+            self.request_timeout = self.max_planning_time + 5.0
+        return self
+
+    # ------------------------------------------------------------------ helpers
+
+    @property
+    def capacity(self) -> int:
+        """Requests admitted at once (running + waiting); one more gets 503."""
+        return self.workers + int(self.queue_size or 0)
+
+    @property
+    def token_value(self) -> str | None:
+        return self.token.get_secret_value() if self.token is not None else None
+
+    def resolved_model_path(self) -> Path:
+        """The model file to serve: ``model_path`` or the shipped ``service/models/ganplan.onnx``."""
+        if self.model_path is not None:
+            return Path(self.model_path).expanduser().resolve()
+        return shipped_model_path()
+
+
+def shipped_model_path() -> Path:
+    """The generator that ships with the package: ``service/models/ganplan.onnx``."""
+    return Path(__file__).resolve().parents[1] / "models" / "ganplan.onnx"

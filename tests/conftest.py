@@ -1,0 +1,250 @@
+"""Shared fixtures: a REAL uvicorn server (``ganplan serve`` in a subprocess) and request bodies.
+
+    model_path      the model the servers load: $GANPLAN_MODEL_PATH, else the shipped
+                    service/models/ganplan.onnx, else a tiny untrained generator exported
+                    to a temp dir (card matching the robot and the training camera)
+    live_server     base URL of one session-wide server (2 workers) on a free loopback port,
+                    started once, ready (/readyz 200) before the first test, stopped at the end
+    server_factory  ``with server_factory(GANPLAN_WORKERS="1", ...) as srv:`` more servers
+                    with their own settings (srv.url, srv.pid, srv.log())
+    plan_body       a small valid JSON request (dict): empty 640x480 frame, START -> GOAL
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import io
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED_MODEL = ROOT / "service" / "models" / "ganplan.onnx"
+READY_TIMEOUT = float(os.environ.get("GANPLAN_TEST_READY_TIMEOUT", "240"))
+
+#: A start and goal in free space for the default camera's empty workspace (radians).
+START = (0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0)
+GOAL = (0.6, -0.3, 0.2, 1.0, -0.2, 0.9, 0.3)
+
+
+# ----------------------------------------------------------------------- model
+
+
+def export_tiny_model(path: Path, seed: int = 0) -> Path:
+    """An untrained linear generator with a card for this robot and the training camera."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    from service import encoding
+    from service.camera import DEFAULT_CAMERA, DEFAULT_DEPTH_RANGE
+    from service.inference import INPUT_SHAPE, ModelCard
+    from service.robot import load_robot
+
+    robot = load_robot()
+    k = encoding.EXEMPLAR_ROWS
+    card = ModelCard(
+        name="ganplan-test-tiny",
+        version="0.0.0-test",
+        joint_names=tuple(robot.joint_names),
+        joint_limits=tuple(map(tuple, np.asarray(robot.joint_limits, float).tolist())),
+        k=k,
+        camera=DEFAULT_CAMERA.to_dict(),
+        depth_range=tuple(DEFAULT_DEPTH_RANGE),
+        dataset={"digest": "none", "size": 0},
+        metrics={"note": "untrained, for tests"},
+    )
+    rng = np.random.default_rng(seed)
+    d = int(np.prod(INPUT_SHAPE))
+    w = (rng.standard_normal((d, k * 7)) * 0.01).astype(np.float32)
+    nodes = [
+        helper.make_node("Flatten", ["y_t"], ["flat"], axis=1),
+        helper.make_node("MatMul", ["flat", "W"], ["mm"]),
+        helper.make_node("Add", ["mm", "B"], ["lin"]),
+        helper.make_node("Sigmoid", ["lin"], ["sig"]),
+        helper.make_node("Reshape", ["sig", "shape"], ["exemplars"]),
+    ]
+    graph = helper.make_graph(
+        nodes, "tiny",
+        [helper.make_tensor_value_info("y_t", TensorProto.FLOAT, ["N", *INPUT_SHAPE])],
+        [helper.make_tensor_value_info("exemplars", TensorProto.FLOAT, ["N", k, 7])],
+        [numpy_helper.from_array(w, "W"), numpy_helper.from_array(np.zeros(k * 7, np.float32), "B"),
+         numpy_helper.from_array(np.array([-1, k, 7], np.int64), "shape")],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    helper.set_model_props(model, card.metadata())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(model, str(path))
+    return path
+
+
+@pytest.fixture(scope="session")
+def model_path(tmp_path_factory) -> Path:
+    env = os.environ.get("GANPLAN_MODEL_PATH")
+    if env:
+        return Path(env)
+    if SHIPPED_MODEL.is_file():
+        return SHIPPED_MODEL
+    pytest.importorskip("onnx")
+    return export_tiny_model(tmp_path_factory.mktemp("model") / "tiny.onnx")
+
+
+# ---------------------------------------------------------------------- server
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Server:
+    url: str
+    proc: subprocess.Popen
+    log_path: Path
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def log(self, tail: int = 6000) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")[-tail:]
+        except OSError:
+            return ""
+
+    def worker_pids(self) -> list[int]:
+        """Planning worker processes (spawned children running multiprocessing's spawn_main)."""
+        pids = []
+        for entry in Path("/proc").iterdir():
+            if not entry.name.isdigit():
+                continue
+            try:
+                stat = (entry / "stat").read_text()
+                ppid = int(stat.rsplit(")", 1)[1].split()[1])
+                cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ")
+            except (OSError, ValueError, IndexError):
+                continue
+            if ppid == self.proc.pid and b"spawn_main" in cmd and b"resource_tracker" not in cmd:
+                pids.append(int(entry.name))
+        return sorted(pids)
+
+
+@contextlib.contextmanager
+def run_server(model: Path, log_dir: Path, **env: str) -> Iterator[Server]:
+    """``python -m service.cli serve`` with GANPLAN_* ``env``; yields once /readyz answers 200."""
+    port = free_port()
+    log_path = log_dir / f"server-{port}.log"
+    full_env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep),
+        "GANPLAN_HOST": "127.0.0.1",
+        "GANPLAN_PORT": str(port),
+        "GANPLAN_MODEL_PATH": str(model),
+        **env,
+    }
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], cwd=ROOT, env=full_env,
+                                stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    server = Server(f"http://127.0.0.1:{port}", proc, log_path)
+    try:
+        deadline = time.monotonic() + READY_TIMEOUT
+        with httpx.Client(base_url=server.url, timeout=2) as http:
+            while True:
+                if proc.poll() is not None:
+                    pytest.fail(f"server exited with {proc.returncode}:\n{server.log()}")
+                if time.monotonic() > deadline:
+                    pytest.fail(f"server not ready after {READY_TIMEOUT:.0f} s:\n{server.log()}")
+                try:
+                    if http.get("/readyz").status_code == 200:
+                        break
+                except httpx.HTTPError:
+                    pass
+                time.sleep(0.25)
+        yield server
+    finally:
+        _stop(proc)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, signal.SIGKILL)  # its own session: only what this server spawned
+
+
+@pytest.fixture(scope="session")
+def server_factory(model_path, tmp_path_factory):
+    log_dir = tmp_path_factory.mktemp("server-logs")
+
+    def factory(**env: str):
+        return run_server(model_path, log_dir, **env)
+
+    return factory
+
+
+@pytest.fixture(scope="session")
+def live_server(server_factory) -> Iterator[str]:
+    with server_factory(GANPLAN_WORKERS=os.environ.get("GANPLAN_TEST_WORKERS", "2")) as server:
+        yield server.url
+
+
+# -------------------------------------------------------------------- requests
+
+
+def png_b64(arr: np.ndarray) -> str:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(arr)).save(buf, format="PNG", compress_level=1)
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def npy_b64(arr: np.ndarray) -> str:
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(arr), allow_pickle=False)
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def empty_frame(h: int = 480, w: int = 640) -> tuple[np.ndarray, np.ndarray]:
+    """A workspace with nothing in reach: grey image, far wall at 5 m (uint16 mm)."""
+    return np.full((h, w, 3), 90, np.uint8), np.full((h, w), 5000, np.uint16)
+
+
+def make_body(rgb: np.ndarray, depth: np.ndarray, start=START, goal=GOAL, **fields) -> dict:
+    depth_img = ({"encoding": "png16_mm", "data": png_b64(depth)} if depth.dtype == np.uint16
+                 else {"encoding": "npy_f32_m", "data": npy_b64(depth)})
+    body = {
+        "start_state": {"position": list(map(float, start))},
+        "goal_state": {"position": list(map(float, goal))},
+        "rgb": {"encoding": "png", "data": png_b64(rgb)},
+        "depth": depth_img,
+        "planner": "rrtconnect",
+        "allowed_planning_time": 5.0,
+        "seed": 1,
+    }
+    body.update(fields)
+    return body
+
+
+@pytest.fixture(scope="session")
+def plan_body() -> dict:
+    """A small valid request (PNG rgb, png16_mm depth; ~10 kB). Copy before changing it."""
+    return make_body(*empty_frame())
