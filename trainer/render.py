@@ -10,11 +10,13 @@ Depth = distance along the optical axis (REP 118), float32 metres, 0 = no
 reading. The sensor model adds depth noise with sigma growing as z^2 (2 cm at
 3 m), random dropouts, no reading beyond max range or at grazing angles.
 
-Speed: Embree scenes are built once per robot (fixed bodies + floor; each arm
-body in its own link frame) and once per world; per frame only rays are cast,
-the arm bodies' rays restricted to the pixels their bounding boxes cover.
-About 0.1-0.2 s for 640x480 on one core. The embree backend (``embreex``) is
-required: trimesh's numpy ray engine takes minutes per frame.
+Speed: Embree scenes are built once per robot (fixed bodies + floor + wall;
+each arm body in its own link frame) and once per world; the noise-free image
+of everything but the arm is cached per (world, camera), so a frame casts only
+the rays inside the arm bodies' projected bounding boxes, then adds noise.
+640x480: ~0.5 s for a world's first frame, then ~0.05 s noise-free or ~0.1 s
+with noise (one core). The embree backend (``embreex``) is required:
+trimesh's numpy ray engine takes minutes per frame.
 """
 
 from __future__ import annotations
@@ -243,7 +245,10 @@ def _rays_of(camera: Camera) -> _Rays:
 
 
 def _pixel_window(camera: Camera, world_from_obj: np.ndarray, box: np.ndarray) -> tuple[int, int, int, int] | None:
-    """Pixel rectangle (u0, u1, v0, v1) covering an object's bounding box, None if unseen; full frame if it straddles the camera."""
+    """Pixel rectangle (u0, u1, v0, v1) covering an object's bounding box.
+
+    None if it is out of view; the full frame if the box straddles the camera plane.
+    """
     corners = np.array([[box[i, 0], box[j, 1], box[k, 2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
     cam_from_world = np.linalg.inv(camera.pose)
     pts = corners @ (cam_from_world @ world_from_obj)[:3, :3].T + (cam_from_world @ world_from_obj)[:3, 3]
@@ -264,75 +269,95 @@ def _pixel_window(camera: Camera, world_from_obj: np.ndarray, box: np.ndarray) -
 
 
 @dataclass
-class _Hits:
-    """First hits of all N rays; per-hit arrays are over ``rows`` (the rays that hit)."""
+class _Image:
+    """Noise-free per-pixel first hits (N = H*W rays)."""
 
     t: np.ndarray  # (N,) ray length (metres), inf = miss
-    label: np.ndarray  # (N,) uint8
-    rows: np.ndarray  # (M,) indices of rays that hit
-    normal: np.ndarray  # (M, 3) unit face normals, base frame
-    color: np.ndarray | None  # (M, 3) float 0..255
+    z: np.ndarray  # (N,) distance along the optical axis, 0 = miss
+    dots: np.ndarray  # (N,) float32 surface normal . ray (signed), 0 = miss
+    rgb: np.ndarray | None  # (N, 3) float32 shaded colour 0..255
+    label: np.ndarray  # (N,) uint8 LABEL_*
 
-
-def _cast(world: World, robot: Robot, q: np.ndarray, camera: Camera, wall_x: float | None, colors: bool) -> tuple[_Hits, _Rays]:
-    require_embree()
-    static, links = _robot_sources(robot, wall_x)
-    rays = _rays_of(camera)
-    n = len(rays.world)
-    best_t = np.full(n, np.inf)
-    best_src = np.full(n, -1, np.int8)
-    best_prim = np.full(n, -1, np.int64)
-    sources: list[tuple[_Source, np.ndarray | None]] = []
-
-    def cast(src: _Source, pose: np.ndarray | None, idx: np.ndarray | None) -> None:
-        s = len(sources)
-        sources.append((src, pose))
-        if idx is None:
-            origins, dirs = rays.origins, rays.world
-        else:
-            origins, dirs = rays.origins[: len(idx)], rays.world[idx]
-        if pose is not None:  # into the body's frame
-            r = pose[:3, :3].astype(np.float32)
-            origins = np.broadcast_to(((rays.eye - pose[:3, 3]) @ pose[:3, :3]).astype(np.float32), dirs.shape)
-            dirs = _rotate(dirs, r.T)
-        prim, t = src.cast(origins, dirs)
-        better = (prim >= 0) & (t < (best_t if idx is None else best_t[idx]))
-        tgt = np.nonzero(better)[0] if idx is None else idx[better]
-        best_t[tgt], best_src[tgt], best_prim[tgt] = t[better], s, prim[better]
-
-    cast(static, None, None)
-    wsrc = _world_source(world)
-    if wsrc is not None:
-        window = _pixel_window(camera, np.eye(4), wsrc.box)
-        if window is not None:
-            cast(wsrc, None, _window_indices(camera.width, *window))
-    for src, pose in zip(links, robot.fk(q)):
-        window = _pixel_window(camera, pose, src.box)
-        if window is not None:
-            cast(src, pose, _window_indices(camera.width, *window))
-
-    rows = np.nonzero(best_src >= 0)[0]
-    src_of = best_src[rows]
-    prim_of = best_prim[rows]
-    normal = np.empty((len(rows), 3))
-    color = np.empty((len(rows), 3)) if colors else None
-    label = np.zeros(n, np.uint8)
-    for s, (src, pose) in enumerate(sources):
-        sel = np.nonzero(src_of == s)[0]
-        if not len(sel):
-            continue
-        prim = prim_of[sel]
-        nrm = src.normals[prim]
-        normal[sel] = nrm if pose is None else _rotate(nrm, pose[:3, :3])
-        label[rows[sel]] = src.labels[prim]
-        if colors:
-            color[sel] = src.colors[prim]
-    return _Hits(best_t, label, rows, normal, color), rays
+    def copy(self) -> "_Image":
+        return _Image(self.t.copy(), self.z.copy(), self.dots.copy(),
+                      None if self.rgb is None else self.rgb.copy(), self.label.copy())
 
 
 def _window_indices(width: int, u0: int, u1: int, v0: int, v1: int) -> np.ndarray:
     vv, uu = np.meshgrid(np.arange(v0, v1), np.arange(u0, u1), indexing="ij")
     return (vv * width + uu).reshape(-1)
+
+
+def _paint(img: _Image, src: _Source, rays: _Rays, pose: np.ndarray | None, idx: np.ndarray | None) -> None:
+    """Cast rays (all, or those in ``idx``) at one source; where it is nearer, write its hits into ``img``."""
+    if idx is None:
+        idx = np.arange(len(rays.world))
+    origins, dirs = rays.origins[: len(idx)], rays.world[idx]
+    if pose is not None:  # into the body's frame
+        origins = np.broadcast_to(((rays.eye - pose[:3, 3]) @ pose[:3, :3]).astype(np.float32), dirs.shape)
+        local = _rotate(dirs, pose[:3, :3].T.astype(np.float32))
+    else:
+        local = dirs
+    prim, t = src.cast(origins, local)
+    better = (prim >= 0) & (t < img.t[idx])
+    rows, prim, t = idx[better], prim[better], t[better]
+    normal = src.normals[prim]
+    if pose is not None:
+        normal = _rotate(normal, pose[:3, :3])
+    dots = np.einsum("ij,ij->i", normal, dirs[better])
+    img.t[rows] = t
+    img.z[rows] = t * rays.cam_z[rows]
+    img.dots[rows] = dots
+    img.label[rows] = src.labels[prim]
+    if img.rgb is not None:
+        # Lambertian: a light at the camera (cos incidence), ambient, a little light from
+        # above on the side of the surface that faces the camera.
+        up = np.clip(-np.sign(dots) * normal[:, 2], 0.0, 1.0)
+        shade = np.minimum(0.25 + 0.6 * np.abs(dots) + 0.2 * up, 1.0)
+        img.rgb[rows] = src.colors[prim] * shade[:, None]
+
+
+_BACKGROUND_CACHE: OrderedDict[tuple, tuple] = OrderedDict()
+
+
+def _background(world: World, robot: Robot, camera: Camera, wall_x: float | None) -> _Image:
+    """Everything but the arm (fixed bodies, floor, wall, world), noise-free, cached per world and camera."""
+    key = (id(world), id(robot), wall_x, camera.width, camera.height, camera.k.tobytes(), camera.pose.tobytes())
+    hit = _BACKGROUND_CACHE.get(key)
+    if hit is not None and hit[0] is world and hit[1] is robot:
+        _BACKGROUND_CACHE.move_to_end(key)
+        return hit[2]
+    static, _ = _robot_sources(robot, wall_x)
+    rays = _rays_of(camera)
+    n = len(rays.world)
+    img = _Image(np.full(n, np.inf), np.zeros(n), np.zeros(n, np.float32),
+                 np.tile(np.asarray(BACKGROUND_COLOR, np.float32), (n, 1)), np.zeros(n, np.uint8))
+    _paint(img, static, rays, None, None)
+    wsrc = _world_source(world)
+    if wsrc is not None:
+        window = _pixel_window(camera, np.eye(4), wsrc.box)
+        if window is not None:
+            _paint(img, wsrc, rays, None, _window_indices(camera.width, *window))
+    for a in (img.t, img.z, img.dots, img.rgb, img.label):
+        a.setflags(write=False)
+    _BACKGROUND_CACHE[key] = (world, robot, img)
+    while len(_BACKGROUND_CACHE) > 8:
+        _BACKGROUND_CACHE.popitem(last=False)
+    return img
+
+
+def _cast(world: World, robot: Robot, q: np.ndarray, camera: Camera, wall_x: float | None, colors: bool) -> _Image:
+    """Noise-free image of the world with the arm at q."""
+    require_embree()
+    _, links = _robot_sources(robot, wall_x)
+    rays = _rays_of(camera)
+    bg = _background(world, robot, camera, wall_x)
+    img = _Image(bg.t.copy(), bg.z.copy(), bg.dots.copy(), bg.rgb.copy() if colors else None, bg.label.copy())
+    for src, pose in zip(links, robot.fk(q)):
+        window = _pixel_window(camera, pose, src.box)
+        if window is not None:
+            _paint(img, src, rays, pose, _window_indices(camera.width, *window))
+    return img
 
 
 def _check_inputs(world, robot, q_start, camera, rng) -> np.ndarray:
@@ -345,22 +370,14 @@ def _check_inputs(world, robot, q_start, camera, rng) -> np.ndarray:
     return robot.validate(q_start, what="start state")
 
 
-def _depth(hits: _Hits, rays: _Rays, sensor: SensorModel, rng: np.random.Generator | None,
-           noise: bool) -> tuple[np.ndarray, np.ndarray]:
-    """(depth (N,) float32 metres, 0 = none; normal . ray over hits.rows (M,), signed)."""
-    rows = hits.rows
-    dots = np.einsum("ij,ij->i", hits.normal, rays.world[rows])
-    cos = np.abs(dots)
-    zr = hits.t[rows] * rays.cam_z[rows]
+def _depth(img: _Image, sensor: SensorModel, rng: np.random.Generator | None, noise: bool) -> np.ndarray:
+    """(N,) float32 metres, 0 = no reading."""
+    z = img.z.copy()
     if noise:
-        zr = zr + rng.standard_normal(len(zr)) * sensor.sigma(zr)
-        zr[cos < sensor.grazing_cos] = 0.0
-    zr[(zr < sensor.min_range) | (zr > sensor.max_range)] = 0.0
-    z = np.zeros(len(hits.t), np.float32)
-    z[rows] = zr
-    if noise and sensor.dropout > 0:
-        z[rng.random(len(z)) < sensor.dropout] = 0.0
-    return z, dots
+        z += rng.standard_normal(len(z)) * sensor.sigma(z)
+        z[(np.abs(img.dots) < sensor.grazing_cos) | (rng.random(len(z)) < sensor.dropout)] = 0.0
+    z[(z < sensor.min_range) | (z > sensor.max_range)] = 0.0
+    return z.astype(np.float32)
 
 
 def render_rgbd(
@@ -386,21 +403,14 @@ def render_rgbd(
     q = _check_inputs(world, robot, q_start, camera, rng)
     if noise and rng is None:
         rng = np.random.default_rng()
-    hits, rays = _cast(world, robot, q, camera, wall_x, colors=True)
-    depth, dots = _depth(hits, rays, sensor, rng, noise)
-    # Lambertian: a light at the camera (cos incidence), ambient, a little light from above
-    # (on the side of the surface that faces the camera).
-    up = np.clip(-np.sign(dots) * hits.normal[:, 2], 0.0, 1.0)
-    shade = np.minimum(0.25 + 0.6 * np.abs(dots) + 0.2 * up, 1.0)
-    n = len(hits.t)
-    rgb = np.empty((n, 3), np.float32)
-    rgb[:] = BACKGROUND_COLOR
-    rgb[hits.rows] = hits.color * shade[:, None]
+    img = _cast(world, robot, q, camera, wall_x, colors=True)
+    depth = _depth(img, sensor, rng, noise)
+    rgb = img.rgb
     if noise and sensor.rgb_sigma > 0:
         rgb += rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(sensor.rgb_sigma)
     h, w = camera.height, camera.width
-    rgb8 = np.clip(np.rint(rgb), 0, 255).astype(np.uint8).reshape(h, w, 3)
-    return Frame(rgb=rgb8, depth=depth.reshape(h, w), camera=camera, labels=hits.label.reshape(h, w), q_start=q)
+    rgb8 = np.clip(rgb + 0.5, 0, 255).astype(np.uint8).reshape(h, w, 3)
+    return Frame(rgb=rgb8, depth=depth.reshape(h, w), camera=camera, labels=img.label.reshape(h, w), q_start=q)
 
 
 def render_depth_only(
@@ -418,6 +428,5 @@ def render_depth_only(
     q = _check_inputs(world, robot, q_start, camera, rng)
     if noise and rng is None:
         rng = np.random.default_rng()
-    hits, rays = _cast(world, robot, q, camera, wall_x, colors=False)
-    depth, _ = _depth(hits, rays, sensor, rng, noise)
-    return depth.reshape(camera.height, camera.width)
+    img = _cast(world, robot, q, camera, wall_x, colors=False)
+    return _depth(img, sensor, rng, noise).reshape(camera.height, camera.width)
