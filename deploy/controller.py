@@ -26,9 +26,9 @@ def load_frame() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     if path.is_file():
         with np.load(path) as f:
             return f["rgb"], f["depth"].astype(np.float32), f["start"], f["goal"]
-    log.warning("no frame at %s: using an empty workspace (far wall at 5 m)", path)
+    log.warning("no frame at %s: using an empty workspace (a far wall 4.2 m from the camera)", path)
     rgb = np.full((480, 640, 3), 90, np.uint8)
-    depth = np.full((480, 640), 5.0, np.float32)
+    depth = np.full((480, 640), 4.2, np.float32)
     start = np.array([0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0])
     goal = np.array([0.6, -0.3, 0.2, 1.0, -0.2, 0.9, 0.3])
     return rgb, depth, start, goal

@@ -1,21 +1,12 @@
 """The client against a real uvicorn server (no mocks): plans, typed errors, retries.
 
 Uses ``live_server`` (tests/conftest.py: base URL of the service on a free port) and,
-for auth and overload, its own ``ganplan serve`` processes configured through the
-environment (GANPLAN_HOST, GANPLAN_PORT, GANPLAN_TOKEN, GANPLAN_WORKERS,
-GANPLAN_QUEUE_SIZE).
+for auth and overload, ``server_factory`` servers with their own GANPLAN_* settings.
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
-import os
-import socket
-import subprocess
-import sys
-import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import anyio
@@ -45,47 +36,13 @@ TIMING_KEYS = {"decode", "perception", "encoding", "inference", "planning", "tot
 
 
 def empty_frame(h: int = 480, w: int = 640) -> tuple[np.ndarray, np.ndarray]:
-    """A workspace with nothing in reach: a far wall at 5 m."""
-    return np.full((h, w, 3), 90, np.uint8), np.full((h, w), 5.0, np.float32)
+    """A workspace with nothing in reach: a far wall 4.2 m from the camera (behind the robot)."""
+    return np.full((h, w, 3), 90, np.uint8), np.full((h, w), 4.2, np.float32)
 
 
 @pytest.fixture
 def anyio_backend():
     return "asyncio"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@contextlib.contextmanager
-def serve(**env: str) -> Iterator[str]:
-    """Run ``ganplan serve`` with extra GANPLAN_* settings; yield its base URL once ready."""
-    port = _free_port()
-    exe = Path(sys.executable).with_name("ganplan")
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "service.cli"]
-    full_env = {**os.environ, "GANPLAN_HOST": "127.0.0.1", "GANPLAN_PORT": str(port), **env}
-    proc = subprocess.Popen([*cmd, "serve"], env=full_env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 120
-        with Client(url, timeout=2, max_retries=0) as probe:
-            while not probe.ready():
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    proc.kill()
-                    pytest.fail(f"ganplan serve did not get ready:\n{proc.stdout.read()[-4000:]}")
-                time.sleep(0.3)
-        yield url
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 # ----------------------------------------------------------------------- planning
@@ -268,9 +225,10 @@ def test_unknown_route_404(live_server):
 # ----------------------------------------------------------------- auth, overload
 
 
-def test_token_required_when_set():
+def test_token_required_when_set(server_factory):
     rgb, depth = empty_frame()
-    with serve(GANPLAN_TOKEN="t0ken-for-test") as url:
+    with server_factory(GANPLAN_WORKERS="1", GANPLAN_TOKEN="t0ken-for-test") as srv:
+        url = srv.url
         with Client(url, token="", max_retries=0) as anon:
             assert anon.health().status  # probes stay open
             with pytest.raises(Unauthorized) as info:
@@ -285,10 +243,11 @@ def test_token_required_when_set():
 
 
 @pytest.mark.anyio
-async def test_overload_503_retry_after_then_stop():
+async def test_overload_503_retry_after_then_stop(server_factory):
     """One worker, a queue of one: concurrent RRT* plans (they use all their time) overflow it."""
     rgb, depth = empty_frame()
-    with serve(GANPLAN_WORKERS="1", GANPLAN_QUEUE_SIZE="1") as url:
+    with server_factory(GANPLAN_WORKERS="1", GANPLAN_QUEUE_SIZE="1") as srv:
+        url = srv.url
         waits: list[float] = []
 
         class Recording(AsyncClient):

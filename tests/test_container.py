@@ -101,7 +101,7 @@ def _frame() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         with np.load(SAMPLE) as f:
             return f["rgb"], f["depth"].astype(np.float32), f["start"], f["goal"]
     rgb = np.full((480, 640, 3), 90, np.uint8)
-    depth = np.full((480, 640), 5.0, np.float32)  # a far wall, out of the arm's reach
+    depth = np.full((480, 640), 4.2, np.float32)  # a far wall behind the robot, out of reach
     return rgb, depth, np.array([0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0]), \
         np.array([0.6, -0.3, 0.2, 1.0, -0.2, 0.9, 0.3])
 
