@@ -224,8 +224,9 @@ def npy_b64(arr: np.ndarray) -> str:
 
 
 def empty_frame(h: int = 480, w: int = 640) -> tuple[np.ndarray, np.ndarray]:
-    """A workspace with nothing in reach: grey image, far wall at 5 m (uint16 mm)."""
-    return np.full((h, w, 3), 90, np.uint8), np.full((h, w), 5000, np.uint16)
+    """A workspace with nothing in reach: grey image, a wall 4 m away (uint16 mm; in sensor
+    range, outside the arm's workspace)."""
+    return np.full((h, w, 3), 90, np.uint8), np.full((h, w), 4000, np.uint16)
 
 
 def make_body(rgb: np.ndarray, depth: np.ndarray, start=START, goal=GOAL, **fields) -> dict:
