@@ -131,10 +131,12 @@ def realsense_d435(width: int = 640, height: int = 480, pose: np.ndarray | None 
     fy = height / (2 * np.tan(np.radians(42.0) / 2))
     k = np.array([[fx, 0, width / 2], [0, fy, height / 2], [0, 0, 1.0]])
     if pose is None:
-        pose = look_at(np.array([2.6, -0.55, 0.75]), np.array([0.55, -0.45, -0.05]))
+        # 3.6 m in front of the right arm, 1.35 m up: the whole person (1.5-1.95 m),
+        # the raised arm and the robot's head fit the 42 deg vertical field of view.
+        pose = look_at(np.array([3.5, -0.7, 1.35]), np.array([0.6, -0.5, 0.15]))
     return Camera(width, height, k, pose)
 
 
 DEFAULT_CAMERA = realsense_d435()
 # Depth range used to normalise channel 3 of the RGB-D+ image (metres).
-DEFAULT_DEPTH_RANGE = (0.3, 4.0)
+DEFAULT_DEPTH_RANGE = (0.3, 6.0)

@@ -41,7 +41,7 @@ class PerceptionSettings:
 
     voxel_size: float = 0.03
     min_range: float = 0.2
-    max_range: float = 4.5
+    max_range: float = 5.5
     pixel_stride: int = 2
     # workspace crop in the base frame: (min xyz, max xyz)
     workspace: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-0.6, -1.7, -0.95), (1.9, 1.2, 1.4))
@@ -49,9 +49,9 @@ class PerceptionSettings:
     self_filter_base: float = 0.03
     self_filter_sigmas: float = 2.5
     depth_noise_coeff: float = 0.0022  # sigma(z) = coeff * z^2 (RealSense D435-like)
-    shadow_depth: float = 0.35
+    shadow_depth: float = 0.32
     tall_cluster_height: float = 1.0
-    tall_shadow_depth: float = 0.5
+    tall_shadow_depth: float = 0.42
 
     def __post_init__(self) -> None:
         if not (0.005 <= self.voxel_size <= 0.2):
@@ -208,6 +208,20 @@ def perceive(
     if n_surface:
         occupied |= _shadow(surface, lo, vs, camera.pose[:3, 3], settings)
     centres = lo + (np.argwhere(occupied) + 0.5) * vs
+    n_carved = 0
+    if len(centres) and len(pts):
+        # The robot itself fills the space around it at the start state, so no
+        # obstacle can be there: carve shadow voxels (space hidden behind other
+        # objects) out where the arm is known to be.
+        zc = (centres - camera.pose[:3, 3]) @ camera.pose[:3, 2]
+        margin = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(zc) + sample_err
+        d = np.full(len(centres), np.inf)
+        for tree in (arm_tree, fixed_tree):
+            dd, _ = tree.query(centres, distance_upper_bound=float(margin.max()))
+            d = np.minimum(d, dd)
+        inside = d <= margin
+        n_carved = int(inside.sum())
+        centres = centres[~inside]
     occ = VoxelOccupancy(centres, vs)
     return PerceptionResult(
         occupancy=occ,
@@ -217,6 +231,7 @@ def perceive(
         voxels_surface=n_surface,
         voxels_shadow=int(occupied.sum()) - n_surface,
         seconds=time.perf_counter() - t0,
+        stats={"voxels_carved": n_carved},
     )
 
 

@@ -141,6 +141,7 @@ def export_onnx(
             raise ExportError(f"exported model is {size / 2**20:.1f} MiB, above {MAX_FILE_BYTES / 2**20:.0f} MiB")
         max_diff = parity(generator, tmp, card, atol=atol, batch_sizes=batch_sizes, seed=seed)
         os.replace(tmp, path)
+        os.chmod(path, 0o644)  # mkstemp makes 0600; the serving image runs as another user
     finally:
         tmp.unlink(missing_ok=True)
         generator.train(was_training)

@@ -1,0 +1,186 @@
+"""One request end to end: frame -> occupancy -> RGB-D+ -> exemplars -> plan -> response.
+
+The HTTP workers and the CLI share this: ``Pipeline.load`` once per process
+(robot, ONNX generator with its card checked against the robot, warm-up), then
+``plan`` per request. Bad input raises typed errors where it enters
+(InvalidRobotState, JointLimitError, BadFrame, CameraError); the API turns them
+into problem+json. A start or goal in collision is an ordinary answer with the
+MoveIt error code, not an error.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from ganplan_client import models as wire
+
+from . import encoding
+from .camera import DEFAULT_CAMERA, DEFAULT_DEPTH_RANGE, Camera, CameraError, realsense_d435
+from .collision import CollisionChecker
+from .inference import Generator, ModelCard, check_card
+from .perception import BadFrame, PerceptionSettings, depth_to_metres, perceive
+from .planner import PlannerKind, PlanResult, PlanSettings, PlanningProblem, PlanStatus, SamplerKind, plan
+from .robot import Robot, load_robot
+from .scene import Scene
+from .sampler import SamplerSettings
+
+MODELS_DIR = Path(__file__).resolve().parent / "models"
+DEFAULT_MODEL = MODELS_DIR / "ganplan.onnx"
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    model_path: Path | None = None  # None = the shipped model
+    ort_threads: int = 1
+    max_planning_time: float = 10.0  # cap on allowed_planning_time, seconds
+    proposals: int = 4  # generator samples (different eps) per request; their exemplars are pooled
+    perception: PerceptionSettings = PerceptionSettings()
+    sampler: SamplerSettings = SamplerSettings()
+
+
+@dataclass
+class Frame:
+    """rgb (H, W, 3) uint8, depth (H, W) float32 metres (NaN = no reading), camera."""
+
+    rgb: np.ndarray
+    depth_m: np.ndarray
+    camera: Camera
+
+
+def camera_for(info: wire.CameraInfo | None, width: int, height: int, card: ModelCard | None = None) -> Camera:
+    """The request's camera, or the training camera scaled to the image size (same field of view)."""
+    if info is not None:
+        cam = Camera.from_dict(info.model_dump())
+    else:
+        base = Camera.from_dict(card.camera) if card is not None and card.camera else DEFAULT_CAMERA
+        cam = realsense_d435(width, height, base.pose)
+    if (cam.width, cam.height) != (width, height):
+        raise BadFrame(f"images are {width}x{height} but the camera is {cam.width}x{cam.height}")
+    return cam
+
+
+def make_frame(rgb: np.ndarray, depth: np.ndarray, camera: Camera) -> Frame:
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise BadFrame(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+    depth_m = depth_to_metres(depth)
+    if depth_m.shape != rgb.shape[:2]:
+        raise BadFrame(f"depth is {depth_m.shape[1]}x{depth_m.shape[0]} but rgb is {rgb.shape[1]}x{rgb.shape[0]}")
+    if min(rgb.shape[:2]) < encoding.IMAGE_SIZE:
+        raise BadFrame(f"images must be at least {encoding.IMAGE_SIZE}x{encoding.IMAGE_SIZE} pixels")
+    return Frame(rgb, depth_m, camera)
+
+
+@dataclass
+class Pipeline:
+    robot: Robot
+    generator: Generator
+    card: ModelCard
+    config: PipelineConfig = field(default_factory=PipelineConfig)
+
+    @classmethod
+    def load(cls, config: PipelineConfig = PipelineConfig()) -> "Pipeline":
+        robot = load_robot()
+        path = Path(config.model_path) if config.model_path else DEFAULT_MODEL
+        gen = Generator(path, joint_names=robot.joint_names, joint_limits=robot.joint_limits,
+                        intra_op_threads=config.ort_threads)
+        check_card(gen.card, robot.joint_names, robot.joint_limits)
+        gen.warm_up()
+        pipe = cls(robot=robot, generator=gen, card=gen.card, config=config)
+        pipe.warm_up()
+        return pipe
+
+    def warm_up(self) -> None:
+        """Compile the collision kernel and touch every code path once (not timed by requests)."""
+        checker = CollisionChecker(self.robot, Scene())
+        q = np.zeros(self.robot.dof)
+        checker.check(np.stack([q, q]))
+        checker.motion_valid(q, q + 0.05, 0.01)
+
+    def model_card(self) -> wire.ModelCard:
+        return wire.ModelCard.model_validate(self.card.to_dict())
+
+    # ------------------------------------------------------------------ request
+    def plan(self, request: wire.PlanRequest, rgb: np.ndarray, depth: np.ndarray, *,
+             request_id: str | None = None) -> wire.PlanResponse:
+        t0 = time.perf_counter()
+        timings: dict[str, float] = {}
+        robot = self.robot
+        start = robot.validate(request.start_state.position, names=request.start_state.name, what="start_state")
+        goal = robot.validate(request.goal_state.position, names=request.goal_state.name, what="goal_state")
+        if request.allowed_planning_time > self.config.max_planning_time:
+            raise ValueError(f"allowed_planning_time {request.allowed_planning_time} s is above the service's "
+                             f"cap of {self.config.max_planning_time} s")
+        rgb = np.asarray(rgb)
+        h, w = np.asarray(depth).shape[:2]
+        camera = camera_for(request.camera, w, h, self.card)
+        frame = make_frame(rgb, depth, camera)
+        rng = np.random.default_rng(request.seed)
+
+        t = time.perf_counter()
+        seen = perceive(frame.depth_m, frame.camera, robot, start, self.config.perception)
+        timings["perception"] = time.perf_counter() - t
+        learned = request.sampler == "learned"
+        exemplars = None
+        if learned:
+            t = time.perf_counter()
+            depth_range = tuple(self.card.depth_range) if self.card.depth_range else DEFAULT_DEPTH_RANGE
+            y0 = encoding.encode_rgbd(frame.rgb, np.nan_to_num(frame.depth_m, nan=0.0), start, goal,
+                                      robot.joint_limits, depth_range)
+            timings["encoding"] = time.perf_counter() - t
+            t = time.perf_counter()
+            exemplars = self.generator.exemplars(y0, self.config.proposals, rng)
+            timings["inference"] = time.perf_counter() - t
+        t = time.perf_counter()
+        checker = CollisionChecker(robot, seen.scene())
+        settings = PlanSettings(
+            planner=PlannerKind(request.planner),
+            sampler=SamplerKind(request.sampler),
+            time_limit=float(request.allowed_planning_time),
+            simplify=request.simplify,
+            time_parameterize=request.time_parameterization,
+            sampler_settings=self.config.sampler,
+        )
+        result = plan(PlanningProblem(start, goal, checker, exemplars), settings, rng)
+        timings["planning"] = time.perf_counter() - t
+        timings["total"] = time.perf_counter() - t0
+        return self._response(result, exemplars, request_id, timings, seen)
+
+    def _response(self, result: PlanResult, exemplars, request_id, timings, seen) -> wire.PlanResponse:
+        status = result.status
+        trajectory = None
+        if result.ok:
+            times = result.times if result.times is not None else [None] * len(result.path)
+            trajectory = wire.JointTrajectory(
+                joint_names=list(self.robot.joint_names),
+                points=[wire.TrajectoryPoint(positions=p.tolist(), time_from_start=None if t is None else float(t))
+                        for p, t in zip(result.path, times)],
+            )
+        stats = None
+        if result.sampler is not None:
+            s = result.sampler.as_dict()
+            stats = wire.SamplerStats(
+                sampler="learned" if exemplars is not None else "uniform",
+                proposals=self.config.proposals if exemplars is not None else 0,
+                **s,
+                collision_checks=int(result.collision.get("states", 0)),
+                collision_time=float(result.collision.get("seconds", 0.0)),
+                occupied_voxels=int(len(seen.occupancy)),
+                message=result.message,
+            )
+        return wire.PlanResponse(
+            error_code=wire.ErrorCode(val=int(status), name=status.name),
+            trajectory=trajectory,
+            planning_time=float(result.planning_time),
+            path_length=result.path_length,
+            stats=stats,
+            model=f"{self.card.name}:{self.card.version}",
+            request_id=request_id,
+            timings={k: float(v) for k, v in timings.items()},
+        )
+
+
+__all__ = ["Pipeline", "PipelineConfig", "Frame", "camera_for", "make_frame", "PlanStatus", "CameraError"]
