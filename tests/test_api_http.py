@@ -193,6 +193,7 @@ BAD_FIELDS = [
     ("rgb-wrong-encoding", lambda b: _with(b, "rgb.encoding", "png16_mm"), 422, "validation_error"),
     ("unknown-planner", lambda b: _with(b, "planner", "prm"), 422, "validation_error"),
     ("planning-time-negative", lambda b: _with(b, "allowed_planning_time", -1), 422, "validation_error"),
+    ("planning-time-above-cap", lambda b: _with(b, "allowed_planning_time", 30.0), 422, "validation_error"),
     ("extra-field", lambda b: _with(b, "surprise", 1), 422, "validation_error"),
     ("missing-goal", lambda b: {k: v for k, v in b.items() if k != "goal_state"}, 422, "validation_error"),
 ]

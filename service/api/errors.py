@@ -182,8 +182,11 @@ _STATE_FIELD = re.compile(r"^\s*(start|goal)", re.IGNORECASE)
 def classify_exception(exc: BaseException) -> Failure:
     """What a pipeline/codec exception means for the caller (runs in the worker).
 
-    Bad input -> a 4xx code; anything else -> ``internal_error`` with a generic
-    detail (the worker logs the traceback).
+    Bad input -> a 4xx code: the typed errors (CodecError, InvalidRobotState,
+    JointLimitError, CameraError, BadFrame, ValidationError) and any other
+    ValueError raised by ``service`` code itself. Anything else, including a
+    ValueError out of a library, -> ``internal_error`` with a generic detail
+    (the worker logs the traceback).
     """
     from service.codec import CodecError
 
@@ -206,9 +209,22 @@ def classify_exception(exc: BaseException) -> Failure:
         errors = field_errors(exc, ("body",))
         return Failure("validation_error", validation_problem(exc).detail or "invalid request", None,
                        {"errors": errors})
-    if isinstance(exc, ValueError):
+    if isinstance(exc, ValueError) and _raised_in_service(exc):
         return Failure("invalid_value", str(exc), ("body",))
     return Failure("internal_error", f"planning failed with an internal error ({type(exc).__name__})")
+
+
+def _raised_in_service(exc: BaseException) -> bool:
+    """Was ``exc`` raised by our own code (``service.*``), where input is checked?
+
+    A bare ValueError out of a library (numpy, trimesh, ...) is a bug, not bad input: 500.
+    """
+    tb = exc.__traceback__
+    module = None
+    while tb is not None:
+        module = tb.tb_frame.f_globals.get("__name__", "")
+        tb = tb.tb_next
+    return bool(module) and (module == "service" or module.startswith("service."))
 
 
 def problem_from_failure(failure: Failure) -> ApiProblem:

@@ -72,13 +72,22 @@ def _without_data(request: PlanRequest) -> PlanRequest:
     })
 
 
-async def read_plan_job(request: Request, request_id: str) -> PlanJob:
+async def read_plan_job(request: Request, request_id: str, max_planning_time: float) -> PlanJob:
+    """Parse and validate the body; ``allowed_planning_time`` above the service's cap is a 422."""
     kind = body_kind(request.headers.get("content-type"))
     if kind == "json":
         req = _validate(_json(await request.body(), "request body"), ("body",))
-        return PlanJob(_without_data(req), req.rgb.data, req.rgb.encoding, req.depth.data, req.depth.encoding,
-                       request_id)
-    return await _multipart_job(request, request_id)
+        job = PlanJob(_without_data(req), req.rgb.data, req.rgb.encoding, req.depth.data, req.depth.encoding,
+                      request_id)
+    else:
+        job = await _multipart_job(request, request_id)
+    limit = job.request.allowed_planning_time
+    if limit > max_planning_time:
+        loc = ("allowed_planning_time",) if kind == "json" else ("request", "allowed_planning_time")
+        raise _field_problem("validation_error",
+                             f"allowed_planning_time {limit:g} s is above this service's cap of {max_planning_time:g} s",
+                             *loc)
+    return job
 
 
 async def _part_bytes(value: Any) -> bytes:

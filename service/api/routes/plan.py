@@ -6,7 +6,7 @@ from fastapi import APIRouter, Request, Response
 
 from ganplan_client.models import PlanResponse, Problem
 
-from ..deps import Authorized, MetricsDep, PoolDep
+from ..deps import Authorized, MetricsDep, PoolDep, SettingsDep
 from ..errors import PROBLEM_JSON, Failure, problem_from_failure, request_id_of
 from ..metrics import Metrics
 from ..parsing import read_plan_job
@@ -46,10 +46,10 @@ _OPENAPI_BODY = {
     openapi_extra=_OPENAPI_BODY,
     responses={s: _PROBLEM for s in (400, 401, 413, 415, 422, 500, 503, 504)},
 )
-async def plan(request: Request, pool: PoolDep, metrics: MetricsDep) -> Response:
+async def plan(request: Request, pool: PoolDep, metrics: MetricsDep, settings: SettingsDep) -> Response:
     rid = request_id_of(request) or ""
     async with pool.admit() as ticket:
-        job = await read_plan_job(request, rid)
+        job = await read_plan_job(request, rid, settings.max_planning_time)
         outcome = await ticket.run(job)
     if isinstance(outcome, Failure):
         raise problem_from_failure(outcome)

@@ -1,0 +1,167 @@
+"""Unit tests of the HTTP layer's parts that need no server: settings, error mapping,
+body-cap middleware, the CLI."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.api.errors import PROBLEMS, ApiProblem, classify_exception, problem_body
+from service.api.middleware import BodySizeLimit
+from service.api.settings import Settings
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ------------------------------------------------------------------ settings
+
+
+def test_settings_defaults_and_derived(monkeypatch):
+    for key in list(__import__("os").environ):
+        if key.startswith("GANPLAN_"):
+            monkeypatch.delenv(key)
+    s = Settings(workers=3)
+    assert (s.host, s.port, s.ort_threads) == ("127.0.0.1", 8000, 1)
+    assert s.queue_size == 6 and s.capacity == 9
+    assert s.request_timeout == pytest.approx(s.max_planning_time + 5)
+    assert s.max_body_bytes == 20 * 1024 * 1024 and s.max_image_pixels == 1920 * 1200
+    assert s.token is None and s.resolved_model_path().name == "ganplan.onnx"
+    assert Settings().workers >= 1
+
+
+def test_settings_from_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("GANPLAN_WORKERS", "2")
+    monkeypatch.setenv("GANPLAN_QUEUE_SIZE", "0")
+    monkeypatch.setenv("GANPLAN_TOKEN", "abc")
+    monkeypatch.setenv("GANPLAN_LOG_LEVEL", "DEBUG")
+    monkeypatch.setenv("GANPLAN_MODEL_PATH", str(tmp_path / "m.onnx"))
+    monkeypatch.setenv("GANPLAN_MAX_PLANNING_TIME", "3")
+    s = Settings()
+    assert s.workers == 2 and s.queue_size == 0 and s.capacity == 2
+    assert s.token_value == "abc" and "abc" not in repr(s)
+    assert s.log_level == "debug" and s.request_timeout == 8.0
+    assert s.resolved_model_path() == (tmp_path / "m.onnx").resolve()
+    monkeypatch.setenv("GANPLAN_TOKEN", "")
+    assert Settings().token is None  # empty = auth off
+
+
+@pytest.mark.parametrize("field, value", [("workers", 0), ("port", 70000), ("queue_size", -1),
+                                          ("max_planning_time", 0), ("log_level", "loud")])
+def test_settings_refuse_bad_values(field, value):
+    with pytest.raises(Exception):
+        Settings(**{field: value})
+
+
+# -------------------------------------------------------------------- errors
+
+
+def test_problem_table_and_body():
+    for code, (status, title) in PROBLEMS.items():
+        assert 400 <= status < 600 and title
+    body = problem_body("overloaded", None, "rid-1")
+    assert body == {"type": "urn:ganplan:problem:overloaded", "title": "Service overloaded", "status": 503,
+                    "detail": "Service overloaded", "code": "overloaded", "request_id": "rid-1"}
+    with pytest.raises(KeyError):
+        ApiProblem("no_such_code")
+
+
+def test_classify_exception_bad_input_vs_bugs():
+    from service.camera import CameraError
+    from service.codec import CodecError
+    from service.perception import BadFrame
+    from service.robot import InvalidRobotState, JointLimitError, load_robot
+
+    assert classify_exception(CodecError("x", "rgb.data", "bad_base64")).loc == ("body", "rgb", "data")
+    lim = classify_exception(JointLimitError("goal_state: joint right_s0 = 9 rad is outside"))
+    assert lim.code == "joint_out_of_limits" and lim.loc == ("body", "goal_state", "position")
+    assert classify_exception(InvalidRobotState("start_state: expected 7")).loc == ("body", "start_state", "position")
+    assert classify_exception(BadFrame("no depth")).code == "bad_frame"
+    assert classify_exception(CameraError("bad k")).code == "bad_camera"
+    # a ValueError raised by service code is bad input ...
+    with pytest.raises(ValueError) as info:
+        load_robot().validate(np.zeros(3))
+    assert classify_exception(info.value).code.startswith("invalid")
+    # ... one out of a library is a bug: 500, and its message is not echoed
+    with pytest.raises(ValueError) as info:
+        np.zeros(3).reshape(2, 2)
+    failure = classify_exception(info.value)
+    assert failure.code == "internal_error" and "reshape" not in failure.detail
+    assert classify_exception(RuntimeError("boom")).code == "internal_error"
+
+
+# ---------------------------------------------------------------- middleware
+
+
+async def _echo_app(scope, receive, send):
+    body = b""
+    while True:
+        msg = await receive()
+        body += msg.get("body", b"")
+        if not msg.get("more_body"):
+            break
+    await send({"type": "http.response.start", "status": 200, "headers": []})
+    await send({"type": "http.response.body", "body": str(len(body)).encode()})
+
+
+def _call(app, chunks, headers=()):
+    sent = []
+    messages = [{"type": "http.request", "body": c, "more_body": i < len(chunks) - 1} for i, c in enumerate(chunks)]
+
+    async def receive():
+        return messages.pop(0) if messages else {"type": "http.disconnect"}
+
+    async def send(msg):
+        sent.append(msg)
+
+    scope = {"type": "http", "method": "POST", "path": "/", "headers": list(headers), "state": {}}
+    asyncio.run(app(scope, receive, send))
+    return sent[0]["status"], b"".join(m.get("body", b"") for m in sent[1:])
+
+
+def test_body_limit_streaming_and_content_length():
+    app = BodySizeLimit(_echo_app, max_bytes=100)
+    assert _call(app, [b"a" * 60, b"b" * 40]) == (200, b"100")
+    status, body = _call(app, [b"a" * 60, b"b" * 41])
+    assert status == 413 and json.loads(body)["code"] == "body_too_large"
+    status, _ = _call(app, [b""], headers=[(b"content-length", b"101")])
+    assert status == 413
+
+
+# ----------------------------------------------------------------------- cli
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "service.cli", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=60, env={**__import__("os").environ, "PYTHONPATH": str(ROOT)})
+
+
+def test_cli_serve_help_lists_every_option():
+    out = _cli("serve", "--help")
+    assert out.returncode == 0
+    for flag in ("--host", "--port", "--workers", "--queue-size", "--model-path", "--ort-threads",
+                 "--max-body-bytes", "--max-image-pixels", "--max-planning-time", "--request-timeout",
+                 "--log-level", "--token-file", "GANPLAN_WORKERS", "GANPLAN_TOKEN"):
+        assert flag in out.stdout, flag
+
+
+def test_cli_serve_refuses_missing_model_and_bad_settings(tmp_path):
+    out = _cli("serve", "--model-path", str(tmp_path / "none.onnx"))
+    assert out.returncode == 2 and "model file not found" in out.stderr
+    out = _cli("serve", "--workers", "0")
+    assert out.returncode == 2 and "workers" in out.stderr
+
+
+def test_cli_other_subcommands_delegate():
+    out = _cli("--help")
+    assert out.returncode == 0 and all(c in out.stdout for c in ("serve", "plan", "bench", "check"))
+    for name in ("plan", "bench", "check"):
+        if (ROOT / "service" / f"cli_{name}.py").exists():
+            continue
+        out = _cli(name, "--whatever")
+        assert out.returncode == 2 and out.stderr.strip().count("\n") == 0 and "not available" in out.stderr
