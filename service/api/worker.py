@@ -66,6 +66,7 @@ def initialize(config: WorkerConfig) -> None:
     for var in _THREAD_VARS:
         os.environ.setdefault(var, "1")
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    _exit_with_parent()
     from .logs import configure_logging
 
     configure_logging(config.log_level)
@@ -112,6 +113,21 @@ def _warm_codec() -> None:
     jpg = io.BytesIO()
     Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(jpg, format="JPEG")
     codec.decode_rgb(jpg.getvalue(), "jpeg")
+
+
+def _exit_with_parent(poll: float = 0.5) -> None:
+    """Leave when the server process is gone (even SIGKILLed): no orphaned workers."""
+    import threading
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll)
+            if os.getppid() != parent:
+                os._exit(0)
+
+    threading.Thread(target=watch, name="ganplan-parent-watch", daemon=True).start()
 
 
 def ping() -> WorkerInfo:
