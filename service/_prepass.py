@@ -33,6 +33,7 @@ def prepass(
     scene_data, scene_meta, scene_geo, scene_pad,
     tab_data, tab_meta, tab_geo,
     fixed_pairs, self_pairs,
+    floor_z,
     need, poses,
 ):
     n = qs.shape[0]
@@ -84,6 +85,8 @@ def prepass(
             wc[k, 1] = y
             wc[k, 2] = z
             r = sr[k]
+            if z - r <= floor_z:
+                need[s_i, L] = True
             for g in range(nscene):
                 if need[s_i, L]:
                     break

@@ -160,6 +160,31 @@ def points_distance_grid(points: np.ndarray, h: float, point_margin: float, pad:
     return GridCover(lo=lo, h=h, lower=np.maximum(edt - margin, 0.0).astype(np.float32), pad=n_pad * h)
 
 
+# Where the arm's spheres can ever be (base frame, metres): scene grids are clipped to it.
+REACH_BOX = (np.array([-1.4, -1.7, -1.05]), np.array([1.6, 1.3, 1.5]))
+
+
+def primitive_distance_grid(obstacles, h: float = 0.02, pad: float = GRID_PAD) -> GridCover:
+    """Lower distance bounds to analytic primitives (Box, Sphere, Capsule, Cylinder) on a grid.
+
+    lower = min_i sdf_i(node) - h*sqrt(3)/2 (a point within half a cell of the node
+    is at most that much closer). The grid spans the primitives' bounds plus
+    ``pad``, clipped to REACH_BOX (which no arm sphere leaves).
+    """
+    bounds = np.array([ob.mesh().bounds for ob in obstacles])
+    lo = np.maximum(bounds[:, 0].min(0) - pad, REACH_BOX[0])
+    hi = np.minimum(bounds[:, 1].max(0) + pad, REACH_BOX[1])
+    hi = np.maximum(hi, lo + h)
+    shape = np.ceil((hi - lo) / h).astype(int) + 1
+    axes = [lo[i] + h * np.arange(shape[i]) for i in range(3)]
+    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    d = np.full(len(nodes), np.inf)
+    for ob in obstacles:
+        d = np.minimum(d, ob.signed_distance(nodes))
+    lower = np.maximum(d - h * SQRT3_2, 0.0).astype(np.float32).reshape(tuple(shape))
+    return GridCover(lo=lo, h=h, lower=lower, pad=pad)
+
+
 def save_grids(path, grids: dict[str, GridCover]) -> None:
     arrays = {}
     for name, g in grids.items():
@@ -359,17 +384,22 @@ class CollisionChecker:
         )
         # Conservative distance grids of the scene for the pre-pass.
         grids = []
-        prim_meshes = []
+        prim_meshes, analytic = [], []
         for ob in self.scene.obstacles:
             if isinstance(ob, VoxelOccupancy):
                 if len(ob):
                     grids.append(points_distance_grid(ob.centers, ob.voxel_size, ob.voxel_size * SQRT3_2))
+            elif hasattr(ob, "signed_distance"):
+                analytic.append(ob)
             else:
                 prim_meshes.append(ob.mesh())
+        if analytic:
+            grids.append(primitive_distance_grid(analytic, scene_pitch))
         if prim_meshes:
             pts, margin = _cover_points(trimesh.util.concatenate(prim_meshes), scene_pitch)
             grids.append(points_distance_grid(pts, scene_pitch, margin))
         self._scene_grids = grids
+        self._floor_z = -np.inf if self.scene.floor_z is None else float(self.scene.floor_z)
         self._scene_packed = pack_grids(grids)
 
     # ------------------------------------------------------------------ exact
@@ -402,7 +432,7 @@ class CollisionChecker:
             qs, p["base"], p["origins"], p["sc"], p["sr"], p["sl"],
             p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"],
             sd, sm, sg, spad, p["tab_data"], p["tab_meta"], p["tab_geo"],
-            p["fixed_pairs"], p["self_pairs"], need, poses,
+            p["fixed_pairs"], p["self_pairs"], self._floor_z, need, poses,
         )
         if not self.fast:
             need[:] = True
@@ -473,12 +503,23 @@ class CollisionChecker:
             chunk = min(chunk * 2, 64)
         return True
 
-    def path_valid(self, path: np.ndarray, resolution: float) -> bool:
-        """Every state and every segment of a (M, 7) path at ``resolution`` rad."""
+    def path_valid(self, path: np.ndarray, resolution: float, deadline: float | None = None) -> bool | None:
+        """Every state of a (M, 7) path and every segment at ``resolution`` rad (max-norm), in big batches.
+
+        Returns None when ``deadline`` (time.perf_counter) passes before the answer is known.
+        """
         path = np.asarray(path, float)
-        if not self.check(path[:1]).all():
-            return False
-        return all(self.motion_valid(a, b, resolution) for a, b in zip(path[:-1], path[1:]))
+        states = [path[:1]]
+        for a, b in zip(path[:-1], path[1:]):
+            n = max(1, int(np.ceil(np.max(np.abs(b - a)) / resolution)))
+            states.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
+        qs = np.concatenate(states)
+        for s in range(0, len(qs), 256):
+            if deadline is not None and time.perf_counter() > deadline:
+                return None
+            if not self.check(qs[s : s + 256]).all():
+                return False
+        return True
 
 
 def _van_der_corput(n: int) -> np.ndarray:

@@ -27,7 +27,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from .camera import Camera
-from .robot import Robot
+from .robot import FLOOR_Z, Robot
 from .scene import Scene, VoxelOccupancy
 
 
@@ -52,6 +52,10 @@ class PerceptionSettings:
     shadow_depth: float = 0.32
     tall_cluster_height: float = 1.0
     tall_shadow_depth: float = 0.42
+    # The floor is known (the robot stands on it): readings within floor_band of it
+    # are floor, and the floor enters the scene as one slab instead of thousands of voxels.
+    floor_z: float | None = FLOOR_Z
+    floor_band: float = 0.04
 
     def __post_init__(self) -> None:
         if not (0.005 <= self.voxel_size <= 0.2):
@@ -76,8 +80,10 @@ class PerceptionResult:
     seconds: float
     stats: dict = field(default_factory=dict)
 
+    floor_z: float | None = None
+
     def scene(self) -> Scene:
-        return Scene((self.occupancy,))
+        return Scene((self.occupancy,), floor_z=self.floor_z)
 
 
 def depth_to_metres(depth: np.ndarray) -> np.ndarray:
@@ -160,6 +166,9 @@ def perceive(
     hi = np.asarray(settings.workspace[1], float)
     in_ws = np.all((pts >= lo) & (pts < hi), axis=1)
     keep = rng_ok & in_ws
+    if settings.floor_z is not None:
+        band = settings.floor_band + settings.self_filter_sigmas * settings.noise_sigma(z)
+        keep &= pts[:, 2] > settings.floor_z + band
     pts, z = pts[keep], z[keep]
     n_valid = int(rng_ok.sum())
     if n_valid == 0:
@@ -224,6 +233,7 @@ def perceive(
         centres = centres[~inside]
     occ = VoxelOccupancy(centres, vs)
     return PerceptionResult(
+        floor_z=settings.floor_z,
         occupancy=occ,
         points_total=total,
         points_valid=n_valid,

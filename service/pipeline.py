@@ -31,6 +31,10 @@ MODELS_DIR = Path(__file__).resolve().parent / "models"
 DEFAULT_MODEL = MODELS_DIR / "ganplan.onnx"
 
 
+class PlanningTimeTooLong(ValueError):
+    """allowed_planning_time is above the service's cap."""
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
     model_path: Path | None = None  # None = the shipped model
@@ -94,9 +98,12 @@ class Pipeline:
         return pipe
 
     def warm_up(self) -> None:
-        """Compile the collision kernel and touch every code path once (not timed by requests)."""
-        checker = CollisionChecker(self.robot, Scene())
+        """Compile the collision kernel, build perception's caches, touch every path once (not timed by requests)."""
         q = np.zeros(self.robot.dof)
+        cam = DEFAULT_CAMERA
+        depth = np.full((cam.height, cam.width), 2.5, np.float32)  # a wall 2.5 m in front of the camera
+        seen = perceive(depth, cam, self.robot, q, self.config.perception)
+        checker = CollisionChecker(self.robot, seen.scene())
         checker.check(np.stack([q, q]))
         checker.motion_valid(q, q + 0.05, 0.01)
 
@@ -112,7 +119,7 @@ class Pipeline:
         start = robot.validate(request.start_state.position, names=request.start_state.name, what="start_state")
         goal = robot.validate(request.goal_state.position, names=request.goal_state.name, what="goal_state")
         if request.allowed_planning_time > self.config.max_planning_time:
-            raise ValueError(f"allowed_planning_time {request.allowed_planning_time} s is above the service's "
+            raise PlanningTimeTooLong(f"allowed_planning_time {request.allowed_planning_time} s is above the service's "
                              f"cap of {self.config.max_planning_time} s")
         rgb = np.asarray(rgb)
         h, w = np.asarray(depth).shape[:2]
@@ -183,4 +190,4 @@ class Pipeline:
         )
 
 
-__all__ = ["Pipeline", "PipelineConfig", "Frame", "camera_for", "make_frame", "PlanStatus", "CameraError"]
+__all__ = ["Pipeline", "PipelineConfig", "PlanningTimeTooLong", "Frame", "camera_for", "make_frame", "PlanStatus", "CameraError"]

@@ -249,7 +249,7 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
         settings.sampler_settings, rng, goal=goal,
     )
     # Leave time for simplification and dense validation of the result.
-    reserve = min(0.25 * settings.time_limit, 0.05) if settings.simplify else min(0.1 * settings.time_limit, 0.02)
+    reserve = float(np.clip(0.3 * settings.time_limit, 0.01, 0.15))
     solve_budget = max(1e-3, deadline - time.perf_counter() - reserve)
     t_solve = time.perf_counter()
     if settings.planner is PlannerKind.RRTCONNECT and learned:
@@ -269,15 +269,22 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
         )
     path = raw
     if settings.simplify and len(path) > 2:
+        # Simplify only with the time that dense validation of the raw path would not need.
+        per_state = checker.stats.seconds / max(checker.stats.states, 1)
+        need = 1.5 * per_state * path_length(raw) / settings.validation_resolution
         t_s = time.perf_counter()
-        path = _shortcut(path, checker, settings.motion_resolution, rng, deadline - reserve * 0.4)
+        path = _shortcut(path, checker, settings.motion_resolution, rng, deadline - need)
         timings["simplify"] = time.perf_counter() - t_s
     t_v = time.perf_counter()
-    ok = checker.path_valid(path, settings.validation_resolution)
-    if not ok and path is not raw:
+    ok = checker.path_valid(path, settings.validation_resolution, deadline)
+    if ok is False and path is not raw:
         path = raw
-        ok = checker.path_valid(path, settings.validation_resolution)
+        ok = checker.path_valid(path, settings.validation_resolution, deadline)
     timings["validate"] = time.perf_counter() - t_v
+    if ok is None:
+        return _finish(
+            PlanResult(PlanStatus.TIMED_OUT, message="the time limit ran out while re-validating the path",
+                       sampler=sampler.stats, timings=timings), t0, checker, stats0)
     if not ok:
         return _finish(
             PlanResult(PlanStatus.PLANNING_FAILED, message="path failed dense re-validation", sampler=sampler.stats,
@@ -349,14 +356,14 @@ def _shortcut(path: np.ndarray, checker: CollisionChecker, resolution: float, rn
     # Greedy pass first: from each waypoint jump to the farthest directly reachable one.
     out = [path[0]]
     i = 0
-    while i < len(path) - 1 and time.perf_counter() < deadline:
+    while i < len(path) - 1:
         j = len(path) - 1
-        while j > i + 1 and not checker.motion_valid(path[i], path[j], resolution):
+        while j > i + 1 and time.perf_counter() < deadline and not checker.motion_valid(path[i], path[j], resolution):
             j -= 1
+        if time.perf_counter() >= deadline:
+            return path  # out of time: keep the path as planned (already motion-checked)
         out.append(path[j])
         i = j
-    if i < len(path) - 1:
-        return path
     path = np.array(out)
     for _ in range(rounds):
         if len(path) < 3 or time.perf_counter() >= deadline:

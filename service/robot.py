@@ -24,6 +24,8 @@ LEFT_JOINTS = tuple(j.replace("right_", "left_") for j in ARM_JOINTS)
 # Baxter's "untucked" neutral pose for the (static) left arm (baxter_tools tuck_arms).
 LEFT_ARM_REST = (-0.08, -1.0, -1.19, 1.94, 0.67, 1.03, -0.50)
 FIXED_BODIES = ("fixed_torso", "fixed_pedestal", "fixed_head", "fixed_left_arm")
+# The floor under Baxter's pedestal in the base frame (metres): a fact of the installation.
+FLOOR_Z = -0.93
 
 
 class InvalidRobotState(ValueError):

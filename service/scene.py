@@ -39,6 +39,10 @@ _CIRCUM = 1.0 / np.cos(np.pi / _SEG) / np.cos(np.pi / _SEG)  # around the axis a
 _ICO2_SCALE = 1.025
 
 
+def _to_local(pose: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return (np.asarray(p, float) - pose[:3, 3]) @ pose[:3, :3]
+
+
 def translation(xyz) -> np.ndarray:
     pose = np.eye(4)
     pose[:3, 3] = xyz
@@ -61,6 +65,13 @@ class Box:
     def fcl_geometry(self):
         return fcl.Box(*self.size)
 
+    def signed_distance(self, p: np.ndarray) -> np.ndarray:
+        """(N, 3) base-frame points -> (N,) signed distance to the box (negative inside)."""
+        local = _to_local(self.pose, p)
+        q = np.abs(local) - np.asarray(self.size) / 2.0
+        outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+        return outside + np.minimum(q.max(axis=1), 0.0)
+
     def mesh(self) -> trimesh.Trimesh:
         return trimesh.creation.box(extents=self.size, transform=self.pose)
 
@@ -78,6 +89,9 @@ class Sphere:
 
     def fcl_geometry(self):
         return fcl.Sphere(self.radius)
+
+    def signed_distance(self, p: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(p - self.pose[:3, 3], axis=1) - self.radius
 
     def mesh(self) -> trimesh.Trimesh:
         # Circumscribed: the icosphere's faces stay outside the true sphere.
@@ -103,6 +117,12 @@ class Capsule:
     def fcl_geometry(self):
         return fcl.Capsule(self.radius, self.length)
 
+    def signed_distance(self, p: np.ndarray) -> np.ndarray:
+        local = _to_local(self.pose, p)
+        h = self.length / 2.0
+        local[:, 2] -= np.clip(local[:, 2], -h, h)
+        return np.linalg.norm(local, axis=1) - self.radius
+
     def mesh(self) -> trimesh.Trimesh:
         m = trimesh.creation.capsule(height=self.length, radius=self.radius * _CIRCUM, count=[_SEG, _SEG // 2])
         m.apply_transform(self.pose)
@@ -123,6 +143,11 @@ class Cylinder:
 
     def fcl_geometry(self):
         return fcl.Cylinder(self.radius, self.length)
+
+    def signed_distance(self, p: np.ndarray) -> np.ndarray:
+        local = _to_local(self.pose, p)
+        d = np.stack([np.linalg.norm(local[:, :2], axis=1) - self.radius, np.abs(local[:, 2]) - self.length / 2.0], 1)
+        return np.minimum(d.max(axis=1), 0.0) + np.linalg.norm(np.maximum(d, 0.0), axis=1)
 
     def mesh(self) -> trimesh.Trimesh:
         m = trimesh.creation.cylinder(radius=self.radius * _CIRCUM, height=self.length, sections=_SEG)
@@ -183,6 +208,26 @@ class VoxelOccupancy:
     def __len__(self) -> int:
         return len(self.centers)
 
+    def column_boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """The voxels as boxes merging vertical runs: (centres (B, 3), sizes (B, 3)); same union of space."""
+        if len(self.centers) == 0:
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        v = self.voxel_size
+        lo = self.centers.min(0)
+        idx = np.rint((self.centers - lo) / v).astype(np.int64)
+        order = np.lexsort((idx[:, 2], idx[:, 1], idx[:, 0]))
+        idx = idx[order]
+        new_run = np.ones(len(idx), bool)
+        new_run[1:] = (idx[1:, 0] != idx[:-1, 0]) | (idx[1:, 1] != idx[:-1, 1]) | (idx[1:, 2] != idx[:-1, 2] + 1)
+        starts = np.nonzero(new_run)[0]
+        ends = np.append(starts[1:], len(idx)) - 1
+        first, last = idx[starts], idx[ends]
+        count = last[:, 2] - first[:, 2] + 1
+        centres = lo + first * v
+        centres[:, 2] += (count - 1) * v / 2.0
+        sizes = np.stack([np.full(len(count), v), np.full(len(count), v), count * v], axis=1)
+        return centres, sizes
+
     def mesh(self) -> trimesh.Trimesh:
         if len(self.centers) == 0:
             return trimesh.Trimesh()
@@ -214,29 +259,34 @@ class Scene:
     """An immutable collection of obstacles in the robot's base frame."""
 
     obstacles: tuple[Obstacle, ...] = ()
+    floor_z: float | None = None  # a floor: everything below this height (base frame z) is solid
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "obstacles", tuple(self.obstacles))
+        if self.floor_z is not None and not np.isfinite(self.floor_z):
+            raise SceneError("floor_z must be finite")
 
     def __len__(self) -> int:
         return len(self.obstacles)
 
     def with_obstacles(self, *more: Obstacle) -> "Scene":
-        return Scene(self.obstacles + tuple(more))
+        return Scene(self.obstacles + tuple(more), self.floor_z)
 
     def fcl_objects(self) -> list[fcl.CollisionObject]:
         """One FCL object per primitive, one per voxel (a box each) for occupancies."""
         objs: list[fcl.CollisionObject] = []
         for ob in self.obstacles:
             if isinstance(ob, VoxelOccupancy):
-                # One FCL box per voxel: box-vs-mesh is as fast as mesh-vs-mesh in FCL,
-                # and the broadphase tree keeps the candidate count small.
-                geom = fcl.Box(ob.voxel_size, ob.voxel_size, ob.voxel_size)
-                objs.extend(fcl.CollisionObject(geom, fcl.Transform(c)) for c in ob.centers)
+                # Vertical runs of voxels become one FCL box each (same union, ~5x fewer objects).
+                for centre, size in zip(*ob.column_boxes()):
+                    objs.append(fcl.CollisionObject(fcl.Box(*size), fcl.Transform(centre)))
             elif isinstance(ob, Box):
                 objs.append(fcl.CollisionObject(ob.fcl_geometry(), _fcl_transform(ob.pose)))
             else:
                 objs.append(fcl.CollisionObject(_bvh_of(ob.mesh()), fcl.Transform()))
+        if self.floor_z is not None:
+            slab = fcl.Box(20.0, 20.0, 1.0)
+            objs.append(fcl.CollisionObject(slab, fcl.Transform(np.array([0.0, 0.0, self.floor_z - 0.5]))))
         return objs
 
     def fcl_manager(self) -> tuple[fcl.DynamicAABBTreeCollisionManager, list[fcl.CollisionObject]]:

@@ -37,9 +37,9 @@ from service.collision import CollisionChecker
 from service.robot import Robot, load_robot
 from service.scene import Box, Capsule, Cylinder, MeshObstacle, Scene, SceneError, Sphere
 
-# The floor under Baxter's pedestal (base frame z, metres). The vendored pedestal
-# mesh is padded by ~3.4 cm, so its bottom is at -0.947; the real one is ~-0.93.
-FLOOR_Z = -0.93
+# The floor under Baxter's pedestal (base frame z, metres), shared with perception.
+# The vendored pedestal mesh is padded by ~3.4 cm, so its bottom is at -0.947.
+from service.robot import FLOOR_Z  # noqa: E402
 # Right arm mount (right_s0 axis) in the base frame and a generous reach (metres).
 SHOULDER_XY = (0.064, -0.259)
 REACH = 1.1
