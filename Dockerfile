@@ -41,7 +41,15 @@ RUN venv-pip . \
  && find "$SP/scipy" "$SP/numpy" -type d -name tests -prune -exec rm -rf {} + \
  && find /opt/ganplan -name '__pycache__' -prune -exec rm -rf {} + \
  && /opt/ganplan/bin/python -m compileall -q /opt/ganplan/lib \
- && /opt/ganplan/bin/python -c "import service, ganplan_client.models; import importlib.util as u; assert u.find_spec('torch') is None"
+ && cd / && /opt/ganplan/bin/python -c "import service, ganplan_client.models; import importlib.util as u; assert u.find_spec('torch') is None"
+# Compile the numba collision kernels once, here (the entrypoint seeds the runtime cache
+# with them). Best effort: without it the workers compile at start-up.
+# (From /, so the installed package is imported, not the sources in /src.)
+WORKDIR /
+RUN NUMBA_CACHE_DIR=/opt/ganplan/numba-cache /opt/ganplan/bin/python -c "import numpy as np; \
+from service.robot import load_robot; from service.collision import CollisionChecker; \
+CollisionChecker(load_robot()).check(np.zeros((2, 7)))" \
+ || { echo "numba cache not pre-built; workers will compile at start-up"; rm -rf /opt/ganplan/numba-cache; }
 
 # ---------------------------------------------------------------- runtime
 FROM ${BASE_IMAGE}
@@ -53,16 +61,19 @@ RUN (groupadd --system --gid 10001 ganplan && useradd --system --uid 10001 --gid
     || (echo 'ganplan:x:10001:' >> /etc/group \
         && echo 'ganplan:x:10001:10001::/nonexistent:/usr/sbin/nologin' >> /etc/passwd)
 COPY --from=build /opt/ganplan /opt/ganplan
+COPY deploy/docker-entrypoint.sh /usr/local/bin/ganplan-entrypoint
 ENV PATH=/opt/ganplan/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     GANPLAN_HOST=0.0.0.0 \
     GANPLAN_PORT=8000 \
     GANPLAN_LOG_LEVEL=info \
-    OMP_NUM_THREADS=1
+    OMP_NUM_THREADS=1 \
+    NUMBA_CACHE_DIR=/tmp/numba-cache
 USER 10001:10001
 WORKDIR /tmp
 EXPOSE 8000
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
     CMD python3 -c "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/healthz' % os.environ.get('GANPLAN_PORT', '8000'), timeout=2)" || exit 1
+ENTRYPOINT ["/usr/local/bin/ganplan-entrypoint"]
 CMD ["ganplan", "serve"]

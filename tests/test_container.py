@@ -28,6 +28,7 @@ pytestmark = [pytest.mark.container, pytest.mark.slow]
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "container_build.sh"
 SAMPLE = ROOT / "examples" / "sample_frame.npz"
+SHIPPED_MODEL = ROOT / "service" / "models" / "ganplan.onnx"
 
 
 def _sh(*args: str, timeout: float = 60, check: bool = True) -> subprocess.CompletedProcess:
@@ -77,10 +78,15 @@ def image() -> dict:
 
 
 @pytest.fixture(scope="module")
-def container(image):
+def container(image, model_path):
     name = f"ganplan-test-{uuid.uuid4().hex[:8]}"
     port = _free_port()
-    _sh("run", name, str(port))
+    extra: list[str] = []
+    if Path(model_path).resolve() != SHIPPED_MODEL.resolve():
+        # no model shipped in service/models yet: serve the test model (tests/conftest.py)
+        extra = ["-v", f"{Path(model_path).resolve()}:/models/model.onnx:ro",
+                 "-e", "GANPLAN_MODEL_PATH=/models/model.onnx"]
+    _sh("run", name, str(port), *extra)
     try:
         url = f"http://127.0.0.1:{port}"
         deadline = time.monotonic() + 180
