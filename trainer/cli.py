@@ -1,0 +1,229 @@
+"""``ganplan-train``: dataset, fit, export, curve, all.
+
+    ganplan-train dataset --out data/ds100 --worlds 100 --pairs 50
+    ganplan-train fit     --data data/ds100 --out runs/main --epochs 40
+    ganplan-train export  --run runs/main --out service/models/ganplan.onnx
+    ganplan-train curve   --data data/ds100 --out runs/curve     # validation metric vs dataset size
+    ganplan-train all     --data data/ds100 --run runs/main
+
+Every step is resumable: dataset skips finished shards, fit resumes from the
+last checkpoint. Errors are one line on stderr with exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+class CliError(Exception):
+    pass
+
+
+def _add_dataset_args(p: argparse.ArgumentParser, with_out: bool = True) -> None:
+    if with_out:
+        p.add_argument("--out", dest="data_out", default="data/ds100", help="dataset folder (default: %(default)s)")
+    p.add_argument("--worlds", type=int, default=100, help="number of random workspaces (default: %(default)s)")
+    p.add_argument("--pairs", type=int, default=50, help="start/goal pairs per workspace (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="dataset seed (default: %(default)s)")
+    p.add_argument("--rrtstar-time", type=float, default=0.7, help="RRT* seconds per problem (default: %(default)s)")
+    p.add_argument("--workers", type=int, default=2, help="worker processes (default: %(default)s)")
+    p.add_argument("--engine", choices=("process", "ray"), default="process", help="parallel engine (default: %(default)s)")
+
+
+def _add_fit_args(p: argparse.ArgumentParser, run_flag: str = "--out") -> None:
+    p.add_argument(run_flag, dest="run", default="runs/main", help="run folder for checkpoints/curves (default: %(default)s)")
+    p.add_argument("--epochs", type=int, default=40, help="epochs (default: %(default)s)")
+    p.add_argument("--lr", type=float, default=None, help="learning rate (paper: 4e-5; default: the trainer's)")
+    p.add_argument("--batch-size", type=int, default=128, help="batch size (default: %(default)s)")
+    p.add_argument("--aux-l1", type=float, default=None, help="weight of the auxiliary L1 term (0 = pure WGAN-GP)")
+    p.add_argument("--val-worlds", type=float, default=0.1, help="fraction of worlds held out (default: %(default)s)")
+    p.add_argument("--max-samples", type=int, default=None, help="train on at most this many samples")
+    p.add_argument("--threads", type=int, default=2, help="torch threads (default: %(default)s)")
+    p.add_argument("--train-seed", type=int, default=0, help="training seed (default: %(default)s)")
+
+
+def cmd_dataset(args) -> int:
+    from trainer.dataset import DatasetConfig, build_dataset
+
+    cfg = DatasetConfig(worlds=args.worlds, pairs_per_world=args.pairs, seed=args.seed, rrtstar_time=args.rrtstar_time,
+                        workers=args.workers, engine=args.engine)
+    manifest = build_dataset(cfg, args.data_out)
+    print(json.dumps({k: manifest[k] for k in ("worlds", "pairs", "digest", "failed_ground_truth")}))
+    return 0
+
+
+def _checkers(data_dir: str, worlds: np.ndarray) -> dict:
+    from service.collision import CollisionChecker
+    from service.robot import load_robot
+    from trainer.dataset import load_world
+
+    robot = load_robot()
+    return {int(w): CollisionChecker(robot, load_world(data_dir, int(w)).to_scene()) for w in np.unique(worlds)}
+
+
+def load_split(data_dir: str, val_fraction: float, seed: int, max_samples: int | None = None):
+    from trainer.wgan import load_shards, split_by_world, subset
+
+    if not Path(data_dir, "manifest.json").exists() and not list(Path(data_dir).glob("shard-*.npz")):
+        raise CliError(f"no dataset in {data_dir} (run `ganplan-train dataset --out {data_dir}` first)")
+    data = load_shards(data_dir)
+    train, val = split_by_world(data, val_fraction, seed=seed)
+    if max_samples is not None and max_samples < len(train["y0"]):
+        idx = np.random.default_rng(seed).permutation(len(train["y0"]))[:max_samples]
+        train = subset(train, np.sort(idx))
+    return train, val
+
+
+def run_fit(data_dir: str, run: str, args, progress: bool = True):
+    from service.robot import load_robot
+    from trainer.validation import collision_validate_fn
+    from trainer.wgan import WGANConfig, fit
+
+    train, val = load_split(data_dir, args.val_worlds, args.train_seed, args.max_samples)
+    kw = dict(epochs=args.epochs, batch_size=args.batch_size, seed=args.train_seed, threads=args.threads)
+    if args.lr is not None:
+        kw["lr"] = args.lr
+    if args.aux_l1 is not None:
+        kw["aux_l1_weight"] = args.aux_l1
+    cfg = WGANConfig(**kw)
+    robot = load_robot()
+    validate = collision_validate_fn(val, _checkers(data_dir, val["world"]), robot.joint_limits)
+    return fit(cfg, train, val, run, validate_fn=validate, progress=progress), len(train["y0"]), len(val["y0"])
+
+
+def cmd_fit(args) -> int:
+    result, n_train, n_val = run_fit(args.data, args.run, args)
+    print(f"trained on {n_train} samples, validated on {n_val}; run folder {args.run}")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from service.robot import load_robot
+    from trainer.export import build_card, export_onnx
+    from trainer.wgan import WGANConfig, load_generator
+
+    run = Path(args.run)
+    ckpt = run / "best.pt"
+    if not ckpt.exists():
+        cands = sorted(run.glob("checkpoint-*.pt"))
+        if not cands:
+            raise CliError(f"no checkpoint in {run} (run `ganplan-train fit` first)")
+        ckpt = cands[-1]
+    gen, state = load_generator(ckpt)
+    cfg = WGANConfig.from_dict(state["config"])
+    robot = load_robot()
+    manifest_path = Path(args.data) / "manifest.json"
+    dataset = {}
+    if manifest_path.exists():
+        m = json.loads(manifest_path.read_text())
+        dataset = {"digest": m["digest"], "size": m["pairs"], "worlds": m["worlds"], "seed": m["config"]["seed"],
+                   "rrtstar_time": m["config"]["rrtstar_time"], "camera": m.get("camera")}
+    history = state.get("history", [])
+    best = next((r for r in history if r.get("epoch") == state.get("best_epoch")), history[-1] if history else {})
+    metrics = {k: float(v) for k, v in best.items() if k.startswith("val_") and isinstance(v, (int, float))}
+    metrics["epoch"] = int(state.get("epoch", 0))
+    metrics["best_epoch"] = int(state.get("best_epoch") or 0)
+    card = build_card(args.name, args.version, robot.joint_names, robot.joint_limits, cfg, dataset=dataset,
+                      metrics=metrics)
+    report = export_onnx(gen, card, args.out)
+    print(f"wrote {report.path} ({report.size_bytes / 1e6:.2f} MB), parity max |diff| {report.max_abs_diff:.2e}")
+    return 0
+
+
+def cmd_curve(args) -> int:
+    """Validation metric against training-set size: does more data pay?"""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(args.run)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for size in args.sizes:
+        args.max_samples = size
+        result, n_train, _ = run_fit(args.data, str(out / f"n{size}"), args, progress=False)
+        last = result.history[-1] if getattr(result, "history", None) else {}
+        rows.append({"train_samples": n_train, **{k: v for k, v in last.items() if k.startswith("val_")}})
+        print(json.dumps(rows[-1]))
+    with open(out / "curve.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=sorted({k for r in rows for k in r}))
+        w.writeheader()
+        w.writerows(rows)
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
+    xs = [r["train_samples"] for r in rows]
+    for key, a in (("val_collision_free", ax[0]), ("val_l2", ax[1])):
+        if all(key in r for r in rows):
+            a.plot(xs, [r[key] for r in rows], "o-")
+        a.set_xlabel("training samples")
+        a.set_ylabel(key)
+        a.set_xscale("log")
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "curve.png", dpi=120)
+    print(f"wrote {out / 'curve.csv'} and {out / 'curve.png'}")
+    return 0
+
+
+def cmd_all(args) -> int:
+    args.data_out = args.data
+    cmd_dataset(args)
+    cmd_fit(args)
+    return cmd_export(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="ganplan-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("dataset", help="generate worlds, RGB-D, RRT* paths and exemplars (resumable)")
+    _add_dataset_args(p)
+    p.set_defaults(func=cmd_dataset)
+    p = sub.add_parser("fit", help="train the WGAN-GP generator (resumable)")
+    p.add_argument("--data", default="data/ds100", help="dataset folder (default: %(default)s)")
+    _add_fit_args(p)
+    p.set_defaults(func=cmd_fit)
+    for name, helptext in (("export", "export the best checkpoint to ONNX with its model card"),):
+        p = sub.add_parser(name, help=helptext)
+        p.add_argument("--run", default="runs/main", help="run folder (default: %(default)s)")
+        p.add_argument("--data", default="data/ds100", help="dataset folder, for the card (default: %(default)s)")
+        p.add_argument("--out", default="service/models/ganplan.onnx", help="ONNX file (default: %(default)s)")
+        p.add_argument("--name", default="ganplan-baxter", help="model name (default: %(default)s)")
+        p.add_argument("--version", default="1.0.0", help="model version (default: %(default)s)")
+        p.set_defaults(func=cmd_export)
+    p = sub.add_parser("curve", help="learning curve: validation metrics against training-set size")
+    p.add_argument("--data", default="data/ds100", help="dataset folder (default: %(default)s)")
+    p.add_argument("--sizes", type=int, nargs="+", default=[250, 500, 1000, 2000, 4000], help="training-set sizes")
+    _add_fit_args(p)
+    p.set_defaults(func=cmd_curve, run="runs/curve", epochs=15)
+    p = sub.add_parser("all", help="dataset, fit and export in one go")
+    p.add_argument("--data", default="data/ds100", help="dataset folder (default: %(default)s)")
+    _add_dataset_args(p, with_out=False)
+    _add_fit_args(p, run_flag="--run")
+    p.add_argument("--name", default="ganplan-baxter")
+    p.add_argument("--version", default="1.0.0")
+    p.add_argument("--model-out", dest="out", default="service/models/ganplan.onnx", help="ONNX file (default: %(default)s)")
+    p.set_defaults(func=cmd_all)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (CliError, ValueError, FileNotFoundError) as exc:
+        print(f"ganplan-train: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("ganplan-train: interrupted (progress is saved; run the same command to resume)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
