@@ -36,6 +36,7 @@ def load_frame() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 
 def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    logging.getLogger("httpx").setLevel(logging.WARNING)
     period = float(os.environ.get("CONTROLLER_PERIOD", "2"))
     iterations = int(os.environ.get("CONTROLLER_ITERATIONS", "0"))
     rgb, depth, start, goal = load_frame()
