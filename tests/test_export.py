@@ -19,6 +19,15 @@ LIMITS = np.array(
 )
 
 
+def random_generator(cfg: WGANConfig, seed: int) -> ExemplarGenerator:
+    """A generator whose every path is live (the line prior zero-initialises the last layers)."""
+    torch.manual_seed(seed)
+    g = ExemplarGenerator(cfg.k, cfg.width, cfg.hidden, cfg.line_prior)
+    for layer in (g.head[-1], g.skip):
+        torch.nn.init.normal_(layer.weight, std=0.1)
+    return g
+
+
 def card_for(config: WGANConfig, **kw):
     return build_card("ganplan-test", "0.1.0", JOINTS, LIMITS, config,
                       dataset={"digest": "sha256:0", "size": 48, "worlds": 4}, metrics={"val_l2": 0.2}, **kw)
@@ -27,8 +36,7 @@ def card_for(config: WGANConfig, **kw):
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     cfg = WGANConfig(width=8, hidden=32, inference_t=30)
-    torch.manual_seed(0)
-    g = ExemplarGenerator(cfg.k, cfg.width, cfg.hidden)
+    g = random_generator(cfg, 0)
     card = card_for(cfg)
     path = tmp_path_factory.mktemp("export") / "gen.onnx"
     return g, card, export_onnx(g, card, path)
@@ -72,9 +80,8 @@ def test_served_generator_matches_torch(exported):
 
 def test_parity_detects_a_different_model(exported):
     _, card, report = exported
-    torch.manual_seed(1)
     with pytest.raises(ExportError, match="differs from torch"):
-        parity(ExemplarGenerator(card.k, 8, 32), report.path, card)
+        parity(random_generator(WGANConfig(width=8, hidden=32), 1), report.path, card)
 
 
 def test_export_refuses_card_with_other_k(tmp_path):
@@ -86,7 +93,6 @@ def test_export_refuses_card_with_other_k(tmp_path):
 
 def test_default_size_model_is_small(tmp_path):
     cfg = WGANConfig()
-    torch.manual_seed(0)
-    report = export_onnx(ExemplarGenerator(cfg.k, cfg.width, cfg.hidden), card_for(cfg), tmp_path / "g.onnx",
+    report = export_onnx(random_generator(cfg, 0), card_for(cfg), tmp_path / "g.onnx",
                          batch_sizes=(1, 4))
     assert report.size_bytes < 4 * 2**20 <= MAX_FILE_BYTES

@@ -50,14 +50,27 @@ def test_models_shapes_and_size():
         assert d(y, x).shape == (3,)
 
 
-def test_generator_reads_the_condition_cells_directly():
-    g = ExemplarGenerator(width=4, hidden=16)
+@pytest.mark.parametrize("line_prior", [True, False])
+def test_generator_reads_the_condition_cells_directly(line_prior):
+    torch.manual_seed(0)
+    g = ExemplarGenerator(width=4, hidden=16, line_prior=line_prior)
     y = torch.rand(2, 5, 32, 32, requires_grad=True)
     g(y).sum().backward()
     grad = y.grad[:, 4].reshape(2, -1)
     assert torch.all(grad[:, : encoding.CONDITION_LENGTH].abs().sum(dim=0) > 0)
     # the condition cells carry far more weight than a typical image cell (MLP + skip paths)
     assert grad[:, :14].abs().mean() > 3 * y.grad[:, :4].abs().mean()
+
+
+def test_untrained_generator_proposes_the_straight_line():
+    lim = np.tile([[-1.0, 1.0]], (7, 1))
+    start, goal = np.linspace(-0.8, 0.5, 7), np.linspace(0.6, -0.3, 7)
+    y0 = np.random.default_rng(0).uniform(0, 1, (1, 5, 32, 32)).astype(np.float32)
+    y0[0, 4] = encoding.condition_channel(start, goal, lim)
+    with torch.no_grad():
+        m = ExemplarGenerator()(torch.from_numpy(y0))[0].numpy()
+    line = np.linspace(encoding.scale_joints(start, lim), encoding.scale_joints(goal, lim), K)
+    np.testing.assert_allclose(m, line, atol=1e-5)
 
 
 def test_interpolate_between_real_and_fake():
@@ -122,7 +135,12 @@ def test_training_steps_change_both_models(data):
 def test_paper_settings_are_the_documented_defaults():
     cfg = WGANConfig()
     assert (cfg.gp_lambda, cfg.n_critic, cfg.batch_size, cfg.betas) == (10.0, 5, 128, (0.5, 0.9))
-    assert wgan.PAPER_LR == 4e-5 and cfg.lr == wgan.DEFAULT_LR
+    assert wgan.PAPER_LR == 4e-5 and cfg.lr == wgan.DEFAULT_LR and cfg.lr_critic == wgan.DEFAULT_LR_CRITIC
+    paper = WGANConfig.paper()
+    assert paper.lr == 4e-5 and paper.lr_critic is None and paper.aux_l1_weight == 0 and not paper.line_prior
+    opt_g, opt_d = wgan.make_optimizers(*wgan.make_models(paper), paper)
+    assert opt_g.param_groups[0]["lr"] == opt_d.param_groups[0]["lr"] == 4e-5
+    assert opt_d.param_groups[0]["betas"] == (0.5, 0.9)
     assert cfg.t_max == encoding.DIFFUSION_T_MAX and cfg.inference_t == 25
 
 
@@ -195,3 +213,20 @@ def test_fit_writes_curves_checkpoints_and_resumes_exactly(tmp_path, data):
 
     with pytest.raises(ResumeMismatch):
         fit(WGANConfig(epochs=3, **dict(TINY, n_critic=3)), train, val, tmp_path / "b", progress=False)
+
+
+def test_collision_validate_fn_counts_valid_rows(data):
+    from trainer.validation import collision_validate_fn
+
+    lim = np.tile([[-1.0, 1.0]], (7, 1))
+
+    class HalfSpace:  # valid iff joint 0 > 0
+        def check(self, qs):
+            return qs[:, 0] > 0
+
+    fn = collision_validate_fn(data, {w: HalfSpace() for w in np.unique(data["world"])}, lim, n=2)
+    always_high = lambda y0, n, rng: np.full((len(y0), n, K, 7), 0.9, np.float32)  # noqa: E731
+    always_low = lambda y0, n, rng: np.full((len(y0), n, K, 7), 0.1, np.float32)  # noqa: E731
+    high, low = fn(always_high), fn(always_low)
+    assert high["collision_free"] == 1.0 and low["collision_free"] == 0.0
+    assert 0.4 < high["collision_free_uniform"] < 0.6

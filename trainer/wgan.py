@@ -6,16 +6,23 @@ the diffusion step, so the ONNX graph has the single input y_t. The critic is
 conditional: it scores (y0, matrix) pairs.
 
 Training (Gulrajani et al. 2017, the paper's settings): lambda = 10, n_critic
-= 5, batch 128, Adam(betas=(0.5, 0.9)); the paper's learning rate is 4e-5
-(:data:`PAPER_LR`), which is slow on two CPU cores, so the default here is
-:data:`DEFAULT_LR`. During training each sample gets its own diffusion step
-t ~ U{1..encoding.DIFFUSION_T_MAX}; inference uses the fixed
-``inference_t`` that goes into the model card.
+= 5, batch 128, Adam(betas=(0.5, 0.9)), learning rate 4e-5 (:data:`PAPER_LR`)
+for both networks: ``WGANConfig.paper()``. During training each sample gets
+its own diffusion step t ~ U{1..encoding.DIFFUSION_T_MAX}; inference uses the
+fixed ``inference_t`` that goes into the model card.
 
-Beyond the paper, the generator loss may add an auxiliary supervised L1 term
-to the ground-truth matrix (``aux_l1_weight``, mean absolute error over the
-K x 7 entries). It steadies training on small datasets; set it to 0 for the
-pure adversarial objective.
+Defaults that differ from the paper, chosen so that training is practical on
+two CPU cores (a few thousand critic steps instead of ~1e5), each switchable:
+- learning rates :data:`DEFAULT_LR` (generator) and :data:`DEFAULT_LR_CRITIC`
+  (critic), a two time-scale update (Heusel et al. 2017). With one rate of
+  2e-4 for both, the generator outran the critic within ~15 generator steps
+  (outputs saturated, Wasserstein estimate negative); with TTUR it stayed stable.
+- an auxiliary supervised L1 term to the ground-truth matrix in the generator
+  loss (``aux_l1_weight``, mean absolute error over the K x 7 entries; at 1.0
+  its gradient is ~1/10 of the adversarial one, as the critic's slope is ~1
+  over the 112 entries). Set 0 for the pure adversarial objective.
+- the generator's straight-line prior (``line_prior``, see
+  :class:`ExemplarGenerator`).
 
 Dataset on disk (written by ``trainer/dataset.py``): a folder with
 ``manifest.json`` and ``shard-00000.npz``... each holding ``y0`` (N, 5, 32, 32)
@@ -44,7 +51,8 @@ from torch import nn
 from service import encoding
 
 PAPER_LR: Final = 4e-5
-DEFAULT_LR: Final = 2e-4
+DEFAULT_LR: Final = 1e-4
+DEFAULT_LR_CRITIC: Final = 4e-4
 DATA_KEYS: Final = ("y0", "exemplars", "start", "goal", "world", "path_length")
 CHECKPOINT_RE: Final = re.compile(r"^checkpoint-(\d{4,})\.pt$")
 
@@ -235,24 +243,45 @@ class ExemplarGenerator(nn.Module):
     straight into an MLP (and a linear skip to the output logits), so the
     start/goal need not be dug out of a convolution. Both come from y_t, so
     the model's only input is y_t.
+
+    With ``line_prior`` (default) the output is a residual around the straight
+    joint-space line from start to goal read from those cells: row k is
+    sigmoid(logit((1 - s_k) start + s_k goal) + delta_k), s_k = k / (K - 1),
+    and the last layers start at zero, so an untrained generator proposes the
+    straight line (perturbed by the diffusion noise on the condition) and
+    training only has to learn the detours. This is not in the paper; it makes
+    training on two CPU cores practical.
     """
 
-    def __init__(self, k: int = encoding.EXEMPLAR_ROWS, width: int = 32, hidden: int = 256) -> None:
+    def __init__(self, k: int = encoding.EXEMPLAR_ROWS, width: int = 32, hidden: int = 256,
+                 line_prior: bool = True) -> None:
         super().__init__()
         self.k = int(k)
-        self.hparams = {"k": int(k), "width": int(width), "hidden": int(hidden)}
+        self.line_prior = bool(line_prior)
+        self.hparams = {"k": int(k), "width": int(width), "hidden": int(hidden), "line_prior": self.line_prior}
         out = self.k * encoding.N_JOINTS
         self.image = _ImageEncoder(width, 192)
         self.cond = nn.Sequential(nn.Linear(encoding.CONDITION_LENGTH, 128), nn.LeakyReLU(0.2),
                                   nn.Linear(128, 128), nn.LeakyReLU(0.2))
         self.head = nn.Sequential(nn.Linear(192 + 128, hidden), nn.LeakyReLU(0.2), nn.Linear(hidden, out))
         self.skip = nn.Linear(encoding.CONDITION_LENGTH, out)
+        s = torch.linspace(0.0, 1.0, self.k).reshape(1, self.k, 1) if self.k > 1 else torch.zeros(1, 1, 1)
+        self.register_buffer("s", s, persistent=False)
+        if self.line_prior:
+            for layer in (self.head[-1], self.skip):
+                nn.init.zeros_(layer.weight)
+                nn.init.zeros_(layer.bias)
 
     def forward(self, y_t: torch.Tensor) -> torch.Tensor:
         c = _condition(y_t)
         h = torch.cat([self.image(y_t), self.cond(c)], dim=1)
-        logits = self.head(h) + self.skip(c)
-        return torch.sigmoid(logits).reshape(-1, self.k, encoding.N_JOINTS)
+        logits = (self.head(h) + self.skip(c)).reshape(-1, self.k, encoding.N_JOINTS)
+        if self.line_prior:
+            start = c[:, None, : encoding.N_JOINTS]
+            goal = c[:, None, encoding.N_JOINTS:]
+            line = ((1.0 - self.s) * start + self.s * goal).clamp(1e-3, 1.0 - 1e-3)
+            logits = logits + torch.log(line) - torch.log1p(-line)
+        return torch.sigmoid(logits)
 
 
 class Critic(nn.Module):
@@ -311,13 +340,23 @@ def gradient_penalty(
 
 @dataclass
 class WGANConfig:
-    """Training settings. ``lr`` defaults to :data:`DEFAULT_LR`; the paper used :data:`PAPER_LR`."""
+    """Training settings (see the module docstring for where the defaults leave the paper).
+
+    lr: generator learning rate; lr_critic: the critic's (None = lr).
+    aux_l1_weight: weight of the supervised L1 term (0 = pure WGAN-GP).
+    t_min, t_max: training diffusion steps are drawn uniformly from [t_min, t_max];
+    inference_t: the fixed step written into the model card.
+    critic_condition: the critic sees the clean y0 ("y0") or the generator's y_t.
+    val_proposals: proposals per validation sample (for best-of-n).
+    """
 
     epochs: int = 50
     batch_size: int = 128
     lr: float = DEFAULT_LR
+    lr_critic: float | None = DEFAULT_LR_CRITIC
     betas: tuple[float, float] = (0.5, 0.9)
     n_critic: int = 5
+    critic_warmup: int = 0  # extra critic-only steps before the first generator step
     gp_lambda: float = 10.0
     aux_l1_weight: float = 1.0
     t_min: int = 1
@@ -326,6 +365,7 @@ class WGANConfig:
     k: int = encoding.EXEMPLAR_ROWS
     width: int = 32
     hidden: int = 256
+    line_prior: bool = True
     critic_condition: str = "y0"  # "y0" (clean image) or "y_t" (the generator's own input)
     seed: int = 0
     val_proposals: int = 8
@@ -344,6 +384,12 @@ class WGANConfig:
         if self.batch_size < 1 or self.n_critic < 1 or self.epochs < 0:
             raise ValueError("batch_size, n_critic must be >= 1 and epochs >= 0")
 
+    @classmethod
+    def paper(cls, **overrides: Any) -> "WGANConfig":
+        """The paper's settings: one learning rate 4e-5, no auxiliary term, no line prior."""
+        base = dict(lr=PAPER_LR, lr_critic=None, aux_l1_weight=0.0, line_prior=False)
+        return cls(**{**base, **overrides})
+
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["betas"] = list(self.betas)
@@ -361,12 +407,14 @@ _RESUMABLE_CHANGES: Final = {"epochs", "val_max_samples", "keep_checkpoints", "t
 
 def make_models(config: WGANConfig) -> tuple[ExemplarGenerator, Critic]:
     torch.manual_seed(config.seed)
-    return (ExemplarGenerator(config.k, config.width, config.hidden), Critic(config.k, config.width, config.hidden))
+    return (ExemplarGenerator(config.k, config.width, config.hidden, config.line_prior),
+            Critic(config.k, config.width, config.hidden))
 
 
 def make_optimizers(g: nn.Module, d: nn.Module, config: WGANConfig) -> tuple[torch.optim.Adam, torch.optim.Adam]:
+    lr_d = config.lr if config.lr_critic is None else config.lr_critic
     return (torch.optim.Adam(g.parameters(), lr=config.lr, betas=config.betas),
-            torch.optim.Adam(d.parameters(), lr=config.lr, betas=config.betas))
+            torch.optim.Adam(d.parameters(), lr=lr_d, betas=config.betas))
 
 
 def diffuse_batch(y0: np.ndarray, t: np.ndarray | int, rng: np.random.Generator) -> np.ndarray:
@@ -413,7 +461,7 @@ class Trainer:
         self.opt_d.step()
         self.step += 1
         out = {"critic_loss": loss_d.item(), "gradient_penalty": gp.item(), "wasserstein": (d_real - d_fake).item()}
-        if self.step % c.n_critic == 0:
+        if self.step > c.critic_warmup and (self.step - c.critic_warmup) % c.n_critic == 0:
             y_t, cond = self._batch(y0, rng)
             fake = g(y_t)
             adv = -d(cond, fake).mean()
