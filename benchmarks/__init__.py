@@ -1,0 +1,14 @@
+"""GANPlan benchmarks: scripts, not tests. Each runs as ``python -m benchmarks.<name>`` or ``ganplan bench <name>``.
+
+    collision    state / motion checks per second, exact FCL vs the fast path (one core)
+    perception   640x480 depth frame -> occupancy, p50/p95
+    request      per-request overhead: decode, perception, encoding, inference, planning
+    planner      plans/s and success at 0.1 s, share of planning time in collision checks
+    oracle       Algorithm 1 with ground-truth exemplars vs uniform RRT / RRT-Connect
+    run          all of the above
+
+Every script has ``--quick`` (a smoke-sized run), prints the machine it ran on
+and writes ``benchmarks/results/<name>[-quick].json`` and ``.md``.
+"""
+
+NAMES = ("collision", "perception", "request", "planner", "oracle")
