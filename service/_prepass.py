@@ -34,6 +34,7 @@ def prepass(
     tab_data, tab_meta, tab_geo,
     fixed_pairs, self_pairs,
     floor_z,
+    occ_sum, occ_lo, occ_v,
     need, poses,
 ):
     n = qs.shape[0]
@@ -87,6 +88,22 @@ def prepass(
             r = sr[k]
             if z - r <= floor_z:
                 need[s_i, L] = True
+            if occ_v > 0.0 and not need[s_i, L]:
+                # Occupied voxels inside the sphere's bounding box (summed-volume table): none -> clear.
+                nx = occ_sum.shape[0] - 1
+                ny = occ_sum.shape[1] - 1
+                nz = occ_sum.shape[2] - 1
+                i0 = max(int(np.floor((x - r - occ_lo[0]) / occ_v)), 0)
+                j0 = max(int(np.floor((y - r - occ_lo[1]) / occ_v)), 0)
+                k0 = max(int(np.floor((z - r - occ_lo[2]) / occ_v)), 0)
+                i1 = min(int(np.floor((x + r - occ_lo[0]) / occ_v)) + 1, nx)
+                j1 = min(int(np.floor((y + r - occ_lo[1]) / occ_v)) + 1, ny)
+                k1 = min(int(np.floor((z + r - occ_lo[2]) / occ_v)) + 1, nz)
+                if i0 < i1 and j0 < j1 and k0 < k1:
+                    cnt = (occ_sum[i1, j1, k1] - occ_sum[i0, j1, k1] - occ_sum[i1, j0, k1] - occ_sum[i1, j1, k0]
+                           + occ_sum[i0, j0, k1] + occ_sum[i0, j1, k0] + occ_sum[i1, j0, k0] - occ_sum[i0, j0, k0])
+                    if cnt > 0:
+                        need[s_i, L] = True
             for g in range(nscene):
                 if need[s_i, L]:
                     break
@@ -150,6 +167,24 @@ def prepass(
                     break
             need[s_i, col] = hit
             col += 1
+
+
+def occupancy_table(centers: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Summed-volume table of voxel occupancy: (S (nx+1, ny+1, nz+1) int32, lo (3,)).
+
+    Cell (i, j, k) spans lo + [i, i+1) * voxel_size...; S[i, j, k] counts the
+    occupied cells with indices < (i, j, k), so any box of cells is counted
+    with 8 lookups.
+    """
+    c = np.asarray(centers, float).reshape(-1, 3)
+    lo = c.min(0) - voxel_size / 2.0
+    idx = np.floor((c - lo) / voxel_size + 1e-6).astype(np.int64)
+    shape = idx.max(0) + 1
+    occ = np.zeros(shape, np.int32)
+    occ[tuple(idx.T)] = 1
+    s = np.zeros(tuple(shape + 1), np.int32)
+    s[1:, 1:, 1:] = occ.cumsum(0).cumsum(1).cumsum(2)
+    return s, lo
 
 
 def pack_grids(grids) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

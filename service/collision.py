@@ -27,7 +27,7 @@ import numpy as np
 import trimesh
 from scipy.cluster.vq import kmeans2
 
-from ._prepass import pack_grids, pack_tables, prepass
+from ._prepass import occupancy_table, pack_grids, pack_tables, prepass
 from .robot import Robot
 from .scene import Scene, VoxelOccupancy
 
@@ -385,9 +385,15 @@ class CollisionChecker:
         # Conservative distance grids of the scene for the pre-pass.
         grids = []
         prim_meshes, analytic = [], []
+        self._occ = (np.zeros((1, 1, 1), np.int32), np.zeros(3), 0.0)
+        voxels = [ob for ob in self.scene.obstacles if isinstance(ob, VoxelOccupancy) and len(ob)]
+        if len(voxels) == 1:
+            # exact sphere-box vs voxel test, no distance transform to build
+            table, lo = occupancy_table(voxels[0].centers, voxels[0].voxel_size)
+            self._occ = (table, lo, float(voxels[0].voxel_size))
         for ob in self.scene.obstacles:
             if isinstance(ob, VoxelOccupancy):
-                if len(ob):
+                if len(ob) and len(voxels) > 1:
                     grids.append(points_distance_grid(ob.centers, ob.voxel_size, ob.voxel_size * SQRT3_2))
             elif hasattr(ob, "signed_distance"):
                 analytic.append(ob)
@@ -432,7 +438,7 @@ class CollisionChecker:
             qs, p["base"], p["origins"], p["sc"], p["sr"], p["sl"],
             p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"],
             sd, sm, sg, spad, p["tab_data"], p["tab_meta"], p["tab_geo"],
-            p["fixed_pairs"], p["self_pairs"], self._floor_z, need, poses,
+            p["fixed_pairs"], p["self_pairs"], self._floor_z, *self._occ, need, poses,
         )
         if not self.fast:
             need[:] = True

@@ -108,18 +108,22 @@ def back_project(depth_m: np.ndarray, camera: Camera, stride: int = 1) -> tuple[
     """
     if depth_m.shape != (camera.height, camera.width):
         raise BadFrame(f"depth is {depth_m.shape[1]}x{depth_m.shape[0]} but the camera is {camera.width}x{camera.height}")
-    v, u = np.mgrid[0 : camera.height : stride, 0 : camera.width : stride]
-    z = depth_m[::stride, ::stride]
+    rays = _pixel_rays(camera.width, camera.height, camera.k.tobytes(), camera.pose.tobytes(), stride)
+    z = depth_m[::stride, ::stride].reshape(-1)
     ok = np.isfinite(z)
     z = z[ok].astype(np.float64)
-    u = u[ok] + 0.5
-    v = v[ok] + 0.5
-    k = camera.k
-    x = (u - k[0, 2]) * z / k[0, 0]
-    y = (v - k[1, 2]) * z / k[1, 1]
-    pts_cam = np.stack([x, y, z], axis=1)
-    r, t = camera.pose[:3, :3], camera.pose[:3, 3]
-    return pts_cam @ r.T + t, z
+    return rays[ok] * z[:, None] + camera.pose[:3, 3], z
+
+
+@functools.lru_cache(maxsize=8)
+def _pixel_rays(width: int, height: int, k_bytes: bytes, pose_bytes: bytes, stride: int) -> np.ndarray:
+    """Base-frame direction of each (strided) pixel scaled so its optical-axis component is 1: (N, 3)."""
+    k = np.frombuffer(k_bytes).reshape(3, 3)
+    pose = np.frombuffer(pose_bytes).reshape(4, 4)
+    v, u = np.mgrid[0:height:stride, 0:width:stride]
+    x = (u.reshape(-1) + 0.5 - k[0, 2]) / k[0, 0]
+    y = (v.reshape(-1) + 0.5 - k[1, 2]) / k[1, 1]
+    return np.stack([x, y, np.ones_like(x)], axis=1) @ pose[:3, :3].T
 
 
 @functools.lru_cache(maxsize=4)
@@ -135,6 +139,19 @@ def _robot_surface(robot: Robot, spacing: float = 0.03):
         fixed.append(np.unique(np.round(v, 4), axis=0))
     fixed_pts = np.concatenate(fixed)
     return links, cKDTree(fixed_pts), spacing / np.sqrt(3.0)
+
+
+def _near_query(tree: cKDTree, pts: np.ndarray, bound: float) -> np.ndarray:
+    """Nearest distances (inf beyond ``bound``), querying only points inside the tree's box grown by bound."""
+    out = np.full(len(pts), np.inf)
+    if len(pts) == 0:
+        return out
+    lo = tree.mins - bound
+    hi = tree.maxes + bound
+    inside = np.all((pts >= lo) & (pts <= hi), axis=1)
+    if inside.any():
+        out[inside], _ = tree.query(pts[inside], distance_upper_bound=bound)
+    return out
 
 
 def robot_surface_tree(robot: Robot, q: np.ndarray) -> tuple[cKDTree, cKDTree, float]:
@@ -194,8 +211,7 @@ def perceive(
         reach = float(m_hi.max()) + half_diag
         dc = np.full(len(ukey), np.inf)
         for tree in (arm_tree, fixed_tree):
-            d, _ = tree.query(ucent, distance_upper_bound=reach)
-            dc = np.minimum(dc, d)
+            dc = np.minimum(dc, _near_query(tree, ucent, reach))
         all_self = dc + half_diag <= m_lo
         no_self = dc - half_diag > m_hi
         is_self = all_self[inv]
@@ -204,8 +220,7 @@ def perceive(
             margin = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(z[cand]) + sample_err
             dmin = np.full(int(cand.sum()), np.inf)
             for tree in (arm_tree, fixed_tree):
-                d, _ = tree.query(pts[cand], distance_upper_bound=float(margin.max()))
-                dmin = np.minimum(dmin, d)
+                dmin = np.minimum(dmin, _near_query(tree, pts[cand], float(margin.max())))
             is_self[np.nonzero(cand)[0][dmin <= margin]] = True
         n_self = int(is_self.sum())
         key = key[~is_self]
@@ -226,8 +241,7 @@ def perceive(
         margin = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(zc) + sample_err
         d = np.full(len(centres), np.inf)
         for tree in (arm_tree, fixed_tree):
-            dd, _ = tree.query(centres, distance_upper_bound=float(margin.max()))
-            d = np.minimum(d, dd)
+            d = np.minimum(d, _near_query(tree, centres, float(margin.max())))
         inside = d <= margin
         n_carved = int(inside.sum())
         centres = centres[~inside]
@@ -247,9 +261,11 @@ def perceive(
 
 def _shadow(surface: np.ndarray, lo: np.ndarray, vs: float, eye: np.ndarray, settings: PerceptionSettings) -> np.ndarray:
     """Voxels behind each surface voxel (seen from ``eye``) up to the cluster's shadow depth."""
-    labels, n = ndimage.label(surface, structure=np.ones((3, 3, 3)))
     occ_idx = np.argwhere(surface)
-    lab = labels[tuple(occ_idx.T)]
+    b0 = occ_idx.min(0)
+    b1 = occ_idx.max(0) + 1
+    labels, n = ndimage.label(surface[b0[0] : b1[0], b0[1] : b1[1], b0[2] : b1[2]], structure=np.ones((3, 3, 3)))
+    lab = labels[tuple((occ_idx - b0).T)]
     # Cluster heights decide which prior applies.
     zmin = ndimage.minimum(occ_idx[:, 2], lab, index=np.arange(1, n + 1))
     zmax = ndimage.maximum(occ_idx[:, 2], lab, index=np.arange(1, n + 1))
