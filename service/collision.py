@@ -29,21 +29,13 @@ from scipy.cluster.vq import kmeans2
 
 from ._prepass import occupancy_table, pack_grids, pack_tables, prepass
 from .robot import Robot
-from .scene import Scene, VoxelOccupancy
+from .scene import Scene, VoxelOccupancy, bvh_model
 
 SQRT3_2 = np.sqrt(3.0) / 2.0
 
 
 class CollisionInputError(ValueError):
     """Malformed input to a validity query (shape, NaN)."""
-
-
-def _bvh(mesh: trimesh.Trimesh) -> fcl.BVHModel:
-    m = fcl.BVHModel()
-    m.beginModel(len(mesh.vertices), len(mesh.faces))
-    m.addSubModel(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
-    m.endModel()
-    return m
 
 
 def bounding_spheres(mesh: trimesh.Trimesh, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -253,8 +245,8 @@ def clearance_table(robot: Robot, link: int, fixed: str, step: float) -> Clearan
     q = np.zeros((len(grid), robot.dof))
     q[:, : link + 1] = grid
     poses = robot.fk(q)[:, link]
-    body = fcl.CollisionObject(_bvh(robot.link_meshes[link]), fcl.Transform())
-    other = fcl.CollisionObject(_bvh(robot.fixed_meshes[fixed]), fcl.Transform())
+    body = fcl.CollisionObject(bvh_model(robot.link_meshes[link]), fcl.Transform())
+    other = fcl.CollisionObject(bvh_model(robot.fixed_meshes[fixed]), fcl.Transform())
     dist = np.empty(len(grid))
     for i, pose in enumerate(poses):
         body.setTransform(fcl.Transform(pose[:3, :3], pose[:3, 3]))
@@ -309,7 +301,7 @@ def robot_geometry(robot: Robot) -> RobotGeometry:
         centres.append(c)
         radii.append(r)
         link.append(np.full(len(r), i))
-    fixed_objects = {name: fcl.CollisionObject(_bvh(m), fcl.Transform()) for name, m in robot.fixed_meshes.items()}
+    fixed_objects = {name: fcl.CollisionObject(bvh_model(m), fcl.Transform()) for name, m in robot.fixed_meshes.items()}
     grid_file = robot.robot_dir / "fixed_distance.npz"
     if grid_file.exists():
         fixed_covers = load_grids(grid_file)
@@ -336,7 +328,7 @@ def robot_geometry(robot: Robot) -> RobotGeometry:
     return RobotGeometry(
         packed=packed,
         robot=robot,
-        link_bvh=tuple(_bvh(m) for m in robot.link_meshes),
+        link_bvh=tuple(bvh_model(m) for m in robot.link_meshes),
         sphere_centres=np.concatenate(centres),
         sphere_radii=np.concatenate(radii),
         sphere_link=np.concatenate(link),

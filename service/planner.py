@@ -19,9 +19,10 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from enum import Enum, IntEnum
+from enum import Enum
 
 import numpy as np
+from ganplan_client.models import MoveItErrorCode
 from ompl import base as ob
 from ompl import geometric as og
 from ompl import util as ou
@@ -33,17 +34,8 @@ from .sampler import ExemplarSampler, SamplerSettings, SamplerStats
 ou.setLogLevel(ou.LOG_WARN)
 
 
-class PlanStatus(IntEnum):
-    """Outcome of a plan, with MoveIt's MoveItErrorCodes values."""
-
-    SUCCESS = 1
-    PLANNING_FAILED = -1
-    TIMED_OUT = -6
-    START_STATE_IN_COLLISION = -10
-    GOAL_IN_COLLISION = -12
-    INVALID_ROBOT_STATE = -17
-    START_STATE_INVALID = -26
-    GOAL_STATE_INVALID = -27
+# The outcome of a plan is MoveIt's error code, the same enum the wire carries.
+PlanStatus = MoveItErrorCode
 
 
 class PlannerKind(str, Enum):

@@ -242,7 +242,8 @@ Primitive = Union[Box, Sphere, Capsule, Cylinder, MeshObstacle]
 Obstacle = Union[Box, Sphere, Capsule, Cylinder, MeshObstacle, VoxelOccupancy]
 
 
-def _bvh_of(mesh: trimesh.Trimesh) -> fcl.BVHModel:
+def bvh_model(mesh: trimesh.Trimesh) -> fcl.BVHModel:
+    """An FCL BVH (triangle soup) of a mesh."""
     bvh = fcl.BVHModel()
     bvh.beginModel(len(mesh.vertices), len(mesh.faces))
     bvh.addSubModel(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
@@ -283,7 +284,7 @@ class Scene:
             elif isinstance(ob, Box):
                 objs.append(fcl.CollisionObject(ob.fcl_geometry(), _fcl_transform(ob.pose)))
             else:
-                objs.append(fcl.CollisionObject(_bvh_of(ob.mesh()), fcl.Transform()))
+                objs.append(fcl.CollisionObject(bvh_model(ob.mesh()), fcl.Transform()))
         if self.floor_z is not None:
             slab = fcl.Box(20.0, 20.0, 1.0)
             objs.append(fcl.CollisionObject(slab, fcl.Transform(np.array([0.0, 0.0, self.floor_z - 0.5]))))
