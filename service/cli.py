@@ -1,9 +1,9 @@
 """``ganplan``: the command line.
 
     ganplan serve   run the HTTP service (uvicorn + service.api.app.create_app)
-    ganplan plan    plan one request from files            (service.cli_plan.main)
-    ganplan bench   request-overhead / planning benchmark   (service.cli_bench.main)
-    ganplan check   check a model file against the robot    (service.cli_check.main)
+    ganplan plan    plan one problem file (scene or frame)   (service.cli_plan.main)
+    ganplan bench   run a benchmark under benchmarks/        (service.cli_bench.main)
+    ganplan check   robot, collision and model-card checks   (service.cli_check.main)
 
 ``serve`` options default to the ``GANPLAN_*`` environment (see
 ``service.api.settings.Settings``); an option given on the command line wins.
@@ -20,9 +20,9 @@ import sys
 from typing import Sequence
 
 _DELEGATED = {
-    "plan": ("service.cli_plan", "plan one request from an .npz frame or JSON file and print the result"),
-    "bench": ("service.cli_bench", "benchmark request overhead (decode, perception, encoding, inference, planning)"),
-    "check": ("service.cli_check", "check a model file and its card against the robot"),
+    "plan": ("service.cli_plan", "plan one problem from a JSON file (scene or RGB-D frame) and print the result"),
+    "bench": ("service.cli_bench", "run a benchmark: collision, perception, request, planner, oracle or all"),
+    "check": ("service.cli_check", "check the robot, collision checking (exact vs fast) and the model card"),
 }
 
 # option -> (Settings field, type, help)

@@ -1,0 +1,187 @@
+"""State and motion checks per second: exact FCL vs the fast path, against Baxter's full collision meshes, one core.
+
+Scenes: ``none`` (the arm vs itself and the fixed bodies only), ``world`` (a
+person, a table and a box from ``trainer.worlds`` plus the floor: analytic
+primitives, the ground-truth case) and ``perceived`` (the occupancy that
+perception makes of ``examples/sample_frame.npz``: voxels plus the floor, the
+service's case).
+
+State sets: ``uniform`` (uniform in the joint limits) and ``planner`` (the
+states RRT-Connect actually checks while planning in that scene: tree
+extensions and motion checks, so mostly near obstacles and the robot).
+
+For each: exact FCL states/s (``CollisionChecker(fast=False)``), fast path
+states/s in batches of 256 and one state per call (what OMPL's validity
+checker does), the fraction of states that still reach FCL, and how many
+verdicts differ between the two (must be 0). Motion checks: segments of
+0.6 rad (the planners' range) from valid states at the planners' resolution.
+
+    python -m benchmarks.collision [--quick] [--scenes world,perceived]
+"""
+
+from __future__ import annotations
+
+from benchmarks._common import UsageError, finish, machine_info, md_table, parser, progress, run_main, single_core
+
+SCENES = ("none", "world", "perceived")
+
+
+def _perceived_scene(robot):
+    import json
+    from pathlib import Path
+
+    import numpy as np
+
+    from service.camera import Camera
+    from service.perception import perceive
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "sample_frame.npz"
+    with np.load(path, allow_pickle=False) as f:
+        depth, start, camera = f["depth"], f["start"], Camera.from_dict(json.loads(str(f["camera"])))
+    seen = perceive(depth, camera, robot, start)
+    return seen.scene(), f"perception of examples/sample_frame.npz: {len(seen.occupancy)} voxels of " \
+                         f"{seen.occupancy.voxel_size * 100:.0f} cm + floor"
+
+
+def _planner_states(robot, checker, rng, n_plans: int, budget: float, cap: int, args):
+    """States RRT-Connect (uniform) checks while planning between random valid states in this scene."""
+    import numpy as np
+
+    from service.cli_check import motion_pairs
+    from service.planner import PlannerKind, PlanningProblem, PlanSettings, SamplerKind, plan
+
+    recorded: list = []
+    original = checker.check
+
+    def recording(qs):
+        recorded.append(np.array(qs, float).reshape(-1, robot.dof))
+        return original(qs)
+
+    ends = [q for q, _ in motion_pairs(robot, checker, rng, 2 * n_plans)]
+    checker.check = recording
+    try:
+        settings = PlanSettings(planner=PlannerKind.RRTCONNECT, sampler=SamplerKind.UNIFORM, time_limit=budget,
+                                simplify=True, time_parameterize=False)
+        for i in progress(range(n_plans), args, "collecting planner states"):
+            plan(PlanningProblem(ends[2 * i], ends[2 * i + 1], checker), settings, rng)
+    finally:
+        del checker.check  # back to the class's method
+    qs = np.concatenate(recorded) if recorded else np.zeros((0, robot.dof))
+    if len(qs) > cap:
+        qs = qs[rng.choice(len(qs), cap, replace=False)]
+    return qs
+
+
+def _measure(robot, fast, exact, qs, n_exact: int, n_single: int):
+    import time
+
+    import numpy as np
+
+    from service.cli_check import states_per_second
+
+    fast_rate, fast_v, reached = states_per_second(fast, qs)
+    t = time.perf_counter()
+    for q in qs[:n_single]:
+        fast.is_valid(q)
+    single_rate = min(n_single, len(qs)) / max(time.perf_counter() - t, 1e-12)
+    sub = qs[:n_exact]
+    exact_rate, exact_v, _ = states_per_second(exact, sub)
+    return {
+        "states": len(qs), "exact_states": len(sub), "valid_fraction": float(fast_v.mean()),
+        "exact_per_s": exact_rate, "fast_batch_per_s": fast_rate, "fast_single_per_s": single_rate,
+        "reached_fcl_fraction": reached, "speedup_batch": fast_rate / exact_rate,
+        "verdict_mismatches": int((exact_v != fast_v[: len(sub)]).sum()),
+    }
+
+
+def _body(argv: list[str]) -> int:
+    p = parser("collision", __doc__.split("\n\n")[0])
+    p.add_argument("--scenes", default=",".join(SCENES), help="comma-separated subset of " + ", ".join(SCENES))
+    p.add_argument("--states", type=int, default=None, help="states per set for the fast path "
+                                                            "(default 20000, quick 2000)")
+    p.add_argument("--exact-states", type=int, default=None, help="states per set for exact FCL "
+                                                                  "(default 2000, quick 200)")
+    p.add_argument("--motions", type=int, default=None, help="motion checks per scene (default 300, quick 30)")
+    p.add_argument("--no-pin", action="store_true", help="do not bind the process to one CPU")
+    args = p.parse_args(argv)
+    scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
+    bad = [s for s in scenes if s not in SCENES]
+    if bad or not scenes:
+        raise UsageError(f"--scenes: unknown scene {bad[0] if bad else '(none given)'}; choose from {', '.join(SCENES)}")
+    n_fast = args.states or (2000 if args.quick else 20000)
+    n_exact = args.exact_states or (200 if args.quick else 2000)
+    n_motions = args.motions or (30 if args.quick else 300)
+    if min(n_fast, n_exact, n_motions) < 1:
+        raise UsageError("--states, --exact-states and --motions must be >= 1")
+    cpu = single_core(pin=not args.no_pin)
+
+    import time
+
+    import numpy as np
+
+    from service.cli_check import motion_pairs, motions_per_second, sample_scene
+    from service.collision import CollisionChecker
+    from service.planner import DEFAULT_MOTION_RESOLUTION
+    from service.robot import load_robot
+    from service.scene import Scene
+
+    info = machine_info()
+    info["pinned_cpu"] = cpu
+    robot = load_robot()
+    rng = np.random.default_rng(args.seed)
+    results: dict = {"robot_triangles": int(sum(len(m.faces) for m in robot.link_meshes)), "scenes": {}}
+    rows, motion_rows = [], []
+    for name in progress(scenes, args, "scenes"):
+        if name == "none":
+            scene, described = Scene(), "no obstacles: the arm vs itself and the fixed bodies"
+        elif name == "world":
+            scene, described = sample_scene(robot)
+        else:
+            scene, described = _perceived_scene(robot)
+        t = time.perf_counter()
+        fast = CollisionChecker(robot, scene, fast=True)
+        build = time.perf_counter() - t
+        # The exact checker never uses the pre-pass grids: a coarse pitch saves building them.
+        exact = CollisionChecker(robot, scene, fast=False, scene_pitch=0.2)
+        warm = robot.sample_uniform(rng, 8)
+        fast.check(warm)
+        exact.check(warm)
+        entry: dict = {"description": described, "fast_checker_build_s": build, "sets": {}}
+        sets = {"uniform": robot.sample_uniform(rng, n_fast)}
+        if name != "none":
+            sets["planner"] = _planner_states(robot, fast, rng, 3 if args.quick else 12, 0.2 if args.quick else 0.5,
+                                              n_fast, args)
+        for set_name, qs in sets.items():
+            m = _measure(robot, fast, exact, qs, n_exact, min(len(qs), 500 if args.quick else 3000))
+            entry["sets"][set_name] = m
+            rows.append((name, set_name, m["states"], f"{100 * m['valid_fraction']:.0f}%", m["exact_per_s"],
+                         m["fast_batch_per_s"], m["fast_single_per_s"], f"{100 * m['reached_fcl_fraction']:.0f}%",
+                         f"{m['speedup_batch']:.1f}x", f"{m['verdict_mismatches']}/{m['exact_states']}"))
+        pairs = motion_pairs(robot, fast, rng, n_motions)
+        f_rate, f_ok = motions_per_second(fast, pairs, DEFAULT_MOTION_RESOLUTION)
+        n_ex = max(1, n_motions // 5)
+        e_rate, _ = motions_per_second(exact, pairs[:n_ex], DEFAULT_MOTION_RESOLUTION)
+        entry["motions"] = {"n": len(pairs), "n_exact": n_ex, "length_rad": 0.6,
+                            "resolution_rad": DEFAULT_MOTION_RESOLUTION, "valid_fraction": f_ok,
+                            "fast_per_s": f_rate, "exact_per_s": e_rate}
+        motion_rows.append((name, len(pairs), f"{100 * f_ok:.0f}%", e_rate, f_rate))
+        results["scenes"][name] = entry
+
+    md = [f"Robot: Baxter right arm, {results['robot_triangles']:,} collision-mesh triangles on the moving bodies; "
+          f"one core{f' (pinned to CPU {cpu})' if cpu is not None else ''}, NUMBA/OMP threads 1.", ""]
+    for name, entry in results["scenes"].items():
+        md.append(f"- `{name}`: {entry['description']} (fast checker built in {entry['fast_checker_build_s']:.2f} s)")
+    md += ["", "State checks (states/s; exact on the first exact-states of each set):", "",
+           md_table(("scene", "states", "n", "valid", "exact FCL", "fast, batch 256", "fast, 1 per call",
+                     "reach FCL", "speed-up", "mismatches"), rows),
+           "", f"Motion checks (0.6 rad segments from valid states, every {DEFAULT_MOTION_RESOLUTION} rad; motions/s):",
+           "", md_table(("scene", "motions", "free", "exact FCL", "fast path"), motion_rows)]
+    return finish("collision", args, info, results, "\n".join(md))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main("collision", _body, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

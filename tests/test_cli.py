@@ -1,0 +1,202 @@
+"""The ``ganplan`` command line: check, plan (scene and frame files, every bad-input class), bench.
+
+Bad input must be one line on stderr and exit status 2, never a traceback.
+The slow parts run once each through the real entry point (a subprocess);
+the bad-input cases call ``main`` in-process (the robot is loaded once).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "examples"
+SCENE_FILE = EXAMPLES / "problem_scene.json"
+FRAME_FILE = EXAMPLES / "problem_frame.json"
+CODES = {"SUCCESS", "PLANNING_FAILED", "TIMED_OUT", "START_STATE_IN_COLLISION", "GOAL_IN_COLLISION"}
+ZEROS = [0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0]
+
+
+def ganplan(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    exe = Path(sys.executable).with_name("ganplan")
+    cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "service.cli"]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env.pop("GANPLAN_DEBUG", None)
+    return subprocess.run([*cmd, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def one_line_error(stderr: str, prefix: str) -> str:
+    lines = [ln for ln in stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, stderr
+    assert lines[0].startswith(prefix), stderr
+    assert "Traceback" not in stderr
+    return lines[0]
+
+
+# ----------------------------------------------------------------------------- check
+
+
+def test_check_exits_0_and_prints_states_per_second():
+    r = ganplan("check", "--states", "400", "--exact-states", "40", "--motions", "10")
+    assert r.returncode == 0, r.stdout + r.stderr
+    out = r.stdout
+    assert "states/s" in out and "motions/s" in out
+    assert "self-collision-free" in out and "right_w2" in out
+    assert "equal exact FCL on 40/40" in out
+    assert "K=" in out and out.rstrip().endswith("OK")
+
+
+def test_check_bad_option_is_one_line():
+    from service.cli_check import main
+
+    import io
+    from contextlib import redirect_stderr
+
+    err = io.StringIO()
+    with redirect_stderr(err):
+        assert main(["--states", "0"]) == 2
+    one_line_error(err.getvalue(), "ganplan check:")
+
+
+# ----------------------------------------------------------------------------- plan
+
+
+def test_plan_scene_uniform_json():
+    r = ganplan("plan", str(SCENE_FILE.relative_to(ROOT)), "--sampler", "uniform", "--json")
+    assert r.returncode in (0, 1), r.stderr
+    body = json.loads(r.stdout)
+    assert body["error_code"]["name"] in CODES
+    assert (r.returncode == 0) == (body["error_code"]["name"] == "SUCCESS")
+    if body["error_code"]["name"] == "SUCCESS":
+        pts = body["trajectory"]["points"]
+        assert len(pts) >= 2 and len(pts[0]["positions"]) == 7
+        assert body["path_length"] > 0 and body["planning_time"] <= 1.0 + 0.1
+
+
+def test_plan_frame_uniform_json(capsys):
+    from service.cli_plan import main
+
+    rc = main([str(FRAME_FILE), "--sampler", "uniform", "--planner", "rrtconnect", "--time", "1", "--json"])
+    out = capsys.readouterr()
+    assert rc in (0, 1), out.err
+    body = json.loads(out.out)
+    assert body["error_code"]["name"] in CODES
+    assert body["stats"]["occupied_voxels"] > 0 and "perception" in body["timings"]
+
+
+def test_plan_text_output_on_a_tiny_scene(tmp_path, capsys):
+    from service.cli_plan import main
+
+    f = tmp_path / "p.json"
+    f.write_text(json.dumps({"scene": [], "start": ZEROS, "goal": [0.3] + ZEROS[1:], "planner": "rrtconnect",
+                             "sampler": "uniform", "time": 1.0}))
+    assert main([str(f)]) == 0
+    out = capsys.readouterr().out
+    assert "SUCCESS" in out and "waypoints" in out and "path length" in out
+
+
+def _write(tmp_path: Path, content) -> Path:
+    f = tmp_path / "problem.json"
+    f.write_text(content if isinstance(content, str) else json.dumps(content))
+    return f
+
+
+BASE = {"scene": [], "start": ZEROS, "goal": ZEROS, "sampler": "uniform"}
+BAD = {
+    "no such file": (None, "no such file"),
+    "a directory": ("DIR", "directory"),
+    "bad JSON": ('{"start": [0, 0,', "not valid JSON"),
+    "not an object": ("[1, 2]", "JSON object"),
+    "missing goal": ({k: v for k, v in BASE.items() if k != "goal"}, "missing field 'goal'"),
+    "missing scene and frame": ({"start": ZEROS, "goal": ZEROS}, "either 'scene'"),
+    "scene and frame": ({**BASE, "frame": "x.npz"}, "not both"),
+    "joint out of limits": ({**BASE, "goal": [5.0] + ZEROS[1:]}, "outside"),
+    "six joints": ({**BASE, "start": ZEROS[:6]}, "7"),
+    "NaN joint": ('{"scene": [], "start": [NaN, 0, 0, 0.5, 0, 0, 0], "goal": [0, 0, 0, 0.5, 0, 0, 0]}', "NaN"),
+    "unknown joint name": ({**BASE, "goal": {"name": ["a"] * 7, "position": ZEROS}}, "joint names"),
+    "string joint": ({**BASE, "start": ["x"] + ZEROS[1:]}, "finite number"),
+    "unknown field": ({**BASE, "tiem": 1.0}, "unknown field 'tiem'"),
+    "bad planner": ({**BASE, "planner": "prm"}, "planner must be one of"),
+    "negative time": ({**BASE, "time": -1}, "time must be positive"),
+    "bad primitive type": ({**BASE, "scene": [{"type": "cone"}]}, "scene[0].type"),
+    "box without size": ({**BASE, "scene": [{"type": "box"}]}, "needs 'size'"),
+    "negative radius": ({**BASE, "scene": [{"type": "sphere", "radius": -1}]}, "radius must be positive"),
+    "bad quaternion": ({**BASE, "scene": [{"type": "sphere", "radius": 0.1, "pose": {"orientation": [1, 1, 1, 1]}}]},
+                       "unit quaternion"),
+    "missing frame file": ({**{k: v for k, v in BASE.items() if k != "scene"}, "frame": "nothere.npz"}, "cannot read"),
+    "frame not an npz": ({**{k: v for k, v in BASE.items() if k != "scene"}, "frame": "problem.json"}, "not a readable"),
+    "bad camera": ({**BASE, "camera": {"width": 640}}, "camera"),
+    "bad seed": ({**BASE, "seed": -3}, "seed"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD), ids=list(BAD))
+def test_plan_bad_input_is_one_line_and_exit_2(case, tmp_path, capsys):
+    from service.cli_plan import main
+
+    content, expected = BAD[case]
+    if content is None:
+        path = tmp_path / "missing.json"
+    elif content == "DIR":
+        path = tmp_path
+    else:
+        path = _write(tmp_path, content)
+    rc = main([str(path)])
+    out = capsys.readouterr()
+    assert rc == 2, out
+    line = one_line_error(out.err, "ganplan plan:")
+    assert expected in line
+    assert out.out == ""
+
+
+@pytest.mark.parametrize("argv", [["--time", "0"], ["--sampler", "magic"], ["--seed", "-1"], ["--bogus"], []])
+def test_plan_bad_options_are_one_line(argv, capsys):
+    from service.cli_plan import main
+
+    assert main([*argv, str(SCENE_FILE)] if argv and argv[0] != "--bogus" else argv) == 2
+    one_line_error(capsys.readouterr().err, "ganplan plan:")
+
+
+def test_plan_learned_scene_without_renderer_says_use_uniform(tmp_path, capsys, monkeypatch):
+    from service.cli_plan import main
+
+    monkeypatch.setitem(sys.modules, "trainer.render", None)  # import fails as if [train] were missing
+    rc = main([str(_write(tmp_path, {**BASE, "sampler": "learned"}))])
+    line = one_line_error(capsys.readouterr().err, "ganplan plan:")
+    assert rc == 2 and "--sampler uniform" in line
+
+
+def test_plan_bad_input_through_the_entry_point(tmp_path):
+    r = ganplan("plan", str(_write(tmp_path, {**BASE, "goal": [9.0] + ZEROS[1:]})))
+    assert r.returncode == 2
+    assert "right_s0" in one_line_error(r.stderr, "ganplan plan:")
+
+
+# ----------------------------------------------------------------------------- bench
+
+
+def test_bench_collision_quick(tmp_path):
+    r = ganplan("bench", "collision", "--quick", "--out", str(tmp_path), "--no-progress")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "machine:" in r.stdout and "states" in r.stdout
+    doc = json.loads((tmp_path / "collision-quick.json").read_text())
+    assert doc["machine"]["cpu"] and doc["machine"]["python"]
+    for scene in doc["results"]["scenes"].values():
+        for s in scene["sets"].values():
+            assert s["verdict_mismatches"] == 0 and s["exact_per_s"] > 0 and s["fast_batch_per_s"] > 0
+        assert scene["motions"]["fast_per_s"] > 0
+    assert (tmp_path / "collision-quick.md").is_file()
+
+
+@pytest.mark.parametrize("argv", [[], ["nope"], ["collision", "--scenes", "moon"], ["oracle", "--budgets", "x"]])
+def test_bench_bad_input_is_one_line(argv, capsys):
+    from service.cli_bench import main
+
+    assert main(argv) == 2
+    one_line_error(capsys.readouterr().err, "ganplan bench")
