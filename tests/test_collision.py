@@ -1,0 +1,322 @@
+"""service.collision with real FCL: scene contacts, self-collision, fast path == exact FCL, motions, bad input."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+
+from service.collision import CollisionChecker, CollisionInputError
+from service.scene import Box, Capsule, Cylinder, MeshObstacle, Scene, Sphere, VoxelOccupancy, translation
+
+from .engine_helpers import direct_robot_hits, empty_checker, free_states, link_points, robot, sphere_centres
+
+# An extended arm (forearm and wrist in front of the robot) and the same arm folded up and back.
+EXTENDED = np.array([0.0, -0.5, 0.0, 0.5, 0.0, 0.5, 0.0])
+FOLDED = np.array([0.0, -1.2, 0.0, 2.5, 0.0, -1.0, 0.0])
+
+
+@pytest.fixture(scope="module")
+def empty():
+    return empty_checker()
+
+
+@pytest.fixture(scope="module")
+def forearm_box():
+    """A 10 cm box where the extended arm's lower forearm is."""
+    return Box((0.1, 0.1, 0.1), translation(link_points(EXTENDED, 5).mean(0)))
+
+
+# ----------------------------------------------------------------------------- scene contacts
+
+
+@pytest.mark.parametrize("fast", [True, False], ids=["fast", "exact"])
+def test_arm_through_a_box_collides_and_folded_arm_is_free(forearm_box, fast):
+    r = robot()
+    checker = CollisionChecker(r, Scene((forearm_box,)), fast=fast)
+    assert empty_checker(fast).check(np.array([EXTENDED, FOLDED])).all()  # both free without the box
+    assert not checker.is_valid(EXTENDED)
+    assert checker.is_valid(FOLDED)
+    np.testing.assert_array_equal(checker.check(np.array([EXTENDED, FOLDED, EXTENDED])), [False, True, False])
+
+
+def test_box_moved_away_frees_the_extended_arm(forearm_box):
+    far = Box(forearm_box.size, translation(forearm_box.pose[:3, 3] + [0.0, 0.0, 0.6]))
+    assert CollisionChecker(robot(), Scene((far,))).is_valid(EXTENDED)
+    assert CollisionChecker(robot(), Scene((far,)), fast=False).is_valid(EXTENDED)
+
+
+def test_every_primitive_kind_is_hit_where_the_wrist_is():
+    q = EXTENDED
+    c = link_points(q, 6).mean(0)
+    obstacles = [
+        Box((0.05, 0.05, 0.05), translation(c)),
+        Sphere(0.03, translation(c)),
+        Capsule(0.02, 0.05, translation(c)),
+        Cylinder(0.02, 0.05, translation(c)),
+        MeshObstacle(trimesh.creation.icosphere(1, 0.03).vertices, trimesh.creation.icosphere(1, 0.03).faces,
+                     translation(c)),
+        VoxelOccupancy(np.array([c]), 0.03),
+    ]
+    for ob in obstacles:
+        for fast in (True, False):
+            assert not CollisionChecker(robot(), Scene((ob,)), fast=fast).is_valid(q), (type(ob).__name__, fast)
+        moved = Scene((Box((0.05, 0.05, 0.05), translation(c + [0.0, 0.0, 0.8])),))
+        assert CollisionChecker(robot(), moved).is_valid(q)
+
+
+def test_floor_collides_only_below_the_lowest_link():
+    q = EXTENDED
+    lowest = min(link_points(q, i)[:, 2].min() for i in range(7))
+    assert not CollisionChecker(robot(), Scene(floor_z=lowest + 0.02)).is_valid(q)
+    assert not CollisionChecker(robot(), Scene(floor_z=lowest + 0.02), fast=False).is_valid(q)
+    assert CollisionChecker(robot(), Scene(floor_z=lowest - 0.02)).is_valid(q)
+    assert CollisionChecker(robot(), Scene(floor_z=lowest - 0.02), fast=False).is_valid(q)
+
+
+# ----------------------------------------------------------------------------- self-collision
+
+
+def test_wrist_hitting_shoulder_or_torso_is_invalid_and_fcl_agrees(empty):
+    """Search random states for ones where the wrist touches the torso or a shoulder body; FCL says so directly."""
+    r = robot()
+    exact = empty_checker(fast=False)
+    rng = np.random.default_rng(11)
+    qs = r.sample_uniform(rng, 3000)
+    invalid = qs[~empty.check(qs)]
+    assert len(invalid) > 100
+    wrist_cases = []
+    for q in invalid:
+        hits = direct_robot_hits(q)
+        assert hits, "the checker says invalid but no FCL pair collides"
+        if any(i == 6 and other in ("fixed_torso", 0, 1) for i, other in hits):
+            wrist_cases.append(q)
+        if len(wrist_cases) == 3:
+            break
+    assert len(wrist_cases) == 3
+    assert not exact.check(np.array(wrist_cases)).any()
+
+
+def test_arm_against_itself_alone_is_checked():
+    """A state where only arm-arm pairs touch (no fixed body, no scene) is still invalid."""
+    r = robot()
+    rng = np.random.default_rng(5)
+    found = None
+    empty = empty_checker()
+    for _ in range(10):
+        qs = r.sample_uniform(rng, 2000)
+        for q in qs[~empty.check(qs)]:
+            hits = direct_robot_hits(q)
+            if hits and all(isinstance(other, (int, np.integer)) for _, other in hits):
+                found = q
+                break
+        if found is not None:
+            break
+    assert found is not None, "no purely self-colliding state found"
+    assert not empty.is_valid(found)
+    assert not empty_checker(fast=False).is_valid(found)
+
+
+def test_checker_and_direct_fcl_agree_on_random_states(empty):
+    r = robot()
+    rng = np.random.default_rng(21)
+    qs = r.sample_uniform(rng, 400)
+    verdict = empty.check(qs)
+    assert 20 < (~verdict).sum() < 380
+    for q, ok in zip(qs, verdict):
+        assert (len(direct_robot_hits(q)) == 0) == ok
+
+
+def test_self_collision_free_fraction_is_well_above_eight_percent(empty):
+    qs = robot().sample_uniform(np.random.default_rng(2024), 5000)
+    frac = float(empty.check(qs).mean())
+    print(f"\nself-collision-free fraction of uniform random states: {frac:.3f} (n=5000)")
+    assert frac > 0.5, frac
+
+
+# ----------------------------------------------------------------------------- fast == exact
+
+
+def _near_states(rng, distance_fn, n_near=3000, n_random=1000, batch=6000):
+    """States with some bounding sphere within 10 cm of the obstacles (by ``distance_fn``), plus random ones."""
+    r = robot()
+    near, rand = [], []
+    while sum(map(len, near)) < n_near or sum(map(len, rand)) < n_random:
+        qs = r.sample_uniform(rng, batch)
+        c, rad = sphere_centres(qs)
+        d = (distance_fn(c.reshape(-1, 3)).reshape(c.shape[:2]) - rad).min(axis=1)
+        near.append(qs[d < 0.10])
+        rand.append(qs[d >= 0.10])
+    return np.concatenate([np.concatenate(near)[:n_near], np.concatenate(rand)[:n_random]])
+
+
+def _primitive_scene(rng):
+    anchors = free_states(rng, 5)
+    at = [link_points(q, link).mean(0) for q, link in zip(anchors, (6, 5, 4, 3, 6))]
+    ico = trimesh.creation.icosphere(1, 0.07)
+    rot = trimesh.transformations.random_rotation_matrix(rng.random(3))
+    pose = rot.copy()
+    pose[:3, 3] = at[2]
+    obstacles = (
+        Box((0.15, 0.1, 0.2), translation(at[0])),
+        Sphere(0.08, translation(at[1])),
+        Capsule(0.05, 0.3, pose),
+        Cylinder(0.06, 0.25, translation(at[3])),
+        MeshObstacle(ico.vertices, ico.faces, translation(at[4])),
+    )
+
+    def dist(p):
+        d = np.min([ob.signed_distance(p) for ob in obstacles[:4]], axis=0)
+        return np.minimum(d, np.linalg.norm(p - at[4], axis=1) - 0.07)
+
+    return Scene(obstacles), dist
+
+
+def _voxel_scene(rng):
+    v = 0.03
+    anchors = free_states(rng, 3)
+    centres = []
+    for q in anchors:
+        c = np.round(link_points(q, 5).mean(0) / v) * v
+        block = np.stack(np.meshgrid(*[np.arange(-3, 4)] * 3, indexing="ij"), -1).reshape(-1, 3) * v + c
+        centres.append(block[rng.random(len(block)) < 0.5])  # irregular: holes and ragged columns
+    centres = np.unique(np.round(np.concatenate(centres) + 0.0071, 6), axis=0)  # off the origin lattice
+    tree = cKDTree(centres)
+
+    def dist(p):
+        return tree.query(p)[0] - v * np.sqrt(3) / 2
+
+    return Scene((VoxelOccupancy(centres, v),)), dist
+
+
+def _floor_scene(rng):
+    anchor = free_states(rng, 1)[0]
+    box = Box((0.2, 0.2, 0.2), translation(link_points(anchor, 6).mean(0)))
+    floor = -0.35
+
+    def dist(p):
+        return np.minimum(p[:, 2] - floor, box.signed_distance(p))
+
+    return Scene((box,), floor_z=floor), dist
+
+
+@pytest.mark.parametrize("make", [_primitive_scene, _voxel_scene, _floor_scene], ids=["primitives", "voxels", "floor"])
+def test_fast_path_equals_exact_fcl_near_obstacles(make):
+    rng = np.random.default_rng(99)
+    scene, dist = make(rng)
+    qs = _near_states(rng, dist)
+    assert len(qs) >= 4000
+    fast = CollisionChecker(robot(), scene)
+    exact = CollisionChecker(robot(), scene, fast=False)
+    vf = fast.check(qs)
+    ve = exact.check(qs)
+    mismatch = np.nonzero(vf != ve)[0]
+    assert len(mismatch) == 0, f"{len(mismatch)} verdicts differ, e.g. state {qs[mismatch[0]].tolist()}"
+    # both verdicts are well represented and the fast path really skipped FCL work
+    assert 0.1 < ve.mean() < 0.9, ve.mean()
+    assert fast.stats.exact_states < 0.9 * len(qs)
+    assert fast.stats.fcl_calls < exact.stats.fcl_calls
+    print(f"\n{make.__name__}: {len(qs)} states, {ve.mean():.2f} free, fast path sent "
+          f"{fast.stats.exact_states} states to FCL")
+
+
+# ----------------------------------------------------------------------------- motions and paths
+
+
+def _thin_plate_problem():
+    """A 6 mm plate across the wrist's path halfway along a right_s0 sweep."""
+    q0 = np.array([-0.3, -0.5, 0.0, 0.5, 0.0, 0.5, 0.0])
+    q1 = q0.copy()
+    q1[0] = 0.3
+    mid = 0.5 * (q0 + q1)
+    c = link_points(mid, 6).mean(0)
+    eps = 1e-3
+    a, b = q0.copy(), q0.copy()
+    a[0], b[0] = -eps, eps
+    tangent = link_points(b, 6).mean(0) - link_points(a, 6).mean(0)
+    x = tangent / np.linalg.norm(tangent)
+    y = np.cross([0.0, 0.0, 1.0], x)
+    y /= np.linalg.norm(y)
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = x, y, np.cross(x, y), c
+    return q0, q1, mid, Scene((Box((0.006, 0.06, 0.06), pose),))
+
+
+@pytest.mark.parametrize("fast", [True, False], ids=["fast", "exact"])
+def test_motion_valid_finds_a_thin_obstacle_mid_segment(fast):
+    q0, q1, mid, scene = _thin_plate_problem()
+    checker = CollisionChecker(robot(), scene, fast=fast)
+    assert checker.is_valid(q0) and checker.is_valid(q1)
+    assert not checker.is_valid(mid)
+    assert not checker.motion_valid(q0, q1, 0.01)
+    assert not checker.motion_valid(q1, q0, 0.01)
+    # a step as long as the segment checks only the end state and misses the plate
+    assert checker.motion_valid(q0, q1, 0.6)
+    # the contact is one interval in the middle; the segment up to it is free
+    ts = np.linspace(0.0, 1.0, 301)
+    ok = CollisionChecker(robot(), scene, fast=False).check(q0 + ts[:, None] * (q1 - q0))
+    bad = np.nonzero(~ok)[0]
+    assert len(bad) and np.all(np.diff(bad) == 1) and 0.2 < ts[bad[0]] < 0.5 < ts[bad[-1]] < 0.8
+    assert checker.motion_valid(q0, q0 + ts[bad[0] - 1] * (q1 - q0), 0.01)
+    assert checker.motion_valid(q1, q0 + ts[bad[-1] + 1] * (q1 - q0), 0.01)
+
+
+def test_path_valid_batches_and_deadline():
+    q0, q1, mid, scene = _thin_plate_problem()
+    checker = CollisionChecker(robot(), scene)
+    detour = mid + np.array([0.0, -0.6, 0.0, 0.0, 0.0, 0.0, 0.0])  # lift the arm over the plate
+    assert checker.is_valid(detour)
+    assert checker.path_valid(np.array([q0, detour, q1]), 0.01) is True
+    assert checker.path_valid(np.array([q0, q1]), 0.01) is False
+    assert checker.path_valid(np.array([q0, q1]), 0.01, deadline=time.perf_counter() - 1.0) is None
+    assert checker.path_valid(np.array([q0, detour, q1]), 0.01, deadline=time.perf_counter() + 60.0) is True
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize(
+    "qs",
+    [np.zeros((3, 6)), np.zeros((2, 3, 7)), np.zeros(6), np.zeros((0, 8)), np.zeros((4, 8))],
+    ids=["N6", "3d", "len6", "empty8", "N8"],
+)
+def test_check_wrong_shape_raises(empty, qs):
+    with pytest.raises(CollisionInputError):
+        empty.check(qs)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_check_non_finite_raises(empty, bad):
+    qs = np.zeros((3, 7))
+    qs[1, 2] = bad
+    with pytest.raises(CollisionInputError):
+        empty.check(qs)
+    with pytest.raises(CollisionInputError):
+        empty.is_valid(qs[1])
+
+
+def test_motion_valid_non_finite_state_raises_typed_error(empty):
+    q = np.full(7, np.nan)
+    with pytest.raises(CollisionInputError):
+        empty.motion_valid(EXTENDED, q, 0.01)
+    with pytest.raises(CollisionInputError):
+        empty.path_valid(np.array([EXTENDED, q]), 0.01)
+
+
+@pytest.mark.parametrize("resolution", [0.0, -0.01, np.nan])
+def test_non_positive_resolution_raises_typed_error(empty, resolution):
+    # A negative resolution must not silently turn into "check the end state only".
+    with pytest.raises(CollisionInputError):
+        empty.motion_valid(EXTENDED, FOLDED, resolution)
+    with pytest.raises(CollisionInputError):
+        empty.path_valid(np.array([EXTENDED, FOLDED]), resolution)
+
+
+def test_path_valid_wrong_shape_raises_typed_error(empty):
+    with pytest.raises(CollisionInputError):
+        empty.path_valid(EXTENDED, 0.01)  # one state, not an (M, 7) path
+    with pytest.raises(CollisionInputError):
+        empty.path_valid(np.zeros((3, 6)), 0.01)

@@ -1,0 +1,397 @@
+"""service.planner with real OMPL + FCL: paths around obstacles, MoveIt error codes, budgets, Algorithm 1 inside
+OMPL's RRT / RRT*, fallback, reproducibility, time parameterisation."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+import service.planner as planner_mod
+from service.collision import CollisionChecker
+from service.planner import (
+    PlannerKind,
+    PlanningProblem,
+    PlanSettings,
+    PlanStatus,
+    SamplerKind,
+    path_length,
+    plan,
+    time_parameterize,
+)
+from service.sampler import ExemplarSampler, SampleKind, SamplerSettings
+from service.scene import Box, Scene, translation
+
+from .engine_helpers import BLOCKED_GOAL, BLOCKED_START, blocked_scene, link_points, robot
+
+PLANNERS = ("rrt", "rrtstar", "rrtconnect")
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return blocked_scene()
+
+
+@pytest.fixture(scope="module")
+def checker(scene):
+    c = CollisionChecker(robot(), scene)
+    # the problem is a real one: start and goal free, the straight segment blocked by the box
+    assert c.is_valid(BLOCKED_START) and c.is_valid(BLOCKED_GOAL)
+    assert not c.motion_valid(BLOCKED_START, BLOCKED_GOAL, 0.002)
+    assert CollisionChecker(robot(), Scene()).motion_valid(BLOCKED_START, BLOCKED_GOAL, 0.01)
+    return c
+
+
+@pytest.fixture(scope="module")
+def exact(scene):
+    return CollisionChecker(robot(), scene, fast=False)
+
+
+def _resample(path: np.ndarray, k: int) -> np.ndarray:
+    """k points evenly spaced along a path's arc length."""
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    s = np.linspace(0.0, cum[-1], k)
+    return np.stack([np.interp(s, cum, path[:, j]) for j in range(path.shape[1])], axis=1)
+
+
+@pytest.fixture(scope="module")
+def rrtstar_exemplars(checker):
+    """Oracle exemplars: 8 states along an RRT* path of this very problem."""
+    for seed in range(3):
+        res = plan(PlanningProblem(BLOCKED_START, BLOCKED_GOAL, checker),
+                   PlanSettings(planner="rrtstar", sampler="uniform", time_limit=3.0), np.random.default_rng(seed))
+        if res.ok:
+            return _resample(res.path, 8)
+    pytest.fail("RRT* found no path for the oracle exemplars")
+
+
+EXEMPLARS = {
+    "line": lambda request: np.linspace(BLOCKED_START, BLOCKED_GOAL, 8),
+    "rrtstar": lambda request: request.getfixturevalue("rrtstar_exemplars"),
+}
+
+
+def _plan(checker, planner, sampler="uniform", exemplars=None, *, seed=0, tries=3, **settings):
+    """Plan, retrying with the next seeds on a failure (sampling planners may be unlucky within a budget)."""
+    settings.setdefault("time_limit", 3.0)
+    for s in range(seed, seed + tries):
+        res = plan(PlanningProblem(BLOCKED_START, BLOCKED_GOAL, checker, exemplars=exemplars),
+                   PlanSettings(planner=planner, sampler=sampler, **settings), np.random.default_rng(s))
+        if res.ok:
+            return res
+    return res
+
+
+def _assert_good_path(res, exact):
+    assert res.status is PlanStatus.SUCCESS, (res.status, res.message)
+    path = res.path
+    assert path.ndim == 2 and path.shape[1] == 7 and len(path) >= 3  # it had to go around
+    np.testing.assert_allclose(path[0], BLOCKED_START, atol=1e-9)
+    np.testing.assert_allclose(path[-1], BLOCKED_GOAL, atol=1e-6)
+    lim = robot().joint_limits
+    assert np.all(path >= lim[:, 0] - 1e-9) and np.all(path <= lim[:, 1] + 1e-9)
+    # dense re-check, exact FCL, the true scene
+    assert exact.path_valid(path, 0.002) is True, f"path collides when re-checked at 0.002 rad: {path.tolist()}"
+    assert res.path_length == pytest.approx(float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()), rel=1e-12)
+    assert res.path_length > np.linalg.norm(BLOCKED_GOAL - BLOCKED_START)  # a detour
+
+
+# ----------------------------------------------------------------------------- paths around an obstacle
+
+
+@pytest.mark.parametrize("planner", PLANNERS)
+def test_uniform_planners_find_a_path_around_the_box(checker, exact, planner):
+    res = _plan(checker, planner, "uniform")
+    _assert_good_path(res, exact)
+    assert res.sampler.learned == 0 and sum(res.sampler.draws_per_level) == 0
+
+
+@pytest.mark.parametrize("source", ["line", "rrtstar"])
+@pytest.mark.parametrize("planner", PLANNERS)
+def test_learned_planners_find_a_path_around_the_box(request, checker, exact, planner, source):
+    ex = EXEMPLARS[source](request)
+    res = _plan(checker, planner, "learned", ex)
+    _assert_good_path(res, exact)
+    st = res.sampler
+    assert st.exemplars == 8 and st.learned > 0 and st.draws_per_level[0] > 0
+    assert st.learned + st.uniform + st.goal > 0
+
+
+# ----------------------------------------------------------------------------- error codes
+
+
+def test_status_values_are_moveits():
+    assert {s.name: s.value for s in PlanStatus} == {
+        "SUCCESS": 1, "PLANNING_FAILED": -1, "TIMED_OUT": -6, "START_STATE_IN_COLLISION": -10,
+        "GOAL_IN_COLLISION": -12, "INVALID_ROBOT_STATE": -17, "START_STATE_INVALID": -26, "GOAL_STATE_INVALID": -27,
+    }
+
+
+MID = 0.5 * (BLOCKED_START + BLOCKED_GOAL)  # the arm inside the box
+OUT = np.where(np.arange(7) == 3, -0.5, BLOCKED_START)  # right_e1 = -0.5, below its -0.05 limit
+NAN = np.array([0.0, np.nan, 0.0, 1.0, 0.0, 0.8, 0.0])
+
+
+@pytest.mark.parametrize(
+    "start, goal, status",
+    [
+        (MID, BLOCKED_GOAL, PlanStatus.START_STATE_IN_COLLISION),
+        (BLOCKED_START, MID, PlanStatus.GOAL_IN_COLLISION),
+        (OUT, BLOCKED_GOAL, PlanStatus.START_STATE_INVALID),
+        (BLOCKED_START, OUT, PlanStatus.GOAL_STATE_INVALID),
+        (NAN, BLOCKED_GOAL, PlanStatus.INVALID_ROBOT_STATE),
+        (BLOCKED_START, NAN, PlanStatus.INVALID_ROBOT_STATE),
+        (np.inf * np.ones(7), BLOCKED_GOAL, PlanStatus.INVALID_ROBOT_STATE),
+        (BLOCKED_START[:6], BLOCKED_GOAL, PlanStatus.INVALID_ROBOT_STATE),
+        (BLOCKED_START, np.append(BLOCKED_GOAL, 0.0), PlanStatus.INVALID_ROBOT_STATE),
+    ],
+    ids=["start-collides", "goal-collides", "start-limits", "goal-limits", "start-nan", "goal-nan", "start-inf",
+         "start-len6", "goal-len8"],
+)
+@pytest.mark.parametrize("planner", PLANNERS)
+def test_bad_endpoints_give_the_right_error_code(checker, planner, start, goal, status):
+    t0 = time.perf_counter()
+    res = plan(PlanningProblem(start, goal, checker, exemplars=np.linspace(BLOCKED_START, BLOCKED_GOAL, 4)),
+               PlanSettings(planner=planner, sampler="learned", time_limit=2.0), np.random.default_rng(0))
+    assert res.status is status, res.message
+    assert res.path is None and not res.ok and res.message
+    assert time.perf_counter() - t0 < 0.5  # decided up front, no planning
+
+
+def test_self_colliding_start_is_start_state_in_collision():
+    r = robot()
+    empty = CollisionChecker(r, Scene())
+    qs = r.sample_uniform(np.random.default_rng(3), 200)
+    bad = qs[~empty.check(qs)][0]
+    res = plan(PlanningProblem(bad, BLOCKED_GOAL, empty), PlanSettings(sampler="uniform"), np.random.default_rng(0))
+    assert res.status is PlanStatus.START_STATE_IN_COLLISION
+
+
+def test_learned_sampler_without_exemplars_is_an_error(checker):
+    with pytest.raises(ValueError):
+        plan(PlanningProblem(BLOCKED_START, BLOCKED_GOAL, checker), PlanSettings(sampler="learned"),
+             np.random.default_rng(0))
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [dict(time_limit=0.0), dict(time_limit=-1.0), dict(time_limit=1e3), dict(motion_resolution=0.0),
+     dict(validation_resolution=0.05, motion_resolution=0.01), dict(velocity_scale=0.0), dict(velocity_scale=1.5),
+     dict(planner="prm"), dict(sampler="gan")],
+)
+def test_bad_settings_raise(kwargs):
+    with pytest.raises(ValueError):
+        PlanSettings(**kwargs)
+
+
+# ----------------------------------------------------------------------------- budgets
+
+
+@pytest.mark.parametrize("sampler", ["uniform", "learned"])
+@pytest.mark.parametrize("planner", PLANNERS)
+def test_a_50ms_budget_returns_within_100ms(checker, planner, sampler):
+    hard = CollisionChecker(robot(), blocked_scene((0.25, 0.25, 0.3)))  # hard enough not to be solved in 50 ms
+    problem = PlanningProblem(BLOCKED_START, BLOCKED_GOAL, hard, exemplars=np.linspace(BLOCKED_START, BLOCKED_GOAL, 8))
+    settings = PlanSettings(planner=planner, sampler=sampler, time_limit=0.05)
+    plan(problem, settings, np.random.default_rng(0))  # warm-up (imports, caches)
+    walls = []
+    for seed in range(3):
+        t0 = time.perf_counter()
+        res = plan(problem, settings, np.random.default_rng(seed))
+        walls.append(time.perf_counter() - t0)
+        assert res.status in (PlanStatus.SUCCESS, PlanStatus.TIMED_OUT), res.message
+        assert res.planning_time <= walls[-1]
+    assert max(walls) < 0.1, walls
+
+
+# ----------------------------------------------------------------------------- Algorithm 1 inside the planners
+
+
+def _inside_box_exemplars(checker) -> np.ndarray:
+    ts = np.linspace(0.0, 1.0, 201)
+    line = BLOCKED_START + ts[:, None] * (BLOCKED_GOAL - BLOCKED_START)
+    inside = line[~checker.check(line)]
+    return inside[np.linspace(0, len(inside) - 1, 6).astype(int)]
+
+
+@pytest.mark.parametrize("planner", PLANNERS)
+def test_exemplars_inside_the_obstacle_fall_back_and_still_solve(checker, exact, planner):
+    ex = _inside_box_exemplars(checker)
+    assert not checker.check(ex).any()
+    m = SamplerSettings().samples_per_level
+    res = _plan(checker, planner, "learned", ex)
+    _assert_good_path(res, exact)
+    st = res.sampler
+    assert st.fell_back and not st.exhausted
+    assert st.valid_per_level[0] == 0 and st.learned == 0
+    assert st.draws_per_level == [m] + [0] * (st.levels - 1)
+    assert st.uniform > 0
+
+
+@pytest.fixture
+def goal_regions(monkeypatch):
+    """Every _LearnedGoal the planner makes (a subclass that records itself; the real sampling is untouched)."""
+    made = []
+
+    class Recording(planner_mod._LearnedGoal):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(self)
+
+    monkeypatch.setattr(planner_mod, "_LearnedGoal", Recording)
+    return made
+
+
+@pytest.fixture
+def sample_log(monkeypatch):
+    """The kinds of every sample ExemplarSampler hands out, in order."""
+    log = []
+    original = ExemplarSampler.sample
+
+    def sample(self):
+        q, kind = original(self)
+        log.append(kind)
+        return q, kind
+
+    monkeypatch.setattr(ExemplarSampler, "sample", sample)
+    return log
+
+
+@pytest.mark.parametrize("planner", ["rrt", "rrtstar"])
+def test_ompl_rrt_and_rrtstar_draw_every_sample_from_algorithm_1(checker, goal_regions, sample_log, planner,
+                                                                  rrtstar_exemplars):
+    res = _plan(checker, planner, "learned", rrtstar_exemplars, tries=1, time_limit=1.5)
+    assert len(goal_regions) == 1
+    goal = goal_regions[0]
+    st = res.sampler
+    n = st.learned + st.uniform + st.goal
+    assert goal.sample_calls > 0
+    assert goal.sample_calls == n == len(sample_log)  # OMPL's sampleGoal is the only consumer
+    print(f"\n{planner}: OMPL drew {goal.sample_calls} samples from Algorithm 1 "
+          f"(learned {st.learned}, uniform {st.uniform}, goal {st.goal}); {res.status.name}")
+
+
+def test_uniform_ompl_planners_do_not_use_the_learned_goal(checker, goal_regions):
+    res = _plan(checker, "rrt", "uniform", tries=1, time_limit=0.5)
+    assert goal_regions == []
+    assert res.sampler.learned + res.sampler.uniform + res.sampler.goal == 0
+
+
+@pytest.mark.parametrize("planner", ["rrt", "rrtstar", "rrtconnect"])
+def test_sample_mix_is_algorithm_1s(checker, sample_log, rrtstar_exemplars, planner):
+    """Good exemplars: learned samples first (level by level), uniform only after the k levels, ~5% true goal."""
+    m = 8
+    ss = SamplerSettings(samples_per_level=m)
+    # RRT* keeps sampling for its whole budget, so it also shows the uniform phase.
+    res = _plan(checker, planner, "learned", rrtstar_exemplars, tries=1, time_limit=1.5, sampler_settings=ss)
+    st = res.sampler
+    kinds = [k for k in sample_log if k is not SampleKind.GOAL]
+    n_goal = len(sample_log) - len(kinds)
+    assert n_goal == st.goal and kinds.count(SampleKind.LEARNED) == st.learned
+    assert not st.fell_back  # the oracle exemplars are good
+    assert kinds[0] is SampleKind.LEARNED
+    if SampleKind.UNIFORM in kinds:
+        first = kinds.index(SampleKind.UNIFORM)
+        assert set(kinds[first:]) == {SampleKind.UNIFORM}  # never back to the exemplars
+        assert st.exhausted and st.draws_per_level == [m] * ss.levels  # only after all k levels
+    else:
+        assert sum(st.draws_per_level) <= m * ss.levels
+    # levels are filled in order
+    d = st.draws_per_level
+    assert all(d[i] == m for i in range(st.level_reached)) and all(x == 0 for x in d[st.level_reached + 1:])
+    if planner == "rrtstar":
+        assert SampleKind.UNIFORM in kinds
+        n = len(sample_log)
+        assert abs(n_goal / n - ss.goal_bias) < 5 * np.sqrt(ss.goal_bias * (1 - ss.goal_bias) / n) + 1.0 / n
+
+
+# ----------------------------------------------------------------------------- reproducibility
+
+
+@pytest.mark.parametrize("sampler", ["learned", "uniform"])
+@pytest.mark.parametrize("planner", ["rrt", "rrtconnect"])
+def test_same_seed_gives_the_same_path(checker, planner, sampler):
+    ex = np.linspace(BLOCKED_START, BLOCKED_GOAL, 8)
+    paths = []
+    for _ in range(2):
+        res = plan(PlanningProblem(BLOCKED_START, BLOCKED_GOAL, checker, exemplars=ex),
+                   PlanSettings(planner=planner, sampler=sampler, time_limit=5.0), np.random.default_rng(5))
+        assert res.ok, res.message
+        paths.append(res.path)
+    assert paths[0].shape == paths[1].shape and np.array_equal(paths[0], paths[1])
+
+
+# ----------------------------------------------------------------------------- time parameterisation, length
+
+
+@pytest.fixture(scope="module")
+def solved(checker):
+    res = _plan(checker, "rrtconnect", "learned", np.linspace(BLOCKED_START, BLOCKED_GOAL, 8), velocity_scale=0.5)
+    assert res.ok
+    return res
+
+
+def test_time_parameterisation_respects_velocity_limits(solved):
+    vmax = robot().velocity_limits
+    t, path = solved.times, solved.path
+    assert t.shape == (len(path),) and t[0] == 0.0 and np.all(np.diff(t) > 0)
+    speed = np.abs(np.diff(path, axis=0)) / np.diff(t)[:, None]
+    assert np.all(speed <= 0.5 * vmax * (1 + 1e-9))
+    # time-optimal at constant speed per segment: some joint is at its scaled limit on every segment
+    np.testing.assert_allclose((speed / (0.5 * vmax)).max(axis=1), 1.0, rtol=1e-9)
+    # full speed halves every duration
+    np.testing.assert_allclose(time_parameterize(path, vmax, 1.0), t / 2, rtol=1e-12)
+
+
+def test_time_parameterize_by_hand():
+    path = np.zeros((3, 7))
+    path[1, 0] = 0.75  # right_s0 (1.5 rad/s) moves 0.75 rad: 1 s at half speed
+    path[2, 0] = 0.75
+    path[2, 6] = 2.0  # right_w2 (4 rad/s) moves 2 rad: 1 s at half speed
+    np.testing.assert_allclose(time_parameterize(path, robot().velocity_limits, 0.5), [0.0, 1.0, 2.0])
+
+
+def test_time_parameterisation_can_be_off(checker):
+    res = _plan(checker, "rrtconnect", "uniform", time_parameterize=False)
+    assert res.ok and res.times is None
+
+
+def test_path_length_is_the_sum_of_segment_norms(solved):
+    p = solved.path
+    assert solved.path_length == pytest.approx(sum(np.linalg.norm(b - a) for a, b in zip(p[:-1], p[1:])), rel=1e-12)
+    assert path_length(np.zeros((1, 7))) == 0.0
+    sq = np.array([[0.0] * 7, [3.0, 4.0] + [0.0] * 5, [3.0, 4.0, 12.0] + [0.0] * 4])
+    assert path_length(sq) == pytest.approx(17.0)
+
+
+# ----------------------------------------------------------------------------- regressions found while testing
+
+
+def test_dense_revalidation_failure_is_not_reported_as_a_planning_failure():
+    """A path that passes the 0.01 rad motion checks but not the 0.004 rad re-validation made plan() give up
+    (PLANNING_FAILED after ~0.3 s of a 2 s budget) in ~5% of problems. Learned RRT is deterministic per seed."""
+    r = robot()
+    mid = 0.5 * (BLOCKED_START + BLOCKED_GOAL)
+    box = Box((0.08, 0.08, 0.08), translation(link_points(mid, 6).mean(0)))
+    checker = CollisionChecker(r, Scene((box,)))
+    ex = np.linspace(BLOCKED_START, BLOCKED_GOAL, 8)
+    outcomes = []
+    for seed in range(4):
+        res = plan(PlanningProblem(BLOCKED_START, BLOCKED_GOAL, checker, exemplars=ex),
+                   PlanSettings(planner="rrt", sampler="learned", time_limit=2.0), np.random.default_rng(seed))
+        outcomes.append((seed, res.status.name, round(res.planning_time, 2), res.message))
+    assert all(o[1] == "SUCCESS" for o in outcomes), outcomes
+
+
+def test_returned_paths_are_free_when_rechecked_at_0_002_rad(checker, exact):
+    """Learned RRT, seeds 6-9 (deterministic): every returned path must survive an exact 0.002 rad re-check."""
+    ex = np.linspace(BLOCKED_START, BLOCKED_GOAL, 8)
+    bad = []
+    for seed in range(6, 10):
+        res = plan(PlanningProblem(BLOCKED_START, BLOCKED_GOAL, checker, exemplars=ex),
+                   PlanSettings(planner="rrt", sampler="learned", time_limit=2.0), np.random.default_rng(seed))
+        if res.ok and not exact.path_valid(res.path, 0.002):
+            bad.append(seed)
+    assert bad == [], f"seeds whose validated path collides at 0.002 rad: {bad}"
