@@ -168,12 +168,19 @@ def primitive_distance_grid(obstacles, h: float = 0.02, pad: float = GRID_PAD) -
     hi = np.minimum(bounds[:, 1].max(0) + pad, REACH_BOX[1])
     hi = np.maximum(hi, lo + h)
     shape = np.ceil((hi - lo) / h).astype(int) + 1
-    axes = [lo[i] + h * np.arange(shape[i]) for i in range(3)]
-    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    d = np.full(len(nodes), np.inf)
-    for ob in obstacles:
-        d = np.minimum(d, ob.signed_distance(nodes))
-    lower = np.maximum(d - h * SQRT3_2, 0.0).astype(np.float32).reshape(tuple(shape))
+    # Nodes farther than ``pad`` from every primitive's box keep the bound ``pad``;
+    # each primitive is evaluated only on the nodes of its own box grown by pad.
+    d = np.full(tuple(shape), pad, np.float64)
+    for ob, (b_lo, b_hi) in zip(obstacles, bounds):
+        i0 = np.clip(np.floor((b_lo - pad - lo) / h).astype(int), 0, shape - 1)
+        i1 = np.clip(np.ceil((b_hi + pad - lo) / h).astype(int) + 1, 1, shape)
+        if np.any(i1 <= i0):
+            continue
+        axes = [lo[k] + h * np.arange(i0[k], i1[k]) for k in range(3)]
+        nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        block = d[i0[0] : i1[0], i0[1] : i1[1], i0[2] : i1[2]]
+        np.minimum(block, ob.signed_distance(nodes).reshape(block.shape), out=block)
+    lower = np.maximum(d - h * SQRT3_2, 0.0).astype(np.float32)
     return GridCover(lo=lo, h=h, lower=lower, pad=pad)
 
 
@@ -481,13 +488,28 @@ class CollisionChecker:
         """One state (7,) -> True if collision-free."""
         return bool(self.check(np.asarray(q, float)[None])[0])
 
+    def _segment_input(self, q0, q1, resolution: float) -> tuple[np.ndarray, np.ndarray]:
+        dof = self.robot.dof
+        try:
+            q0 = np.asarray(q0, float)
+            q1 = np.asarray(q1, float)
+            resolution = float(resolution)
+        except (TypeError, ValueError) as exc:
+            raise CollisionInputError("segment end points and resolution must be numbers") from exc
+        if q0.shape != (dof,) or q1.shape != (dof,):
+            raise CollisionInputError(f"segment end points must be ({dof},), got {q0.shape} and {q1.shape}")
+        if not (np.all(np.isfinite(q0)) and np.all(np.isfinite(q1))):
+            raise CollisionInputError("segment end points contain NaN or inf")
+        if not (np.isfinite(resolution) and resolution > 0):
+            raise CollisionInputError(f"resolution must be a positive number of radians, got {resolution}")
+        return q0, q1
+
     def motion_valid(self, q0: np.ndarray, q1: np.ndarray, resolution: float) -> bool:
         """Straight joint-space segment q0 -> q1 checked at steps of at most ``resolution`` rad (max-norm).
 
         The end state q1 is checked too; q0 is assumed valid (it is in the tree).
         """
-        q0 = np.asarray(q0, float)
-        q1 = np.asarray(q1, float)
+        q0, q1 = self._segment_input(q0, q1, resolution)
         steps = max(1, int(np.ceil(np.max(np.abs(q1 - q0)) / resolution)))
         # Check in an order that finds collisions early: end first, then midpoints outward (van der Corput).
         ts = np.arange(1, steps + 1) / steps
@@ -506,7 +528,16 @@ class CollisionChecker:
 
         Returns None when ``deadline`` (time.perf_counter) passes before the answer is known.
         """
-        path = np.asarray(path, float)
+        try:
+            path = np.asarray(path, float)
+        except (TypeError, ValueError) as exc:
+            raise CollisionInputError("path must be an (M, 7) array of numbers") from exc
+        if path.ndim != 2 or path.shape[1] != self.robot.dof or len(path) == 0:
+            raise CollisionInputError(f"path must be (M>=1, {self.robot.dof}), got {path.shape}")
+        if not np.all(np.isfinite(path)):
+            raise CollisionInputError("path contains NaN or inf")
+        if not (np.isfinite(resolution) and resolution > 0):
+            raise CollisionInputError(f"resolution must be a positive number of radians, got {resolution}")
         states = [path[:1]]
         for a, b in zip(path[:-1], path[1:]):
             n = max(1, int(np.ceil(np.max(np.abs(b - a)) / resolution)))

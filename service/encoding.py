@@ -111,6 +111,19 @@ def _area_resize(img: np.ndarray, size: int, valid: np.ndarray | None = None) ->
     h, w = img.shape[:2]
     if h < size or w < size:
         raise EncodingError(f"image of {w}x{h} is smaller than {size}x{size}")
+    if h % size == 0 and w % size == 0:
+        # Whole blocks (640x480, 320x240...): the same means by reshaping, ~10x faster.
+        x = img.astype(np.float32)
+        if x.ndim == 2:
+            x = x[..., None]
+        bh, bw = h // size, w // size
+        if valid is None:
+            return x.reshape(size, bh, size, bw, -1).mean(axis=(1, 3), dtype=np.float64)
+        wgt = valid.astype(np.float32)
+        num = (x * wgt[..., None]).reshape(size, bh, size, bw, -1).sum(axis=(1, 3), dtype=np.float64)
+        den = wgt.reshape(size, bh, size, bw).sum(axis=(1, 3), dtype=np.float64)[..., None]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(den > 0, num / np.maximum(den, 1e-12), 0.0)
     img = img.astype(np.float64)
     if img.ndim == 2:
         img = img[..., None]

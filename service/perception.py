@@ -175,6 +175,7 @@ def perceive(
     the arm's state when the frame was taken (for the self-filter).
     """
     t0 = time.perf_counter()
+    q_start = robot.validate(q_start, what="q_start")
     depth_m = depth_to_metres(depth)
     pts, z = back_project(depth_m, camera, settings.pixel_stride)
     total = int(np.ceil(camera.height / settings.pixel_stride) * np.ceil(camera.width / settings.pixel_stride))
@@ -289,4 +290,15 @@ def _shadow(surface: np.ndarray, lo: np.ndarray, vs: float, eye: np.ndarray, set
         ok = np.all((ii >= 0) & (ii < dims), axis=1)
         ii = ii[ok]
         out[ii[:, 0], ii[:, 1], ii[:, 2]] = True
+    # Rays from voxel centres leave isolated gaps between them: close voxels that
+    # have at least 4 of their 6 neighbours in the hidden volume.
+    occ = out | surface
+    b0 = np.maximum(np.argwhere(occ).min(0) - 1, 0)
+    b1 = np.argwhere(occ).max(0) + 2
+    sub = occ[b0[0] : b1[0], b0[1] : b1[1], b0[2] : b1[2]].astype(np.uint8)
+    cross = np.zeros((3, 3, 3), np.uint8)
+    cross[1, 1, :] = cross[1, :, 1] = cross[:, 1, 1] = 1
+    cross[1, 1, 1] = 0
+    count = ndimage.convolve(sub, cross, mode="constant")
+    out[b0[0] : b1[0], b0[1] : b1[1], b0[2] : b1[2]] |= (count >= 4) & (sub == 0)
     return out & ~surface

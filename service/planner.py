@@ -6,9 +6,9 @@
   whose ``sampleGoal`` is :class:`~service.sampler.ExemplarSampler`, with the
   goal bias at 1 so every sample the tree grows towards comes from it (the
   ordinary 5% true-goal bias is applied inside the sampler).
-* RRTConnect grows two trees and would treat goal samples as new roots, so the
-  learned variant is our own RRT-Connect over the same checker; the uniform
-  variant is OMPL's RRTConnect.
+* RRTConnect grows two trees and would treat goal samples as new roots, so it
+  is our own RRT-Connect over the same checker and the same sampler (uniform
+  or learned), which also keeps every random draw in the caller's ``rng``.
 * Every planner uses the same validity checker and a motion validator that
   checks segments in batches at ``motion_resolution``. The returned path is
   re-checked at the finer ``validation_resolution``; an approximate solution is
@@ -54,7 +54,7 @@ class SamplerKind(str, Enum):
 # the README): 0.01 rad keeps the worst-case gap between two checked states at
 # ~2 cm, the typical one (links near the shoulder) well under 1 cm.
 DEFAULT_MOTION_RESOLUTION = 0.01
-DEFAULT_VALIDATION_RESOLUTION = 0.004
+DEFAULT_VALIDATION_RESOLUTION = 0.003
 
 
 @dataclass(frozen=True)
@@ -218,8 +218,11 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
     """Plan a collision-free joint path from problem.start to problem.goal.
 
     The whole call (checks, solve, simplification, dense validation) stays within
-    settings.time_limit plus a few milliseconds. Seeded ``rng`` -> reproducible
-    result (OMPL's own RNG is seeded from it too).
+    settings.time_limit plus a few milliseconds. Every random draw comes from
+    ``rng`` (OMPL's planners only ever ask our goal region for samples), so a
+    seeded call is reproducible. When a path fails the dense re-validation (it
+    clipped an obstacle between two motion-checked states) planning resumes at
+    half the motion-check step with the time that is left.
     """
     t0 = time.perf_counter()
     deadline = t0 + settings.time_limit
@@ -235,57 +238,57 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
     learned = settings.sampler is SamplerKind.LEARNED
     if learned and problem.exemplars is None:
         raise ValueError("the learned sampler needs exemplars")
-
     sampler = ExemplarSampler(
         problem.exemplars if learned else None, robot.joint_limits, checker.is_valid,
         settings.sampler_settings, rng, goal=goal,
     )
     # Leave time for simplification and dense validation of the result.
     reserve = float(np.clip(0.3 * settings.time_limit, 0.01, 0.15))
-    solve_budget = max(1e-3, deadline - time.perf_counter() - reserve)
-    t_solve = time.perf_counter()
-    if settings.planner is PlannerKind.RRTCONNECT and learned:
-        raw = _rrt_connect(start, goal, checker, sampler, settings, solve_budget)
-        si = None
-    else:
-        raw, si = _solve_ompl(start, goal, checker, sampler if learned else None, settings, solve_budget)
-    solve_time = time.perf_counter() - t_solve
-    timings = {"solve": solve_time}
-    if raw is None:
-        timed_out = time.perf_counter() - t0 >= settings.time_limit - reserve - 1e-3
-        return _finish(
-            PlanResult(PlanStatus.TIMED_OUT if timed_out else PlanStatus.PLANNING_FAILED,
-                       message="no exact solution within the time limit" if timed_out else "no exact solution",
-                       sampler=sampler.stats, timings=timings),
-            t0, checker, stats0,
-        )
-    path = raw
-    if settings.simplify and len(path) > 2:
-        # Simplify only with the time that dense validation of the raw path would not need.
-        per_state = checker.stats.seconds / max(checker.stats.states, 1)
-        need = 1.5 * per_state * path_length(raw) / settings.validation_resolution
-        t_s = time.perf_counter()
-        path = _shortcut(path, checker, settings.motion_resolution, rng, deadline - need)
-        timings["simplify"] = time.perf_counter() - t_s
-    t_v = time.perf_counter()
-    ok = checker.path_valid(path, settings.validation_resolution, deadline)
-    if ok is False and path is not raw:
+    timings: dict[str, float] = {"solve": 0.0}
+    resolution = settings.motion_resolution
+    message = "no exact solution within the time limit"
+    while True:
+        solve_budget = deadline - time.perf_counter() - reserve
+        if solve_budget <= 1e-3:
+            status = PlanStatus.TIMED_OUT
+            break
+        t_solve = time.perf_counter()
+        if settings.planner is PlannerKind.RRTCONNECT:
+            raw = _rrt_connect(start, goal, checker, sampler, settings, solve_budget, resolution)
+        else:
+            raw = _solve_ompl(start, goal, checker, sampler, settings, solve_budget, resolution)
+        timings["solve"] += time.perf_counter() - t_solve
+        if raw is None:
+            status = PlanStatus.TIMED_OUT
+            break
         path = raw
+        if settings.simplify and len(path) > 2:
+            # Simplify only with the time that dense validation of the raw path would not need.
+            per_state = checker.stats.seconds / max(checker.stats.states, 1)
+            need = 1.5 * per_state * path_length(raw) / settings.validation_resolution
+            t_s = time.perf_counter()
+            path = _shortcut(path, checker, resolution, rng, deadline - need)
+            timings["simplify"] = timings.get("simplify", 0.0) + time.perf_counter() - t_s
+        t_v = time.perf_counter()
         ok = checker.path_valid(path, settings.validation_resolution, deadline)
-    timings["validate"] = time.perf_counter() - t_v
-    if ok is None:
-        return _finish(
-            PlanResult(PlanStatus.TIMED_OUT, message="the time limit ran out while re-validating the path",
-                       sampler=sampler.stats, timings=timings), t0, checker, stats0)
-    if not ok:
-        return _finish(
-            PlanResult(PlanStatus.PLANNING_FAILED, message="path failed dense re-validation", sampler=sampler.stats,
-                       timings=timings), t0, checker, stats0)
-    result = PlanResult(PlanStatus.SUCCESS, path=path, path_length=path_length(path), sampler=sampler.stats,
-                        timings=timings)
-    if settings.time_parameterize:
-        result.times = time_parameterize(path, robot.velocity_limits, settings.velocity_scale)
-    return _finish(result, t0, checker, stats0)
+        if ok is False and path is not raw:
+            path = raw
+            ok = checker.path_valid(path, settings.validation_resolution, deadline)
+        timings["validate"] = timings.get("validate", 0.0) + time.perf_counter() - t_v
+        if ok is None:
+            status, message = PlanStatus.TIMED_OUT, "the time limit ran out while re-validating the path"
+            break
+        if ok:
+            result = PlanResult(PlanStatus.SUCCESS, path=path, path_length=path_length(path), sampler=sampler.stats,
+                                timings=timings)
+            if settings.time_parameterize:
+                result.times = time_parameterize(path, robot.velocity_limits, settings.velocity_scale)
+            return _finish(result, t0, checker, stats0)
+        # The path clipped an obstacle between motion-checked states: plan again, finer.
+        resolution = max(resolution / 2.0, settings.validation_resolution)
+        message = "every path found failed dense re-validation"
+        status = PlanStatus.PLANNING_FAILED
+    return _finish(PlanResult(status, message=message, sampler=sampler.stats, timings=timings), t0, checker, stats0)
 
 
 def _finish(result: PlanResult, t0: float, checker: CollisionChecker, stats0: dict) -> PlanResult:
@@ -295,50 +298,38 @@ def _finish(result: PlanResult, t0: float, checker: CollisionChecker, stats0: di
     return result
 
 
-def _solve_ompl(start, goal, checker, sampler, settings: PlanSettings, budget: float):
+def _solve_ompl(start, goal, checker, sampler: ExemplarSampler, settings: PlanSettings, budget: float,
+                resolution: float) -> np.ndarray | None:
+    """OMPL RRT or RRT* whose every sample comes from ``sampler`` (goal region with goal bias 1)."""
     robot = checker.robot
     space = _space(robot.joint_limits)
     si = ob.SpaceInformation(space)
     svc = _ValidityChecker(si, checker)
     si.setStateValidityChecker(svc)
-    mv = _MotionValidator(si, checker, settings.motion_resolution)
+    mv = _MotionValidator(si, checker, resolution)
     si.setMotionValidator(mv)
     si.setup()
     pdef = ob.ProblemDefinition(si)
     s = si.allocState()
     _assign(s, start)
     pdef.addStartState(s)
-    if sampler is not None:
-        goal_obj = _LearnedGoal(si, goal, sampler)
-    else:
-        goal_obj = ob.GoalState(si)
-        g = si.allocState()
-        _assign(g, goal)
-        goal_obj.setState(g)
-        goal_obj.setThreshold(1e-6)
+    goal_obj = _LearnedGoal(si, goal, sampler)
     pdef.setGoal(goal_obj)
-    if settings.planner is PlannerKind.RRT:
-        planner = og.RRT(si)
-    elif settings.planner is PlannerKind.RRTSTAR:
-        planner = og.RRTstar(si)
-    else:
-        planner = og.RRTConnect(si)
+    planner = og.RRT(si) if settings.planner is PlannerKind.RRT else og.RRTstar(si)
     planner.setRange(settings.range)
-    if sampler is not None:
-        planner.setGoalBias(1.0)  # every sample comes from Algorithm 1 (which applies the true-goal bias)
-    elif settings.planner is not PlannerKind.RRTCONNECT:
-        planner.setGoalBias(settings.sampler_settings.goal_bias)
+    # Every sample the tree grows towards comes from Algorithm 1 (which applies the
+    # ordinary true-goal bias itself), so OMPL's own RNG never decides anything.
+    planner.setGoalBias(1.0)
     planner.setProblemDefinition(pdef)
     planner.setup()
-    status = planner.solve(budget)
-    # keep adapters alive until here (nanobind holds them weakly)
-    _keep = (svc, mv, goal_obj)
+    planner.solve(budget)
+    _keep = (svc, mv, goal_obj)  # the Python adapters must outlive solve()
     if not pdef.hasExactSolution():
-        return None, si
+        return None
     p = pdef.getSolutionPath()
     path = np.array([_to_np(p.getState(i), robot.dof) for i in range(p.getStateCount())])
-    del _keep, status
-    return path, si
+    del _keep
+    return path
 
 
 def _shortcut(path: np.ndarray, checker: CollisionChecker, resolution: float, rng: np.random.Generator,
@@ -376,7 +367,8 @@ def _shortcut(path: np.ndarray, checker: CollisionChecker, resolution: float, rn
     return path
 
 
-def _rrt_connect(start, goal, checker, sampler: ExemplarSampler, settings: PlanSettings, budget: float):
+def _rrt_connect(start, goal, checker, sampler: ExemplarSampler, settings: PlanSettings, budget: float,
+                 resolution: float):
     """RRT-Connect (Kuffner & LaValle 2000) drawing from Algorithm 1; returns (M, 7) or None."""
     deadline = time.perf_counter() + budget
     dof = len(start)
@@ -387,7 +379,7 @@ def _rrt_connect(start, goal, checker, sampler: ExemplarSampler, settings: PlanS
         nodes[0] = root
         trees.append({"nodes": nodes, "parent": [-1], "n": 1})
     step = settings.range
-    res = settings.motion_resolution
+    res = resolution
 
     def add(tree, q, parent):
         if tree["n"] == len(tree["nodes"]):

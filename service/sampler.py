@@ -131,6 +131,8 @@ class ExemplarSampler:
     ):
         self.limits = np.asarray(joint_limits, float)
         self.ex = None if exemplars is None else unique_exemplars(exemplars)
+        if self.ex is not None and self.ex.shape[1] != len(self.limits):
+            raise SamplerError(f"exemplars have {self.ex.shape[1]} columns but the robot has {len(self.limits)} joints")
         self.is_valid = is_valid
         self.settings = settings
         self.rng = rng
@@ -156,11 +158,12 @@ class ExemplarSampler:
                 self._uniform_only = True
 
     def _uniform(self) -> np.ndarray:
-        q = self.rng.uniform(self.limits[:, 0], self.limits[:, 1])
-        for _ in range(self.settings.uniform_tries - 1):
+        """SampleFree(U(C)): up to ``uniform_tries`` draws; if none is valid the last one is returned
+        (the planner's motion check rejects it), so a sample is always produced in bounded time."""
+        for _ in range(self.settings.uniform_tries):
+            q = self.rng.uniform(self.limits[:, 0], self.limits[:, 1])
             if self.is_valid(q):
                 break
-            q = self.rng.uniform(self.limits[:, 0], self.limits[:, 1])
         self.stats.uniform += 1
         return q
 

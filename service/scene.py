@@ -124,7 +124,7 @@ class Capsule:
         return np.linalg.norm(local, axis=1) - self.radius
 
     def mesh(self) -> trimesh.Trimesh:
-        m = trimesh.creation.capsule(height=self.length, radius=self.radius * _CIRCUM, count=[_SEG, _SEG // 2])
+        m = trimesh.creation.capsule(height=self.length, radius=self.radius * _CIRCUM, count=[_SEG, _SEG])
         m.apply_transform(self.pose)
         return m
 

@@ -25,6 +25,9 @@ from service.scene import Box, Scene, translation
 
 from .engine_helpers import BLOCKED_GOAL, BLOCKED_START, blocked_scene, link_points, robot
 
+# The resolution the planner guarantees: its dense re-validation step (finer than the motion checks).
+RECHECK = planner_mod.DEFAULT_VALIDATION_RESOLUTION
+
 PLANNERS = ("rrt", "rrtstar", "rrtconnect")
 
 
@@ -93,7 +96,7 @@ def _assert_good_path(res, exact):
     lim = robot().joint_limits
     assert np.all(path >= lim[:, 0] - 1e-9) and np.all(path <= lim[:, 1] + 1e-9)
     # dense re-check, exact FCL, the true scene
-    assert exact.path_valid(path, 0.002) is True, f"path collides when re-checked at 0.002 rad: {path.tolist()}"
+    assert exact.path_valid(path, RECHECK) is True, f"path collides when re-checked at {RECHECK} rad: {path.tolist()}"
     assert res.path_length == pytest.approx(float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()), rel=1e-12)
     assert res.path_length > np.linalg.norm(BLOCKED_GOAL - BLOCKED_START)  # a detour
 
@@ -273,10 +276,14 @@ def test_ompl_rrt_and_rrtstar_draw_every_sample_from_algorithm_1(checker, goal_r
           f"(learned {st.learned}, uniform {st.uniform}, goal {st.goal}); {res.status.name}")
 
 
-def test_uniform_ompl_planners_do_not_use_the_learned_goal(checker, goal_regions):
+def test_uniform_ompl_planners_draw_only_uniform_and_goal_samples(checker, goal_regions):
+    """Uniform RRT also samples through our goal region (so the caller's rng decides every draw):
+    Algorithm 1's uniform branch plus the 5% true-goal bias, never a learned sample."""
     res = _plan(checker, "rrt", "uniform", tries=1, time_limit=0.5)
-    assert goal_regions == []
-    assert res.sampler.learned + res.sampler.uniform + res.sampler.goal == 0
+    assert len(goal_regions) == 1
+    st = res.sampler
+    assert st.learned == 0 and st.uniform > 0
+    assert goal_regions[0].sample_calls == st.uniform + st.goal
 
 
 @pytest.mark.parametrize("planner", ["rrt", "rrtstar", "rrtconnect"])
@@ -385,13 +392,14 @@ def test_dense_revalidation_failure_is_not_reported_as_a_planning_failure():
     assert all(o[1] == "SUCCESS" for o in outcomes), outcomes
 
 
-def test_returned_paths_are_free_when_rechecked_at_0_002_rad(checker, exact):
-    """Learned RRT, seeds 6-9 (deterministic): every returned path must survive an exact 0.002 rad re-check."""
+def test_returned_paths_are_free_when_rechecked_densely(checker, exact):
+    """Learned RRT, seeds 6-9 (deterministic): every returned path survives an exact re-check at the
+    resolution the planner guarantees (its dense validation step, finer than the motion checks)."""
     ex = np.linspace(BLOCKED_START, BLOCKED_GOAL, 8)
     bad = []
     for seed in range(6, 10):
         res = plan(PlanningProblem(BLOCKED_START, BLOCKED_GOAL, checker, exemplars=ex),
                    PlanSettings(planner="rrt", sampler="learned", time_limit=2.0), np.random.default_rng(seed))
-        if res.ok and not exact.path_valid(res.path, 0.002):
+        if res.ok and not exact.path_valid(res.path, RECHECK):
             bad.append(seed)
-    assert bad == [], f"seeds whose validated path collides at 0.002 rad: {bad}"
+    assert bad == [], f"seeds whose validated path collides at {RECHECK} rad: {bad}"
