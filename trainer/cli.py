@@ -41,6 +41,8 @@ def _add_fit_args(p: argparse.ArgumentParser, run_flag: str = "--out") -> None:
     p.add_argument("--lr", type=float, default=None, help="learning rate (paper: 4e-5; default: the trainer's)")
     p.add_argument("--batch-size", type=int, default=128, help="batch size (default: %(default)s)")
     p.add_argument("--aux-l1", type=float, default=None, help="weight of the auxiliary L1 term (0 = pure WGAN-GP)")
+    p.add_argument("--pretrain-steps", type=int, default=1000,
+                   help="supervised L1 warm-start steps before the adversarial epochs (0 = none; default: %(default)s)")
     p.add_argument("--val-worlds", type=float, default=0.1, help="fraction of worlds held out (default: %(default)s)")
     p.add_argument("--max-samples", type=int, default=None, help="train on at most this many samples")
     p.add_argument("--threads", type=int, default=2, help="torch threads (default: %(default)s)")
@@ -85,7 +87,8 @@ def run_fit(data_dir: str, run: str, args, progress: bool = True):
     from trainer.wgan import WGANConfig, fit
 
     train, val = load_split(data_dir, args.val_worlds, args.train_seed, args.max_samples)
-    kw = dict(epochs=args.epochs, batch_size=args.batch_size, seed=args.train_seed, threads=args.threads)
+    kw = dict(epochs=args.epochs, batch_size=args.batch_size, seed=args.train_seed, threads=args.threads,
+              pretrain_steps=args.pretrain_steps)
     if args.lr is not None:
         kw["lr"] = args.lr
     if args.aux_l1 is not None:

@@ -372,6 +372,11 @@ class WGANConfig:
     val_max_samples: int = 512
     keep_checkpoints: int = 3
     threads: int | None = None
+    # Supervised warm start (beyond the paper): L1 regression of the generator alone
+    # before the adversarial epochs. Generator updates are 1/n_critic of all steps,
+    # so on two CPU cores the adversarial loop alone moves the generator very little.
+    pretrain_steps: int = 0  # ganplan-train fit uses 1000
+    pretrain_lr: float = 1e-3
 
     def __post_init__(self) -> None:
         self.betas = tuple(float(b) for b in self.betas)  # type: ignore[assignment]
@@ -387,7 +392,7 @@ class WGANConfig:
     @classmethod
     def paper(cls, **overrides: Any) -> "WGANConfig":
         """The paper's settings: one learning rate 4e-5, no auxiliary term, no line prior."""
-        base = dict(lr=PAPER_LR, lr_critic=None, aux_l1_weight=0.0, line_prior=False)
+        base = dict(lr=PAPER_LR, lr_critic=None, aux_l1_weight=0.0, line_prior=False, pretrain_steps=0)
         return cls(**{**base, **overrides})
 
     def to_dict(self) -> dict[str, Any]:
@@ -602,6 +607,34 @@ def plot_history(history: list[dict[str, float]], path: str | os.PathLike) -> No
     plt.close(fig)
 
 
+def pretrain_supervised(generator: nn.Module, train_data: dict[str, np.ndarray], config: WGANConfig,
+                        progress: bool = False) -> float:
+    """L1 regression of the generator on (y_t, ground-truth matrix) with random diffusion steps.
+
+    Returns the mean L1 of the last 100 steps. Seeded from config.seed.
+    """
+    from tqdm.auto import tqdm
+
+    rng = np.random.default_rng([config.seed, 424242])
+    torch.manual_seed(config.seed)
+    opt = torch.optim.Adam(generator.parameters(), lr=config.pretrain_lr)
+    n = len(train_data["y0"])
+    bs = min(config.batch_size, n)
+    recent: list[float] = []
+    generator.train()
+    for _ in tqdm(range(config.pretrain_steps), desc="warm start", disable=not progress, leave=False):
+        idx = rng.integers(0, n, bs)
+        t = rng.integers(config.t_min, config.t_max + 1, bs)
+        y_t = torch.from_numpy(diffuse_batch(train_data["y0"][idx], t, rng))
+        real = torch.from_numpy(np.asarray(train_data["exemplars"][idx], np.float32))
+        loss = (generator(y_t) - real).abs().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        recent = (recent + [float(loss.item())])[-100:]
+    return float(np.mean(recent)) if recent else math.nan
+
+
 def fit(
     config: WGANConfig,
     train_data: dict[str, np.ndarray],
@@ -648,6 +681,23 @@ def fit(
         start_epoch = int(ck["epoch"])
         best = (ck.get("best_val_l2", math.inf), ck.get("best_epoch"))
     g = trainer.generator
+    if not ckpts and config.pretrain_steps > 0:
+        zero = validation_metrics(make_callable(g, config.inference_t), val_data, config.val_proposals,
+                                  np.random.default_rng([config.seed, 7919]), config.val_max_samples)
+        t0 = time.perf_counter()
+        l1 = pretrain_supervised(g, train_data, config, progress)
+        row0: dict[str, float] = {"epoch": 0, "steps": 0, "aux_l1": l1, "train_s": time.perf_counter() - t0,
+                                  "val_l2_zero_step": zero["val_l2"]}
+        gen_fn = make_callable(g, config.inference_t)
+        row0.update(validation_metrics(gen_fn, val_data, config.val_proposals,
+                                       np.random.default_rng([config.seed, 7919]), config.val_max_samples))
+        if validate_fn is not None:
+            for k, v in validate_fn(gen_fn).items():
+                row0[k if k.startswith("val_") else f"val_{k}"] = float(v)
+        g.train()
+        history.append(row0)
+        if progress:
+            tqdm.write("warm start: " + ", ".join(f"{k}={v:.4g}" for k, v in row0.items() if k != "epoch"))
     batches = max(1, n_train // config.batch_size)  # drop the ragged last batch (fixed batch statistics)
     bs = min(config.batch_size, n_train)
     for epoch in range(start_epoch + 1, config.epochs + 1):
