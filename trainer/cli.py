@@ -130,6 +130,9 @@ def cmd_export(args) -> int:
     best = next((r for r in history if r.get("epoch") == state.get("best_epoch")), history[-1] if history else {})
     metrics = {k: float(v) for k, v in best.items() if k.startswith("val_") and isinstance(v, (int, float))}
     metrics["epoch"] = int(state.get("epoch", 0))
+    zero = next((r["val_l2_zero_step"] for r in history if "val_l2_zero_step" in r), None)
+    if zero is not None:
+        metrics["val_l2_zero_step"] = float(zero)  # the same metric for the untrained generator
     metrics["best_epoch"] = int(state.get("best_epoch") or 0)
     card = build_card(args.name, args.version, robot.joint_names, robot.joint_limits, cfg, dataset=dataset,
                       metrics=metrics)
