@@ -543,10 +543,10 @@ class CollisionChecker:
             n = max(1, int(np.ceil(np.max(np.abs(b - a)) / resolution)))
             states.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
         qs = np.concatenate(states)
-        for s in range(0, len(qs), 256):
+        for s in range(0, len(qs), 64):  # small batches: the deadline is looked at every few ms
             if deadline is not None and time.perf_counter() > deadline:
                 return None
-            if not self.check(qs[s : s + 256]).all():
+            if not self.check(qs[s : s + 64]).all():
                 return False
         return True
 
