@@ -229,23 +229,23 @@ def perceive(
     counts = np.bincount(key, minlength=int(np.prod(dims))).reshape(tuple(dims))
     surface = counts >= settings.min_points
     n_surface = int(surface.sum())
-    occupied = surface.copy()
-    if n_surface:
-        occupied |= _shadow(surface, lo, vs, camera.pose[:3, 3], settings)
-    centres = lo + (np.argwhere(occupied) + 0.5) * vs
+    shadow = _shadow(surface, lo, vs, camera.pose[:3, 3], settings) if n_surface else np.zeros_like(surface)
+    hidden = lo + (np.argwhere(shadow) + 0.5) * vs
     n_carved = 0
-    if len(centres) and len(pts):
+    if len(hidden) and len(pts):
         # The robot itself fills the space around it at the start state, so no
-        # obstacle can be there: carve shadow voxels (space hidden behind other
-        # objects) out where the arm is known to be.
-        zc = (centres - camera.pose[:3, 3]) @ camera.pose[:3, 2]
+        # obstacle can be there: carve hidden voxels (space behind other objects)
+        # out where the robot is known to be. Seen surface voxels stay: their
+        # points already passed the self-filter.
+        zc = (hidden - camera.pose[:3, 3]) @ camera.pose[:3, 2]
         margin = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(zc) + sample_err
-        d = np.full(len(centres), np.inf)
+        d = np.full(len(hidden), np.inf)
         for tree in (arm_tree, fixed_tree):
-            d = np.minimum(d, _near_query(tree, centres, float(margin.max())))
+            d = np.minimum(d, _near_query(tree, hidden, float(margin.max())))
         inside = d <= margin
         n_carved = int(inside.sum())
-        centres = centres[~inside]
+        hidden = hidden[~inside]
+    centres = np.concatenate([lo + (np.argwhere(surface) + 0.5) * vs, hidden])
     occ = VoxelOccupancy(centres, vs)
     return PerceptionResult(
         floor_z=settings.floor_z,
@@ -254,7 +254,7 @@ def perceive(
         points_valid=n_valid,
         points_self=n_self,
         voxels_surface=n_surface,
-        voxels_shadow=int(occupied.sum()) - n_surface,
+        voxels_shadow=len(hidden),
         seconds=time.perf_counter() - t0,
         stats={"voxels_carved": n_carved},
     )
