@@ -141,14 +141,40 @@ def cmd_export(args) -> int:
     return 0
 
 
-def cmd_curve(args) -> int:
-    """Validation metric against training-set size: does more data pay?"""
-    import csv
-
+def plot_curve(rows: list[dict], path: Path) -> None:
+    """Validation metrics against training-set size (log x axis, plain tick labels)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter, NullLocator, ScalarFormatter
+
+    xs = [int(r["train_samples"]) for r in rows]
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
+    for key, a, ref in (("val_collision_free", ax[0], "val_collision_free_uniform"), ("val_l2", ax[1], "val_l2_zero_step")):
+        a.plot(xs, [float(r[key]) for r in rows], "o-", label="trained")
+        if all(ref in r for r in rows):
+            a.plot(xs, [float(r[ref]) for r in rows], "--", color="grey",
+                   label="uniform random states" if "uniform" in ref else "untrained (straight line)")
+        a.set_xscale("log")
+        a.set_xticks(xs)
+        a.xaxis.set_major_formatter(ScalarFormatter())
+        a.xaxis.set_minor_locator(NullLocator())
+        a.xaxis.set_minor_formatter(NullFormatter())
+        a.set_xlabel("training samples")
+        a.set_ylabel(key)
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    ax[0].set_title("held-out exemplars collision-free (higher is better)", fontsize=9)
+    ax[1].set_title("distance to ground-truth exemplars (lower is better)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def cmd_curve(args) -> int:
+    """Validation metric against training-set size: does more data pay?"""
+    import csv
 
     out = Path(args.run)
     out.mkdir(parents=True, exist_ok=True)
@@ -163,17 +189,7 @@ def cmd_curve(args) -> int:
         w = csv.DictWriter(f, fieldnames=sorted({k for r in rows for k in r}))
         w.writeheader()
         w.writerows(rows)
-    fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
-    xs = [r["train_samples"] for r in rows]
-    for key, a in (("val_collision_free", ax[0]), ("val_l2", ax[1])):
-        if all(key in r for r in rows):
-            a.plot(xs, [r[key] for r in rows], "o-")
-        a.set_xlabel("training samples")
-        a.set_ylabel(key)
-        a.set_xscale("log")
-        a.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "curve.png", dpi=120)
+    plot_curve(rows, out / "curve.png")
     print(f"wrote {out / 'curve.csv'} and {out / 'curve.png'}")
     return 0
 
