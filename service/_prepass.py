@@ -34,7 +34,7 @@ def prepass(
     tab_data, tab_meta, tab_geo,
     fixed_pairs, self_pairs,
     floor_z,
-    occ_sum, occ_lo, occ_v,
+    occ_sum, occ_grid, occ_lo, occ_v,
     need, poses,
 ):
     n = qs.shape[0]
@@ -103,7 +103,30 @@ def prepass(
                     cnt = (occ_sum[i1, j1, k1] - occ_sum[i0, j1, k1] - occ_sum[i1, j0, k1] - occ_sum[i1, j1, k0]
                            + occ_sum[i0, j0, k1] + occ_sum[i0, j1, k0] + occ_sum[i1, j0, k0] - occ_sum[i0, j0, k0])
                     if cnt > 0:
-                        need[s_i, L] = True
+                        # some voxel in the box: test the sphere against each occupied cube exactly
+                        r2 = r * r
+                        hit = False
+                        for ii in range(i0, i1):
+                            dx = max(occ_lo[0] + ii * occ_v - x, 0.0, x - (occ_lo[0] + (ii + 1) * occ_v))
+                            if dx * dx > r2:
+                                continue
+                            for jj in range(j0, j1):
+                                dy = max(occ_lo[1] + jj * occ_v - y, 0.0, y - (occ_lo[1] + (jj + 1) * occ_v))
+                                if dx * dx + dy * dy > r2:
+                                    continue
+                                for kk in range(k0, k1):
+                                    if occ_grid[ii, jj, kk] == 0:
+                                        continue
+                                    dz = max(occ_lo[2] + kk * occ_v - z, 0.0, z - (occ_lo[2] + (kk + 1) * occ_v))
+                                    if dx * dx + dy * dy + dz * dz <= r2:
+                                        hit = True
+                                        break
+                                if hit:
+                                    break
+                            if hit:
+                                break
+                        if hit:
+                            need[s_i, L] = True
             for g in range(nscene):
                 if need[s_i, L]:
                     break
@@ -169,8 +192,8 @@ def prepass(
             col += 1
 
 
-def occupancy_table(centers: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
-    """Summed-volume table of voxel occupancy: (S (nx+1, ny+1, nz+1) int32, lo (3,)).
+def occupancy_table(centers: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Voxel occupancy as (S (nx+1, ny+1, nz+1) int32 summed-volume table, grid (nx, ny, nz) uint8, lo (3,)).
 
     Cell (i, j, k) spans lo + [i, i+1) * voxel_size...; S[i, j, k] counts the
     occupied cells with indices < (i, j, k), so any box of cells is counted
@@ -184,7 +207,7 @@ def occupancy_table(centers: np.ndarray, voxel_size: float) -> tuple[np.ndarray,
     occ[tuple(idx.T)] = 1
     s = np.zeros(tuple(shape + 1), np.int32)
     s[1:, 1:, 1:] = occ.cumsum(0).cumsum(1).cumsum(2)
-    return s, lo
+    return s, occ.astype(np.uint8), lo
 
 
 def pack_grids(grids) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
