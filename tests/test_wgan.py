@@ -230,3 +230,22 @@ def test_collision_validate_fn_counts_valid_rows(data):
     high, low = fn(always_high), fn(always_low)
     assert high["collision_free"] == 1.0 and low["collision_free"] == 0.0
     assert 0.4 < high["collision_free_uniform"] < 0.6
+
+
+def test_warm_start_records_the_zero_step_baseline_and_moves_the_generator(tmp_path, data):
+    """pretrain_steps > 0: an epoch-0 row holds the untrained generator's distance and the warm-started one's."""
+    train, val = split_by_world(data, 0.25, seed=0)
+    cfg = WGANConfig(epochs=0, pretrain_steps=30, pretrain_lr=1e-2, **TINY)
+    g0 = Trainer(cfg).generator  # the same seeded initialisation fit starts from
+    res = fit(cfg, train, val, tmp_path / "w", progress=False)
+    assert len(res.history) == 1 and res.history[0]["epoch"] == 0
+    row = res.history[0]
+    assert np.isfinite(row["val_l2_zero_step"]) and np.isfinite(row["val_l2"])
+    assert row["val_l2"] != row["val_l2_zero_step"]  # 30 L1 steps at a high rate must change the proposals
+    # the supervised target is the data: the training L1 went down from the untrained generator's
+    y = torch.from_numpy(diffuse_batch(train["y0"][:32], 25, np.random.default_rng(0)))
+    real = torch.from_numpy(train["exemplars"][:32])
+    with torch.no_grad():
+        before = (g0(y) - real).abs().mean().item()
+        after = (res.generator(y) - real).abs().mean().item()
+    assert after < before

@@ -607,6 +607,18 @@ def plot_history(history: list[dict[str, float]], path: str | os.PathLike) -> No
     plt.close(fig)
 
 
+def _validate(g: nn.Module, config: WGANConfig, val_data: dict[str, np.ndarray], validate_fn) -> dict[str, float]:
+    """Validation metrics at the inference diffusion step, plus ``validate_fn``'s (keys prefixed ``val_``)."""
+    gen_fn = make_callable(g, config.inference_t)
+    row = validation_metrics(gen_fn, val_data, config.val_proposals, np.random.default_rng([config.seed, 7919]),
+                             config.val_max_samples)
+    if validate_fn is not None:
+        for k, v in validate_fn(gen_fn).items():
+            row[k if k.startswith("val_") else f"val_{k}"] = float(v)
+    g.train()
+    return row
+
+
 def pretrain_supervised(generator: nn.Module, train_data: dict[str, np.ndarray], config: WGANConfig,
                         progress: bool = False) -> float:
     """L1 regression of the generator on (y_t, ground-truth matrix) with random diffusion steps.
@@ -682,19 +694,12 @@ def fit(
         best = (ck.get("best_val_l2", math.inf), ck.get("best_epoch"))
     g = trainer.generator
     if not ckpts and config.pretrain_steps > 0:
-        zero = validation_metrics(make_callable(g, config.inference_t), val_data, config.val_proposals,
-                                  np.random.default_rng([config.seed, 7919]), config.val_max_samples)
+        zero = _validate(g, config, val_data, None)
         t0 = time.perf_counter()
         l1 = pretrain_supervised(g, train_data, config, progress)
         row0: dict[str, float] = {"epoch": 0, "steps": 0, "aux_l1": l1, "train_s": time.perf_counter() - t0,
                                   "val_l2_zero_step": zero["val_l2"]}
-        gen_fn = make_callable(g, config.inference_t)
-        row0.update(validation_metrics(gen_fn, val_data, config.val_proposals,
-                                       np.random.default_rng([config.seed, 7919]), config.val_max_samples))
-        if validate_fn is not None:
-            for k, v in validate_fn(gen_fn).items():
-                row0[k if k.startswith("val_") else f"val_{k}"] = float(v)
-        g.train()
+        row0.update(_validate(g, config, val_data, validate_fn))
         history.append(row0)
         if progress:
             tqdm.write("warm start: " + ", ".join(f"{k}={v:.4g}" for k, v in row0.items() if k != "epoch"))
@@ -718,13 +723,7 @@ def fit(
         for k in ("critic_loss", "generator_loss", "gradient_penalty", "wasserstein", "aux_l1"):
             row[k] = float(np.mean(sums[k])) if k in sums else math.nan
         row["train_s"] = time.perf_counter() - t0
-        gen_fn = make_callable(g, config.inference_t)
-        row.update(validation_metrics(gen_fn, val_data, config.val_proposals,
-                                      np.random.default_rng([config.seed, 7919]), config.val_max_samples))
-        if validate_fn is not None:
-            for k, v in validate_fn(gen_fn).items():
-                row[k if k.startswith("val_") else f"val_{k}"] = float(v)
-        g.train()
+        row.update(_validate(g, config, val_data, validate_fn))
         history.append(row)
         if row["val_l2"] < best[0]:
             best = (row["val_l2"], epoch)
