@@ -11,7 +11,7 @@ MoveIt error code, not an error.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +24,6 @@ from .inference import Generator, ModelCard, check_card
 from .perception import BadFrame, PerceptionSettings, depth_to_metres, perceive
 from .planner import PlannerKind, PlanResult, PlanSettings, PlanningProblem, PlanStatus, SamplerKind, plan
 from .robot import Robot, load_robot
-from .scene import Scene
 from .sampler import SamplerSettings
 
 MODELS_DIR = Path(__file__).resolve().parent / "models"

@@ -31,7 +31,7 @@ from service import encoding
 from service.camera import DEFAULT_CAMERA, DEFAULT_DEPTH_RANGE, realsense_d435
 from service.collision import CollisionChecker
 from service.planner import PlannerKind, PlanSettings, PlanningProblem, SamplerKind, plan
-from service.robot import Robot, load_robot
+from service.robot import load_robot
 
 FORMAT = 1
 
@@ -259,8 +259,3 @@ def ground_truth_paths(data: dict, i: int) -> np.ndarray:
     """The i-th ground-truth path (rad) of a loaded shard dict."""
     off = data["path_offsets"]
     return data["path_points"][off[i] : off[i + 1]]
-
-
-def _robot_check(robot: Robot) -> None:  # pragma: no cover - guard for custom robots
-    if robot.dof != encoding.N_JOINTS:
-        raise DatasetConfigError("the encoding expects a 7-DOF arm")
