@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import functools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import trimesh
@@ -81,9 +81,40 @@ class PerceptionResult:
     stats: dict = field(default_factory=dict)
 
     floor_z: float | None = None
+    hidden: np.ndarray | None = None  # (N,) bool over occupancy.centers: voxels assumed, not seen
 
     def scene(self) -> Scene:
         return Scene((self.occupancy,), floor_z=self.floor_z)
+
+
+def carve_state(result: PerceptionResult, robot: Robot, q: np.ndarray, margin: float | None = None) -> PerceptionResult:
+    """Free the hidden voxels that the arm at ``q`` itself would fill (the caller's goal, typically).
+
+    A goal behind a person is in space the camera could not see, which perception
+    treats as occupied. The caller asserts the goal pose is free, so the hidden
+    voxels the arm occupies there are released, and only those: voxels whose cube
+    reaches the arm's surface (``margin`` defaults to the voxel's half-diagonal plus
+    the surface-sampling error). Seen surfaces are never carved, and the approach
+    to the goal still has to pass through space that is seen to be free.
+    Returns a new result; ``stats["voxels_goal_carved"]`` counts what was freed.
+    """
+    if result.hidden is None or not result.hidden.any():
+        return result
+    q = robot.validate(q, what="goal")
+    arm_tree, _, sample_err = robot_surface_tree(robot, q)
+    vs = result.occupancy.voxel_size
+    m = vs * np.sqrt(3.0) / 2.0 + sample_err if margin is None else float(margin)
+    centres = result.occupancy.centers
+    idx = np.nonzero(result.hidden)[0]
+    d = _near_query(arm_tree, centres[idx], m)
+    drop = idx[d <= m]
+    if len(drop) == 0:
+        return result
+    keep = np.ones(len(centres), bool)
+    keep[drop] = False
+    stats = dict(result.stats, voxels_goal_carved=int(len(drop)))
+    return replace(result, occupancy=VoxelOccupancy(centres[keep], vs), hidden=result.hidden[keep], stats=stats,
+                   voxels_shadow=result.voxels_shadow - int(len(drop)))
 
 
 def depth_to_metres(depth: np.ndarray) -> np.ndarray:
@@ -245,9 +276,11 @@ def perceive(
         inside = d <= margin
         n_carved = int(inside.sum())
         hidden = hidden[~inside]
-    centres = np.concatenate([lo + (np.argwhere(surface) + 0.5) * vs, hidden])
+    seen = lo + (np.argwhere(surface) + 0.5) * vs
+    centres = np.concatenate([seen, hidden])
     occ = VoxelOccupancy(centres, vs)
     return PerceptionResult(
+        hidden=np.concatenate([np.zeros(len(seen), bool), np.ones(len(hidden), bool)]),
         floor_z=settings.floor_z,
         occupancy=occ,
         points_total=total,

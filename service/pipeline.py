@@ -21,7 +21,7 @@ from . import encoding
 from .camera import DEFAULT_CAMERA, DEFAULT_DEPTH_RANGE, Camera, CameraError, realsense_d435
 from .collision import CollisionChecker
 from .inference import Generator, ModelCard, check_card
-from .perception import BadFrame, PerceptionSettings, depth_to_metres, perceive
+from .perception import BadFrame, PerceptionSettings, carve_state, depth_to_metres, perceive
 from .planner import PlannerKind, PlanResult, PlanSettings, PlanningProblem, PlanStatus, SamplerKind, plan
 from .robot import Robot, load_robot
 from .sampler import SamplerSettings
@@ -40,6 +40,9 @@ class PipelineConfig:
     ort_threads: int = 1
     max_planning_time: float = 10.0  # cap on allowed_planning_time, seconds
     proposals: int = 4  # generator samples (different eps) per request; their exemplars are pooled
+    # Release the hidden (never seen) voxels the arm fills at the requested goal: the caller
+    # asserts that pose is free. Seen surfaces are never released.
+    carve_goal: bool = True
     perception: PerceptionSettings = PerceptionSettings()
     sampler: SamplerSettings = SamplerSettings()
 
@@ -128,6 +131,8 @@ class Pipeline:
 
         t = time.perf_counter()
         seen = perceive(frame.depth_m, frame.camera, robot, start, self.config.perception)
+        if self.config.carve_goal:
+            seen = carve_state(seen, robot, goal)
         timings["perception"] = time.perf_counter() - t
         learned = request.sampler == "learned"
         exemplars = None

@@ -290,3 +290,30 @@ def test_bad_start_state_raises_typed_error():
 def test_bad_settings_raise(kwargs):
     with pytest.raises(ValueError):
         PerceptionSettings(**kwargs)
+
+
+def test_carve_state_frees_only_hidden_voxels_the_arm_fills():
+    """carve_state releases hidden voxels touching the arm at a pose; seen voxels always stay."""
+    import numpy as _np
+
+    from service.perception import PerceptionResult, carve_state
+    from service.robot import load_robot
+    from service.scene import VoxelOccupancy
+
+    robot = load_robot()
+    q = _np.zeros(7)
+    arm = _np.concatenate([m.vertices for m in robot.link_meshes_at(q)])
+    near = arm[::50][:40]  # points on the arm's surface at q
+    far = near + _np.array([0.0, 0.0, 2.0])  # the same points 2 m higher: nowhere near the arm
+    vs = 0.03
+    centres = _np.concatenate([near, near, far])
+    hidden = _np.concatenate([_np.zeros(len(near), bool), _np.ones(len(near), bool), _np.ones(len(far), bool)])
+    res = PerceptionResult(occupancy=VoxelOccupancy(centres, vs), points_total=0, points_valid=0, points_self=0,
+                           voxels_surface=len(near), voxels_shadow=2 * len(near), seconds=0.0, hidden=hidden)
+    out = carve_state(res, robot, q)
+    assert out.stats["voxels_goal_carved"] == len(near)  # exactly the hidden voxels on the arm
+    assert len(out.occupancy) == len(centres) - len(near)
+    assert (~out.hidden).sum() == len(near)  # every seen voxel is still there, even on the arm
+    assert out.hidden.sum() == len(far)
+    with pytest.raises(Exception):
+        carve_state(res, robot, _np.full(7, _np.nan))
