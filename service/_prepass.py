@@ -26,6 +26,16 @@ def _lookup(data, offset, nx, ny, nz, lox, loy, loz, h, x, y, z):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
+def _may_touch(data, meta, geo, pad, g, x, y, z, r):
+    """False only when grid g proves a sphere (centre x, y, z; radius r) clear of its geometry."""
+    lb = _lookup(data, meta[g, 0], meta[g, 1], meta[g, 2], meta[g, 3], geo[g, 0], geo[g, 1], geo[g, 2], geo[g, 3],
+                 x, y, z)
+    if lb < 0.0:  # outside the grid: everything there is at least pad away
+        return r >= pad[g]
+    return lb <= r
+
+
+@njit(cache=True, fastmath=False, nogil=True)
 def prepass(
     qs, base, origins,
     sc, sr, sl,
@@ -130,22 +140,10 @@ def prepass(
             for g in range(nscene):
                 if need[s_i, L]:
                     break
-                lb = _lookup(scene_data, scene_meta[g, 0], scene_meta[g, 1], scene_meta[g, 2], scene_meta[g, 3],
-                             scene_geo[g, 0], scene_geo[g, 1], scene_geo[g, 2], scene_geo[g, 3], x, y, z)
-                if lb < 0.0:
-                    if r >= scene_pad[g]:
-                        need[s_i, L] = True
-                elif lb <= r:
+                if _may_touch(scene_data, scene_meta, scene_geo, scene_pad, g, x, y, z, r):
                     need[s_i, L] = True
             for g in range(nfix):
-                if near_fixed[g, L]:
-                    continue
-                lb = _lookup(fixed_data, fixed_meta[g, 0], fixed_meta[g, 1], fixed_meta[g, 2], fixed_meta[g, 3],
-                             fixed_geo[g, 0], fixed_geo[g, 1], fixed_geo[g, 2], fixed_geo[g, 3], x, y, z)
-                if lb < 0.0:
-                    if r >= fixed_pad[g]:
-                        near_fixed[g, L] = True
-                elif lb <= r:
+                if not near_fixed[g, L] and _may_touch(fixed_data, fixed_meta, fixed_geo, fixed_pad, g, x, y, z, r):
                     near_fixed[g, L] = True
         # joint-space clearance tables override the sphere bound for proximal bodies
         for t in range(ntab):

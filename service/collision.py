@@ -95,15 +95,6 @@ class GridCover:
     lower: np.ndarray = field(repr=False)
     pad: float = GRID_PAD
 
-    def clear(self, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
-        idx = np.rint((centres - self.lo) / self.h).astype(np.int64)
-        shape = np.asarray(self.lower.shape)
-        inside = np.all((idx >= 0) & (idx < shape), axis=1)
-        out = radii < self.pad - self.h
-        ii = idx[inside]
-        out[inside] = self.lower[ii[:, 0], ii[:, 1], ii[:, 2]] > radii[inside]
-        return out
-
 
 def surface_distance_grid(mesh: trimesh.Trimesh, h: float = 0.01) -> GridCover:
     """Conservative surface-distance grid of a mesh (exact Euclidean transform of its rasterised surface).
@@ -219,13 +210,6 @@ class ClearanceTable:
     lo: np.ndarray  # (link+1,) joint lower limits
     step: np.ndarray  # (link+1,)
     lower: np.ndarray = field(repr=False)  # clearance lower bound per node, metres
-
-    def clear(self, qs: np.ndarray) -> np.ndarray:
-        """(N, 7) -> (N,) True where this body certainly clears the fixed body."""
-        k = self.link + 1
-        idx = np.rint((qs[:, :k] - self.lo) / self.step).astype(np.int64)
-        idx = np.clip(idx, 0, np.asarray(self.lower.shape) - 1)
-        return self.lower[tuple(idx.T)] > 0.0
 
 
 def body_lipschitz(robot: Robot, link: int, rng: np.random.Generator | None = None, n: int = 500) -> float:
