@@ -1,15 +1,30 @@
 """Vendor Baxter into service/robots/baxter/ from the example-robot-data and hpp-baxter wheels.
 
-    pip install example-robot-data==6.0.0 hpp-baxter==9.0.2 pycollada fast-simplification
+    pip install example-robot-data==6.0.0 hpp-baxter==9.0.2 pycollada
     python scripts/vendor_baxter.py
 
-The URDF's own collision geometry is 11 crude cylinders, so the collision meshes
-are made from the visual DAE meshes: each moving body of the right arm (the
-link plus its fixed children, e.g. the wrist carries hand and gripper) and each
-fixed body (torso, pedestal, head, left arm at its rest pose) is merged,
-decimated with quadric simplification and then inflated along vertex normals by
-the largest distance any original vertex lies outside the decimated surface,
-so the collision mesh never shrinks inside the visual surface.
+The URDF's own collision geometry is 11 crude cylinders, so the collision
+bodies are Baxter's visual DAE meshes themselves, undecimated and unpadded:
+the collision surface *is* the visual surface (0 mm outside, nothing inside).
+A body is a link plus every link hanging off it through fixed joints; links
+behind a revolute or prismatic joint are bodies of their own. So the right
+wrist carries hand, camera, range sensor and gripper base, and each gripper
+finger (with its tip) is a body that slides on its prismatic joint. For a
+finger whose opening the caller does not give, the *envelope* variant covers
+every opening: per connected component, the convex hull of the component at
+the closed and the open limit (a translation's swept volume lies in that hull).
+
+Written here, all read by ``service.robot.load_robot``:
+- ``bodies.npz``: per body its mesh (float32 vertices, int32 faces) in the frame
+  of the link that carries it; fingers also ``@envelope``.
+- ``spheres.npz``: per body (and variant) a conservative sphere cover of the mesh.
+- ``body_distance.npz``: per body that is an obstacle to the right arm (torso,
+  pedestal, head, left arm, left fingers) a conservative surface-distance grid
+  in the body's own frame.
+- ``proximal_clearance.npz``: joint-space clearance tables of the two shoulder
+  links against torso and pedestal (which never move).
+- ``collision_meshes.json``: body list, triangle counts, outside distances and
+  the allowed-collision pairs measured here.
 """
 
 from __future__ import annotations
@@ -20,14 +35,15 @@ import shutil
 import sys
 from pathlib import Path
 
-import fast_simplification
 import numpy as np
 import trimesh
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service.robot import LEFT_ARM_REST, parse_urdf, chain_fk  # noqa: E402
+from service.robot import (  # noqa: E402
+    ARM_BODIES, RobotState, WORLD_BODIES, body_links, body_members, load_robot, parse_urdf,
+)
 
 OUT = ROOT / "service" / "robots" / "baxter"
 
@@ -53,98 +69,84 @@ def load_visual(urdf_dir: Path, urdf, link: str) -> trimesh.Trimesh | None:
     return trimesh.util.concatenate(parts) if parts else None
 
 
-def decimate_and_pad(mesh: trimesh.Trimesh, ratio: float) -> tuple[trimesh.Trimesh, dict]:
-    mesh = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)
-    v, f = fast_simplification.simplify(mesh.vertices.astype(np.float32), mesh.faces.astype(np.int32), 1.0 - ratio)
-    dec = trimesh.Trimesh(v, f, process=True)
-    # How far original vertices stick out of the decimated surface.
-    closest, dist, tri = trimesh.proximity.closest_point(dec, mesh.vertices)
-    outward = np.einsum("ij,ij->i", mesh.vertices - closest, dec.face_normals[tri]) > 0
-    pad = float(dist[outward].max()) if outward.any() else 0.0
-    pad += 0.002  # margin for normal-offset inaccuracy at sharp vertices
-    padded = trimesh.Trimesh(dec.vertices + dec.vertex_normals * pad, dec.faces, process=True)
-    _, dist2, tri2 = trimesh.proximity.closest_point(padded, mesh.vertices)
-    c2 = padded.triangles_center[tri2]
-    outside = np.einsum("ij,ij->i", mesh.vertices - c2, padded.face_normals[tri2]) > 1e-4
-    stats = {
-        "faces_visual": int(len(mesh.faces)),
-        "faces_collision": int(len(padded.faces)),
-        "max_outside_before_pad_m": pad - 0.002,
-        "pad_m": pad,
-        "mean_deviation_m": float(dist.mean()),
-        "vertices_outside_after_pad": int(outside.sum()),
-    }
-    return padded, stats
+def body_mesh(src: Path, urdf, body: str) -> trimesh.Trimesh:
+    parts = []
+    for child, tf in body_members(urdf, body):
+        m = load_visual(src, urdf, child)
+        if m is not None:
+            m.apply_transform(tf)
+            parts.append(m)
+    mesh = trimesh.util.concatenate(parts)
+    return trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)
+
+
+def finger_envelope(mesh: trimesh.Trimesh, axis: np.ndarray, lo: float, hi: float) -> trimesh.Trimesh:
+    """Every opening of a finger sliding along ``axis`` over [lo, hi] (metres), in its q=0 frame."""
+    hulls = []
+    for comp in mesh.split(only_watertight=False):
+        pts = np.concatenate([comp.vertices + axis * lo, comp.vertices + axis * hi])
+        hulls.append(trimesh.convex.convex_hull(pts))
+    return trimesh.util.concatenate(hulls)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--ratio", type=float, default=0.2, help="fraction of arm faces kept (default 0.2)")
-    ap.add_argument("--fixed-ratio", type=float, default=0.3, help="fraction of fixed-body faces kept (default 0.3)")
+    ap.add_argument("--grid", type=float, default=0.01, help="distance-grid cell (m), default 0.01")
+    ap.add_argument("--acm-states", type=int, default=2000, help="random states for the always-touching test")
     args = ap.parse_args()
     share = share_dir()
     src = share / "example-robot-data" / "robots" / "baxter_description"
     OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "meshes").mkdir(exist_ok=True)
     shutil.copy(src / "urdf" / "baxter.urdf", OUT / "baxter.urdf")
     shutil.copy(src / "LICENSE", OUT / "LICENSE")
     shutil.copy(share / "hpp-baxter" / "srdf" / "baxter.srdf", OUT / "baxter.srdf")
     urdf = parse_urdf(OUT / "baxter.urdf")
 
-    bodies: dict[str, trimesh.Trimesh] = {}
-    # Moving bodies of the right arm: each actuated link plus its fixed subtree.
-    for name in urdf.arm_links:
-        parts = []
-        for child, tf in urdf.fixed_subtree(name):
-            m = load_visual(src, urdf, child)
-            if m is not None:
-                m.apply_transform(tf)
-                parts.append(m)
-        bodies[name] = trimesh.util.concatenate(parts)
-    # Fixed bodies in the base frame.
-    left = chain_fk(urdf, urdf.left_chain, np.asarray(LEFT_ARM_REST))
-    fixed_parts: dict[str, list] = {"torso": [], "pedestal": [], "head": [], "left_arm": []}
-    for link, tf in urdf.fixed_poses(left_q=np.asarray(LEFT_ARM_REST)).items():
-        m = load_visual(src, urdf, link)
-        if m is None:
-            continue
-        m.apply_transform(tf)
-        if link.startswith("left_") or link.startswith("l_gripper"):
-            fixed_parts["left_arm"].append(m)
-        elif link in ("head", "screen", "display"):
-            fixed_parts["head"].append(m)
-        elif link == "pedestal":
-            fixed_parts["pedestal"].append(m)
-        elif link == "torso":
-            fixed_parts["torso"].append(m)
-    del left
-    for k, parts in fixed_parts.items():
-        bodies["fixed_" + k] = trimesh.util.concatenate(parts)
+    arrays: dict[str, np.ndarray] = {}
+    report: dict[str, dict] = {}
+    links = body_links(urdf)
+    for name in ARM_BODIES + WORLD_BODIES:
+        mesh = body_mesh(src, urdf, name)
+        arrays[f"{name}.vertices"] = mesh.vertices.astype(np.float32)
+        arrays[f"{name}.faces"] = mesh.faces.astype(np.int32)
+        report[name] = {"link": links[name], "faces": int(len(mesh.faces)), "max_outside_m": 0.0, "pad_m": 0.0}
+        joint = next((j for j in urdf.joints.values() if j.child == links[name] and j.type == "prismatic"), None)
+        if joint is not None:
+            env = finger_envelope(mesh, joint.axis, joint.lower, joint.upper)
+            arrays[f"{name}@envelope.vertices"] = env.vertices.astype(np.float32)
+            arrays[f"{name}@envelope.faces"] = env.faces.astype(np.int32)
+            report[name]["envelope_faces"] = int(len(env.faces))
+        print(f"{name:24s} {len(mesh.faces):7d} faces (link {links[name]})")
+    np.savez_compressed(OUT / "bodies.npz", **arrays)
+    for stale in ("meshes", "fixed_distance.npz"):
+        p = OUT / stale
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
 
-    report = {}
-    for name, mesh in bodies.items():
-        padded, stats = decimate_and_pad(mesh, args.fixed_ratio if name.startswith("fixed_") else args.ratio)
-        padded.export(OUT / "meshes" / f"{name}.stl")
-        report[name] = stats
-        print(f"{name:28s} {stats['faces_visual']:7d} -> {stats['faces_collision']:6d} faces, pad {stats['pad_m'] * 1000:.1f} mm")
-    from service.collision import save_grids, surface_distance_grid
-    from service.robot import FIXED_BODIES
-
-    grids = {}
-    for name in FIXED_BODIES:
-        mesh = trimesh.load(OUT / "meshes" / f"{name}.stl", force="mesh")
-        grids[name] = surface_distance_grid(mesh)
-    save_grids(OUT / "fixed_distance.npz", grids)
-    from service.collision import clearance_table, save_tables
-    from service.robot import load_robot
+    from service import collision
 
     load_robot.cache_clear()
     robot = load_robot(str(OUT))
-    tables = [clearance_table(robot, link, name, step) for link, step in ((0, 0.01), (1, 0.02)) for name in FIXED_BODIES
-              if (link, name) not in robot.allowed_fixed]
-    save_tables(OUT / "proximal_clearance.npz", tables)
-    meta = {"decimation_ratio": args.ratio, "fixed_decimation_ratio": args.fixed_ratio, "left_arm_rest": list(LEFT_ARM_REST), "bodies": report}
+    print("sphere covers ...")
+    collision.save_spheres(OUT / "spheres.npz", collision.sphere_covers(robot))
+    print("distance grids ...")
+    grids = {key: collision.surface_distance_grid(mesh, args.grid) for key, mesh in robot.obstacle_meshes().items()}
+    collision.save_grids(OUT / "body_distance.npz", grids)
+    print("allowed pairs ...")
+    allowed = collision.always_touching(robot, args.acm_states)
+    print("  measured always-touching:", allowed)
+    meta = {"bodies": report, "always_touching": [list(p) for p in allowed], "grid_m": args.grid,
+            "default_state": RobotState.default().joint_dict()}
     (OUT / "collision_meshes.json").write_text(json.dumps(meta, indent=2) + "\n")
+    load_robot.cache_clear()
+    robot = load_robot(str(OUT))
+    print("clearance tables ...")
+    tables = [collision.clearance_table(robot, link, name, step)
+              for link, step in ((0, 0.01), (1, 0.02)) for name in ("torso", "pedestal")
+              if not robot.allowed(ARM_BODIES[link], name)]
+    collision.save_tables(OUT / "proximal_clearance.npz", tables)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """Compiled (numba) kernel of the collision fast path: FK + bounding spheres vs distance grids.
 
-For each state it computes the 7 body poses and, per exact FCL test the checker
-could run (body vs scene, body vs fixed body, body vs body), whether that test
+For each state it computes the 7 link poses and, per exact FCL test the checker
+could run (arm body vs scene, arm body vs the robot's other bodies, arm body vs
+arm body), whether that test
 might find a contact. A test is skipped only when a conservative bound proves
 "free": sphere radius below a grid's lower distance bound, a joint-space
 clearance table above zero, or two bodies' spheres apart. Pure function of
@@ -36,10 +37,46 @@ def _may_touch(data, meta, geo, pad, g, x, y, z, r):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
+def _sphere_hits_voxels(occ_sum, occ_grid, occ_lo, occ_v, x, y, z, r):
+    """True when a sphere intersects an occupied voxel (summed-volume count, then exact sphere-vs-cube)."""
+    nx = occ_sum.shape[0] - 1
+    ny = occ_sum.shape[1] - 1
+    nz = occ_sum.shape[2] - 1
+    i0 = max(int(np.floor((x - r - occ_lo[0]) / occ_v)), 0)
+    j0 = max(int(np.floor((y - r - occ_lo[1]) / occ_v)), 0)
+    k0 = max(int(np.floor((z - r - occ_lo[2]) / occ_v)), 0)
+    i1 = min(int(np.floor((x + r - occ_lo[0]) / occ_v)) + 1, nx)
+    j1 = min(int(np.floor((y + r - occ_lo[1]) / occ_v)) + 1, ny)
+    k1 = min(int(np.floor((z + r - occ_lo[2]) / occ_v)) + 1, nz)
+    if not (i0 < i1 and j0 < j1 and k0 < k1):
+        return False
+    cnt = (occ_sum[i1, j1, k1] - occ_sum[i0, j1, k1] - occ_sum[i1, j0, k1] - occ_sum[i1, j1, k0]
+           + occ_sum[i0, j0, k1] + occ_sum[i0, j1, k0] + occ_sum[i1, j0, k0] - occ_sum[i0, j0, k0])
+    if cnt == 0:
+        return False
+    r2 = r * r
+    for ii in range(i0, i1):
+        dx = max(occ_lo[0] + ii * occ_v - x, 0.0, x - (occ_lo[0] + (ii + 1) * occ_v))
+        if dx * dx > r2:
+            continue
+        for jj in range(j0, j1):
+            dy = max(occ_lo[1] + jj * occ_v - y, 0.0, y - (occ_lo[1] + (jj + 1) * occ_v))
+            if dx * dx + dy * dy > r2:
+                continue
+            for kk in range(k0, k1):
+                if occ_grid[ii, jj, kk] == 0:
+                    continue
+                dz = max(occ_lo[2] + kk * occ_v - z, 0.0, z - (occ_lo[2] + (kk + 1) * occ_v))
+                if dx * dx + dy * dy + dz * dz <= r2:
+                    return True
+    return False
+
+
+@njit(cache=True, fastmath=False, nogil=True)
 def prepass(
     qs, base, origins,
-    sc, sr, sl,
-    fixed_data, fixed_meta, fixed_geo, fixed_pad,
+    sc, sr, sl, sb, boff,
+    fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, wbound,
     scene_data, scene_meta, scene_geo, scene_pad,
     tab_data, tab_meta, tab_geo,
     fixed_pairs, self_pairs,
@@ -47,14 +84,27 @@ def prepass(
     occ_sum, occ_grid, occ_lo, occ_v,
     need, poses,
 ):
+    """Per state, which exact tests might find a contact.
+
+    qs (N, 7) rad; spheres sorted by body: sc (S, 3) centres in the frame of FK
+    link sl[k], radii sr, body sb[k], body b owns spheres boff[b]:boff[b+1].
+    World bodies g: distance grid in the body's frame, winv[g] (4, 4) base->body,
+    wbound[g] = bounding sphere (x, y, z, R) in the base frame. need (N, NB + F + P):
+    body vs scene, fixed_pairs (body, world body), self_pairs (body, body).
+    poses (N, 7, 4, 4) receives the FK.
+    """
     n = qs.shape[0]
-    nb = origins.shape[0]
+    nl = origins.shape[0]
+    nb = boff.shape[0] - 1
     ns = sc.shape[0]
     nfix = fixed_meta.shape[0]
     nscene = scene_meta.shape[0]
     ntab = tab_meta.shape[0]
     wc = np.empty((ns, 3))
     near_fixed = np.zeros((nfix, nb), np.bool_)
+    checked = np.zeros((nfix, nb), np.bool_)
+    for f in range(fixed_pairs.shape[0]):
+        checked[fixed_pairs[f, 1], fixed_pairs[f, 0]] = True
     tf = np.empty((4, 4))
     tmp = np.empty((4, 4))
     for s_i in range(n):
@@ -62,7 +112,7 @@ def prepass(
         for a in range(4):
             for b in range(4):
                 tf[a, b] = base[a, b]
-        for i in range(nb):
+        for i in range(nl):
             o = origins[i]
             for a in range(4):
                 for b in range(4):
@@ -85,9 +135,9 @@ def prepass(
         for c in range(need.shape[1]):
             need[s_i, c] = False
         near_fixed[:, :] = False
-        # spheres vs scene and fixed-body grids
         for k in range(ns):
             L = sl[k]
+            B = sb[k]
             p = poses[s_i, L]
             x = p[0, 0] * sc[k, 0] + p[0, 1] * sc[k, 1] + p[0, 2] * sc[k, 2] + p[0, 3]
             y = p[1, 0] * sc[k, 0] + p[1, 1] * sc[k, 1] + p[1, 2] * sc[k, 2] + p[1, 3]
@@ -96,55 +146,33 @@ def prepass(
             wc[k, 1] = y
             wc[k, 2] = z
             r = sr[k]
-            if z - r <= floor_z:
-                need[s_i, L] = True
-            if occ_v > 0.0 and not need[s_i, L]:
-                # Occupied voxels inside the sphere's bounding box (summed-volume table): none -> clear.
-                nx = occ_sum.shape[0] - 1
-                ny = occ_sum.shape[1] - 1
-                nz = occ_sum.shape[2] - 1
-                i0 = max(int(np.floor((x - r - occ_lo[0]) / occ_v)), 0)
-                j0 = max(int(np.floor((y - r - occ_lo[1]) / occ_v)), 0)
-                k0 = max(int(np.floor((z - r - occ_lo[2]) / occ_v)), 0)
-                i1 = min(int(np.floor((x + r - occ_lo[0]) / occ_v)) + 1, nx)
-                j1 = min(int(np.floor((y + r - occ_lo[1]) / occ_v)) + 1, ny)
-                k1 = min(int(np.floor((z + r - occ_lo[2]) / occ_v)) + 1, nz)
-                if i0 < i1 and j0 < j1 and k0 < k1:
-                    cnt = (occ_sum[i1, j1, k1] - occ_sum[i0, j1, k1] - occ_sum[i1, j0, k1] - occ_sum[i1, j1, k0]
-                           + occ_sum[i0, j0, k1] + occ_sum[i0, j1, k0] + occ_sum[i1, j0, k0] - occ_sum[i0, j0, k0])
-                    if cnt > 0:
-                        # some voxel in the box: test the sphere against each occupied cube exactly
-                        r2 = r * r
-                        hit = False
-                        for ii in range(i0, i1):
-                            dx = max(occ_lo[0] + ii * occ_v - x, 0.0, x - (occ_lo[0] + (ii + 1) * occ_v))
-                            if dx * dx > r2:
-                                continue
-                            for jj in range(j0, j1):
-                                dy = max(occ_lo[1] + jj * occ_v - y, 0.0, y - (occ_lo[1] + (jj + 1) * occ_v))
-                                if dx * dx + dy * dy > r2:
-                                    continue
-                                for kk in range(k0, k1):
-                                    if occ_grid[ii, jj, kk] == 0:
-                                        continue
-                                    dz = max(occ_lo[2] + kk * occ_v - z, 0.0, z - (occ_lo[2] + (kk + 1) * occ_v))
-                                    if dx * dx + dy * dy + dz * dz <= r2:
-                                        hit = True
-                                        break
-                                if hit:
-                                    break
-                            if hit:
-                                break
-                        if hit:
-                            need[s_i, L] = True
-            for g in range(nscene):
-                if need[s_i, L]:
-                    break
-                if _may_touch(scene_data, scene_meta, scene_geo, scene_pad, g, x, y, z, r):
-                    need[s_i, L] = True
+            # scene: floor, voxels, grids
+            if not need[s_i, B]:
+                if z - r <= floor_z:
+                    need[s_i, B] = True
+                elif occ_v > 0.0 and _sphere_hits_voxels(occ_sum, occ_grid, occ_lo, occ_v, x, y, z, r):
+                    need[s_i, B] = True
+                else:
+                    for g in range(nscene):
+                        if _may_touch(scene_data, scene_meta, scene_geo, scene_pad, g, x, y, z, r):
+                            need[s_i, B] = True
+                            break
+            # the robot's other bodies, each in its own frame
             for g in range(nfix):
-                if not near_fixed[g, L] and _may_touch(fixed_data, fixed_meta, fixed_geo, fixed_pad, g, x, y, z, r):
-                    near_fixed[g, L] = True
+                if near_fixed[g, B] or not checked[g, B]:
+                    continue
+                dx = x - wbound[g, 0]
+                dy = y - wbound[g, 1]
+                dz = z - wbound[g, 2]
+                rr = r + wbound[g, 3]
+                if dx * dx + dy * dy + dz * dz > rr * rr:
+                    continue
+                m = winv[g]
+                bx = m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + m[0, 3]
+                by = m[1, 0] * x + m[1, 1] * y + m[1, 2] * z + m[1, 3]
+                bz = m[2, 0] * x + m[2, 1] * y + m[2, 2] * z + m[2, 3]
+                if _may_touch(fixed_data, fixed_meta, fixed_geo, fixed_pad, g, bx, by, bz, r):
+                    near_fixed[g, B] = True
         # joint-space clearance tables override the sphere bound for proximal bodies
         for t in range(ntab):
             L = tab_meta[t, 0]
@@ -171,12 +199,8 @@ def prepass(
             a = self_pairs[pidx, 0]
             b = self_pairs[pidx, 1]
             hit = False
-            for k1 in range(ns):
-                if sl[k1] != a:
-                    continue
-                for k2 in range(ns):
-                    if sl[k2] != b:
-                        continue
+            for k1 in range(boff[a], boff[a + 1]):
+                for k2 in range(boff[b], boff[b + 1]):
                     dx = wc[k1, 0] - wc[k2, 0]
                     dy = wc[k1, 1] - wc[k2, 1]
                     dz = wc[k1, 2] - wc[k2, 2]

@@ -2,10 +2,12 @@
 
 Two layers give one verdict:
 
-* exact: python-fcl on the vendored collision meshes (BVH per body) against a
-  broadphase manager of the scene, the four fixed robot bodies (torso, pedestal,
-  head, left arm at rest) and the arm's own non-adjacent bodies (allowed-
-  collision matrix from Baxter's SRDF, never disabling arm vs fixed bodies).
+* exact: python-fcl on the vendored collision meshes (Baxter's visual meshes,
+  one BVH per body) against a broadphase manager of the scene, the robot's
+  other bodies posed at the request's state (torso, pedestal, head at its pan,
+  left arm and left fingers) and the arm's own non-adjacent bodies, fingers
+  included (allowed pairs: adjacent in the tree, SRDF within one arm, measured
+  always-touching; never the arm against torso, head or the other arm).
 * fast path: every arm body is covered by a few bounding spheres (each sphere
   contains whole triangles, so the cover is conservative) and every obstacle
   by a KD-tree of voxel centres with a covering margin. A body whose spheres
@@ -28,7 +30,7 @@ import trimesh
 from scipy.cluster.vq import kmeans2
 
 from ._prepass import occupancy_table, pack_grids, pack_tables, prepass
-from .robot import Robot
+from .robot import ARM_BODIES, ENVELOPE, WORLD_BODIES, Robot, RobotState
 from .scene import Scene, VoxelOccupancy, bvh_model
 
 SQRT3_2 = np.sqrt(3.0) / 2.0
@@ -216,7 +218,7 @@ def body_lipschitz(robot: Robot, link: int, rng: np.random.Generator | None = No
     """Metres a vertex of body ``link`` moves per radian of max-norm motion of joints 0..link (sampled bound x 1.2)."""
     rng = rng or np.random.default_rng(0)
     poses = robot.fk(robot.sample_uniform(rng, n))
-    v = np.asarray(robot.link_meshes[link].vertices)
+    v = np.asarray(robot.link_meshes[link].vertices)[::7]
     world = np.einsum("nij,vj->nvi", poses[:, link, :3, :3], v) + poses[:, link, None, :3, 3]
     total = 0.0
     for j in range(link + 1):
@@ -228,6 +230,7 @@ def body_lipschitz(robot: Robot, link: int, rng: np.random.Generator | None = No
 
 
 def clearance_table(robot: Robot, link: int, fixed: str, step: float) -> ClearanceTable:
+    """Clearance of arm link ``link`` (0 or 1) to a world body that never moves (torso, pedestal)."""
     lim = robot.joint_limits[: link + 1]
     counts = np.ceil((lim[:, 1] - lim[:, 0]) / step).astype(int) + 1
     steps = (lim[:, 1] - lim[:, 0]) / (counts - 1)
@@ -237,7 +240,8 @@ def clearance_table(robot: Robot, link: int, fixed: str, step: float) -> Clearan
     q[:, : link + 1] = grid
     poses = robot.fk(q)[:, link]
     body = fcl.CollisionObject(bvh_model(robot.link_meshes[link]), fcl.Transform())
-    other = fcl.CollisionObject(bvh_model(robot.fixed_meshes[fixed]), fcl.Transform())
+    fixed_pose = robot.body_poses(RobotState.default())[fixed]
+    other = fcl.CollisionObject(bvh_model(robot.body_meshes[fixed]), fcl.Transform(fixed_pose[:3, :3], fixed_pose[:3, 3]))
     dist = np.empty(len(grid))
     for i, pose in enumerate(poses):
         body.setTransform(fcl.Transform(pose[:3, :3], pose[:3, 3]))
@@ -264,70 +268,93 @@ def load_tables(path) -> list[ClearanceTable]:
     return out
 
 
+# Spheres per arm body (tighter with more; the pre-pass cost grows linearly).
+SPHERES_PER_BODY = {"right_upper_shoulder": 24, "right_lower_shoulder": 16, "right_upper_elbow": 20,
+                    "right_lower_elbow": 16, "right_upper_forearm": 20, "right_lower_forearm": 16,
+                    "right_wrist": 20, "r_gripper_l_finger": 8, "r_gripper_r_finger": 8}
+
+
+def sphere_covers(robot: Robot) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Conservative sphere cover of every arm body's mesh (and finger envelope), in its own frame."""
+    out = {}
+    for key, mesh in robot.body_meshes.items():
+        body = key.split(ENVELOPE)[0]
+        if body in SPHERES_PER_BODY:
+            out[key] = bounding_spheres(mesh, SPHERES_PER_BODY[body])
+    return out
+
+
+def save_spheres(path, covers: dict) -> None:
+    np.savez_compressed(path, **{f"{k}.c": c for k, (c, r) in covers.items()}, **{f"{k}.r": r for k, (c, r) in covers.items()})
+
+
+def load_spheres(path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    data = np.load(path)
+    keys = sorted({k.rsplit(".", 1)[0] for k in data.files})
+    return {k: (data[k + ".c"], data[k + ".r"]) for k in keys}
+
+
+def always_touching(robot: Robot, n: int = 2000, rng: np.random.Generator | None = None) -> list[tuple[str, str]]:
+    """Arm-body pairs (with each other or with world bodies) in contact in >= 99.5% of random states.
+
+    Such pairs touch by construction (a cable guide resting on the next link):
+    checking them would refuse every state. Measured on the exact meshes.
+    """
+    rng = rng or np.random.default_rng(0)
+    state = RobotState.default()
+    objs = {k: fcl.CollisionObject(bvh_model(m), fcl.Transform()) for k, m in robot.body_meshes.items()}
+    world = robot.body_poses(state)
+    for name in WORLD_BODIES:
+        key = robot.mesh_key(name, state)
+        objs[key].setTransform(fcl.Transform(world[name][:3, :3], world[name][:3, 3]))
+    pairs = [(a, b) for i, a in enumerate(ARM_BODIES) for b in ARM_BODIES[i + 1:] + WORLD_BODIES
+             if not robot.allowed(a, b)]
+    hits = np.zeros(len(pairs))
+    qs = robot.sample_uniform(rng, n)
+    for q in qs:
+        poses = robot.body_poses(state.with_arm(q))
+        for a in ARM_BODIES:
+            key = robot.mesh_key(a, state)
+            objs[key].setTransform(fcl.Transform(poses[a][:3, :3], poses[a][:3, 3]))
+        for k, (a, b) in enumerate(pairs):
+            hits[k] += fcl.collide(objs[robot.mesh_key(a, state)], objs[robot.mesh_key(b, state)],
+                                   fcl.CollisionRequest(), fcl.CollisionResult()) > 0
+    return [pairs[k] for k in np.nonzero(hits >= 0.995 * n)[0]]
+
+
 @dataclass(frozen=True, eq=False)
 class RobotGeometry:
-    """Per-robot collision data, built once and shared by every scene's checker."""
+    """Per-robot collision data, built once and shared by every scene's checker (all in body frames)."""
 
     robot: Robot
-    link_bvh: tuple = field(repr=False)
-    sphere_centres: np.ndarray = field(repr=False)  # (S, 3) in link frames
-    sphere_radii: np.ndarray = field(repr=False)  # (S,)
-    sphere_link: np.ndarray = field(repr=False)  # (S,) body index
-    fixed_objects: dict = field(repr=False)  # name -> fcl.CollisionObject
-    fixed_covers: dict = field(repr=False)  # name -> GridCover
-    tables: dict = field(default_factory=dict, repr=False)  # (link, fixed name) -> ClearanceTable
-    self_pairs: tuple = ()  # body index pairs that are checked
-    fixed_pairs: tuple = ()  # (body index, fixed name) pairs that are checked
-    packed: dict = field(default_factory=dict, repr=False)  # arrays for the compiled pre-pass
-
-
-SPHERES_PER_BODY = (14, 8, 12, 8, 12, 8, 12)
+    bvh: dict = field(repr=False)  # mesh key -> fcl.BVHModel
+    spheres: dict = field(repr=False)  # arm mesh key -> (centres (S, 3), radii (S,))
+    grids: dict = field(repr=False)  # world mesh key -> GridCover in the body's frame
+    bounds: dict = field(repr=False)  # world mesh key -> (centre (3,) in body frame, radius)
+    tables: dict = field(default_factory=dict, repr=False)  # (link, world body) -> ClearanceTable
+    packed_grids: tuple = ()  # pack_grids over ``grid_keys``
+    grid_keys: tuple = ()
 
 
 @functools.lru_cache(maxsize=4)
 def robot_geometry(robot: Robot) -> RobotGeometry:
-    centres, radii, link = [], [], []
-    for i, mesh in enumerate(robot.link_meshes):
-        c, r = bounding_spheres(mesh, SPHERES_PER_BODY[i % len(SPHERES_PER_BODY)])
-        centres.append(c)
-        radii.append(r)
-        link.append(np.full(len(r), i))
-    fixed_objects = {name: fcl.CollisionObject(bvh_model(m), fcl.Transform()) for name, m in robot.fixed_meshes.items()}
-    grid_file = robot.robot_dir / "fixed_distance.npz"
-    if grid_file.exists():
-        fixed_covers = load_grids(grid_file)
-    else:  # made by scripts/vendor_baxter.py; computing takes a few seconds
-        fixed_covers = {name: surface_distance_grid(m) for name, m in robot.fixed_meshes.items()}
-    table_file = robot.robot_dir / "proximal_clearance.npz"
+    d = robot.robot_dir
+    spheres = load_spheres(d / "spheres.npz") if (d / "spheres.npz").exists() else sphere_covers(robot)
+    obstacles = robot.obstacle_meshes()
+    grid_file = d / "body_distance.npz"
+    grids = load_grids(grid_file) if grid_file.exists() else {k: surface_distance_grid(m) for k, m in obstacles.items()}
+    bounds = {}
+    for k, m in obstacles.items():
+        c = 0.5 * (m.vertices.min(0) + m.vertices.max(0))
+        bounds[k] = (c, float(np.linalg.norm(m.vertices - c, axis=1).max()))
+    table_file = d / "proximal_clearance.npz"
     tables = {(t.link, t.fixed): t for t in load_tables(table_file)} if table_file.exists() else {}
-    n = len(robot.link_meshes)
-    self_pairs = tuple((i, j) for i in range(n) for j in range(i + 1, n) if (i, j) not in robot.allowed_pairs)
-    fixed_pairs = tuple(
-        (i, name) for i in range(n) for name in robot.fixed_meshes if (i, name) not in robot.allowed_fixed
-    )
-    fixed_names = list(fixed_covers)
-    body_index = {name: k for k, name in enumerate(fixed_names)}
-    fd, fm, fg, fp = pack_grids([fixed_covers[nm] for nm in fixed_names])
-    td, tm, tg = pack_tables(list(tables.values()), body_index)
-    packed = dict(
-        base=np.ascontiguousarray(robot.base_to_mount), origins=np.ascontiguousarray(robot.joint_origins),
-        sc=np.ascontiguousarray(np.concatenate(centres)), sr=np.concatenate(radii), sl=np.concatenate(link).astype(np.int64),
-        fixed_data=fd, fixed_meta=fm, fixed_geo=fg, fixed_pad=fp, tab_data=td, tab_meta=tm, tab_geo=tg,
-        fixed_pairs=np.array([(i, body_index[nm]) for i, nm in fixed_pairs], np.int64).reshape(-1, 2),
-        self_pairs=np.array(self_pairs, np.int64).reshape(-1, 2),
-    )
+    keys = tuple(sorted(grids))
     return RobotGeometry(
-        packed=packed,
         robot=robot,
-        link_bvh=tuple(bvh_model(m) for m in robot.link_meshes),
-        sphere_centres=np.concatenate(centres),
-        sphere_radii=np.concatenate(radii),
-        sphere_link=np.concatenate(link),
-        fixed_objects=fixed_objects,
-        fixed_covers=fixed_covers,
-        tables=tables,
-        self_pairs=self_pairs,
-        fixed_pairs=fixed_pairs,
+        bvh={k: bvh_model(m) for k, m in robot.body_meshes.items()},
+        spheres=spheres, grids=grids, bounds=bounds, tables=tables,
+        packed_grids=pack_grids([grids[k] for k in keys]), grid_keys=keys,
     )
 
 
@@ -343,27 +370,81 @@ class CheckStats:
 
 
 class CollisionChecker:
-    """Validity of arm states against one scene. Build once per scene; not thread-safe.
+    """Validity of right-arm states against one scene, the rest of the robot posed at ``state``.
 
-    fast=False turns the sphere pre-pass off (every state goes to FCL): the
-    reference the fast path is tested against.
+    ``state`` fixes everything but the right arm (left arm, head pan, grippers;
+    default: RobotState.default()). Build once per scene and state; not
+    thread-safe. fast=False turns the sphere pre-pass off (every state goes to
+    FCL): the reference the fast path is tested against.
     """
 
-    def __init__(self, robot: Robot, scene: Scene | None = None, *, fast: bool = True, scene_pitch: float = 0.02):
+    def __init__(self, robot: Robot, scene: Scene | None = None, *, state: RobotState | None = None,
+                 fast: bool = True, scene_pitch: float = 0.02):
         self.robot = robot
-        self.geometry = robot_geometry(robot)
+        self.geometry = g = robot_geometry(robot)
+        self.state = state if state is not None else RobotState.default()
         self.scene = scene if scene is not None else Scene()
         self.fast = fast
         self.stats = CheckStats()
         self._manager, self._scene_objs = self.scene.fcl_manager()
         self._has_scene = len(self._scene_objs) > 0
-        self._links = [fcl.CollisionObject(b, fcl.Transform()) for b in self.geometry.link_bvh]
         self._request = fcl.CollisionRequest()
-        g = self.geometry
-        nb = robot.dof
-        # Every exact test there is: (0, link, None) scene, (1, link, fixed body), (2, link, link).
-        self._checks = (
-            [(0, i, None) for i in range(nb)] + [(1, i, name) for i, name in g.fixed_pairs] + [(2, i, j) for i, j in g.self_pairs]
+        st = self.state
+        # Arm bodies: the 7 links, then the fingers riding on the wrist at the state's opening.
+        self._arm_keys = [robot.mesh_key(b, st) for b in ARM_BODIES]
+        self._links = [fcl.CollisionObject(g.bvh[k], fcl.Transform()) for k in self._arm_keys]
+        self._finger_offsets = robot.finger_offsets(st)
+        centres, radii, frame, body, boff = [], [], [], [], [0]
+        for b, (name, key) in enumerate(zip(ARM_BODIES, self._arm_keys)):
+            c, r = g.spheres[key]
+            if b >= 7:  # finger spheres expressed in the wrist frame
+                off = self._finger_offsets[name]
+                c = c @ off[:3, :3].T + off[:3, 3]
+            centres.append(c)
+            radii.append(r)
+            frame.append(np.full(len(r), min(b, 6)))
+            body.append(np.full(len(r), b))
+            boff.append(boff[-1] + len(r))
+        # World bodies posed once.
+        poses = robot.body_poses(st)
+        self._world_keys = {name: robot.mesh_key(name, st) for name in WORLD_BODIES}
+        self._world_objects = {}
+        for name, key in self._world_keys.items():
+            pose = poses[name]
+            self._world_objects[name] = fcl.CollisionObject(g.bvh[key], fcl.Transform(pose[:3, :3], pose[:3, 3]))
+        nb = len(ARM_BODIES)
+        self_pairs = [(a, b) for a in range(nb) for b in range(a + 1, nb)
+                      if not robot.allowed(ARM_BODIES[a], ARM_BODIES[b])]
+        grid_index = {k: i for i, k in enumerate(g.grid_keys)}
+        world_names = [name for name in WORLD_BODIES]
+        fixed_pairs = [(a, name) for a in range(nb) for name in world_names if not robot.allowed(ARM_BODIES[a], name)]
+        winv = np.zeros((len(g.grid_keys), 4, 4))
+        wbound = np.zeros((len(g.grid_keys), 4))
+        wbound[:, 3] = -1e9  # grids of variants not in use: never near
+        for name, key in self._world_keys.items():
+            gi = grid_index[key]
+            winv[gi] = np.linalg.inv(poses[name])
+            c, rad = g.bounds[key]
+            wbound[gi, :3] = poses[name][:3, :3] @ c + poses[name][:3, 3]
+            wbound[gi, 3] = rad
+        self._fixed_pairs = fixed_pairs
+        self._self_pairs = self_pairs
+        # Every exact test there is: (0, body, None) scene, (1, body, world body), (2, body, body).
+        self._checks = ([(0, i, None) for i in range(nb)] + [(1, i, name) for i, name in fixed_pairs]
+                        + [(2, i, j) for i, j in self_pairs])
+        fd, fm, fg, fp = g.packed_grids
+        body_of_key = {key: name for name, key in self._world_keys.items()}
+        tables = [t for (link, name), t in g.tables.items() if name in body_of_key.values()]
+        td, tm, tg = pack_tables(tables, {name: grid_index[self._world_keys[name]] for name in WORLD_BODIES})
+        self._packed = dict(
+            base=np.ascontiguousarray(robot.base_to_mount), origins=np.ascontiguousarray(robot.joint_origins),
+            sc=np.ascontiguousarray(np.concatenate(centres)), sr=np.concatenate(radii).astype(np.float64),
+            sl=np.concatenate(frame).astype(np.int64), sb=np.concatenate(body).astype(np.int64),
+            boff=np.asarray(boff, np.int64),
+            fixed_data=fd, fixed_meta=fm, fixed_geo=fg, fixed_pad=fp, winv=winv, wbound=wbound,
+            tab_data=td, tab_meta=tm, tab_geo=tg,
+            fixed_pairs=np.array([(i, grid_index[self._world_keys[nm]]) for i, nm in fixed_pairs], np.int64).reshape(-1, 2),
+            self_pairs=np.array(self_pairs, np.int64).reshape(-1, 2),
         )
         # Conservative distance grids of the scene for the pre-pass.
         grids = []
@@ -392,7 +473,9 @@ class CollisionChecker:
         self._scene_packed = pack_grids(grids)
 
     # ------------------------------------------------------------------ exact
-    def _set_link(self, i: int, pose: np.ndarray) -> fcl.CollisionObject:
+    def _set_body(self, i: int, link_poses: np.ndarray) -> fcl.CollisionObject:
+        """Place arm body i (0..6 links, 7..8 fingers) from the 7 link poses of one state."""
+        pose = link_poses[i] if i < 7 else link_poses[6] @ self._finger_offsets[ARM_BODIES[i]]
         obj = self._links[i]
         obj.setTransform(fcl.Transform(pose[:3, :3], pose[:3, 3]))
         return obj
@@ -411,22 +494,22 @@ class CollisionChecker:
 
     # ------------------------------------------------------------------ batch
     def _need(self, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Body poses (N, 7, 4, 4) and (N, C) True where check c (``self._checks``) might find a contact."""
+        """Link poses (N, 7, 4, 4) and (N, C) True where check c (``self._checks``) might find a contact."""
         n = len(qs)
         need = np.empty((n, len(self._checks)), np.bool_)
         poses = np.empty((n, self.robot.dof, 4, 4))
-        p = self.geometry.packed
+        p = self._packed
         sd, sm, sg, spad = self._scene_packed
         prepass(
-            qs, p["base"], p["origins"], p["sc"], p["sr"], p["sl"],
-            p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"],
+            qs, p["base"], p["origins"], p["sc"], p["sr"], p["sl"], p["sb"], p["boff"],
+            p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"], p["winv"], p["wbound"],
             sd, sm, sg, spad, p["tab_data"], p["tab_meta"], p["tab_geo"],
             p["fixed_pairs"], p["self_pairs"], self._floor_z, *self._occ, need, poses,
         )
         if not self.fast:
             need[:] = True
         if not self._has_scene:
-            need[:, : self.robot.dof] = False
+            need[:, : len(ARM_BODIES)] = False
         return poses, need
 
     def check(self, qs: np.ndarray) -> np.ndarray:
@@ -443,22 +526,22 @@ class CollisionChecker:
         poses, need = self._need(np.ascontiguousarray(qs))
         valid = np.ones(n, bool)
         checks = self._checks
-        fixed_objects = self.geometry.fixed_objects
+        world = self._world_objects
         for k in np.nonzero(need.any(axis=1))[0]:
             self.stats.exact_states += 1
             placed = set()
             for c in np.nonzero(need[k])[0]:
                 kind, i, other = checks[c]
                 if i not in placed:
-                    self._set_link(i, poses[k, i])
+                    self._set_body(i, poses[k])
                     placed.add(i)
                 if kind == 0:
                     hit = self._collide_scene(self._links[i])
                 elif kind == 1:
-                    hit = self._collide_pair(self._links[i], fixed_objects[other])
+                    hit = self._collide_pair(self._links[i], world[other])
                 else:
                     if other not in placed:
-                        self._set_link(other, poses[k, other])
+                        self._set_body(other, poses[k])
                         placed.add(other)
                     hit = self._collide_pair(self._links[i], self._links[other])
                 if hit:
@@ -561,6 +644,11 @@ def max_link_speed(robot: Robot, rng: np.random.Generator | None = None, n: int 
     qs = robot.sample_uniform(rng, n)
     poses = robot.fk(qs)
     verts = [np.asarray(m.vertices) for m in robot.link_meshes]
+    # the fingers ride on the wrist: count their envelopes' vertices as the wrist's
+    offsets = robot.finger_offsets(RobotState.default())
+    extra = [np.asarray(robot.body_meshes[b + ENVELOPE].vertices) @ offsets[b][:3, :3].T + offsets[b][:3, 3]
+             for b in ARM_BODIES[7:]]
+    verts[6] = np.concatenate([verts[6]] + extra)
     total = 0.0
     for j in range(robot.dof):
         axis_p = poses[:, j, :3, 3]

@@ -1,9 +1,13 @@
-"""Baxter's right arm: URDF -> kinematic chain, joint limits, batched FK, collision meshes.
+"""Baxter as data: URDF -> kinematic tree, joint limits, batched FK of the right arm, collision bodies.
 
-Robots are data here: a :class:`Robot` holds the chain (fixed joint origins, all
-revolute about local z), the limits and the collision meshes; ``fk`` is a pure
-function of joint angles. Meshes are the vendored, decimated-and-padded
-collision meshes made by ``scripts/vendor_baxter.py``.
+Only the right arm moves during a plan; every other joint (left arm, head pan,
+both grippers) is part of the request's :class:`RobotState` and fixed for that
+plan. A *body* is a link plus everything hanging off it through fixed joints
+(the right wrist carries hand, cameras and gripper base); each gripper finger
+is a body of its own on its prismatic joint. Collision meshes are Baxter's
+visual meshes themselves (``scripts/vendor_baxter.py``): no decimation, no
+padding. A finger whose opening is not given takes its *envelope* (every
+opening at once).
 """
 
 from __future__ import annotations
@@ -11,7 +15,7 @@ from __future__ import annotations
 import functools
 import json
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -21,9 +25,23 @@ ROBOT_DIR = Path(__file__).resolve().parent / "robots" / "baxter"
 
 ARM_JOINTS = ("right_s0", "right_s1", "right_e0", "right_e1", "right_w0", "right_w1", "right_w2")
 LEFT_JOINTS = tuple(j.replace("right_", "left_") for j in ARM_JOINTS)
-# Baxter's "untucked" neutral pose for the (static) left arm (baxter_tools tuck_arms).
+HEAD_JOINT = "head_pan"
+# The gripper's driven finger joint and its mimic (multiplier -1), per side.
+RIGHT_GRIPPER = ("r_gripper_l_finger_joint", "r_gripper_r_finger_joint")
+LEFT_GRIPPER = ("l_gripper_l_finger_joint", "l_gripper_r_finger_joint")
+ALL_JOINTS = ARM_JOINTS + LEFT_JOINTS + (HEAD_JOINT,) + RIGHT_GRIPPER + LEFT_GRIPPER
+# Baxter's "untucked" neutral pose (baxter_tools tuck_arms): the left arm's default.
 LEFT_ARM_REST = (-0.08, -1.0, -1.19, 1.94, 0.67, 1.03, -0.50)
-FIXED_BODIES = ("fixed_torso", "fixed_pedestal", "fixed_head", "fixed_left_arm")
+
+# Bodies that move with the right arm: its 7 links, then the two right fingers.
+ARM_BODIES = ("right_upper_shoulder", "right_lower_shoulder", "right_upper_elbow", "right_lower_elbow",
+              "right_upper_forearm", "right_lower_forearm", "right_wrist", "r_gripper_l_finger", "r_gripper_r_finger")
+# Bodies fixed during a plan (posed from the request's state): obstacles to the right arm.
+WORLD_BODIES = ("torso", "pedestal", "head") + tuple(b.replace("right_", "left_") for b in ARM_BODIES[:7]) + (
+    "l_gripper_l_finger", "l_gripper_r_finger")
+FINGER_BODIES = {"r_gripper_l_finger": RIGHT_GRIPPER, "r_gripper_r_finger": RIGHT_GRIPPER,
+                 "l_gripper_l_finger": LEFT_GRIPPER, "l_gripper_r_finger": LEFT_GRIPPER}
+ENVELOPE = "@envelope"
 # The floor under Baxter's pedestal in the base frame (metres): a fact of the installation.
 FLOOR_Z = -0.93
 
@@ -97,39 +115,42 @@ class Urdf:
     def left_chain(self) -> list[Joint]:
         return self.chain_to(self.joints["left_w2"].child)
 
-    def fixed_subtree(self, link: str) -> list[tuple[str, np.ndarray]]:
-        """(link, transform relative to ``link``) for ``link`` and its descendants via fixed joints."""
+    def fixed_subtree(self, link: str, stop: frozenset = frozenset()) -> list[tuple[str, np.ndarray]]:
+        """(link, transform relative to ``link``) for ``link`` and its descendants via fixed joints (not into ``stop``)."""
         out = [(link, np.eye(4))]
         stack = [(link, np.eye(4))]
         while stack:
             parent, tf = stack.pop()
             for j in self.joints.values():
-                if j.parent == parent and j.type == "fixed":
+                if j.parent == parent and j.type == "fixed" and j.child not in stop:
                     t = tf @ j.origin
                     out.append((j.child, t))
                     stack.append((j.child, t))
         return out
 
-    def fixed_poses(self, left_q: np.ndarray) -> dict[str, np.ndarray]:
-        """Base-frame poses of every link outside the right arm's moving part.
-
-        Revolute joints other than the left arm's are at 0 (head pan), prismatic
-        fingers at 0.
-        """
-        left = dict(zip(LEFT_JOINTS, left_q))
-        right_moving = set()
-        for link in self.arm_links:
-            right_moving.update(child for child, _ in self.fixed_subtree(link))
+    def link_poses(self, values: dict[str, float]) -> dict[str, np.ndarray]:
+        """Base-frame pose of every link; joints absent from ``values`` are at 0 (revolute and prismatic)."""
         poses = {self.root: np.eye(4)}
-        changed = True
-        while changed:
-            changed = False
-            for j in self.joints.values():
-                if j.parent in poses and j.child not in poses and j.name not in ARM_JOINTS:
-                    q = left.get(j.name, 0.0) if j.type == "revolute" else 0.0
-                    poses[j.child] = poses[j.parent] @ j.origin @ _axis_rotation(j.axis, q)
-                    changed = True
-        return {k: v for k, v in poses.items() if k not in right_moving}
+        pending = list(self.joints.values())
+        while pending:
+            rest = []
+            for j in pending:
+                if j.parent not in poses:
+                    rest.append(j)
+                    continue
+                q = float(values.get(j.name, 0.0))
+                if j.type in ("revolute", "continuous"):
+                    motion = _axis_rotation(j.axis, q)
+                elif j.type == "prismatic":
+                    motion = np.eye(4)
+                    motion[:3, 3] = np.asarray(j.axis, float) * q
+                else:
+                    motion = np.eye(4)
+                poses[j.child] = poses[j.parent] @ j.origin @ motion
+            if len(rest) == len(pending):
+                raise ValueError("the URDF is not a tree rooted at " + self.root)
+            pending = rest
+        return poses
 
 
 def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -166,18 +187,64 @@ def parse_urdf(path: Path) -> Urdf:
     return Urdf(joints, visuals)
 
 
-def chain_fk(urdf: Urdf, chain: list[Joint], q: np.ndarray) -> list[np.ndarray]:
-    """Slow reference FK (one state): base-frame pose of each revolute joint's child."""
-    tf = np.eye(4)
-    out = []
-    i = 0
-    for j in chain:
-        tf = tf @ j.origin
-        if j.type == "revolute":
-            tf = tf @ _axis_rotation(j.axis, float(q[i]))
-            i += 1
-            out.append(tf.copy())
-    return out
+
+def body_links(urdf: Urdf) -> dict[str, str]:
+    """Body name -> the URDF link whose frame carries it (every body here is named after its link)."""
+    return {name: name for name in ARM_BODIES + WORLD_BODIES}
+
+
+# Links that start bodies of their own, so a fixed subtree stops there (the pedestal is bolted to the torso).
+_BODY_STOPS = frozenset({"pedestal"})
+
+
+def body_members(urdf: Urdf, body: str) -> list[tuple[str, np.ndarray]]:
+    """(link, transform in the body's frame) of every link a body is made of."""
+    return urdf.fixed_subtree(body_links(urdf)[body], _BODY_STOPS)
+
+
+# ----------------------------------------------------------------------------- state
+
+
+@dataclass(frozen=True, eq=False)
+class RobotState:
+    """Baxter's full joint state for one plan (MoveIt's RobotState, reduced to what can move).
+
+    arm: (7,) right arm radians (ARM_JOINTS order), the part that is planned.
+    left: (7,) left arm radians; head_pan: radians.
+    right_gripper / left_gripper: the driven finger joint (``*_l_finger_joint``,
+    metres, 0 = closed); the other finger mimics it with factor -1. None = not
+    given: collision uses the envelope of every opening.
+    """
+
+    arm: np.ndarray
+    left: np.ndarray = field(default_factory=lambda: np.asarray(LEFT_ARM_REST, float))
+    head_pan: float = 0.0
+    right_gripper: float | None = None
+    left_gripper: float | None = None
+
+    @classmethod
+    def default(cls, arm=None) -> "RobotState":
+        """The documented defaults: right arm as given (zeros if not), left arm untucked, head 0, grippers enveloped."""
+        return cls(np.zeros(7) if arm is None else np.asarray(arm, float))
+
+    def with_arm(self, arm: np.ndarray) -> "RobotState":
+        return replace(self, arm=np.asarray(arm, float))
+
+    def joint_dict(self, *, envelope_opening: float | None = None) -> dict[str, float]:
+        """Joint name -> position for every joint this state fixes (grippers only when given, or at ``envelope_opening``)."""
+        out = dict(zip(ARM_JOINTS, map(float, self.arm)))
+        out.update(zip(LEFT_JOINTS, map(float, self.left)))
+        out[HEAD_JOINT] = float(self.head_pan)
+        for joints, value in ((RIGHT_GRIPPER, self.right_gripper), (LEFT_GRIPPER, self.left_gripper)):
+            v = value if value is not None else envelope_opening
+            if v is not None:
+                out[joints[0]], out[joints[1]] = float(v), -float(v)
+        return out
+
+    def same_fixed_joints(self, other: "RobotState") -> bool:
+        """True when everything but the right arm is equal."""
+        return (np.array_equal(self.left, other.left) and self.head_pan == other.head_pan
+                and self.right_gripper == other.right_gripper and self.left_gripper == other.left_gripper)
 
 
 # ----------------------------------------------------------------------------- Robot
@@ -185,36 +252,51 @@ def chain_fk(urdf: Urdf, chain: list[Joint], q: np.ndarray) -> list[np.ndarray]:
 
 @dataclass(frozen=True, eq=False)
 class Robot:
-    """Baxter's right arm as data.
+    """Baxter as data.
 
-    joint_limits: (7, 2) radians; velocity_limits: (7,) rad/s.
-    link_names: the 7 moving bodies (child link of each joint), each carrying the
-    collision mesh of the link and its fixed children (the wrist carries hand
-    and gripper). fixed_meshes: torso, pedestal, head, left arm at rest, in the
-    base frame. allowed_pairs: index pairs (i < j) of moving bodies never checked
-    against each other (adjacent or disabled in Baxter's SRDF).
+    joint_limits: (7, 2) radians (right arm); velocity_limits: (7,) rad/s.
+    joint_bounds: every movable joint's [lower, upper] (radians or metres).
+    body_meshes: collision mesh of every body (ARM_BODIES, WORLD_BODIES, and
+    the fingers' ``@envelope`` variants) in the frame of its link.
+    link_names: the right arm's 7 link bodies (FK frames, in ARM_JOINTS order).
+    allowed_pairs: body-name pairs never checked (adjacent in the tree, or
+    touching in every state: measured by the vendor script).
     """
 
+    urdf: Urdf = field(repr=False)
     joint_names: tuple[str, ...]
     joint_limits: np.ndarray = field(repr=False)
     velocity_limits: np.ndarray = field(repr=False)
+    joint_bounds: dict = field(repr=False)
     link_names: tuple[str, ...]
     base_to_mount: np.ndarray = field(repr=False)
     joint_origins: np.ndarray = field(repr=False)  # (7, 4, 4): parent link -> joint frame
-    link_meshes: tuple[trimesh.Trimesh, ...] = field(repr=False)
-    fixed_meshes: dict = field(repr=False)
+    body_meshes: dict = field(repr=False)
     allowed_pairs: frozenset = field(repr=False)
-    allowed_fixed: frozenset = field(repr=False)  # (link index, fixed body name)
     robot_dir: Path = ROBOT_DIR
 
     @property
     def dof(self) -> int:
         return len(self.joint_names)
 
-    def fk(self, q: np.ndarray) -> np.ndarray:
-        """Batched forward kinematics.
+    @property
+    def link_meshes(self) -> tuple[trimesh.Trimesh, ...]:
+        """The 7 right-arm link bodies' meshes, in their link frames."""
+        return tuple(self.body_meshes[n] for n in self.link_names)
 
-        q: (..., 7) radians -> (..., 7, 4, 4) base-frame pose of each moving body.
+    @property
+    def fixed_meshes(self) -> dict[str, trimesh.Trimesh]:
+        """The bodies that are not the right arm, at the default state, base frame (see :meth:`body_meshes_at`)."""
+        meshes = self.body_meshes_at(RobotState.default())
+        return {name: meshes[name] for name in WORLD_BODIES}
+
+    def allowed(self, a: str, b: str) -> bool:
+        return frozenset((a, b)) in self.allowed_pairs
+
+    def fk(self, q: np.ndarray) -> np.ndarray:
+        """Batched forward kinematics of the right arm.
+
+        q: (..., 7) radians -> (..., 7, 4, 4) base-frame pose of each arm link body.
         """
         q = np.asarray(q, dtype=np.float64)
         if q.shape[-1:] != (self.dof,):
@@ -232,11 +314,15 @@ class Robot:
             out[..., i, :, :] = tf
         return out
 
+    # ------------------------------------------------------------------ input
     def validate(self, q, *, names=None, what: str = "state") -> np.ndarray:
-        """Check one joint vector and return it as (7,) float64, reordered by ``names``.
+        """Check one right-arm joint vector and return it as (7,) float64, reordered by ``names``.
 
-        Raises InvalidRobotState (shape, NaN, names) or JointLimitError.
+        Raises InvalidRobotState (shape, NaN, names) or JointLimitError. For a
+        state naming other joints too, use :meth:`parse_state`.
         """
+        if names is not None:
+            return self.parse_state(names, q, what=what).arm
         try:
             arr = np.asarray(q, dtype=np.float64)
         except (TypeError, ValueError) as exc:
@@ -245,30 +331,94 @@ class Robot:
             raise InvalidRobotState(f"{what}: expected {self.dof} joint positions, got shape {arr.shape}")
         if not np.all(np.isfinite(arr)):
             raise InvalidRobotState(f"{what}: joint positions must be finite (no NaN or inf)")
-        if names is not None:
-            names = list(names)
-            if len(names) != self.dof or len(set(names)) != self.dof:
-                raise InvalidRobotState(f"{what}: expected {self.dof} distinct joint names, got {names}")
-            unknown = [n for n in names if n not in self.joint_names]
-            if unknown:
-                raise InvalidRobotState(f"{what}: unknown joint names {unknown}; expected {list(self.joint_names)}")
-            order = [names.index(n) for n in self.joint_names]
-            arr = arr[order]
-        lo, hi = self.joint_limits[:, 0], self.joint_limits[:, 1]
-        bad = np.nonzero((arr < lo - 1e-9) | (arr > hi + 1e-9))[0]
-        if len(bad):
-            i = int(bad[0])
-            raise JointLimitError(
-                f"{what}: joint {self.joint_names[i]} = {arr[i]:.4f} rad is outside [{lo[i]:.4f}, {hi[i]:.4f}]"
-            )
+        for name, v in zip(self.joint_names, arr):
+            self._check_bound(name, float(v), what)
         return arr
 
+    def _check_bound(self, name: str, v: float, what: str) -> None:
+        lo, hi = self.joint_bounds[name]
+        if not (lo - 1e-9 <= v <= hi + 1e-9):
+            raise JointLimitError(f"{what}: joint {name} = {v:.4f} is outside [{lo:.4f}, {hi:.4f}]")
+
+    def parse_state(self, names, positions, *, what: str = "state") -> RobotState:
+        """A JointState (names + positions, any order, any subset of Baxter's movable joints that
+        includes the 7 right-arm joints) -> RobotState; absent joints take RobotState's defaults.
+
+        Raises InvalidRobotState (lengths, NaN, unknown or duplicate names, missing
+        right-arm joints, finger and mimic disagreeing) or JointLimitError.
+        """
+        try:
+            pos = np.asarray(positions, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise InvalidRobotState(f"{what}: joint positions are not numbers") from exc
+        if names is None:
+            return RobotState.default(self.validate(pos, what=what))
+        names = [str(n) for n in names]
+        if len(names) != len(pos):
+            raise InvalidRobotState(f"{what}: {len(names)} names but {len(pos)} positions")
+        if len(set(names)) != len(names):
+            raise InvalidRobotState(f"{what}: duplicate joint names")
+        unknown = [n for n in names if n not in self.joint_bounds]
+        if unknown:
+            shown = ", ".join(repr(n[:40]) for n in unknown[:3])
+            raise InvalidRobotState(f"{what}: unknown joint names {shown}; Baxter's movable joints are {list(ALL_JOINTS)}")
+        if not np.all(np.isfinite(pos)):
+            raise InvalidRobotState(f"{what}: joint positions must be finite (no NaN or inf)")
+        values = dict(zip(names, map(float, pos)))
+        missing = [n for n in ARM_JOINTS if n not in values]
+        if missing:
+            raise InvalidRobotState(f"{what}: the right arm's joints {missing} are required")
+        for n, v in values.items():
+            self._check_bound(n, v, what)
+        grippers = []
+        for driven, mimic in (RIGHT_GRIPPER, LEFT_GRIPPER):
+            a, b = values.get(driven), values.get(mimic)
+            if a is not None and b is not None and abs(a + b) > 1e-4:
+                raise InvalidRobotState(f"{what}: {mimic} must be -{driven} (it mimics it), got {b} and {a}")
+            grippers.append(a if a is not None else (None if b is None else -b))
+        left = [values.get(n, d) for n, d in zip(LEFT_JOINTS, LEFT_ARM_REST)]
+        return RobotState(arm=np.array([values[n] for n in ARM_JOINTS]), left=np.array(left, float),
+                          head_pan=values.get(HEAD_JOINT, 0.0), right_gripper=grippers[0], left_gripper=grippers[1])
+
     def sample_uniform(self, rng: np.random.Generator, n: int) -> np.ndarray:
-        """(n, 7) states uniform within the joint limits."""
+        """(n, 7) right-arm states uniform within the joint limits."""
         return rng.uniform(self.joint_limits[:, 0], self.joint_limits[:, 1], size=(n, self.dof))
 
+    # ------------------------------------------------------------------ bodies
+    def mesh_key(self, body: str, state: RobotState) -> str:
+        """Which mesh a body uses in ``state``: a finger without a given opening takes its envelope."""
+        joints = FINGER_BODIES.get(body)
+        if joints is None:
+            return body
+        value = state.right_gripper if joints is RIGHT_GRIPPER else state.left_gripper
+        return body + ENVELOPE if value is None else body
+
+    def body_poses(self, state: RobotState) -> dict[str, np.ndarray]:
+        """Base-frame pose of every body's mesh frame (fingers without an opening at 0: their envelope's frame)."""
+        links = self.urdf.link_poses(state.joint_dict())
+        return {name: links[name] for name in ARM_BODIES + WORLD_BODIES}
+
+    def body_meshes_at(self, state: RobotState) -> dict[str, trimesh.Trimesh]:
+        """Every body's collision mesh posed at ``state``, base frame."""
+        out = {}
+        for name, pose in self.body_poses(state).items():
+            m = self.body_meshes[self.mesh_key(name, state)].copy()
+            m.apply_transform(pose)
+            out[name] = m
+        return out
+
+    def finger_offsets(self, state: RobotState) -> dict[str, np.ndarray]:
+        """Right fingers' mesh frames in the right wrist's frame (constant while the gripper is)."""
+        poses = self.body_poses(state)
+        inv = np.linalg.inv(poses["right_wrist"])
+        return {b: inv @ poses[b] for b in ARM_BODIES[7:]}
+
+    def obstacle_meshes(self) -> dict[str, trimesh.Trimesh]:
+        """World bodies' meshes (and finger envelopes) in their own frames, keyed as ``mesh_key`` names them."""
+        return {k: m for k, m in self.body_meshes.items() if k.split(ENVELOPE)[0] in WORLD_BODIES}
+
     def link_meshes_at(self, q: np.ndarray) -> list[trimesh.Trimesh]:
-        """The 7 moving bodies' collision meshes posed at q (7,), base frame."""
+        """The 7 right-arm link bodies' meshes posed at q (7,), base frame (fingers not included)."""
         poses = self.fk(np.asarray(q, float))
         out = []
         for mesh, pose in zip(self.link_meshes, poses):
@@ -277,28 +427,54 @@ class Robot:
             out.append(m)
         return out
 
-    def meshes_at(self, q: np.ndarray) -> trimesh.Trimesh:
-        """The whole robot (fixed bodies and the right arm at q) as one base-frame mesh."""
-        return trimesh.util.concatenate(list(self.fixed_meshes.values()) + self.link_meshes_at(q))
+    def meshes_at(self, state) -> trimesh.Trimesh:
+        """The whole robot at ``state`` (a RobotState, or (7,) right arm with the defaults) as one base-frame mesh."""
+        if not isinstance(state, RobotState):
+            state = RobotState.default(state)
+        return trimesh.util.concatenate(list(self.body_meshes_at(state).values()))
+
+    def default_state_dict(self) -> dict[str, float | None]:
+        """The defaults absent joints take (shown by GET /v1/model); None = gripper envelope."""
+        d = RobotState.default().joint_dict()
+        for j in ARM_JOINTS:
+            d.pop(j)
+        d.update({j: None for j in RIGHT_GRIPPER + LEFT_GRIPPER})
+        return d
 
 
-def _allowed_pairs(urdf: Urdf, link_names: tuple[str, ...], srdf_path: Path) -> frozenset:
+def _allowed_pairs(urdf: Urdf, srdf_path: Path, measured: list) -> frozenset:
+    """Body pairs never checked: parent/child bodies in the tree, pairs Baxter's SRDF disables between
+    every member link, and pairs measured to touch in every state (``measured``)."""
+    links = body_links(urdf)
+    members = {b: {child for child, _ in body_members(urdf, b)} for b in links}
+    owner = {link: b for b, ls in members.items() for link in ls}
+    allowed = set()
+    for j in urdf.joints.values():
+        a, b = owner.get(j.parent), owner.get(j.child)
+        if a and b and a != b:
+            allowed.add(frozenset((a, b)))
     disabled = set()
     if srdf_path.exists():
         for d in ET.parse(srdf_path).getroot().findall("disable_collisions"):
             disabled.add(frozenset((d.get("link1"), d.get("link2"))))
-    members = [
-        [child for child, _ in urdf.fixed_subtree(link) if child in urdf.visuals] for link in link_names
-    ]
-    allowed = set()
-    for i in range(len(link_names)):
-        for j in range(i + 1, len(link_names)):
-            if j == i + 1:
-                allowed.add((i, j))  # adjacent bodies share a joint
-                continue
-            if all(frozenset((a, b)) in disabled for a in members[i] for b in members[j]):
-                allowed.add((i, j))
+    arm = set(ARM_BODIES)
+    for a in links:
+        for b in links:
+            # SRDF entries are trusted inside one arm only; never between the arm and the torso, head or other arm.
+            same_side = {a, b} <= arm or {a, b} <= (set(WORLD_BODIES) - {"torso", "pedestal", "head"})
+            if a < b and same_side:
+                vis_a = [m for m in members[a] if m in urdf.visuals]
+                vis_b = [m for m in members[b] if m in urdf.visuals]
+                if vis_a and vis_b and all(frozenset((x, y)) in disabled for x in vis_a for y in vis_b):
+                    allowed.add(frozenset((a, b)))
+    allowed.update(frozenset(p) for p in measured)
     return frozenset(allowed)
+
+
+def _load_bodies(path: Path) -> dict[str, trimesh.Trimesh]:
+    data = np.load(path)
+    names = sorted({k.rsplit(".", 1)[0] for k in data.files})
+    return {n: trimesh.Trimesh(data[n + ".vertices"].astype(np.float64), data[n + ".faces"], process=False) for n in names}
 
 
 @functools.lru_cache(maxsize=2)
@@ -306,7 +482,7 @@ def load_robot(robot_dir: str | None = None) -> Robot:
     """Load the vendored Baxter (cached: a Robot is immutable)."""
     d = Path(robot_dir) if robot_dir else ROBOT_DIR
     urdf = parse_urdf(d / "baxter.urdf")
-    chain = urdf.right_chain
+    chain = urdf.chain_to(urdf.joints["right_w2"].child)
     pre = np.eye(4)
     origins = []
     for j in chain:
@@ -319,25 +495,19 @@ def load_robot(robot_dir: str | None = None) -> Robot:
         else:
             raise ValueError("fixed joints inside the arm chain are not supported")
     arm = [urdf.joints[n] for n in ARM_JOINTS]
-    link_names = tuple(j.child for j in arm)
-    meshes_dir = d / "meshes"
-    link_meshes = tuple(trimesh.load(meshes_dir / f"{n}.stl", force="mesh") for n in link_names)
-    fixed = {n: trimesh.load(meshes_dir / f"{n}.stl", force="mesh") for n in FIXED_BODIES}
+    bounds = {n: (urdf.joints[n].lower, urdf.joints[n].upper) for n in ALL_JOINTS}
     meta_path = d / "collision_meshes.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-    # The upper shoulder is bolted to the torso: that pair is adjacent, so it is
-    # never checked. Every other arm body is checked against every fixed body.
-    allowed_fixed = frozenset(tuple(p) for p in meta.get("allowed_fixed", [[0, "fixed_torso"]]))
     return Robot(
+        urdf=urdf,
         joint_names=ARM_JOINTS,
         joint_limits=np.array([[j.lower, j.upper] for j in arm]),
         velocity_limits=np.array([j.velocity for j in arm]),
-        link_names=link_names,
+        joint_bounds=bounds,
+        link_names=ARM_BODIES[:7],
         base_to_mount=pre,
         joint_origins=np.stack(origins),
-        link_meshes=link_meshes,
-        fixed_meshes=fixed,
-        allowed_pairs=_allowed_pairs(urdf, link_names, d / "baxter.srdf"),
-        allowed_fixed=allowed_fixed,
+        body_meshes=_load_bodies(d / "bodies.npz"),
+        allowed_pairs=_allowed_pairs(urdf, d / "baxter.srdf", meta.get("always_touching", [])),
         robot_dir=d,
     )
