@@ -37,38 +37,40 @@ def fcl_mesh_object(mesh: trimesh.Trimesh) -> fcl.CollisionObject:
 
 
 @functools.lru_cache(maxsize=1)
+@functools.lru_cache(maxsize=1)
 def _direct_objects():
     r = robot()
-    links = [fcl_mesh_object(m) for m in r.link_meshes]
-    fixed = {name: fcl_mesh_object(m) for name, m in r.fixed_meshes.items()}
-    return links, fixed
+    return {k: fcl_mesh_object(m) for k, m in r.body_meshes.items()}
 
 
-def direct_robot_hits(q: np.ndarray) -> list:
-    """Pairs that collide at state q (7,) by plain pairwise fcl.collide on the vendored meshes.
+def direct_robot_hits(q: np.ndarray, state=None) -> list:
+    """Pairs that collide at right-arm state q (7,) by plain pairwise fcl.collide on the vendored meshes.
 
     Independent of the checker's broadphase and pre-pass: one BVH per body, posed
-    from ``Robot.fk`` (itself tested against yourdfpy). Pairs: every arm body vs
-    every fixed body except the bolted (0, torso) pair, and every arm pair that
-    the allowed-collision matrix does not allow. Returns [(i, name_or_j), ...].
+    from ``Robot.body_poses`` (tested against yourdfpy). Pairs: every arm body
+    (fingers included) vs every other body the allowed-collision matrix does not
+    allow. ``state`` fixes the other joints (default RobotState.default()).
+    Returns [(arm body, other body), ...].
     """
+    from service.robot import ARM_BODIES, WORLD_BODIES, RobotState
+
     r = robot()
-    links, fixed = _direct_objects()
-    poses = r.fk(np.asarray(q, float))
-    for obj, pose in zip(links, poses):
-        obj.setTransform(fcl.Transform(pose[:3, :3], pose[:3, 3]))
+    st = (state or RobotState.default()).with_arm(np.asarray(q, float))
+    objs = _direct_objects()
+    poses = r.body_poses(st)
+    placed = {}
+    for name in ARM_BODIES + WORLD_BODIES:
+        obj = objs[r.mesh_key(name, st)]
+        placed[name] = obj
     hits = []
-    for i in range(r.dof):
-        for name, other in fixed.items():
-            if (i, name) in r.allowed_fixed:
+    for i, a in enumerate(ARM_BODIES):
+        for b in ARM_BODIES[i + 1:] + WORLD_BODIES:
+            if r.allowed(a, b):
                 continue
-            if fcl.collide(links[i], other, fcl.CollisionRequest(), fcl.CollisionResult()):
-                hits.append((i, name))
-        for j in range(i + 1, r.dof):
-            if (i, j) in r.allowed_pairs:
-                continue
-            if fcl.collide(links[i], links[j], fcl.CollisionRequest(), fcl.CollisionResult()):
-                hits.append((i, j))
+            for name in (a, b):
+                placed[name].setTransform(fcl.Transform(poses[name][:3, :3], poses[name][:3, 3]))
+            if fcl.collide(placed[a], placed[b], fcl.CollisionRequest(), fcl.CollisionResult()):
+                hits.append((a, b))
     return hits
 
 
@@ -80,13 +82,13 @@ def link_points(q: np.ndarray, link: int) -> np.ndarray:
     return v @ pose[:3, :3].T + pose[:3, 3]
 
 
-def sphere_centres(qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def sphere_centres(qs: np.ndarray, checker: CollisionChecker | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The checker's bounding spheres at states qs (N, 7): centres (N, S, 3) base frame, radii (S,)."""
     r = robot()
-    g = robot_geometry(r)
-    poses = r.fk(np.asarray(qs, float))[:, g.sphere_link]  # (N, S, 4, 4)
-    c = np.einsum("nsij,sj->nsi", poses[..., :3, :3], g.sphere_centres) + poses[..., :3, 3]
-    return c, g.sphere_radii
+    p = (checker or empty_checker())._packed
+    poses = r.fk(np.asarray(qs, float))[:, p["sl"]]  # (N, S, 4, 4)
+    c = np.einsum("nsij,sj->nsi", poses[..., :3, :3], p["sc"]) + poses[..., :3, 3]
+    return c, p["sr"]
 
 
 def blocked_box(size=(0.12, 0.12, 0.12)) -> Box:

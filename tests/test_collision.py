@@ -92,7 +92,8 @@ def test_wrist_hitting_shoulder_or_torso_is_invalid_and_fcl_agrees(empty):
     for q in invalid:
         hits = direct_robot_hits(q)
         assert hits, "the checker says invalid but no FCL pair collides"
-        if any(i == 6 and other in ("fixed_torso", 0, 1) for i, other in hits):
+        if any(a in ("right_wrist", "r_gripper_l_finger", "r_gripper_r_finger")
+               and other in ("torso", "right_upper_shoulder", "right_lower_shoulder") for a, other in hits):
             wrist_cases.append(q)
         if len(wrist_cases) == 3:
             break
@@ -110,7 +111,7 @@ def test_arm_against_itself_alone_is_checked():
         qs = r.sample_uniform(rng, 2000)
         for q in qs[~empty.check(qs)]:
             hits = direct_robot_hits(q)
-            if hits and all(isinstance(other, (int, np.integer)) for _, other in hits):
+            if hits and all(other.startswith(("right_", "r_gripper")) for _, other in hits):
                 found = q
                 break
         if found is not None:

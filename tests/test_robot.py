@@ -91,14 +91,32 @@ def test_sample_uniform_stays_within_limits(robot):
     assert np.all(span > 0.95)
 
 
-def test_allowed_collisions_never_disable_the_arm_against_fixed_bodies(robot):
-    # Only the upper shoulder, bolted to the torso, is exempt from the torso.
-    assert robot.allowed_fixed == frozenset({(0, "fixed_torso")})
-    assert set(robot.fixed_meshes) == {"fixed_torso", "fixed_pedestal", "fixed_head", "fixed_left_arm"}
-    # adjacent bodies are allowed; the wrist is checked against the shoulder bodies
-    for i in range(6):
-        assert (i, i + 1) in robot.allowed_pairs
-    assert (0, 6) not in robot.allowed_pairs and (1, 6) not in robot.allowed_pairs
+def test_allowed_collisions_never_disable_the_arm_against_torso_head_or_left_arm(robot):
+    from service.robot import ARM_BODIES, WORLD_BODIES
+
+    # Only the upper shoulder, bolted to the torso (through the arm mount), is exempt from the torso.
+    exempt = {(a, b) for a in ARM_BODIES for b in WORLD_BODIES if robot.allowed(a, b)}
+    assert exempt == {("right_upper_shoulder", "torso")}
+    # adjacent bodies are allowed; the wrist and the fingers are checked against the shoulder bodies
+    for a, b in zip(ARM_BODIES[:6], ARM_BODIES[1:7]):
+        assert robot.allowed(a, b)
+    assert robot.allowed("right_wrist", "r_gripper_l_finger") and robot.allowed("right_wrist", "r_gripper_r_finger")
+    for far in ("right_upper_shoulder", "right_lower_shoulder", "right_upper_elbow"):
+        for b in ("right_wrist", "r_gripper_l_finger", "r_gripper_r_finger"):
+            assert not robot.allowed(far, b), (far, b)
+
+
+def test_collision_bodies_are_the_raw_visual_meshes_with_fingers(robot):
+    import json
+
+    meta = json.loads((ROBOT_DIR / "collision_meshes.json").read_text())
+    for name, body in meta["bodies"].items():
+        assert body["pad_m"] == 0.0 and body["max_outside_m"] == 0.0, name
+    # the fingers are bodies of their own, with an envelope for an unknown opening
+    for f in ("r_gripper_l_finger", "r_gripper_r_finger"):
+        assert len(robot.body_meshes[f].faces) > 1000
+        env = robot.body_meshes[f + "@envelope"]
+        assert env.bounds[1][1] - env.bounds[0][1] > robot.body_meshes[f].extents[1] + 0.015  # 2 cm of travel
 
 
 # ----------------------------------------------------------------------------- validate
@@ -197,5 +215,61 @@ def test_validate_bad_names_raise(robot, names):
 
 def test_load_robot_is_cached_and_immutable(robot):
     assert load_robot() is robot
-    with pytest.raises(Exception):
+    import dataclasses
+
+    with pytest.raises(dataclasses.FrozenInstanceError):
         robot.joint_names = ("a",) * 7  # frozen dataclass
+
+
+# ----------------------------------------------------------------------------- full joint state
+
+ALL = ("right_s0", "right_s1", "right_e0", "right_e1", "right_w0", "right_w1", "right_w2",
+       "left_s0", "left_s1", "left_e0", "left_e1", "left_w0", "left_w1", "left_w2", "head_pan",
+       "r_gripper_l_finger_joint", "r_gripper_r_finger_joint", "l_gripper_l_finger_joint", "l_gripper_r_finger_joint")
+
+
+def test_parse_state_takes_a_full_joint_states_message_in_any_order(robot):
+    urdf = yourdfpy.URDF.load(str(ROBOT_DIR / "baxter.urdf"), load_meshes=False, build_collision_scene_graph=False,
+                              load_collision_meshes=False)
+    movable = [j.name for j in urdf.robot.joints if j.type in ("revolute", "prismatic", "continuous")]
+    assert sorted(movable) == sorted(ALL)  # all 19 movable joints of the URDF
+    values = dict(zip(ALL, [0.1, -0.5, 0.2, 1.0, -0.3, 0.8, 0.4, 0.3, -0.2, -1.0, 1.5, 0.6, 1.0, -0.4, 0.25,
+                            0.01, -0.01, 0.005, -0.005]))
+    names = list(reversed(ALL))
+    state = robot.parse_state(names, [values[n] for n in names])
+    np.testing.assert_array_equal(state.arm, [values[n] for n in ALL[:7]])
+    np.testing.assert_array_equal(state.left, [values[n] for n in ALL[7:14]])
+    assert state.head_pan == 0.25 and state.right_gripper == 0.01 and state.left_gripper == 0.005
+
+
+def test_parse_state_defaults_and_errors(robot):
+    from service.robot import LEFT_ARM_REST
+
+    s = robot.parse_state(list(ARM_JOINTS), GOOD)
+    np.testing.assert_array_equal(s.left, LEFT_ARM_REST)
+    assert s.head_pan == 0.0 and s.right_gripper is None and s.left_gripper is None
+    with pytest.raises(InvalidRobotState, match="unknown joint"):
+        robot.parse_state(list(ARM_JOINTS) + ["right_w3"], list(GOOD) + [0.0])
+    with pytest.raises(InvalidRobotState, match="required"):
+        robot.parse_state(list(ARM_JOINTS[:6]) + ["head_pan"], list(GOOD[:6]) + [0.0])
+    with pytest.raises(JointLimitError, match="head_pan"):
+        robot.parse_state(list(ARM_JOINTS) + ["head_pan"], list(GOOD) + [9.0])
+    with pytest.raises(JointLimitError, match="r_gripper_l_finger_joint"):
+        robot.parse_state(list(ARM_JOINTS) + ["r_gripper_l_finger_joint"], list(GOOD) + [0.05])
+    with pytest.raises(InvalidRobotState, match="mimic"):
+        robot.parse_state(list(ARM_JOINTS) + list(ALL[15:17]), list(GOOD) + [0.01, -0.002])
+    # the mimic finger alone gives the opening
+    assert robot.parse_state(list(ARM_JOINTS) + ["r_gripper_r_finger_joint"], list(GOOD) + [-0.012]).right_gripper == 0.012
+
+
+def test_body_poses_match_yourdfpy_at_a_full_state(robot):
+    from service.robot import RobotState
+
+    urdf = yourdfpy.URDF.load(str(ROBOT_DIR / "baxter.urdf"), load_meshes=False, build_collision_scene_graph=False,
+                              load_collision_meshes=False)
+    state = RobotState(arm=GOOD, left=np.array([0.3, -0.2, -1.0, 1.5, 0.6, 1.0, -0.4]), head_pan=0.3,
+                       right_gripper=0.015, left_gripper=0.004)
+    urdf.update_cfg(state.joint_dict())
+    for name, pose in robot.body_poses(state).items():
+        ref = urdf.get_transform(frame_to=name, frame_from=urdf.base_link)
+        np.testing.assert_allclose(pose, ref, atol=1e-9, err_msg=name)
