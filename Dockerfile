@@ -3,6 +3,11 @@
 #   docker build -t ganplan .                       # base: the official slim Python image
 #   docker run -p 8000:8000 ganplan                 # then: curl localhost:8000/readyz
 #
+# The installed camera (the cell's calibration, used for requests without `camera`):
+#   docker run -p 8000:8000 -v "$PWD/deploy/camera.json:/etc/ganplan/camera.json:ro" \
+#       -e GANPLAN_CAMERA=/etc/ganplan/camera.json ganplan
+# Without GANPLAN_CAMERA such requests are answered 422 (README: "The installed camera").
+#
 # Without a registry (podman + a debootstrap base): scripts/container_build.sh all
 # The base must provide python3 with venv (python:3.11-slim, or Debian's python3 + python3-venv).
 # pip settings (index URLs, find-links, CA bundle) can be passed as build args; they stay

@@ -15,6 +15,14 @@ services:
       GANPLAN_TOKEN: ${GANPLAN_TOKEN:-}        # empty = auth off
       GANPLAN_WORKERS: ${GANPLAN_WORKERS:-2}   # planning processes (one per core)
       GANPLAN_LOG_LEVEL: info
+      # The installed camera: this cell's calibration (K, size, optical-frame pose in the base
+      # frame), used for every request that has no `camera`. deploy/camera.json holds the
+      # training camera's values as an EXAMPLE: replace them with your calibration. Inline JSON
+      # works too, e.g. GANPLAN_CAMERA: '{"width": 640, "height": 480, "k": [...], "pose": {...}}'.
+      # Unset, requests without `camera` are answered 422; a bad value stops start-up.
+      GANPLAN_CAMERA: /etc/ganplan/camera.json
+    volumes:
+      - ./camera.json:/etc/ganplan/camera.json:ro
     ports:
       - "127.0.0.1:8000:8000"                  # loopback only; the controller uses the compose network
     read_only: true

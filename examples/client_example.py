@@ -4,11 +4,15 @@
     .venv/bin/python examples/client_example.py # terminal 2 (GANPLAN_URL / GANPLAN_TOKEN to change)
 
 The frame is examples/sample_frame.npz: rgb (480, 640, 3) uint8, depth (480, 640)
-float32 metres, start and goal (7,) radians. Pass another .npz as the first argument.
+float32 metres, start and goal (7,) radians, and the camera that took it (JSON: width,
+height, k, pose), which is sent with the request. Pass another .npz as the first
+argument; without a `camera` entry the service's installed camera (GANPLAN_CAMERA) is
+used, and a service without one refuses the request (422).
 """
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -28,7 +32,9 @@ def main(argv: list[str]) -> int:
         return 2
     with np.load(path) as f:
         rgb, depth, start, goal = f["rgb"], f["depth"], f["start"], f["goal"]
-    print(f"frame {path.name}: rgb {rgb.shape} {rgb.dtype}, depth {depth.shape} {depth.dtype}")
+        camera = json.loads(str(f["camera"])) if "camera" in f.files else None
+    print(f"frame {path.name}: rgb {rgb.shape} {rgb.dtype}, depth {depth.shape} {depth.dtype}, "
+          f"camera {'from the frame' if camera else 'the service installed one (GANPLAN_CAMERA)'}")
 
     try:
         with Client() as client:
@@ -38,7 +44,11 @@ def main(argv: list[str]) -> int:
                 return 1
             card = client.model()
             print(f"model {card.name} {card.version} at {client.base_url}")
-            result = client.plan(rgb, depth, start, goal, planner="rrt", sampler="learned",
+            if camera is None and card.installed_camera is None:
+                print("the frame has no camera and the service has no installed camera: set GANPLAN_CAMERA "
+                      "on the service, or add a 'camera' entry to the .npz", file=sys.stderr)
+                return 2
+            result = client.plan(rgb, depth, start, goal, camera=camera, planner="rrt", sampler="learned",
                                  time=2.0, seed=0)
     except GanplanError as exc:
         print(f"request failed: {exc}", file=sys.stderr)

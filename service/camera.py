@@ -17,6 +17,25 @@ class CameraError(ValueError):
     """Camera intrinsics or pose are malformed."""
 
 
+class NoCameraError(CameraError):
+    """A frame came without a camera and there is no installed camera (GANPLAN_CAMERA) to use instead."""
+
+
+class CameraSizeMismatch(CameraError):
+    """The images are not the size the camera (intrinsics K) was given for."""
+
+
+#: The setting (environment variable) that holds the installed camera.
+CAMERA_SETTING = "GANPLAN_CAMERA"
+
+NO_CAMERA = (
+    "the request has no camera and this service has no installed camera (GANPLAN_CAMERA is not set): "
+    "send `camera` (width, height, k, pose of the optical frame in the robot base frame) with the request, "
+    "or configure the calibrated camera on the service with GANPLAN_CAMERA (a JSON file or inline JSON "
+    "with the same fields) and restart it"
+)
+
+
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
     """4x4 pose of an optical frame at ``eye`` whose z axis points at ``target``."""
     eye = np.asarray(eye, float)
@@ -123,6 +142,68 @@ class Camera:
         pose[:3, :3] = quat_to_matrix(np.asarray(d["pose"]["orientation"], float))
         pose[:3, 3] = np.asarray(d["pose"]["position"], float)
         return cls(int(d["width"]), int(d["height"]), np.asarray(d["k"], float).reshape(3, 3), pose)
+
+
+def load_camera_setting(value: str | os.PathLike[str] | dict) -> tuple[dict, str]:
+    """The installed camera from its setting -> (camera as on the wire, where it came from).
+
+    ``value``: inline JSON (a string starting with ``{``), else the path of a JSON file,
+    or an already-parsed dict, with the fields of the wire's ``camera``
+    (``width``, ``height``, ``k`` 9 row-major, ``pose {position, orientation}``).
+    Validated exactly as a request's camera (the wire model, then :class:`Camera`).
+    Raises :class:`CameraError` with a one-line message that names the problem.
+    """
+    import json
+    import os
+    from pathlib import Path
+
+    if isinstance(value, dict):
+        data, source = value, "inline JSON"
+    else:
+        text = os.fspath(value).strip()
+        if not text:
+            raise CameraError("is empty (give a camera JSON file or inline JSON)")
+        if text.startswith(("{", "[")):
+            source = "inline JSON"
+            try:
+                data = json.loads(text)
+            except ValueError as exc:
+                raise CameraError(f"inline JSON is not valid JSON: {exc}") from None
+        else:
+            path = Path(text).expanduser().absolute()
+            source = f"file {path}"
+            try:
+                raw = path.read_text(encoding="utf-8")
+            except FileNotFoundError:
+                raise CameraError(f"no such file {path} (give a camera JSON file or inline JSON "
+                                  "with width, height, k, pose)") from None
+            except (OSError, UnicodeDecodeError) as exc:
+                raise CameraError(f"cannot read {path}: {getattr(exc, 'strerror', None) or exc}") from None
+            try:
+                data = json.loads(raw)
+            except ValueError as exc:
+                raise CameraError(f"{path} is not valid JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise CameraError(f"{source} must be a JSON object with width, height, k, pose; got {type(data).__name__}")
+    from ganplan_client.models import CameraInfo
+    from pydantic import ValidationError
+
+    try:
+        info = CameraInfo.model_validate(data)
+    except ValidationError as exc:
+        parts = []
+        for err in exc.errors(include_url=False, include_input=False):
+            loc = ".".join(str(p) for p in err.get("loc", ()))
+            cause = (err.get("ctx") or {}).get("error")
+            msg = str(cause) if err.get("type") == "value_error" and cause is not None else str(err["msg"])
+            parts.append(f"{loc}: {msg}" if loc else msg)
+        raise CameraError(f"{source}: " + "; ".join(parts)) from None
+    wire = info.model_dump()
+    try:
+        Camera.from_dict(wire)
+    except CameraError as exc:
+        raise CameraError(f"{source}: {exc}") from None
+    return wire, source
 
 
 def realsense_d435(width: int = 640, height: int = 480, pose: np.ndarray | None = None) -> Camera:

@@ -40,7 +40,11 @@ _SERVE_OPTIONS: list[tuple[str, str, type, str]] = [
     ("--request-timeout", "request_timeout", float, "hard wall-clock cap per plan request, seconds, queueing "
                                                     "included (503 while queued, 504 while running)"),
     ("--log-level", "log_level", str, "critical | error | warning | info | debug"),
+    ("--camera", "camera", str, "the installed (calibrated) camera: a JSON file or inline JSON with the wire's camera "
+                                "fields (width, height, k, pose); requests without `camera` use it, and without it "
+                                "they are answered 422"),
 ]
+_FLAGS = {field: flag for flag, field, _, _ in _SERVE_OPTIONS}
 
 
 def _env_name(field: str) -> str:
@@ -79,6 +83,7 @@ def _current_defaults() -> dict[str, object]:
     values = s.model_dump()
     values["model_path"] = s.resolved_model_path()
     values["token"] = s.token is not None
+    values["camera"] = s.camera.source if s.camera is not None else "unset"
     return values
 
 
@@ -101,7 +106,8 @@ def serve(args: argparse.Namespace) -> int:
     try:
         settings = Settings(**overrides)
     except ValidationError as exc:
-        print(f"ganplan serve: invalid settings:\n{exc}", file=sys.stderr)
+        for line in _setting_errors(exc):
+            print(f"ganplan serve: {line}", file=sys.stderr)
         return 2
     model = settings.resolved_model_path()
     if not model.is_file():
@@ -126,6 +132,19 @@ def serve(args: argparse.Namespace) -> int:
     server = uvicorn.Server(config)
     server.run()
     return 0 if server.started else 3
+
+
+def _setting_errors(exc) -> list[str]:
+    """One line per invalid setting: ``invalid setting GANPLAN_X (--x): why`` (no input echoed: it may be a secret)."""
+    lines = []
+    for err in exc.errors(include_url=False, include_input=False):
+        field = str(err["loc"][0]) if err.get("loc") else ""
+        cause = (err.get("ctx") or {}).get("error")
+        msg = str(cause) if err.get("type") == "value_error" and cause is not None else str(err["msg"])
+        flag = f" ({_FLAGS[field]})" if field in _FLAGS else ""
+        name = _env_name(field) if field else "settings"
+        lines.append("invalid setting " + name + flag + ": " + " ".join(msg.split()))
+    return lines
 
 
 def _delegate(name: str, argv: Sequence[str]) -> int:

@@ -7,11 +7,17 @@ wire), a start and a goal, and optional planner settings. Command-line
 options override the file's settings.
 
 * frame: the service's own pipeline (perception -> RGB-D+ -> generator ->
-  plan), exactly what ``POST /v1/plan`` runs.
+  plan), exactly what ``POST /v1/plan`` runs. The frame's camera is
+  ``--camera``, else the file's ``camera`` (or the .npz's), else the installed
+  camera ``GANPLAN_CAMERA`` (a JSON file or inline JSON, as the service reads
+  it); with none of them the file is refused (exit 2): the training camera is
+  never assumed for a real frame.
 * scene: collision checks against the given primitives (and the floor). The
   learned sampler needs an image: the scene is rendered with the trainer's
-  simulated RealSense (``trainer.render``, the ``[train]`` extra); without it
-  only ``--sampler uniform`` works.
+  simulated RealSense (``trainer.render``, the ``[train]`` extra) from the same
+  camera choice, falling back to the model's training camera (the image is a
+  simulation; collisions are checked against the scene itself); without
+  ``trainer.render`` only ``--sampler uniform`` works.
 
 Output: text, or with ``--json`` the body ``POST /v1/plan`` would answer.
 Exit status: 0 SUCCESS, 1 planned but not SUCCESS (error_code says why),
@@ -71,7 +77,8 @@ class Problem:
     scene: Any = None  # service.scene.Scene for scene files
     rgb: np.ndarray | None = None  # (H, W, 3) uint8 for frame files
     depth: np.ndarray | None = None  # (H, W) uint16 mm or float32 m
-    camera: dict | None = None  # as on the wire (validated), or None = the training camera
+    camera: dict | None = None  # as on the wire (validated); frames always get one (see resolve_camera)
+    camera_source: str | None = None  # where the camera came from: "the problem file", "--camera ...", ...
     names: dict = field(default_factory=dict)  # start/goal joint names as given (None = robot order)
 
     @property
@@ -310,7 +317,41 @@ def load_problem(path: Path, robot) -> Problem:
             problem.camera = _camera(d["camera"])
         elif npz_camera is not None:
             problem.camera = _camera(npz_camera, "frame.npz camera")
+    if "camera" in d:
+        problem.camera_source = "the problem file"
+    elif problem.camera is not None:
+        problem.camera_source = "the frame's .npz"
     return problem
+
+
+def resolve_camera(problem: Problem, option: str | None, env: str | None) -> None:
+    """The frame's camera: ``--camera``, else the file's (or its .npz's), else ``GANPLAN_CAMERA``.
+
+    A frame with none of them is refused (ProblemError): the training camera is never assumed for
+    a real image. A scene without one keeps None (it is rendered from the training camera).
+    """
+    from .camera import CameraError, load_camera_setting
+
+    for value, name in ((option, "--camera"), (None if problem.camera is not None else env, "GANPLAN_CAMERA")):
+        if value is None or not str(value).strip():
+            continue
+        try:
+            problem.camera, source = load_camera_setting(value)
+        except CameraError as exc:
+            raise ProblemError(f"{name}: {exc}") from None
+        problem.camera_source = f"{name} {source}"
+        break
+    if problem.kind != "frame":
+        return
+    if problem.camera is None:
+        raise ProblemError("the frame has no camera: add 'camera' to the problem file, pass --camera (a camera "
+                           "JSON file or inline JSON: width, height, k, pose), or set GANPLAN_CAMERA to the "
+                           "installed camera; the training camera is never assumed")
+    h, w = np.asarray(problem.depth).shape[:2]
+    cw, ch = problem.camera["width"], problem.camera["height"]
+    if (cw, ch) != (w, h):
+        raise ProblemError(f"the camera from {problem.camera_source} is {cw}x{ch} but the frame is {w}x{h} "
+                           "(its intrinsics are not rescaled: give the camera calibrated at the frame's size)")
 
 
 # ----------------------------------------------------------------------------- planning
@@ -364,7 +405,8 @@ def _load_pipeline(args):
 
 
 def _render_for_learned(problem: Problem, robot, card, rng):
-    """Render the scene as the training camera sees it, arm at the start state: (rgb, depth float32 m, render s)."""
+    """Render the scene as the problem's camera (else the training camera) sees it, arm at the start state:
+    (rgb, depth float32 m, render s)."""
     try:
         from trainer.render import RenderError, render_rgbd, require_embree
         from trainer.worlds import World
@@ -377,12 +419,12 @@ def _render_for_learned(problem: Problem, robot, card, rng):
     except RenderError as exc:
         raise ProblemError(f"the learned sampler needs an RGB-D image; cannot render the scene ({exc}); "
                            f"use --sampler uniform or a frame file") from None
-    from .pipeline import camera_for
-    from ganplan_client.models import CameraInfo
+    from .camera import DEFAULT_CAMERA, Camera
 
-    info = CameraInfo.model_validate(problem.camera) if problem.camera else None
-    w, h = (problem.camera["width"], problem.camera["height"]) if problem.camera else (640, 480)
-    camera = camera_for(info, w, h, card)
+    if problem.camera is not None:
+        camera = Camera.from_dict(problem.camera)
+    else:  # a simulated image for the generator only: the collision checks use the scene itself
+        camera = Camera.from_dict(card.camera) if card.camera else DEFAULT_CAMERA
     t = time.perf_counter()
     frame = render_rgbd(World(seed=0, obstacles=problem.scene.obstacles), robot, problem.start, camera, rng)
     return frame.rgb, frame.depth.astype(np.float32), time.perf_counter() - t
@@ -472,6 +514,8 @@ def _describe(problem: Problem) -> str:
 def print_text(problem: Problem, resp, names) -> None:
     code = resp.error_code
     print(f"problem   {_describe(problem)}")
+    if problem.camera_source:
+        print(f"camera    {problem.camera_source}")
     print(f"status    {code.name} ({code.val})" + (f" - {resp.stats.message}" if resp.stats and getattr(resp.stats, 'message', '') else ""))
     print(f"planning  {resp.planning_time:.3f} s" + (f", path length {resp.path_length:.3f} rad" if resp.path_length is not None else ""))
     if resp.trajectory is not None:
@@ -524,6 +568,10 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="ONNX generator (default: the shipped model); its card must match the robot")
     p.add_argument("--proposals", type=int, default=4,
                    help="generator samples per request whose exemplars are pooled (default 4, as the service)")
+    p.add_argument("--camera", metavar="FILE|JSON",
+                   help="the frame's camera: a JSON file or inline JSON with the wire's camera fields (width, height, "
+                        "k, pose); overrides the file's camera. Default: the file's, else GANPLAN_CAMERA, else the "
+                        "frame is refused (a scene is then rendered from the training camera)")
     p.add_argument("--json", action="store_true", help="print the POST /v1/plan response body as JSON")
     return p
 
@@ -559,6 +607,7 @@ def _main(argv: list[str] | None) -> int:
 
     robot = load_robot()
     problem = load_problem(args.file, robot)
+    resolve_camera(problem, args.camera, os.environ.get("GANPLAN_CAMERA"))
     for key in ("planner", "sampler", "time", "seed"):
         if getattr(args, key) is not None:
             setattr(problem, key, getattr(args, key))

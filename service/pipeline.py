@@ -18,7 +18,8 @@ import numpy as np
 from ganplan_client import models as wire
 
 from . import encoding
-from .camera import DEFAULT_CAMERA, DEFAULT_DEPTH_RANGE, Camera, CameraError, realsense_d435
+from .camera import (DEFAULT_CAMERA, DEFAULT_DEPTH_RANGE, NO_CAMERA, Camera, CameraError, CameraSizeMismatch,
+                     NoCameraError)
 from .collision import CollisionChecker
 from .inference import Generator, ModelCard, check_card
 from .perception import BadFrame, PerceptionSettings, carve_state, depth_to_metres, perceive
@@ -45,6 +46,9 @@ class PipelineConfig:
     carve_goal: bool = True
     perception: PerceptionSettings = PerceptionSettings()
     sampler: SamplerSettings = SamplerSettings()
+    # The installed camera (GANPLAN_CAMERA) as on the wire, for requests without `camera`;
+    # None: such requests are refused (NoCameraError). Never the training camera.
+    camera: dict | None = None
 
 
 @dataclass
@@ -56,15 +60,27 @@ class Frame:
     camera: Camera
 
 
-def camera_for(info: wire.CameraInfo | None, width: int, height: int, card: ModelCard | None = None) -> Camera:
-    """The request's camera, or the training camera scaled to the image size (same field of view)."""
+def camera_for(info: wire.CameraInfo | None, width: int, height: int,
+               installed: Camera | dict | None = None) -> Camera:
+    """The camera a frame was taken with: the request's own, else the installed camera (GANPLAN_CAMERA).
+
+    Never the training camera: with neither, NoCameraError (422 no_camera). The images must be the size
+    the camera is given for (K is not rescaled): CameraSizeMismatch (422 size_mismatch) otherwise.
+    """
     if info is not None:
         cam = Camera.from_dict(info.model_dump())
-    else:
-        base = Camera.from_dict(card.camera) if card is not None and card.camera else DEFAULT_CAMERA
-        cam = realsense_d435(width, height, base.pose)
+        if (cam.width, cam.height) != (width, height):
+            raise CameraSizeMismatch(f"images are {width}x{height} but camera.width x camera.height is "
+                                     f"{cam.width}x{cam.height}")
+        return cam
+    if installed is None:
+        raise NoCameraError(NO_CAMERA)
+    cam = installed if isinstance(installed, Camera) else Camera.from_dict(installed)
     if (cam.width, cam.height) != (width, height):
-        raise BadFrame(f"images are {width}x{height} but the camera is {cam.width}x{cam.height}")
+        raise CameraSizeMismatch(
+            f"images are {width}x{height} but the installed camera (GANPLAN_CAMERA) is calibrated at "
+            f"{cam.width}x{cam.height}: send frames of that size, or send `camera` with the intrinsics "
+            f"for {width}x{height}")
     return cam
 
 
@@ -102,7 +118,7 @@ class Pipeline:
     def warm_up(self) -> None:
         """Compile the collision kernel, build perception's caches, touch every path once (not timed by requests)."""
         q = np.zeros(self.robot.dof)
-        cam = DEFAULT_CAMERA
+        cam = Camera.from_dict(self.config.camera) if self.config.camera is not None else DEFAULT_CAMERA
         depth = np.full((cam.height, cam.width), 2.5, np.float32)  # a wall 2.5 m in front of the camera
         seen = perceive(depth, cam, self.robot, q, self.config.perception)
         checker = CollisionChecker(self.robot, seen.scene())
@@ -125,7 +141,7 @@ class Pipeline:
                              f"cap of {self.config.max_planning_time} s")
         rgb = np.asarray(rgb)
         h, w = np.asarray(depth).shape[:2]
-        camera = camera_for(request.camera, w, h, self.card)
+        camera = camera_for(request.camera, w, h, self.config.camera)
         frame = make_frame(rgb, depth, camera)
         rng = np.random.default_rng(request.seed)
 
@@ -194,4 +210,5 @@ class Pipeline:
         )
 
 
-__all__ = ["Pipeline", "PipelineConfig", "PlanningTimeTooLong", "Frame", "camera_for", "make_frame", "PlanStatus", "CameraError"]
+__all__ = ["Pipeline", "PipelineConfig", "PlanningTimeTooLong", "Frame", "camera_for", "make_frame", "PlanStatus", "CameraError",
+           "NoCameraError", "CameraSizeMismatch"]

@@ -7,6 +7,9 @@
                     started once, ready (/readyz 200) before the first test, stopped at the end
     server_factory  ``with server_factory(GANPLAN_WORKERS="1", ...) as srv:`` more servers
                     with their own settings (srv.url, srv.pid, srv.log())
+                    Every test server has an installed camera (GANPLAN_CAMERA, inline JSON):
+                    installed_camera(), the training camera at 640x480, so requests without
+                    `camera` are perceived from it; ``GANPLAN_CAMERA=""`` gives a server without one.
     plan_body       a small valid JSON request (dict): empty 640x480 frame, START -> GOAL
 """
 
@@ -15,6 +18,7 @@ from __future__ import annotations
 import base64
 import contextlib
 import io
+import json
 import os
 import signal
 import socket
@@ -36,6 +40,13 @@ READY_TIMEOUT = float(os.environ.get("GANPLAN_TEST_READY_TIMEOUT", "240"))
 #: A start and goal in free space for the default camera's empty workspace (radians).
 START = (0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0)
 GOAL = (0.6, -0.3, 0.2, 1.0, -0.2, 0.9, 0.3)
+
+
+def installed_camera() -> dict:
+    """The test servers' installed camera (GANPLAN_CAMERA): the training camera, 640x480, as on the wire."""
+    from service.camera import DEFAULT_CAMERA
+
+    return DEFAULT_CAMERA.to_dict()
 
 
 # ----------------------------------------------------------------------- model
@@ -153,6 +164,7 @@ def run_server(model: Path, log_dir: Path, **env: str) -> Iterator[Server]:
         "GANPLAN_HOST": "127.0.0.1",
         "GANPLAN_PORT": str(port),
         "GANPLAN_MODEL_PATH": str(model),
+        "GANPLAN_CAMERA": json.dumps(installed_camera()),
         **env,
     }
     with open(log_path, "wb") as log:

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from service.api.errors import PROBLEMS, ApiProblem, classify_exception, problem_body
 from service.api.middleware import BodySizeLimit
@@ -54,8 +55,60 @@ def test_settings_from_environment(monkeypatch, tmp_path):
 @pytest.mark.parametrize("field, value", [("workers", 0), ("port", 70000), ("queue_size", -1),
                                           ("max_planning_time", 0), ("log_level", "loud")])
 def test_settings_refuse_bad_values(field, value):
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError) as info:
         Settings(**{field: value})
+    assert info.value.errors()[0]["loc"] == (field,)
+
+
+def _camera() -> dict:
+    from service.camera import DEFAULT_CAMERA
+
+    return DEFAULT_CAMERA.to_dict()
+
+
+def test_settings_camera_unset_file_and_inline(monkeypatch, tmp_path):
+    monkeypatch.delenv("GANPLAN_CAMERA", raising=False)
+    assert Settings().camera is None
+    monkeypatch.setenv("GANPLAN_CAMERA", "  ")
+    assert Settings().camera is None  # empty = unset
+    monkeypatch.setenv("GANPLAN_CAMERA", json.dumps(_camera()))
+    inline = Settings().camera
+    assert inline.camera == _camera() and inline.source == "inline JSON"
+    assert inline.describe() == "GANPLAN_CAMERA inline JSON"
+    path = tmp_path / "cam.json"
+    path.write_text(json.dumps(_camera()))
+    monkeypatch.setenv("GANPLAN_CAMERA", str(path))
+    from_file = Settings().camera
+    assert from_file.camera == _camera() and from_file.source == f"file {path}"
+    assert Settings(camera=_camera()).camera.camera == _camera()  # a dict (e.g. from code) is inline JSON
+
+
+def _bad(change) -> str:
+    cam = _camera()
+    change(cam)
+    return json.dumps(cam)
+
+
+@pytest.mark.parametrize("value, reason", [
+    (_bad(lambda c: c["pose"].update(orientation=[0.0, 0.0, 0.0, 2.0])), "unit quaternion"),
+    (_bad(lambda c: c["pose"].update(orientation=[0.0, 0.0, 0.0, 1.004])), "unit quaternion"),  # Camera's check
+    (_bad(lambda c: c.update(k=c["k"][:8])), "k: List should have at least 9 items"),
+    (_bad(lambda c: c["k"].__setitem__(0, -1.0)), "focal lengths"),
+    (_bad(lambda c: c.update(width=0)), "width"),
+    (_bad(lambda c: c.pop("pose")), "pose: Field required"),
+    ('{"width": 640, "height": 480, "k": [NaN, 0, 320, 0, 600, 240, 0, 0, 1], '
+     '"pose": {"position": [0, 0, 1], "orientation": [0, 0, 0, 1]}}', "k.0: Input should be a finite number"),
+    ("{not json", "not valid JSON"),
+    ("[1, 2]", "must be a JSON object"),
+    ("/nonexistent/camera.json", "no such file /nonexistent/camera.json"),
+], ids=["quaternion-2", "quaternion-1.004", "k-8", "fx-negative", "width-0", "no-pose", "nan", "not-json",
+        "not-object", "missing-file"])
+def test_settings_refuse_bad_camera(monkeypatch, value, reason):
+    monkeypatch.setenv("GANPLAN_CAMERA", value)
+    with pytest.raises(ValidationError) as info:
+        Settings()
+    (err,) = info.value.errors()
+    assert err["loc"] == ("camera",) and reason in str(err["ctx"]["error"]), err
 
 
 # -------------------------------------------------------------------- errors
@@ -72,7 +125,7 @@ def test_problem_table_and_body():
 
 
 def test_classify_exception_bad_input_vs_bugs():
-    from service.camera import CameraError
+    from service.camera import NO_CAMERA, CameraError, CameraSizeMismatch, NoCameraError
     from service.codec import CodecError
     from service.perception import BadFrame
     from service.robot import InvalidRobotState, JointLimitError, load_robot
@@ -83,6 +136,9 @@ def test_classify_exception_bad_input_vs_bugs():
     assert classify_exception(InvalidRobotState("start_state: expected 7")).loc == ("body", "start_state", "position")
     assert classify_exception(BadFrame("no depth")).code == "bad_frame"
     assert classify_exception(CameraError("bad k")).code == "bad_camera"
+    no_camera = classify_exception(NoCameraError(NO_CAMERA))
+    assert no_camera.code == "no_camera" and no_camera.loc == ("body", "camera") and "GANPLAN_CAMERA" in no_camera.detail
+    assert classify_exception(CameraSizeMismatch("images are 320x240")).code == "size_mismatch"
     # a ValueError raised by service code is bad input ...
     with pytest.raises(ValueError) as info:
         load_robot().validate(np.zeros(3))
@@ -146,7 +202,7 @@ def test_cli_serve_help_lists_every_option():
     assert out.returncode == 0
     for flag in ("--host", "--port", "--workers", "--queue-size", "--model-path", "--ort-threads",
                  "--max-body-bytes", "--max-image-pixels", "--max-planning-time", "--request-timeout",
-                 "--log-level", "--token-file", "GANPLAN_WORKERS", "GANPLAN_TOKEN"):
+                 "--log-level", "--token-file", "--camera", "GANPLAN_WORKERS", "GANPLAN_TOKEN", "GANPLAN_CAMERA"):
         assert flag in out.stdout, flag
 
 
@@ -155,6 +211,7 @@ def test_cli_serve_refuses_missing_model_and_bad_settings(tmp_path):
     assert out.returncode == 2 and "model file not found" in out.stderr
     out = _cli("serve", "--workers", "0")
     assert out.returncode == 2 and "workers" in out.stderr
+    assert out.stderr.strip().count("\n") == 0 and "GANPLAN_WORKERS (--workers)" in out.stderr
 
 
 def test_cli_other_subcommands_delegate():

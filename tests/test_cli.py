@@ -178,6 +178,65 @@ def test_plan_bad_input_through_the_entry_point(tmp_path):
     assert "right_s0" in one_line_error(r.stderr, "ganplan plan:")
 
 
+# ----------------------------------------------------------------------------- plan: the frame's camera
+
+
+@pytest.fixture
+def frame_without_camera(tmp_path, monkeypatch) -> tuple[Path, dict]:
+    """The sample frame as a problem whose .npz has no camera; GANPLAN_CAMERA unset. -> (file, the camera)."""
+    import numpy as np
+
+    monkeypatch.delenv("GANPLAN_CAMERA", raising=False)
+    with np.load(EXAMPLES / "sample_frame.npz") as f:
+        np.savez(tmp_path / "nocam.npz", rgb=f["rgb"], depth=f["depth"])
+        camera, start, goal = json.loads(str(f["camera"])), f["start"].tolist(), f["goal"].tolist()
+    problem = _write(tmp_path, {"frame": "nocam.npz", "start": start, "goal": goal, "planner": "rrtconnect",
+                                "sampler": "uniform", "time": 1.0})
+    return problem, camera
+
+
+def test_plan_frame_without_camera_is_refused(frame_without_camera, capsys):
+    from service.cli_plan import main
+
+    problem, _ = frame_without_camera
+    assert main([str(problem)]) == 2
+    line = one_line_error(capsys.readouterr().err, "ganplan plan:")
+    assert "no camera" in line and "--camera" in line and "GANPLAN_CAMERA" in line
+
+
+@pytest.mark.parametrize("how, value, expected", [
+    ("env", "/nonexistent/camera.json", "GANPLAN_CAMERA: no such file /nonexistent/camera.json"),
+    ("option", '{"width": 640}', "--camera: inline JSON: height: Field required"),
+    ("option", "SMALL", "--camera inline JSON is 320x240 but the frame is 640x480"),
+], ids=["env-missing-file", "option-incomplete", "option-wrong-size"])
+def test_plan_frame_bad_camera_is_refused(frame_without_camera, capsys, monkeypatch, how, value, expected):
+    from service.cli_plan import main
+
+    problem, camera = frame_without_camera
+    if value == "SMALL":
+        value = json.dumps({**camera, "width": 320, "height": 240})
+    argv = [str(problem)]
+    if how == "env":
+        monkeypatch.setenv("GANPLAN_CAMERA", value)
+    else:
+        argv += ["--camera", value]
+    assert main(argv) == 2
+    assert expected in one_line_error(capsys.readouterr().err, "ganplan plan:")
+
+
+def test_plan_frame_uses_the_installed_camera(frame_without_camera, tmp_path, capsys, monkeypatch):
+    from service.cli_plan import main
+
+    problem, camera = frame_without_camera
+    path = tmp_path / "camera.json"
+    path.write_text(json.dumps(camera))
+    monkeypatch.setenv("GANPLAN_CAMERA", str(path))
+    rc = main([str(problem)])
+    out = capsys.readouterr()
+    assert rc in (0, 1), out.err
+    assert f"camera    GANPLAN_CAMERA file {path}" in out.out and "status" in out.out
+
+
 # ----------------------------------------------------------------------------- bench
 
 

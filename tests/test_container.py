@@ -9,6 +9,7 @@ container (and only that one). Without podman: installed via apt-get in CI as ro
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import socket
@@ -22,6 +23,8 @@ import numpy as np
 import pytest
 
 from ganplan_client import Client, MoveItErrorCode
+
+from .conftest import installed_camera
 
 pytestmark = [pytest.mark.container, pytest.mark.slow]
 
@@ -81,11 +84,12 @@ def image() -> dict:
 def container(image, model_path):
     name = f"ganplan-test-{uuid.uuid4().hex[:8]}"
     port = _free_port()
-    extra: list[str] = []
+    # the installed camera (inline JSON): requests without `camera` are perceived from it
+    extra: list[str] = ["-e", f"GANPLAN_CAMERA={json.dumps(installed_camera())}"]
     if Path(model_path).resolve() != SHIPPED_MODEL.resolve():
         # no model shipped in service/models yet: serve the test model (tests/conftest.py)
-        extra = ["-v", f"{Path(model_path).resolve()}:/models/model.onnx:ro",
-                 "-e", "GANPLAN_MODEL_PATH=/models/model.onnx"]
+        extra += ["-v", f"{Path(model_path).resolve()}:/models/model.onnx:ro",
+                  "-e", "GANPLAN_MODEL_PATH=/models/model.onnx"]
     _sh("run", name, str(port), *extra)
     try:
         url = f"http://127.0.0.1:{port}"
@@ -117,8 +121,9 @@ def test_image_plans_through_client(container):
     with Client(container["url"], timeout=60) as client:
         assert client.health().status
         card = client.model()
-        result = client.plan(rgb, depth, start, goal, time=5.0, seed=1)
+        result = client.plan(rgb, depth, start, goal, time=5.0, seed=1)  # no camera: the installed one
     assert len(card.joint_names) == 7
+    assert card.installed_camera == installed_camera()
     assert result.error_code is MoveItErrorCode.SUCCESS, result.response
     assert result.ok and result.positions.shape[1] == 7
     assert np.allclose(result.positions[0], start, atol=1e-6)

@@ -43,6 +43,7 @@ spec:
             - name: GANPLAN_TOKEN                       # auth on when the Secret exists
               valueFrom:
                 secretKeyRef: { name: ganplan-token, key: token, optional: true }
+            - { name: GANPLAN_CAMERA, value: /etc/ganplan/camera.json }   # the installed camera (camera.yaml)
           resources:
             requests: { cpu: "2", memory: 1Gi }
             limits: { cpu: "2", memory: 2Gi }
@@ -66,9 +67,12 @@ spec:
             capabilities: { drop: [ALL] }
           volumeMounts:
             - { name: tmp, mountPath: /tmp }
+            - { name: camera, mountPath: /etc/ganplan, readOnly: true }
       volumes:
         - name: tmp
           emptyDir: { medium: Memory, sizeLimit: 64Mi }
+        - name: camera                                  # not optional: without it the pod does not start
+          configMap: { name: ganplan-camera }
       topologySpreadConstraints:
         - maxSkew: 1
           topologyKey: kubernetes.io/hostname

@@ -3,7 +3,9 @@
 Start-up (lifespan): read the model card in this process and check it against
 the robot (a missing, corrupt or mismatched model stops start-up with a clear
 error), then start the planning pool; its workers load and warm in the
-background, and /readyz answers 503 until all of them are ready.
+background, and /readyz answers 503 until all of them are ready. The
+installed camera (``GANPLAN_CAMERA``) is validated earlier, with the settings;
+``GET /v1/model`` shows it (``installed_camera``) next to the training camera.
 Shut-down: the workers are stopped.
 """
 
@@ -41,6 +43,13 @@ def load_card(settings: Settings) -> ModelCard:
     return ModelCard.model_validate(card.to_dict())
 
 
+def with_installed_camera(card: ModelCard, settings: Settings) -> ModelCard:
+    """The card as ``GET /v1/model`` shows it: plus the camera in force for requests without one."""
+    cam = settings.camera
+    return card.model_copy(update={"installed_camera": dict(cam.camera) if cam else None,
+                                   "installed_camera_source": cam.describe() if cam else None})
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings if settings is not None else Settings()
 
@@ -48,17 +57,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         configure_logging(settings.log_level)
         try:
-            app.state.card = await asyncio.to_thread(load_card, settings)
+            card = await asyncio.to_thread(load_card, settings)
         except Exception as exc:
             _log.critical("cannot serve this model", extra={"error": f"{type(exc).__name__}: {exc}",
                                                             "model_path": str(settings.resolved_model_path())})
             raise
+        app.state.card = with_installed_camera(card, settings)
+        if settings.camera is None:
+            _log.warning("no installed camera (GANPLAN_CAMERA unset): plan requests without `camera` "
+                         "are answered 422 no_camera")
         pool = PlannerPool(settings, app.state.metrics, settings.resolved_model_path())
         await pool.start()
         app.state.pool = pool
         _log.info("service starting", extra={"model": f"{app.state.card.name} {app.state.card.version}",
                                              "workers": settings.workers, "queue_size": settings.queue_size,
-                                             "auth": settings.token is not None})
+                                             "auth": settings.token is not None,
+                                             "camera": settings.camera.describe() if settings.camera else None})
         try:
             yield
         finally:

@@ -6,10 +6,11 @@ Body: ``{type, title, status, detail, code, request_id, errors?}``; ``type`` is
 
 Status rule: 400 = the body cannot be parsed (JSON, multipart); 422 = it
 parses but a field is wrong (schema, NaN/inf, joints, base64, image bytes,
-image sizes, pixel cap); 401 token; 404/405 route; 413 body cap; 415
-content type; 503 overloaded / not ready / timed out while queued (with
-Retry-After); 504 plan ran past the hard cap (its worker is replaced); 500 a
-worker died or a bug (request id, no stack trace; details go to the log).
+image sizes, pixel cap, no camera in the request and none installed); 401
+token; 404/405 route; 413 body cap; 415 content type; 503 overloaded / not
+ready / timed out while queued (with Retry-After); 504 plan ran past the hard
+cap (its worker is replaced); 500 a worker died or a bug (request id, no stack
+trace; details go to the log).
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ PROBLEMS: Final[dict[str, tuple[int, str]]] = {
     "joint_out_of_limits": (422, "Joint position outside its limits"),
     "bad_frame": (422, "RGB-D frame cannot be used"),
     "bad_camera": (422, "Invalid camera"),
+    "no_camera": (422, "No camera for this frame"),
     "invalid_value": (422, "Invalid value in the request"),
     "internal_error": (500, "Internal server error"),
     "worker_crashed": (500, "Planning worker died"),
@@ -192,7 +194,7 @@ def classify_exception(exc: BaseException) -> Failure:
 
     if isinstance(exc, CodecError):
         return Failure(exc.code if exc.code in PROBLEMS else "bad_image", str(exc), ("body", *exc.field.split(".")))
-    from service.camera import CameraError
+    from service.camera import CameraError, CameraSizeMismatch, NoCameraError
     from service.perception import BadFrame
     from service.robot import InvalidRobotState, JointLimitError
 
@@ -201,6 +203,10 @@ def classify_exception(exc: BaseException) -> Failure:
         loc = ("body", f"{m.group(1).lower()}_state", "position") if m else ("body",)
         code = "joint_out_of_limits" if isinstance(exc, JointLimitError) else "invalid_robot_state"
         return Failure(code, str(exc), loc)
+    if isinstance(exc, NoCameraError):
+        return Failure("no_camera", str(exc), ("body", "camera"))
+    if isinstance(exc, CameraSizeMismatch):
+        return Failure("size_mismatch", str(exc), ("body", "camera"))
     if isinstance(exc, CameraError):
         return Failure("bad_camera", str(exc), ("body", "camera"))
     if isinstance(exc, BadFrame):

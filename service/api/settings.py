@@ -10,8 +10,8 @@ import os
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import Field, SecretStr, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 LogLevel = Literal["critical", "error", "warning", "info", "debug"]
 
@@ -22,6 +22,18 @@ def default_workers() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):  # pragma: no cover - not Linux
         return max(1, os.cpu_count() or 1)
+
+
+class InstalledCamera(BaseModel):
+    """The deployment's calibrated camera (``GANPLAN_CAMERA``): the wire's ``camera`` and where it came from."""
+
+    model_config = ConfigDict(frozen=True)
+
+    camera: dict[str, Any]  # validated as a request's camera: width, height, k (9), pose
+    source: str  # "file /path/camera.json" or "inline JSON"
+
+    def describe(self) -> str:
+        return f"GANPLAN_CAMERA {self.source}"
 
 
 class Settings(BaseSettings):
@@ -51,6 +63,11 @@ class Settings(BaseSettings):
         300.0, description="seconds a worker may take to load and warm its pipeline"
     )
     token: SecretStr | None = Field(None, description="bearer token required on /v1/* (unset = no auth)")
+    camera: Annotated[InstalledCamera | None, NoDecode] = Field(
+        None,
+        description="the installed (calibrated) camera: a JSON file or inline JSON with the wire's camera fields "
+        "(width, height, k, pose); used for requests without `camera` (unset: such requests are answered 422)",
+    )
     log_level: LogLevel = Field("info", description="log level")
 
     @field_validator("queue_size", "model_path", "request_timeout", "token", mode="before")
@@ -59,6 +76,24 @@ class Settings(BaseSettings):
         if isinstance(value, str) and value.strip() == "":
             return None
         return value
+
+    @field_validator("camera", mode="before")
+    @classmethod
+    def _load_camera(cls, value: Any) -> Any:
+        """A path or inline JSON -> the validated camera; a bad one stops start-up with its reason."""
+        if value is None or isinstance(value, InstalledCamera):
+            return value
+        if isinstance(value, dict) and set(value) == {"camera", "source"}:  # model_dump() of an InstalledCamera
+            return value
+        if isinstance(value, (str, os.PathLike)) and os.fspath(value).strip() == "":
+            return None
+        from service.camera import CameraError, load_camera_setting
+
+        try:
+            camera, source = load_camera_setting(value)
+        except CameraError as exc:
+            raise ValueError(str(exc)) from None
+        return InstalledCamera(camera=camera, source=source)
 
     @field_validator("log_level", mode="before")
     @classmethod

@@ -32,6 +32,7 @@ class WorkerConfig:
     max_planning_time: float = 10.0
     max_image_pixels: int = 1920 * 1200
     log_level: str = "info"
+    camera: dict | None = None  # the installed camera (GANPLAN_CAMERA) as on the wire; None = none installed
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,7 @@ def initialize(config: WorkerConfig) -> None:
                 model_path=Path(config.model_path),
                 ort_threads=config.ort_threads,
                 max_planning_time=config.max_planning_time,
+                camera=config.camera,
             )
         )
     except BaseException as exc:  # reported by ping(); the parent decides what to do

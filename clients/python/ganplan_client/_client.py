@@ -354,7 +354,9 @@ _PLAN_DOC = """Plan a path from ``start`` to ``goal`` in the scene seen by one R
             NaN/0 = no reading. Sizes are checked by the service, never resized here.
         start, goal: 7 joint positions in radians (order right_s0 .. right_w2).
         camera: ``CameraInfo`` or dict (width, height, k row-major 3x3, pose of the optical
-            frame in the robot base frame); None = the training camera.
+            frame in the robot base frame); None = the service's installed camera
+            (``model().installed_camera``), and ``BadRequest`` (422 ``no_camera``) from a
+            service without one.
         planner: "rrt" | "rrtstar" | "rrtconnect"; sampler: "learned" | "uniform".
         time: allowed planning time in seconds (0 < time <= 60); seed: 0 .. 2**32-1 or None.
 

@@ -179,7 +179,11 @@ class PlanRequest(_Request):
     goal_state: JointState
     rgb: ImageData
     depth: ImageData
-    camera: CameraInfo | None = None
+    camera: CameraInfo | None = Field(
+        None,
+        description="the camera that took this frame; omitted: the service's installed camera "
+        "(GANPLAN_CAMERA, shown by GET /v1/model), and 422 `no_camera` when it has none",
+    )
     planner: PlannerName = "rrt"
     sampler: SamplerName = "learned"
     allowed_planning_time: Annotated[float, Field(gt=0, le=60)] = 0.5
@@ -258,7 +262,13 @@ class PlanResponse(_Response):
 
 
 class ModelCard(_Open):
-    """Body of ``GET /v1/model``: what the served generator was trained for."""
+    """Body of ``GET /v1/model``: what the served generator was trained for.
+
+    ``camera`` is the *training* camera (what the generator's images were rendered
+    with); the camera a request without ``camera`` is perceived from is
+    ``installed_camera`` (the service's ``GANPLAN_CAMERA``; None = none installed,
+    such requests are answered 422), ``installed_camera_source`` says where it came from.
+    """
 
     model_config = ConfigDict(extra="allow", allow_inf_nan=False, protected_namespaces=())
 
@@ -276,6 +286,11 @@ class ModelCard(_Open):
     dataset: dict[str, Any] = Field(default_factory=dict)
     hyperparameters: dict[str, Any] = Field(default_factory=dict)
     metrics: dict[str, Any] = Field(default_factory=dict)
+    installed_camera: dict[str, Any] | None = Field(
+        None, description="the camera requests without `camera` are perceived from (GANPLAN_CAMERA); "
+        "null: none installed, such requests are answered 422")
+    installed_camera_source: str | None = Field(
+        None, description="where the installed camera came from, e.g. 'GANPLAN_CAMERA file /etc/ganplan/camera.json'")
 
 
 class Problem(_Open):
