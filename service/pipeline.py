@@ -24,7 +24,7 @@ from .collision import CollisionChecker
 from .inference import Generator, ModelCard, check_card
 from .perception import BadFrame, PerceptionSettings, carve_state, depth_to_metres, perceive
 from .planner import PlannerKind, PlanResult, PlanSettings, PlanningProblem, PlanStatus, SamplerKind, plan
-from .robot import Robot, load_robot
+from .robot import ALL_JOINTS, ARM_JOINTS, InvalidRobotState, Robot, RobotState, load_robot
 from .sampler import SamplerSettings
 
 MODELS_DIR = Path(__file__).resolve().parent / "models"
@@ -49,6 +49,24 @@ class PipelineConfig:
     # The installed camera (GANPLAN_CAMERA) as on the wire, for requests without `camera`;
     # None: such requests are refused (NoCameraError). Never the training camera.
     camera: dict | None = None
+
+
+def parse_states(robot: Robot, start: wire.JointState, goal: wire.JointState) -> tuple[RobotState, RobotState]:
+    """Start and goal JointStates -> RobotStates. Only the right arm moves: any other joint the goal
+    names must equal the start's (given or default); InvalidRobotState otherwise."""
+    s = robot.parse_state(start.name, start.position, what="start_state")
+    goal_values = dict(zip(goal.name, goal.position)) if goal.name is not None else {}
+    g = robot.parse_state(goal.name, goal.position, what="goal_state")
+    start_values = s.joint_dict()
+    for name, v in goal_values.items():
+        if name in ARM_JOINTS:
+            continue
+        ref = start_values.get(name)
+        if ref is None or abs(float(v) - ref) > 1e-6:
+            shown = "absent (gripper envelope)" if ref is None else f"{ref:.6g}"
+            raise InvalidRobotState(f"goal_state: {name} = {float(v):.6g} but start_state has {shown}; only the "
+                                    f"right arm moves, so the goal's other joints must equal the start's")
+    return s, s.with_arm(g.arm)
 
 
 @dataclass
@@ -126,7 +144,9 @@ class Pipeline:
         checker.motion_valid(q, q + 0.05, 0.01)
 
     def model_card(self) -> wire.ModelCard:
-        return wire.ModelCard.model_validate(self.card.to_dict())
+        card = self.card.to_dict()
+        card.update(movable_joints=list(ALL_JOINTS), default_joint_state=self.robot.default_state_dict())
+        return wire.ModelCard.model_validate(card)
 
     # ------------------------------------------------------------------ request
     def plan(self, request: wire.PlanRequest, rgb: np.ndarray, depth: np.ndarray, *,
@@ -134,8 +154,8 @@ class Pipeline:
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
         robot = self.robot
-        start = robot.validate(request.start_state.position, names=request.start_state.name, what="start_state")
-        goal = robot.validate(request.goal_state.position, names=request.goal_state.name, what="goal_state")
+        start_state, goal_state = parse_states(robot, request.start_state, request.goal_state)
+        start, goal = start_state.arm, goal_state.arm
         if request.allowed_planning_time > self.config.max_planning_time:
             raise PlanningTimeTooLong(f"allowed_planning_time {request.allowed_planning_time} s is above the service's "
                              f"cap of {self.config.max_planning_time} s")
@@ -162,7 +182,7 @@ class Pipeline:
             exemplars = self.generator.exemplars(y0, self.config.proposals, rng)
             timings["inference"] = time.perf_counter() - t
         t = time.perf_counter()
-        checker = CollisionChecker(robot, seen.scene())
+        checker = CollisionChecker(robot, seen.scene(), state=start_state)
         settings = PlanSettings(
             planner=PlannerKind(request.planner),
             sampler=SamplerKind(request.sampler),

@@ -291,6 +291,10 @@ class ModelCard(_Open):
         "null: none installed, such requests are answered 422")
     installed_camera_source: str | None = Field(
         None, description="where the installed camera came from, e.g. 'GANPLAN_CAMERA file /etc/ganplan/camera.json'")
+    #: Every joint a JointState may name (the right arm's 7 are required).
+    movable_joints: list[str] | None = None
+    #: What an absent joint is taken to be; None for a gripper = the envelope of every opening.
+    default_joint_state: dict[str, float | None] | None = None
 
 
 class Problem(_Open):
