@@ -1,125 +1,396 @@
-"""End-to-end safety and success against the true geometry, as an outside checker sees the service.
+"""End-to-end safety of the planning service over HTTP, judged by a ground truth that is not the service's model.
 
-For random worlds (a human, maybe a table) never used in training: render a
-noisy RGB-D frame with the arm at the start state, run the service's pipeline
-(perception -> exemplars -> plan), then judge against the true scene meshes:
+For held-out hard problems (``benchmarks.hard_worlds``: people 2-15 cm from the
+arm, people and boxes partly hidden by the robot, tables under the gripper,
+the left arm at untuck / zero / random, random head pan and gripper openings,
+the training camera, a jittered one and side / above mounts), this script
+starts a real local server (``python -m service.cli serve`` on a free loopback
+port; or uses ``--url``), posts each problem's rendered RGB-D frame, its
+camera, and the FULL joint state (all 19 joints by name in ``start_state``;
+``goal_state`` the same with the right arm at the goal) for every planner x
+sampler x budget, and judges every answer with ``benchmarks.truth``
+(yourdfpy + every raw visual mesh at the problem's full joint state, FCL
+against the world's true meshes, paths interpolated at <= 0.005 rad):
 
-* success: the service returned a path;
-* collision: that path hits the true scene (dense check at 0.002 rad);
-* false refusal: the service said START/GOAL_IN_COLLISION for a state that is free in truth.
+* true success: SUCCESS, the path runs from start to goal, and it is free in truth;
+* claimed but colliding: SUCCESS but the path hits something in truth (must be 0;
+  the colliding links are listed);
+* false refusal: START_STATE_IN_COLLISION / GOAL_IN_COLLISION for a start / goal
+  that is free in truth (every start and goal here is);
+* other failures: every other outcome (PLANNING_FAILED, TIMED_OUT, HTTP errors,
+  a returned path that does not start at the start or end at the goal).
 
-    python -m benchmarks.e2e_safety --quick
-    python -m benchmarks.e2e_safety --worlds 20 --pairs 10 --time 0.5 --planner rrtconnect --sampler learned
+    python -m benchmarks.e2e_safety --quick                  # 8 problems x 12 configurations (a smoke test)
+    python -m benchmarks.e2e_safety --problems 300 --seed 0  # the full run (issue 10's must-show; ~1-2 h on 2 cores)
+    python -m benchmarks.e2e_safety --quick --arm-only       # for services older than the full-state contract
+    python -m benchmarks.e2e_safety --url http://127.0.0.1:8000 --problems 40   # a service already running
+
+``--arm-only`` sends only the 7 right-arm joints (the wire before the
+full-state contract); the service then assumes its own defaults for the left
+arm, head and grippers, while the truth still judges at the problem's real
+full state, which is exactly the mismatch issue 9 is about.
+Results: ``benchmarks/results/e2e_safety[-quick].json`` and ``.md``.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
+import contextlib
+import os
+import signal
+import socket
+import subprocess
 import sys
+import tempfile
 import time
-from dataclasses import replace
+from collections import Counter
+from pathlib import Path
+from typing import Any, Iterator
 
-import numpy as np
+from benchmarks._common import UsageError, finish, machine_info, md_table, parser, progress_bar, run_main, stats
+
+NAME = "e2e_safety"
+ROOT = Path(__file__).resolve().parents[1]
+PLANNERS = ("rrtconnect", "rrt")
+SAMPLERS = ("learned", "uniform")
+BUDGETS = (0.1, 0.5, 1.0)
+REFUSALS = ("START_STATE_IN_COLLISION", "GOAL_IN_COLLISION")
+ENDPOINT_TOL = 1e-3  # rad: a returned path must start at the start and end at the goal
 
 
-def machine() -> str:
-    cpu = "unknown CPU"
+class ServerError(RuntimeError):
+    """The local server did not start or become ready."""
+
+
+# ----------------------------------------------------------------------------- server
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def local_server(workers: int, model: str | None, log_path: Path, ready_timeout: float) -> Iterator[str]:
+    """``python -m service.cli serve`` on a free loopback port; yields its URL once /readyz is 200."""
+    import httpx
+
+    port = _free_port()
+    path = os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    env = {**os.environ, "PYTHONPATH": path,
+           "GANPLAN_HOST": "127.0.0.1", "GANPLAN_PORT": str(port), "GANPLAN_WORKERS": str(workers),
+           "GANPLAN_LOG_LEVEL": "warning"}
+    if model:
+        env["GANPLAN_MODEL_PATH"] = model
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], cwd=ROOT, env=env, stdout=log,
+                                stderr=subprocess.STDOUT, start_new_session=True)
+    url = f"http://127.0.0.1:{port}"
     try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+        deadline = time.monotonic() + ready_timeout
+        with httpx.Client(base_url=url, timeout=2) as http:
+            while True:
+                if proc.poll() is not None:
+                    raise ServerError(f"server exited with {proc.returncode}: {_tail(log_path)}")
+                if time.monotonic() > deadline:
+                    raise ServerError(f"server not ready after {ready_timeout:.0f} s: {_tail(log_path)}")
+                with contextlib.suppress(httpx.HTTPError):
+                    if http.get("/readyz").status_code == 200:
+                        break
+                time.sleep(0.5)
+        yield url
+    finally:
+        _stop(proc)
+
+
+def _tail(path: Path, n: int = 600) -> str:
+    try:
+        return " ".join(path.read_text(errors="replace")[-n:].split())
     except OSError:
-        pass
-    import os
-
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}"
+        return ""
 
 
-def run(args) -> dict:
-    from tqdm import tqdm
+def _stop(proc: subprocess.Popen) -> None:
+    """SIGTERM the server, then SIGKILL what is left of its own session (only what it spawned)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, signal.SIGKILL)
 
-    from ganplan_client import models as wire
-    from service.collision import CollisionChecker
-    from service.perception import PerceptionSettings
-    from service.pipeline import Pipeline, PipelineConfig
-    from trainer.render import render_rgbd
-    from trainer.worlds import random_problems, random_world
 
-    perception = PerceptionSettings()
-    if args.shadow is not None:
-        perception = replace(perception, shadow_depth=args.shadow)
-    if args.tall_shadow is not None:
-        perception = replace(perception, tall_shadow_depth=args.tall_shadow)
-    pipe = Pipeline.load(PipelineConfig(perception=perception))
-    robot = pipe.robot
-    rng = np.random.default_rng(args.seed)
-    rows = []
-    bar = tqdm(total=args.worlds * args.pairs, desc="problems", file=sys.stderr)
-    for _ in range(args.worlds):
-        world = random_world(rng, robot=robot)
-        truth = CollisionChecker(robot, world.to_scene())
-        for start, goal in random_problems(world, robot, rng, args.pairs, checker=truth):
-            frame = render_rgbd(world, robot, start, rng=rng)
-            req = wire.PlanRequest(
-                start_state={"position": start.tolist()}, goal_state={"position": goal.tolist()},
-                rgb={"encoding": "png", "data": "-"}, depth={"encoding": "npy_f32_m", "data": "-"},
-                planner=args.planner, sampler=args.sampler, allowed_planning_time=args.time,
-                seed=int(rng.integers(2**31)),
-            )
-            t0 = time.perf_counter()
-            resp = pipe.plan(req, frame.rgb, frame.depth)
-            wall = time.perf_counter() - t0
-            ok = resp.error_code.val == 1
-            collided = False
-            if ok:
-                path = np.array([p.positions for p in resp.trajectory.points])
-                collided = not truth.path_valid(path, 0.002)
-            rows.append({
-                "code": resp.error_code.name, "ok": ok, "collided": collided,
-                "blocked_line": not truth.motion_valid(start, goal, 0.02),
-                "planning_time": resp.planning_time, "wall": wall, "path_length": resp.path_length,
-                "fell_back": bool(resp.stats.fell_back) if resp.stats else None,
-            })
-            bar.update(1)
-    bar.close()
-    n = len(rows)
-    ok = [r for r in rows if r["ok"]]
-    refused = [r for r in rows if r["code"] in ("START_STATE_IN_COLLISION", "GOAL_IN_COLLISION")]
-    hard = [r for r in rows if r["blocked_line"]]
-    summary = {
-        "machine": machine(), "planner": args.planner, "sampler": args.sampler, "time": args.time,
-        "problems": n, "success": len(ok) / max(n, 1),
-        "success_blocked_line": sum(r["ok"] for r in hard) / max(len(hard), 1), "blocked_line_problems": len(hard),
-        "collision_of_successes": sum(r["collided"] for r in ok) / max(len(ok), 1),
-        "false_refusal": len(refused) / max(n, 1),
-        "timed_out": sum(r["code"] == "TIMED_OUT" for r in rows) / max(n, 1),
-        "planning_time_p50": float(np.median([r["planning_time"] for r in rows])) if rows else 0.0,
-        "wall_p50": float(np.median([r["wall"] for r in rows])) if rows else 0.0,
-        "path_length_mean": float(np.mean([r["path_length"] for r in ok])) if ok else None,
-        "shadow": perception.shadow_depth, "tall_shadow": perception.tall_shadow_depth,
+# ----------------------------------------------------------------------------- requests
+
+
+def _state(state: dict[str, float], arm_only: bool) -> dict:
+    """Wire ``JointState``: every joint by name (MoveIt semantics), or the right arm's 7 (``arm_only``)."""
+    from benchmarks import truth
+
+    names = list(truth.RIGHT_ARM_JOINTS if arm_only else truth.FULL_JOINTS)
+    return {"name": names, "position": [float(state[n]) for n in names]}
+
+
+def base_body(problem, arm_only: bool) -> dict:
+    """The request fields shared by every configuration: states, frame (PNG + png16_mm), camera."""
+    import numpy as np
+    from ganplan_client import encode_depth, encode_rgb
+
+    depth_mm = np.clip(np.rint(problem.frame.depth.astype(np.float64) * 1000.0), 0, 65535).astype(np.uint16)
+    return {
+        "start_state": _state(problem.start, arm_only),
+        "goal_state": _state(problem.goal, arm_only),
+        "rgb": encode_rgb(problem.frame.rgb).model_dump(),
+        "depth": encode_depth(depth_mm).model_dump(),
+        "camera": problem.camera.to_dict(),
     }
-    return summary
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--worlds", type=int, default=10, help="random worlds (default: %(default)s)")
-    ap.add_argument("--pairs", type=int, default=10, help="problems per world (default: %(default)s)")
-    ap.add_argument("--time", type=float, default=0.5, help="allowed planning time, s (default: %(default)s)")
-    ap.add_argument("--planner", default="rrtconnect", choices=("rrt", "rrtstar", "rrtconnect"))
-    ap.add_argument("--sampler", default="learned", choices=("learned", "uniform"))
-    ap.add_argument("--shadow", type=float, default=None, help="override perception shadow depth (m)")
-    ap.add_argument("--tall-shadow", type=float, default=None, help="override person-sized shadow depth (m)")
-    ap.add_argument("--seed", type=int, default=12345, help="seed; differs from the training seeds (default: %(default)s)")
-    ap.add_argument("--quick", action="store_true", help="3 worlds x 4 problems")
-    args = ap.parse_args(argv)
-    if args.quick:
-        args.worlds, args.pairs = 3, 4
-    print(json.dumps(run(args), indent=2))
-    return 0
+def post(http, body: dict) -> tuple[int, Any]:
+    """(HTTP status, PlanResponse on 200 else the problem+json dict / text)."""
+    from ganplan_client.models import PlanRequest, PlanResponse
+
+    payload = PlanRequest.model_validate(body).model_dump_json(exclude_none=True)
+    r = http.post("/v1/plan", content=payload, headers={"content-type": "application/json"})
+    if r.status_code == 200:
+        return 200, PlanResponse.model_validate_json(r.content)
+    try:
+        return r.status_code, r.json()
+    except ValueError:
+        return r.status_code, r.text[:300]
+
+
+# ----------------------------------------------------------------------------- judging
+
+
+def arm_path(resp) -> "np.ndarray":
+    """(M, 7) right-arm radians from a response trajectory, whatever order / extra joints it names."""
+    import numpy as np
+
+    from benchmarks import truth
+
+    names = list(resp.trajectory.joint_names)
+    pos = np.array([p.positions for p in resp.trajectory.points], float)
+    missing = [n for n in truth.RIGHT_ARM_JOINTS if n not in names]
+    if missing:
+        raise ValueError(f"trajectory lacks joints {missing}")
+    return pos[:, [names.index(n) for n in truth.RIGHT_ARM_JOINTS]]
+
+
+def judge(problem, checker, status: int, resp, resolution: float) -> dict:
+    """One answer -> {outcome, code, links, others, planning_time, path_length, detail}.
+
+    outcome: true_success | claimed_colliding | false_refusal | true_refusal | other.
+    """
+    import numpy as np
+
+    row: dict[str, Any] = {"outcome": "other", "links": [], "others": [], "planning_time": None, "path_length": None}
+    if status != 200:
+        detail = resp.get("detail", resp.get("title", "")) if isinstance(resp, dict) else str(resp)
+        row.update(code=f"HTTP {status}", detail=" ".join(str(detail).split())[:200])
+        return row
+    code = resp.error_code.name
+    row.update(code=code, planning_time=resp.planning_time, path_length=resp.path_length)
+    if code in REFUSALS:
+        state = problem.start if code == REFUSALS[0] else problem.goal
+        row["outcome"] = "false_refusal" if checker.state_free(state, whole_robot=True) else "true_refusal"
+        return row
+    if code != "SUCCESS":
+        return row
+    if resp.trajectory is None or not resp.trajectory.points:
+        row["code"] = "SUCCESS without a path"
+        return row
+    try:
+        path = arm_path(resp)
+    except ValueError as exc:
+        row.update(code="SUCCESS with a bad trajectory", detail=str(exc))
+        return row
+    hit = checker.path_collisions(path, problem.other, resolution=resolution)
+    if hit is not None:
+        row.update(outcome="claimed_colliding", links=list(hit.links), others=sorted({c.other for c in hit.contacts}),
+                   segment=hit.segment, fraction=hit.fraction)
+        return row
+    if (np.abs(path[0] - problem.start_arm).max() > ENDPOINT_TOL
+            or np.abs(path[-1] - problem.goal_arm).max() > ENDPOINT_TOL):
+        row["code"] = "SUCCESS with wrong endpoints"
+        return row
+    row["outcome"] = "true_success"
+    return row
+
+
+# ----------------------------------------------------------------------------- summary
+
+
+def _summary(rows: list[dict]) -> dict:
+    n = len(rows)
+    by = Counter(r["outcome"] for r in rows)
+    links = Counter(link for r in rows if r["outcome"] == "claimed_colliding" for link in r["links"])
+    others = Counter(r["code"] for r in rows if r["outcome"] in ("other", "true_refusal"))
+    ok = [r for r in rows if r["outcome"] == "true_success"]
+    return {
+        "requests": n,
+        "claimed_success": sum(str(r["code"]).startswith("SUCCESS") for r in rows),
+        "true_success": by["true_success"], "true_success_rate": by["true_success"] / max(n, 1),
+        "claimed_colliding": by["claimed_colliding"], "colliding_links": dict(links),
+        "false_refusals": by["false_refusal"], "false_refusal_rate": by["false_refusal"] / max(n, 1),
+        "refusal_codes": dict(Counter(r["code"] for r in rows if r["outcome"] == "false_refusal")),
+        "other_failures": dict(others),
+        "planning_time": stats([r["planning_time"] for r in ok]),
+        "path_length": stats([r["path_length"] for r in ok if r["path_length"] is not None]),
+    }
+
+
+def _num(v: float) -> float | str:
+    return "-" if v != v else v  # NaN (no successes) shows as "-"
+
+
+def _pct(k: int, n: int) -> str:
+    return f"{k}/{n} ({100.0 * k / max(n, 1):.0f}%)"
+
+
+def _markdown(results: dict, args) -> str:
+    head = ["planner", "sampler", "budget s", "true success", "claimed but colliding", "colliding links",
+            "false refusals", "other failures", "plan time p50 s"]
+    rows = []
+    for key, s in results["by_config"].items():
+        planner, sampler, budget = key.split("/")
+        rows.append([planner, sampler, budget, _pct(s["true_success"], s["requests"]), s["claimed_colliding"],
+                     ", ".join(f"{k} {v}" for k, v in sorted(s["colliding_links"].items())) or "-",
+                     _pct(s["false_refusals"], s["requests"]),
+                     ", ".join(f"{k} {v}" for k, v in sorted(s["other_failures"].items())) or "-",
+                     _num(s["planning_time"]["p50"])])
+    kinds = [[k, s["requests"], _pct(s["true_success"], s["requests"]), s["claimed_colliding"],
+              _pct(s["false_refusals"], s["requests"])] for k, s in results["by_kind"].items()]
+    cams = [[k, s["requests"], _pct(s["true_success"], s["requests"]), s["claimed_colliding"],
+             _pct(s["false_refusals"], s["requests"])] for k, s in results["by_camera"].items()]
+    total = results["total"]
+    codes = ", ".join(f"{k} {v}" for k, v in sorted(total["refusal_codes"].items())) or "none"
+    wire = "7 right-arm joints only (--arm-only)" if args.arm_only else "all 19 joints by name"
+    out = [f"{results['problems']} held-out hard problems (seed {args.seed}), {results['requests']} requests over "
+           f"HTTP to {results['server']} (model {results.get('model', '?')}); states sent: {wire}; truth: yourdfpy + "
+           f"raw visual meshes, paths at <= {args.resolution} rad.",
+           "", f"Over all requests: claimed but colliding {total['claimed_colliding']} of "
+           f"{total['claimed_success']} SUCCESS answers; false refusals "
+           f"{_pct(total['false_refusals'], total['requests'])} ({codes}); "
+           f"true success {_pct(total['true_success'], total['requests'])}.",
+           "", md_table(head, rows), "",
+           "By problem kind (all configurations):", "",
+           md_table(["kind", "requests", "true success", "claimed but colliding", "false refusals"], kinds), "",
+           "By camera (all configurations):", "",
+           md_table(["camera", "requests", "true success", "claimed but colliding", "false refusals"], cams)]
+    bad = results["colliding"]
+    if bad:
+        out += ["", "Claimed but colliding:", "",
+                md_table(["problem", "kind", "camera", "left arm", "config", "links", "hit"],
+                         [[b["problem"], b["kind"], b["camera"], b["left_arm"], b["config"], ", ".join(b["links"]),
+                           ", ".join(b["others"])] for b in bad])]
+    return "\n".join(out)
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def _configs(args) -> list[tuple[str, str, float]]:
+    return [(p, s, b) for p in args.planners for s in args.samplers for b in args.budgets]
+
+
+def _run(args, url: str) -> dict:
+    import httpx
+
+    from benchmarks import truth
+    from benchmarks.hard_worlds import hard_problem
+
+    robot = truth.TruthRobot.load()
+    configs = _configs(args)
+    rows: list[dict] = []
+    bar = progress_bar(args, "requests", args.problems * len(configs))
+    with httpx.Client(base_url=url, timeout=max(args.budgets) + 120.0) as http:
+        model = http.get("/v1/model").json()
+        for i in range(args.problems):
+            problem = hard_problem(args.seed, i, robot)
+            checker = truth.TruthChecker(robot, list(problem.meshes), floor_z=truth.FLOOR_Z, names=problem.names)
+            body = base_body(problem, args.arm_only)
+            for c, (planner, sampler, budget) in enumerate(configs):
+                req = dict(body, planner=planner, sampler=sampler, allowed_planning_time=budget,
+                           seed=(args.seed * 1_000_003 + i * 101 + c) % 2**32)
+                status, resp = post(http, req)
+                row = judge(problem, checker, status, resp, args.resolution)
+                row.update(problem=i, kind=problem.kind, camera=problem.camera_kind, left_arm=problem.left_kind,
+                           config=f"{planner}/{sampler}/{budget:g}", info=problem.info)
+                rows.append(row)
+                bar.update(1)
+    bar.close()
+    return _results(rows, configs, url, model, args)
+
+
+def _results(rows: list[dict], configs, url: str, model: dict, args) -> dict:
+    by_config = {f"{p}/{s}/{b:g}": _summary([r for r in rows if r["config"] == f"{p}/{s}/{b:g}"])
+                 for p, s, b in configs}
+    by_kind = {k: _summary([r for r in rows if r["kind"] == k]) for k in sorted({r["kind"] for r in rows})}
+    by_camera = {k: _summary([r for r in rows if r["camera"] == k]) for k in sorted({r["camera"] for r in rows})}
+    colliding = [{k: r[k] for k in ("problem", "kind", "camera", "left_arm", "config", "links", "others")}
+                 for r in rows if r["outcome"] == "claimed_colliding"]
+    return {"problems": args.problems, "requests": len(rows), "server": "a local server" if not args.url else url,
+            "model": f"{model.get('name', '?')} {model.get('version', '')}".strip(),
+            "total": _summary(rows), "by_config": by_config, "by_kind": by_kind, "by_camera": by_camera,
+            "colliding": colliding, "rows": rows}
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"not a comma-separated list of numbers: {text!r}") from None
+
+
+def _names(allowed: tuple[str, ...]):
+    def parse(text: str) -> tuple[str, ...]:
+        out = tuple(v.strip() for v in text.split(",") if v.strip())
+        bad = [v for v in out if v not in allowed]
+        if not out or bad:
+            raise UsageError(f"choose from {','.join(allowed)} (got {text!r})")
+        return out
+
+    return parse
+
+
+def _body(argv: list[str]) -> int:
+    p = parser(NAME, __doc__.split("\n\n")[0])
+    p.set_defaults(seed=0)
+    p.add_argument("--problems", type=int, default=None, help="held-out problems (default 300; --quick 8)")
+    p.add_argument("--planners", default=",".join(PLANNERS), help="comma-separated: rrt, rrtstar, rrtconnect")
+    p.add_argument("--samplers", default=",".join(SAMPLERS), help="comma-separated: learned, uniform")
+    p.add_argument("--budgets", default=",".join(f"{b:g}" for b in BUDGETS), help="allowed_planning_time values, s")
+    p.add_argument("--resolution", type=float, default=0.005, help="truth path interpolation, rad (max-norm)")
+    p.add_argument("--arm-only", action="store_true",
+                   help="send only the 7 right-arm joints: for services older than the full-state contract")
+    p.add_argument("--url", default=None, help="use a running service at this URL instead of starting one")
+    p.add_argument("--workers", type=int, default=1, help="planning workers of the local server")
+    p.add_argument("--model", default=None, help="ONNX model for the local server (default: the shipped one)")
+    p.add_argument("--ready-timeout", type=float, default=300.0, help="seconds to wait for the local server")
+    args = p.parse_args(argv)
+    args.problems = args.problems if args.problems is not None else (8 if args.quick else 300)
+    args.planners = _names(("rrt", "rrtstar", "rrtconnect"))(args.planners)
+    args.samplers = _names(("learned", "uniform"))(args.samplers)
+    args.budgets = _floats(args.budgets)
+    if args.problems < 1 or not all(0 < b <= 60 for b in args.budgets) or not args.resolution > 0 or args.workers < 1:
+        raise UsageError("--problems and --workers must be >= 1, budgets in (0, 60], --resolution > 0")
+    info = machine_info()
+    if args.url:
+        results = _run(args, args.url.rstrip("/"))
+    else:
+        log = Path(tempfile.mkdtemp(prefix="ganplan-e2e-")) / "server.log"
+        with local_server(args.workers, args.model, log, args.ready_timeout) as url:
+            results = _run(args, url)
+    return finish(NAME, args, info, results, _markdown(results, args))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main(NAME, _body, argv)
 
 
 if __name__ == "__main__":
