@@ -4,8 +4,10 @@
     python scripts/vendor_baxter.py
 
 The URDF's own collision geometry is 11 crude cylinders, so the collision
-bodies are Baxter's visual DAE meshes themselves, undecimated and unpadded:
-the collision surface *is* the visual surface (0 mm outside, nothing inside).
+bodies are Baxter's visual meshes themselves (the DAE meshes and the URDF's
+visual primitives: sonar ring, display, hand camera, range sensor), undecimated
+and unpadded: the collision surface *is* the visual surface (0 mm outside for
+meshes, round primitives circumscribed by < 0.3 mm; nothing inside).
 A body is a link plus every link hanging off it through fixed joints; links
 behind a revolute or prismatic joint are bodies of their own. So the right
 wrist carries hand, camera, range sensor and gripper base, and each gripper
@@ -23,6 +25,8 @@ Written here, all read by ``service.robot.load_robot``:
   in the body's own frame.
 - ``proximal_clearance.npz``: joint-space clearance tables of the two shoulder
   links against torso and pedestal (which never move).
+- ``pair_clearance.npz``: 2-D joint-space clearance tables of arm links a and
+  a + 2 (their relative pose depends on the two joints between them only).
 - ``collision_meshes.json``: body list, triangle counts, outside distances and
   the allowed-collision pairs measured here.
 """
@@ -61,12 +65,30 @@ def share_dir() -> Path:
 def load_visual(urdf_dir: Path, urdf, link: str) -> trimesh.Trimesh | None:
     """All visual meshes of one link, in the link frame."""
     parts = []
-    for filename, origin in urdf.visuals.get(link, []):
-        rel = filename.split("baxter_description/")[-1]
-        m = trimesh.load(urdf_dir / rel, force="mesh")
+    for source, origin in urdf.visuals.get(link, []):
+        if source.startswith("primitive:"):
+            m = primitive_mesh(source)
+        else:
+            m = trimesh.load(urdf_dir / source.split("baxter_description/")[-1], force="mesh")
         m.apply_transform(origin)
         parts.append(m)
     return trimesh.util.concatenate(parts) if parts else None
+
+
+def primitive_mesh(source: str, sections: int = 48) -> trimesh.Trimesh:
+    """A URDF visual primitive as a mesh that contains it (round shapes circumscribed, so never inside)."""
+    _, kind, nums = source.split(":")
+    v = [float(x) for x in nums.split()]
+    if kind == "box":
+        return trimesh.creation.box(extents=v)
+    if kind == "cylinder":
+        # faces of a circumscribed prism lie outside the true cylinder
+        return trimesh.creation.cylinder(radius=v[0] / np.cos(np.pi / sections), height=v[1], sections=sections)
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    # scale so every face's plane is at least r from the centre (faces of an icosphere are inside its vertices)
+    inner = float(np.abs(np.einsum("ij,ij->i", sphere.face_normals, sphere.triangles_center)).min())
+    sphere.apply_scale(v[0] / inner)
+    return sphere
 
 
 def body_mesh(src: Path, urdf, body: str) -> trimesh.Trimesh:
@@ -92,6 +114,7 @@ def finger_envelope(mesh: trimesh.Trimesh, axis: np.ndarray, lo: float, hi: floa
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--grid", type=float, default=0.01, help="distance-grid cell (m), default 0.01")
+    ap.add_argument("--pair-step", type=float, default=0.03, help="joint step (rad) of the pair clearance tables")
     ap.add_argument("--acm-states", type=int, default=2000, help="random states for the always-touching test")
     args = ap.parse_args()
     share = share_dir()
@@ -127,6 +150,8 @@ def main() -> None:
 
     from service import collision
 
+    # measure with no measured pairs allowed (an earlier run's list must not hide itself)
+    (OUT / "collision_meshes.json").write_text(json.dumps({"always_touching": []}) + "\n")
     load_robot.cache_clear()
     robot = load_robot(str(OUT))
     print("sphere covers ...")
@@ -147,6 +172,16 @@ def main() -> None:
               for link, step in ((0, 0.01), (1, 0.02)) for name in ("torso", "pedestal")
               if not robot.allowed(ARM_BODIES[link], name)]
     collision.save_tables(OUT / "proximal_clearance.npz", tables)
+    print("pair tables (links a, a + 2) ...")
+    # only where the sphere covers flag the pair in >= 1% of random states (the others are far apart)
+    checker = collision.CollisionChecker(robot)
+    _, need = checker._need(robot.sample_uniform(np.random.default_rng(0), 2000))
+    rates = {checker._self_pairs[c - len(checker._checks) + len(checker._self_pairs)]: float(need[:, c].mean())
+             for c in range(len(checker._checks) - len(checker._self_pairs), len(checker._checks))}
+    chosen = [a for a in range(5) if rates.get((a, a + 2), 0.0) >= 0.01]
+    print("  pairs flagged by spheres:", {k: round(v, 3) for k, v in rates.items() if v > 0}, "-> tables for", chosen)
+    collision.save_pair_tables(OUT / "pair_clearance.npz", [collision.pair_table(robot, a, args.pair_step)
+                                                             for a in chosen])
 
 
 if __name__ == "__main__":

@@ -79,6 +79,7 @@ def prepass(
     fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, wbound,
     scene_data, scene_meta, scene_geo, scene_pad,
     tab_data, tab_meta, tab_geo,
+    ptab_data, ptab_meta, ptab_geo,
     fixed_pairs, self_pairs,
     floor_z,
     occ_sum, occ_grid, occ_lo, occ_v,
@@ -95,6 +96,9 @@ def prepass(
     """
     n = qs.shape[0]
     nl = origins.shape[0]
+    pair_tab = np.full(self_pairs.shape[0], -1, np.int64)
+    for t in range(ptab_meta.shape[0]):
+        pair_tab[ptab_meta[t, 0]] = t
     nb = boff.shape[0] - 1
     ns = sc.shape[0]
     nfix = fixed_meta.shape[0]
@@ -210,6 +214,17 @@ def prepass(
                         break
                 if hit:
                     break
+            t = pair_tab[pidx]
+            if hit and t >= 0:
+                # links a and a + 2: the 2-D joint-space clearance table decides
+                c1 = ptab_meta[t, 2]
+                c2 = ptab_meta[t, 3]
+                i1 = int(np.floor((qs[s_i, ptab_meta[t, 4]] - ptab_geo[t, 0]) / ptab_geo[t, 2] + 0.5))
+                i2 = int(np.floor((qs[s_i, ptab_meta[t, 5]] - ptab_geo[t, 1]) / ptab_geo[t, 3] + 0.5))
+                i1 = min(max(i1, 0), c1 - 1)
+                i2 = min(max(i2, 0), c2 - 1)
+                if ptab_data[ptab_meta[t, 1] + i1 * c2 + i2] > 0.0:
+                    hit = False
             need[s_i, col] = hit
             col += 1
 
@@ -265,4 +280,23 @@ def pack_tables(tables, body_index: dict) -> tuple[np.ndarray, np.ndarray, np.nd
         offset += arr.size
     if not data:
         return np.zeros(1, np.float32), np.zeros((0, 6), np.int64), np.zeros((0, 6))
+    return np.concatenate(data), np.asarray(meta, np.int64), np.asarray(geo, float)
+
+
+def pack_pair_tables(tables: dict, self_pairs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """PairTables (a -> table of links a, a + 2) for the checked ``self_pairs`` -> (flat float32 data,
+    (T, 6) int64 pair index/offset/counts/joint indices, (T, 4) lo1, lo2, step1, step2)."""
+    data, meta, geo = [], [], []
+    offset = 0
+    for p, (a, b) in enumerate(self_pairs):
+        t = tables.get(a) if b == a + 2 else None
+        if t is None:
+            continue
+        arr = np.ascontiguousarray(t.lower, np.float32)
+        data.append(arr.reshape(-1))
+        meta.append([p, offset, arr.shape[0], arr.shape[1], a + 1, a + 2])
+        geo.append([t.lo[0], t.lo[1], t.step[0], t.step[1]])
+        offset += arr.size
+    if not data:
+        return np.zeros(1, np.float32), np.zeros((0, 6), np.int64), np.zeros((0, 4))
     return np.concatenate(data), np.asarray(meta, np.int64), np.asarray(geo, float)

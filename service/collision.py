@@ -6,8 +6,8 @@ Two layers give one verdict:
   one BVH per body) against a broadphase manager of the scene, the robot's
   other bodies posed at the request's state (torso, pedestal, head at its pan,
   left arm and left fingers) and the arm's own non-adjacent bodies, fingers
-  included (allowed pairs: adjacent in the tree, SRDF within one arm, measured
-  always-touching; never the arm against torso, head or the other arm).
+  included (allowed pairs: adjacent in the tree and measured always-touching
+  only; never the arm against torso, head or the other arm).
 * fast path: every arm body is covered by a few bounding spheres (each sphere
   contains whole triangles, so the cover is conservative) and every obstacle
   by a KD-tree of voxel centres with a covering margin. A body whose spheres
@@ -29,7 +29,7 @@ import numpy as np
 import trimesh
 from scipy.cluster.vq import kmeans2
 
-from ._prepass import occupancy_table, pack_grids, pack_tables, prepass
+from ._prepass import occupancy_table, pack_grids, pack_pair_tables, pack_tables, prepass
 from .robot import ARM_BODIES, ENVELOPE, WORLD_BODIES, Robot, RobotState
 from .scene import Scene, VoxelOccupancy, bvh_model
 
@@ -250,6 +250,73 @@ def clearance_table(robot: Robot, link: int, fixed: str, step: float) -> Clearan
     return ClearanceTable(link, fixed, lim[:, 0].copy(), steps, (dist - margin).reshape(tuple(counts)).astype(np.float32))
 
 
+@dataclass(frozen=True, eq=False)
+class PairTable:
+    """Exact lower bounds on the distance between arm links ``a`` and ``a + 2`` (one link between them).
+
+    Their relative pose depends on q[a+1] and q[a+2] only, so FCL distances on a
+    2-D grid of step ``step`` minus ``lipschitz * step / 2`` bound the clearance of
+    every state whose nearest node is that node (as ClearanceTable does).
+    """
+
+    a: int
+    lo: np.ndarray  # (2,) limits of joints a+1, a+2
+    step: np.ndarray  # (2,)
+    lower: np.ndarray = field(repr=False)  # (n1, n2) metres
+
+
+def _relative_pose(robot: Robot, a: int, q1: float, q2: float) -> np.ndarray:
+    def rz(q):
+        c, s_ = np.cos(q), np.sin(q)
+        m = np.eye(4)
+        m[:2, :2] = [[c, -s_], [s_, c]]
+        return m
+
+    o = robot.joint_origins
+    return o[a + 1] @ rz(q1) @ o[a + 2] @ rz(q2)
+
+
+def pair_table(robot: Robot, a: int, step: float) -> PairTable:
+    """Clearance of arm link a + 2 to arm link a over the joints between them (FCL distance on the meshes)."""
+    lim = robot.joint_limits[a + 1: a + 3]
+    counts = np.ceil((lim[:, 1] - lim[:, 0]) / step).astype(int) + 1
+    steps = (lim[:, 1] - lim[:, 0]) / (counts - 1)
+    body_a = fcl.CollisionObject(bvh_model(robot.link_meshes[a]), fcl.Transform())
+    body_b = fcl.CollisionObject(bvh_model(robot.link_meshes[a + 2]), fcl.Transform())
+    v = np.asarray(robot.link_meshes[a + 2].vertices)
+    # metres a vertex of b moves per radian of each joint: its distance to that joint's axis (x 1.2)
+    d2 = float(np.linalg.norm(v[:, :2], axis=1).max())
+    d1 = 0.0
+    for q2 in np.linspace(lim[1, 0], lim[1, 1], 64):
+        c, s_ = np.cos(q2), np.sin(q2)
+        rz = np.eye(4)
+        rz[:2, :2] = [[c, -s_], [s_, c]]
+        in1 = v[::5] @ (robot.joint_origins[a + 2] @ rz)[:3, :3].T + (robot.joint_origins[a + 2] @ rz)[:3, 3]
+        d1 = max(d1, float(np.linalg.norm(in1[:, :2], axis=1).max()))
+    margin = 1.2 * (d1 + d2) * float(steps.max()) / 2.0
+    lower = np.empty(tuple(counts), np.float32)
+    for i in range(counts[0]):
+        q1 = lim[0, 0] + steps[0] * i
+        for j in range(counts[1]):
+            pose = _relative_pose(robot, a, q1, lim[1, 0] + steps[1] * j)
+            body_b.setTransform(fcl.Transform(pose[:3, :3], pose[:3, 3]))
+            lower[i, j] = fcl.distance(body_a, body_b, fcl.DistanceRequest(), fcl.DistanceResult()) - margin
+    return PairTable(a, lim[:, 0].copy(), steps, lower)
+
+
+def save_pair_tables(path, tables: list[PairTable]) -> None:
+    arrays = {}
+    for t in tables:
+        arrays[f"{t.a}.lo"], arrays[f"{t.a}.step"], arrays[f"{t.a}.lower"] = t.lo, t.step, t.lower
+    np.savez_compressed(path, **arrays)
+
+
+def load_pair_tables(path) -> dict[int, PairTable]:
+    data = np.load(path)
+    keys = sorted({int(k.split(".")[0]) for k in data.files})
+    return {a: PairTable(a, data[f"{a}.lo"], data[f"{a}.step"], data[f"{a}.lower"]) for a in keys}
+
+
 def save_tables(path, tables: list[ClearanceTable]) -> None:
     arrays = {}
     for t in tables:
@@ -332,6 +399,7 @@ class RobotGeometry:
     grids: dict = field(repr=False)  # world mesh key -> GridCover in the body's frame
     bounds: dict = field(repr=False)  # world mesh key -> (centre (3,) in body frame, radius)
     tables: dict = field(default_factory=dict, repr=False)  # (link, world body) -> ClearanceTable
+    pair_tables: dict = field(default_factory=dict, repr=False)  # a -> PairTable of links (a, a + 2)
     packed_grids: tuple = ()  # pack_grids over ``grid_keys``
     grid_keys: tuple = ()
 
@@ -349,8 +417,11 @@ def robot_geometry(robot: Robot) -> RobotGeometry:
         bounds[k] = (c, float(np.linalg.norm(m.vertices - c, axis=1).max()))
     table_file = d / "proximal_clearance.npz"
     tables = {(t.link, t.fixed): t for t in load_tables(table_file)} if table_file.exists() else {}
+    pair_file = d / "pair_clearance.npz"
+    pair_tables = load_pair_tables(pair_file) if pair_file.exists() else {}
     keys = tuple(sorted(grids))
     return RobotGeometry(
+        pair_tables=pair_tables,
         robot=robot,
         bvh={k: bvh_model(m) for k, m in robot.body_meshes.items()},
         spheres=spheres, grids=grids, bounds=bounds, tables=tables,
@@ -436,13 +507,14 @@ class CollisionChecker:
         body_of_key = {key: name for name, key in self._world_keys.items()}
         tables = [t for (link, name), t in g.tables.items() if name in body_of_key.values()]
         td, tm, tg = pack_tables(tables, {name: grid_index[self._world_keys[name]] for name in WORLD_BODIES})
+        pd, pm, pg = pack_pair_tables(g.pair_tables, self_pairs)
         self._packed = dict(
             base=np.ascontiguousarray(robot.base_to_mount), origins=np.ascontiguousarray(robot.joint_origins),
             sc=np.ascontiguousarray(np.concatenate(centres)), sr=np.concatenate(radii).astype(np.float64),
             sl=np.concatenate(frame).astype(np.int64), sb=np.concatenate(body).astype(np.int64),
             boff=np.asarray(boff, np.int64),
             fixed_data=fd, fixed_meta=fm, fixed_geo=fg, fixed_pad=fp, winv=winv, wbound=wbound,
-            tab_data=td, tab_meta=tm, tab_geo=tg,
+            tab_data=td, tab_meta=tm, tab_geo=tg, ptab_data=pd, ptab_meta=pm, ptab_geo=pg,
             fixed_pairs=np.array([(i, grid_index[self._world_keys[nm]]) for i, nm in fixed_pairs], np.int64).reshape(-1, 2),
             self_pairs=np.array(self_pairs, np.int64).reshape(-1, 2),
         )
@@ -503,7 +575,7 @@ class CollisionChecker:
         prepass(
             qs, p["base"], p["origins"], p["sc"], p["sr"], p["sl"], p["sb"], p["boff"],
             p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"], p["winv"], p["wbound"],
-            sd, sm, sg, spad, p["tab_data"], p["tab_meta"], p["tab_geo"],
+            sd, sm, sg, spad, p["tab_data"], p["tab_meta"], p["tab_geo"], p["ptab_data"], p["ptab_meta"], p["ptab_geo"],
             p["fixed_pairs"], p["self_pairs"], self._floor_z, *self._occ, need, poses,
         )
         if not self.fast:

@@ -181,9 +181,20 @@ def parse_urdf(path: Path) -> Urdf:
     visuals: dict[str, list] = {}
     for link in root.findall("link"):
         for vis in link.findall("visual"):
-            mesh = vis.find("geometry/mesh")
-            if mesh is not None:
-                visuals.setdefault(link.get("name"), []).append((mesh.get("filename"), _rpy_xyz(vis.find("origin"))))
+            geometry = vis.find("geometry")
+            shape = next(iter(geometry), None) if geometry is not None else None
+            if shape is None:
+                continue
+            if shape.tag == "mesh":
+                source = shape.get("filename")
+            elif shape.tag in ("box", "cylinder", "sphere"):
+                # primitives as "primitive:<kind>:<numbers>": box size, cylinder radius length, sphere radius
+                nums = shape.get("size") if shape.tag == "box" else (
+                    f"{shape.get('radius')} {shape.get('length')}" if shape.tag == "cylinder" else shape.get("radius"))
+                source = f"primitive:{shape.tag}:{' '.join(nums.split())}"
+            else:
+                continue
+            visuals.setdefault(link.get("name"), []).append((source, _rpy_xyz(vis.find("origin"))))
     return Urdf(joints, visuals)
 
 
@@ -260,7 +271,8 @@ class Robot:
     the fingers' ``@envelope`` variants) in the frame of its link.
     link_names: the right arm's 7 link bodies (FK frames, in ARM_JOINTS order).
     allowed_pairs: body-name pairs never checked (adjacent in the tree, or
-    touching in every state: measured by the vendor script).
+    touching in every state: measured by the vendor script; the SRDF's sampled
+    "Never" pairs are not trusted).
     """
 
     urdf: Urdf = field(repr=False)
@@ -442,9 +454,13 @@ class Robot:
         return d
 
 
-def _allowed_pairs(urdf: Urdf, srdf_path: Path, measured: list) -> frozenset:
-    """Body pairs never checked: parent/child bodies in the tree, pairs Baxter's SRDF disables between
-    every member link, and pairs measured to touch in every state (``measured``)."""
+def _allowed_pairs(urdf: Urdf, measured: list) -> frozenset:
+    """Body pairs never checked: parent/child bodies in the tree (they meet at their joint) and pairs
+    measured to touch in every state (``measured``, by scripts/vendor_baxter.py).
+
+    Baxter's SRDF is not used: its "Never" pairs come from sampling, and one of them
+    (upper shoulder vs upper forearm) does collide at some states.
+    """
     links = body_links(urdf)
     members = {b: {child for child, _ in body_members(urdf, b)} for b in links}
     owner = {link: b for b, ls in members.items() for link in ls}
@@ -453,20 +469,6 @@ def _allowed_pairs(urdf: Urdf, srdf_path: Path, measured: list) -> frozenset:
         a, b = owner.get(j.parent), owner.get(j.child)
         if a and b and a != b:
             allowed.add(frozenset((a, b)))
-    disabled = set()
-    if srdf_path.exists():
-        for d in ET.parse(srdf_path).getroot().findall("disable_collisions"):
-            disabled.add(frozenset((d.get("link1"), d.get("link2"))))
-    arm = set(ARM_BODIES)
-    for a in links:
-        for b in links:
-            # SRDF entries are trusted inside one arm only; never between the arm and the torso, head or other arm.
-            same_side = {a, b} <= arm or {a, b} <= (set(WORLD_BODIES) - {"torso", "pedestal", "head"})
-            if a < b and same_side:
-                vis_a = [m for m in members[a] if m in urdf.visuals]
-                vis_b = [m for m in members[b] if m in urdf.visuals]
-                if vis_a and vis_b and all(frozenset((x, y)) in disabled for x in vis_a for y in vis_b):
-                    allowed.add(frozenset((a, b)))
     allowed.update(frozenset(p) for p in measured)
     return frozenset(allowed)
 
@@ -508,6 +510,6 @@ def load_robot(robot_dir: str | None = None) -> Robot:
         base_to_mount=pre,
         joint_origins=np.stack(origins),
         body_meshes=_load_bodies(d / "bodies.npz"),
-        allowed_pairs=_allowed_pairs(urdf, d / "baxter.srdf", meta.get("always_touching", [])),
+        allowed_pairs=_allowed_pairs(urdf, meta.get("always_touching", [])),
         robot_dir=d,
     )

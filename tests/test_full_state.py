@@ -160,3 +160,35 @@ def test_a_full_joint_states_request_plans_over_http(live_server, plan_body):
         assert sorted(card["movable_joints"]) == sorted(ALL_JOINTS)
         assert card["default_joint_state"]["left_e1"] == LEFT_ARM_REST[3]
         assert card["default_joint_state"]["r_gripper_l_finger_joint"] is None
+
+
+# ----------------------------------------------------------------------------- against the independent truth
+
+
+def test_every_visual_surface_lies_on_its_collision_body():
+    """Points on every raw visual mesh of every link (yourdfpy FK, benchmarks.truth) at random full states
+    lie on the service's collision body for that link (within 0.5 mm: round primitives are circumscribed)."""
+    from benchmarks.robot_model import outside_distances
+    from service.robot import ARM_BODIES, WORLD_BODIES
+
+    surface = outside_distances(2, 40, np.random.default_rng(8))
+    assert set(surface) == set(ARM_BODIES + WORLD_BODIES)
+    links = {link for s in surface.values() for link in s["links"]}
+    for needed in ("r_gripper_l_finger_tip", "r_gripper_r_finger_tip", "right_hand_camera_link",
+                   "right_hand_range_link", "right_gripper_base_link", "sonar_ring", "display"):
+        assert needed in links, needed
+    for body, s in surface.items():
+        assert s["points_off_surface"] == 0 and s["max_outside_m"] < 5e-4, (body, s)
+
+
+def test_verdicts_agree_with_the_truth_on_random_full_states():
+    """Uniformly random full states (all 19 joints): every truth collision is rejected, >= 99% of truth-free accepted."""
+    from benchmarks.robot_model import verdicts
+
+    class _Quiet:
+        no_progress = True
+
+    v = verdicts(400, 40, np.random.default_rng(12), _Quiet())
+    assert v["coll_truth"] > 50 and v["free_truth"] > 200
+    assert v["rejected_of_colliding"] == 1.0, v["missed_collisions"][:2]
+    assert v["accepted_of_free"] >= 0.99, v["refused_free_examples"][:2]
