@@ -43,6 +43,10 @@ services:
       retries: 5
       start_period: 60s
     restart: unless-stopped
+    # SIGTERM drains in-flight work: ganplan serve waits request_timeout + body_timeout + 1 s
+    # (26 s with the defaults) before it stops; compose's default (10 s) would SIGKILL it first.
+    stop_signal: SIGTERM
+    stop_grace_period: 30s
 
   controller:
     image: ${GANPLAN_IMAGE:-ganplan:latest}     # the serving image ships ganplan_client too

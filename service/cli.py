@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
 import sys
 from typing import Sequence
@@ -39,6 +40,8 @@ _SERVE_OPTIONS: list[tuple[str, str, type, str]] = [
     ("--max-planning-time", "max_planning_time", float, "cap on a request's allowed_planning_time, seconds"),
     ("--request-timeout", "request_timeout", float, "hard wall-clock cap per plan request, seconds, queueing "
                                                     "included (503 while queued, 504 while running)"),
+    ("--body-timeout", "body_timeout", float, "seconds a request body may take to arrive after its headers "
+                                              "(408 after; slow uploads never hold a planning slot)"),
     ("--log-level", "log_level", str, "critical | error | warning | info | debug"),
     ("--camera", "camera", str, "the installed (calibrated) camera: a JSON file or inline JSON with the wire's camera "
                                 "fields (width, height, k, pose); requests without `camera` use it, and without it "
@@ -114,6 +117,14 @@ def serve(args: argparse.Namespace) -> int:
         print(f"ganplan serve: model file not found: {model} (set GANPLAN_MODEL_PATH or --model-path)",
               file=sys.stderr)
         return 2
+    try:  # a corrupt or mismatched model: one line, exit 2, no server ever started (never ready)
+        from service.api.app import load_card
+
+        load_card(settings)
+    except Exception as exc:  # noqa: BLE001 - ModelLoadError, ModelMismatch, CardError, ...
+        print(f"ganplan serve: cannot serve model {model}: {type(exc).__name__}: {' '.join(str(exc).split())[:500]}",
+              file=sys.stderr)
+        return 2
     shown_host = "127.0.0.1" if settings.host in ("0.0.0.0", "") else settings.host
     shown_host = f"[{shown_host}]" if ":" in shown_host else shown_host
     print(f"GANPlan: serving {model.name} on http://{shown_host}:{settings.port} "
@@ -127,11 +138,17 @@ def serve(args: argparse.Namespace) -> int:
         access_log=False,
         proxy_headers=False,
         server_header=False,
-        timeout_graceful_shutdown=int(settings.request_timeout or 15) + 1,
+        timeout_graceful_shutdown=graceful_shutdown_seconds(settings),
     )
     server = uvicorn.Server(config)
     server.run()
     return 0 if server.started else 3
+
+
+def graceful_shutdown_seconds(settings) -> int:
+    """Seconds SIGTERM waits for in-flight requests: a body still arriving, then its plan (15 + 10 + 1 = 26 s by
+    default). deploy/compose.yaml (stop_grace_period) and deploy/k8s (terminationGracePeriodSeconds) give 30 s."""
+    return int(math.ceil(float(settings.request_timeout or 15) + float(settings.body_timeout))) + 1
 
 
 def _setting_errors(exc) -> list[str]:

@@ -175,8 +175,9 @@ class Pipeline:
         if learned:
             t = time.perf_counter()
             depth_range = tuple(self.card.depth_range) if self.card.depth_range else DEFAULT_DEPTH_RANGE
-            y0 = encoding.encode_rgbd(frame.rgb, np.nan_to_num(frame.depth_m, nan=0.0), start, goal,
-                                      robot.joint_limits, depth_range)
+            canonical = Camera.from_dict(self.card.camera) if self.card.camera else None  # the training camera
+            y0 = encoding.encode_frame(frame.rgb, np.nan_to_num(frame.depth_m, nan=0.0), frame.camera, canonical,
+                                       start, goal, robot.joint_limits, depth_range)
             timings["encoding"] = time.perf_counter() - t
             t = time.perf_counter()
             exemplars = self.generator.exemplars(y0, self.config.proposals, rng)
@@ -189,6 +190,8 @@ class Pipeline:
             time_limit=float(request.allowed_planning_time),
             simplify=request.simplify,
             time_parameterize=request.time_parameterization,
+            velocity_scale=float(request.max_velocity_scaling_factor),
+            acceleration_scale=float(request.max_acceleration_scaling_factor),
             sampler_settings=self.config.sampler,
         )
         result = plan(PlanningProblem(start, goal, checker, exemplars), settings, rng)
@@ -201,9 +204,11 @@ class Pipeline:
         trajectory = None
         if result.ok:
             times = result.times if result.times is not None else [None] * len(result.path)
+            rest = None if result.times is None else [0.0] * self.robot.dof  # every waypoint is a stop
             trajectory = wire.JointTrajectory(
                 joint_names=list(self.robot.joint_names),
-                points=[wire.TrajectoryPoint(positions=p.tolist(), time_from_start=None if t is None else float(t))
+                points=[wire.TrajectoryPoint(positions=p.tolist(), time_from_start=None if t is None else float(t),
+                                             velocities=rest, accelerations=rest)
                         for p, t in zip(result.path, times)],
             )
         stats = None

@@ -56,6 +56,15 @@ class SamplerKind(str, Enum):
 DEFAULT_MOTION_RESOLUTION = 0.01
 DEFAULT_VALIDATION_RESOLUTION = 0.003
 
+# Baxter's URDF gives velocity limits but no acceleration limits (MoveIt needs them for time
+# parameterisation all the same): these are assumed, conservative values in rad/s^2 for the right
+# arm (s0, s1, e0, e1 / w0, w1, w2). Scaled by max_acceleration_scaling_factor.
+ACCELERATION_LIMITS = np.array([4.0, 4.0, 4.0, 4.0, 8.0, 8.0, 8.0])
+# A rest-to-rest quintic s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5 over a segment of length d and
+# duration T peaks at 15/8 d/T in velocity and 10/sqrt(3) d/T^2 in acceleration.
+_QUINTIC_PEAK_V = 15.0 / 8.0
+_QUINTIC_PEAK_A = 10.0 / np.sqrt(3.0)
+
 
 @dataclass(frozen=True)
 class PlanSettings:
@@ -68,6 +77,8 @@ class PlanSettings:
     simplify: bool = True
     time_parameterize: bool = True
     velocity_scale: float = 0.5  # fraction of Baxter's joint velocity limits used for timing
+    # fraction of ACCELERATION_LIMITS used for timing; None: constant speed per segment (no acceleration limit)
+    acceleration_scale: float | None = 0.5
     sampler_settings: SamplerSettings = SamplerSettings()
 
     def __post_init__(self) -> None:
@@ -77,6 +88,8 @@ class PlanSettings:
             raise ValueError("need 0 < validation_resolution <= motion_resolution <= 0.2 rad")
         if not (0.0 < self.velocity_scale <= 1.0):
             raise ValueError("velocity_scale must be in (0, 1]")
+        if self.acceleration_scale is not None and not (0.0 < self.acceleration_scale <= 1.0):
+            raise ValueError("acceleration_scale must be in (0, 1] or None")
         object.__setattr__(self, "planner", PlannerKind(self.planner))
         object.__setattr__(self, "sampler", SamplerKind(self.sampler))
 
@@ -113,11 +126,35 @@ def path_length(path: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()) if len(path) > 1 else 0.0
 
 
-def time_parameterize(path: np.ndarray, velocity_limits: np.ndarray, scale: float) -> np.ndarray:
-    """Times (M,) such that no joint exceeds scale x its velocity limit on any segment (constant speed per segment)."""
+def time_parameterize(path: np.ndarray, velocity_limits: np.ndarray, scale: float,
+                      acceleration_limits: np.ndarray | None = None, acceleration_scale: float = 1.0) -> np.ndarray:
+    """Times (M,) of the waypoints of a (M, 7) path.
+
+    Without ``acceleration_limits``: constant speed per segment, no joint above ``scale`` x its
+    velocity limit. With them: every waypoint is a stop (velocity and acceleration 0) and each
+    segment a rest-to-rest quintic, the shortest for which no joint exceeds ``scale`` x its velocity
+    limit nor ``acceleration_scale`` x its acceleration limit anywhere on the segment.
+    """
     dq = np.abs(np.diff(path, axis=0))
     dt = np.max(dq / (scale * np.asarray(velocity_limits)), axis=1)
+    if acceleration_limits is not None:
+        t_v = _QUINTIC_PEAK_V * dt
+        t_a = np.sqrt(_QUINTIC_PEAK_A * dq / (acceleration_scale * np.asarray(acceleration_limits)))
+        dt = np.maximum(t_v, t_a.max(axis=1))
     return np.concatenate([[0.0], np.cumsum(dt)])
+
+
+def quintic_profile(path: np.ndarray, times: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Positions, velocities, accelerations (len(t), 7) of the rest-to-rest quintic timing at times ``t``."""
+    t = np.clip(np.asarray(t, float), times[0], times[-1])
+    seg = np.clip(np.searchsorted(times, t, side="right") - 1, 0, len(times) - 2)
+    T = np.maximum(times[seg + 1] - times[seg], 1e-12)[:, None]
+    tau = (t - times[seg])[:, None] / T
+    d = path[seg + 1] - path[seg]
+    s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+    ds = (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T
+    dds = (60 * tau - 180 * tau**2 + 120 * tau**3) / T**2
+    return path[seg] + s * d, ds * d, dds * d
 
 
 # ----------------------------------------------------------------------------- OMPL adapters
@@ -282,7 +319,9 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
             result = PlanResult(PlanStatus.SUCCESS, path=path, path_length=path_length(path), sampler=sampler.stats,
                                 timings=timings)
             if settings.time_parameterize:
-                result.times = time_parameterize(path, robot.velocity_limits, settings.velocity_scale)
+                accel = None if settings.acceleration_scale is None else ACCELERATION_LIMITS[: robot.dof]
+                result.times = time_parameterize(path, robot.velocity_limits, settings.velocity_scale,
+                                                 accel, settings.acceleration_scale or 1.0)
             return _finish(result, t0, checker, stats0)
         # The path clipped an obstacle between motion-checked states: plan again, finer.
         resolution = max(resolution / 2.0, settings.validation_resolution)

@@ -253,7 +253,7 @@ def test_multipart_refusals(http, plan_body):
     bad = {**files, "depth": ("d.txt", b"hello", "text/plain")}
     assert_problem(http.post("/v1/plan", data={"request": meta}, files=bad), 422, "bad_image")
     # request part is not JSON
-    assert_problem(http.post("/v1/plan", data={"request": "{nope"}, files=files), 400, "bad_json")
+    assert_problem(http.post("/v1/plan", data={"request": "{nope"}, files=files), 422, "validation_error")
     # request part fails validation: field path under body.request
     wrong = json.dumps({**json.loads(meta), "planner": "prm"})
     body = assert_problem(http.post("/v1/plan", data={"request": wrong}, files=files), 422, "validation_error")
@@ -324,8 +324,10 @@ def test_metrics_expose_counters(http, plan_body):
     for needle in (
         'ganplan_http_requests_total{method="POST",route="/v1/plan",status="200"}',
         'ganplan_http_requests_total{method="POST",route="/v1/plan",status="422"}',
-        'ganplan_plan_results_total{error_code="SUCCESS"}',
-        'ganplan_plan_results_total{error_code="bad_base64"}',
+        'ganplan_plan_results_total{error_code="SUCCESS",planner="rrtconnect",sampler="learned"}',
+        'ganplan_plan_results_total{error_code="bad_base64",planner="rrtconnect",sampler="learned"}',
+        "process_resident_memory_bytes",
+        "process_cpu_seconds_total",
         "ganplan_planning_seconds_count",
         'ganplan_stage_seconds_count{stage="decode"}',
         "ganplan_queue_depth",

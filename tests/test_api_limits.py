@@ -103,16 +103,42 @@ def test_overload_503_at_once_while_admitted_request_succeeds(tight, plan_body):
 # ----------------------------------------------------------------- hard cap
 
 
-def test_hard_cap_504_and_worker_replaced(tight, plan_body):
+def test_budget_above_the_hard_cap_is_cut_to_fit(tight, plan_body):
+    """allowed_planning_time 9 s under a 4 s hard cap: planned with the time left (less a margin for decoding
+    and perception) and answered before the cap, not killed at it."""
     wait_ready(tight.url)
     with httpx.Client(base_url=tight.url, timeout=60, headers=AUTH) as http:
         t0 = time.perf_counter()
-        resp = http.post("/v1/plan", json={**plan_body, "planner": "rrtstar", "allowed_planning_time": 9.0},
-                         headers={"X-Request-ID": "too-slow-1"})
+        resp = http.post("/v1/plan", json={**plan_body, "planner": "rrtstar", "allowed_planning_time": 9.0})
         seconds = time.perf_counter() - t0
-        body = assert_problem(resp, 504, "plan_timeout")
-        assert body["request_id"] == "too-slow-1"
-        assert 3.5 < seconds < 7.0, seconds
+        plan = _ok(resp)
+        assert plan.planning_time < 3.6 and seconds < 4.0, (plan.planning_time, seconds)
+        assert 'ganplan_worker_restarts_total{reason="timeout"}' not in http.get("/metrics").text
+
+
+def test_hard_cap_504_and_worker_replaced(tight, plan_body):
+    """A worker that hangs (SIGSTOP: stuck in native code) is killed at the hard cap: 504, then replaced."""
+    wait_ready(tight.url)
+
+    async def scenario():
+        async with httpx.AsyncClient(base_url=tight.url, timeout=60, headers=AUTH) as http:
+            task = asyncio.create_task(http.post("/v1/plan", json={**plan_body, **SLOW},
+                                                 headers={"X-Request-ID": "too-slow-1"}))
+            for _ in range(100):
+                await asyncio.sleep(0.05)
+                if (await http.get("/readyz")).json()["in_flight"] == 1:
+                    break
+            await asyncio.sleep(0.3)
+            (pid,) = tight.worker_pids()
+            t0 = time.perf_counter()
+            os.kill(pid, signal.SIGSTOP)
+            resp = await task
+            return resp, time.perf_counter() - t0
+
+    resp, seconds = asyncio.run(scenario())
+    body = assert_problem(resp, 504, "plan_timeout")
+    assert body["request_id"] == "too-slow-1"
+    assert 2.5 < seconds < 5.0, seconds
     wait_ready(tight.url)
     with httpx.Client(base_url=tight.url, timeout=60, headers=AUTH) as http:
         assert _ok(http.post("/v1/plan", json=plan_body)).error_code.name == "SUCCESS"

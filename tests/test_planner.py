@@ -19,6 +19,8 @@ from service.planner import (
     path_length,
     plan,
     time_parameterize,
+    quintic_profile,
+    ACCELERATION_LIMITS,
 )
 from service.sampler import ExemplarSampler, SampleKind, SamplerSettings
 from service.scene import Box, Scene, translation
@@ -340,16 +342,45 @@ def solved(checker):
     return res
 
 
-def test_time_parameterisation_respects_velocity_limits(solved):
-    vmax = robot().velocity_limits
+def test_time_parameterisation_respects_velocity_and_acceleration_limits(solved):
+    """Default scaling 0.5 / 0.5: rest-to-rest quintics; sampled densely, no joint exceeds either scaled
+    limit, and on every segment one of the two limits is reached (the timing is as fast as allowed)."""
+    vmax, amax = robot().velocity_limits, ACCELERATION_LIMITS
     t, path = solved.times, solved.path
     assert t.shape == (len(path),) and t[0] == 0.0 and np.all(np.diff(t) > 0)
-    speed = np.abs(np.diff(path, axis=0)) / np.diff(t)[:, None]
-    assert np.all(speed <= 0.5 * vmax * (1 + 1e-9))
-    # time-optimal at constant speed per segment: some joint is at its scaled limit on every segment
-    np.testing.assert_allclose((speed / (0.5 * vmax)).max(axis=1), 1.0, rtol=1e-9)
-    # full speed halves every duration
-    np.testing.assert_allclose(time_parameterize(path, vmax, 1.0), t / 2, rtol=1e-12)
+    ts = np.linspace(0.0, t[-1], 20_001)
+    q, v, a = quintic_profile(path, t, ts)
+    assert np.all(np.abs(v) <= 0.5 * vmax * (1 + 1e-6)) and np.all(np.abs(a) <= 0.5 * amax * (1 + 1e-6))
+    np.testing.assert_allclose(q[0], path[0])
+    np.testing.assert_allclose(q[-1], path[-1])
+    for i in range(len(path) - 1):
+        seg = (ts >= t[i]) & (ts <= t[i + 1])
+        reached = max((np.abs(v[seg]) / (0.5 * vmax)).max(), (np.abs(a[seg]) / (0.5 * amax)).max())
+        assert reached > 0.99, (i, reached)
+    # the waypoints are stops: velocity and acceleration 0 there
+    _, v_at, a_at = quintic_profile(path, t, t)
+    np.testing.assert_allclose(v_at, 0.0, atol=1e-9)
+    np.testing.assert_allclose(a_at, 0.0, atol=1e-9)
+
+
+def test_scaling_factors_scale_the_timing(solved):
+    vmax, path = robot().velocity_limits, solved.path
+    full = time_parameterize(path, vmax, 1.0, ACCELERATION_LIMITS, 1.0)
+    # velocity x 1/4 and acceleration x 1/16 stretch every quintic segment exactly 4-fold
+    np.testing.assert_allclose(time_parameterize(path, vmax, 0.25, ACCELERATION_LIMITS, 1 / 16), 4 * full, rtol=1e-12)
+    # a lower acceleration scale alone never makes it faster
+    assert np.all(time_parameterize(path, vmax, 1.0, ACCELERATION_LIMITS, 0.1) >= full - 1e-12)
+    # without acceleration limits: constant speed per segment (the old behaviour), faster still
+    const = time_parameterize(path, vmax, 1.0)
+    assert const[-1] < full[-1]
+    speed = np.abs(np.diff(path, axis=0)) / np.diff(const)[:, None]
+    np.testing.assert_allclose((speed / vmax).max(axis=1), 1.0, rtol=1e-9)
+
+
+def test_plan_settings_refuse_bad_acceleration_scale():
+    for bad in (0.0, -0.1, 1.5):
+        with pytest.raises(ValueError, match="acceleration_scale"):
+            PlanSettings(acceleration_scale=bad)
 
 
 def test_time_parameterize_by_hand():

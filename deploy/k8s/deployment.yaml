@@ -21,7 +21,7 @@ spec:
         prometheus.io/path: /metrics
     spec:
       automountServiceAccountToken: false
-      terminationGracePeriodSeconds: 30                 # > the hard per-plan cap, so in-flight plans finish
+      terminationGracePeriodSeconds: 30                 # >= request_timeout + body_timeout + 1 (26 s by default): SIGTERM drains
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001

@@ -92,7 +92,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.pool = None
     install_error_handlers(app)
     app.include_router(api_router)
-    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes, timeout=settings.body_timeout)
     app.add_middleware(RequestContext, metrics=app.state.metrics)  # outermost: ids, logs, 500s
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     return app

@@ -7,10 +7,14 @@ Body: ``{type, title, status, detail, code, request_id, errors?}``; ``type`` is
 Status rule: 400 = the body cannot be parsed (JSON, multipart); 422 = it
 parses but a field is wrong (schema, NaN/inf, joints, base64, image bytes,
 image sizes, pixel cap, no camera in the request and none installed); 401
-token; 404/405 route; 413 body cap; 415 content type; 503 overloaded / not
-ready / timed out while queued (with Retry-After); 504 plan ran past the hard
-cap (its worker is replaced); 500 a worker died or a bug (request id, no stack
-trace; details go to the log).
+token; 404/405 route; 408 the body did not arrive within the body deadline;
+413 body cap; 415 content type; 503 overloaded / not ready / timed out while
+queued (with Retry-After); 504 plan ran past the hard cap (its worker is
+replaced); 500 a worker died or a bug (request id, no stack trace; details go
+to the log).
+
+Who is at fault is decided by exception type (:func:`caller_fault_types`), and
+nothing the caller sent is echoed back beyond a short excerpt (:data:`MAX_ECHO`).
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ PROBLEMS: Final[dict[str, tuple[int, str]]] = {
     "unauthorized": (401, "Missing or invalid bearer token"),
     "not_found": (404, "Not found"),
     "method_not_allowed": (405, "Method not allowed"),
+    "body_timeout": (408, "Request body not received in time"),
     "body_too_large": (413, "Request body too large"),
     "unsupported_media_type": (415, "Unsupported content type"),
     "validation_error": (422, "Request failed validation"),
@@ -58,7 +63,8 @@ PROBLEMS: Final[dict[str, tuple[int, str]]] = {
     "queue_timeout": (503, "Timed out waiting for a planning worker"),
     "plan_timeout": (504, "Planning exceeded the request time limit"),
 }
-_STATUS_CODES: Final = {400: "bad_request", 404: "not_found", 405: "method_not_allowed", 413: "body_too_large",
+_STATUS_CODES: Final = {400: "bad_request", 404: "not_found", 405: "method_not_allowed", 408: "body_timeout",
+                        413: "body_too_large",
                         415: "unsupported_media_type", 422: "validation_error"}
 _MAX_ERRORS: Final = 50
 _MAX_DETAIL: Final = 1000
@@ -87,7 +93,13 @@ class ApiProblem(Exception):
 
 class BodyTooLarge(ApiProblem):
     def __init__(self, limit: int) -> None:
-        super().__init__("body_too_large", f"request body exceeds {limit} bytes")
+        super().__init__("body_too_large", f"request body exceeds {limit} bytes", headers={"Connection": "close"})
+
+
+class BodyTimeout(ApiProblem):
+    def __init__(self, seconds: float, received: int) -> None:
+        super().__init__("body_timeout", f"the request body did not arrive within {seconds:g} s "
+                         f"({received} bytes received)", headers={"Connection": "close"})
 
 
 def request_id_of(scope_or_request: Any) -> str | None:
@@ -148,8 +160,8 @@ def field_errors(exc: ValidationError | RequestValidationError, prefix: Sequence
         raw = exc.errors()
     out = []
     for err in raw[:_MAX_ERRORS]:
-        loc = [*prefix, *err.get("loc", ())]
-        out.append({"loc": loc, "msg": str(err.get("msg", ""))[:300], "type": str(err.get("type", ""))})
+        loc = [p if isinstance(p, int) else excerpt(p, 64) for p in (*prefix, *err.get("loc", ()))]
+        out.append({"loc": loc, "msg": excerpt(err.get("msg", ""), 300), "type": str(err.get("type", ""))[:64]})
     return out
 
 
@@ -179,58 +191,71 @@ class Failure:
 
 
 _STATE_FIELD = re.compile(r"^\s*(start|goal)", re.IGNORECASE)
+#: At most this many characters of anything the caller sent are echoed back (in ``detail``, ``loc``).
+MAX_ECHO: Final = 200
+
+
+def excerpt(text: object, limit: int = MAX_ECHO) -> str:
+    """``text`` cut to ``limit`` characters (an ellipsis and the length say it was cut)."""
+    s = str(text)
+    if len(s) <= limit:
+        return s
+    return f"{s[:limit]}... ({len(s)} characters)"
+
+
+def caller_fault_types() -> tuple[type[BaseException], ...]:
+    """The exceptions that mean *the request* is wrong (4xx); everything else is the service's fault (500).
+
+    Decided by type, never by where an exception was raised: a ``ValueError`` out of our own code
+    that is not one of these (a model emitting NaN exemplars, a collision query on NaN states) is a
+    bug and answers 500 with a request id.
+    """
+    from service.camera import CameraError  # NoCameraError, CameraSizeMismatch
+    from service.codec import CodecError  # ImageTooLarge
+    from service.perception import BadFrame
+    from service.pipeline import PlanningTimeTooLong
+    from service.robot import InvalidRobotState  # JointLimitError
+
+    return (CodecError, InvalidRobotState, BadFrame, CameraError, PlanningTimeTooLong, ValidationError)
 
 
 def classify_exception(exc: BaseException) -> Failure:
     """What a pipeline/codec exception means for the caller (runs in the worker).
 
-    Bad input -> a 4xx code: the typed errors (CodecError, InvalidRobotState,
-    JointLimitError, CameraError, BadFrame, ValidationError) and any other
-    ValueError raised by ``service`` code itself. Anything else, including a
-    ValueError out of a library, -> ``internal_error`` with a generic detail
-    (the worker logs the traceback).
+    Caller faults (:func:`caller_fault_types`) -> a 4xx code with the reason (input excerpts cut to
+    :data:`MAX_ECHO` characters). Anything else -> ``internal_error`` with a generic detail (the
+    worker logs the traceback).
     """
-    from service.codec import CodecError
-
-    if isinstance(exc, CodecError):
-        return Failure(exc.code if exc.code in PROBLEMS else "bad_image", str(exc), ("body", *exc.field.split(".")))
     from service.camera import CameraError, CameraSizeMismatch, NoCameraError
+    from service.codec import CodecError
     from service.perception import BadFrame
+    from service.pipeline import PlanningTimeTooLong
     from service.robot import InvalidRobotState, JointLimitError
 
+    if not isinstance(exc, caller_fault_types()):
+        return Failure("internal_error", f"planning failed with an internal error ({type(exc).__name__})")
+    msg = excerpt(exc, 2 * MAX_ECHO)
+    if isinstance(exc, CodecError):
+        return Failure(exc.code if exc.code in PROBLEMS else "bad_image", msg,
+                       ("body", *excerpt(exc.field, 64).split(".")))
     if isinstance(exc, InvalidRobotState):
         m = _STATE_FIELD.match(str(exc))
         loc = ("body", f"{m.group(1).lower()}_state", "position") if m else ("body",)
         code = "joint_out_of_limits" if isinstance(exc, JointLimitError) else "invalid_robot_state"
-        return Failure(code, str(exc), loc)
+        return Failure(code, msg, loc)
     if isinstance(exc, NoCameraError):
-        return Failure("no_camera", str(exc), ("body", "camera"))
+        return Failure("no_camera", str(exc)[:_MAX_DETAIL], ("body", "camera"))  # our own text, no input in it
     if isinstance(exc, CameraSizeMismatch):
-        return Failure("size_mismatch", str(exc), ("body", "camera"))
+        return Failure("size_mismatch", msg, ("body", "camera"))
     if isinstance(exc, CameraError):
-        return Failure("bad_camera", str(exc), ("body", "camera"))
+        return Failure("bad_camera", msg, ("body", "camera"))
     if isinstance(exc, BadFrame):
-        return Failure("bad_frame", str(exc), ("body",))
-    if isinstance(exc, ValidationError):
-        errors = field_errors(exc, ("body",))
-        return Failure("validation_error", validation_problem(exc).detail or "invalid request", None,
-                       {"errors": errors})
-    if isinstance(exc, ValueError) and _raised_in_service(exc):
-        return Failure("invalid_value", str(exc), ("body",))
-    return Failure("internal_error", f"planning failed with an internal error ({type(exc).__name__})")
-
-
-def _raised_in_service(exc: BaseException) -> bool:
-    """Was ``exc`` raised by our own code (``service.*``), where input is checked?
-
-    A bare ValueError out of a library (numpy, trimesh, ...) is a bug, not bad input: 500.
-    """
-    tb = exc.__traceback__
-    module = None
-    while tb is not None:
-        module = tb.tb_frame.f_globals.get("__name__", "")
-        tb = tb.tb_next
-    return bool(module) and (module == "service" or module.startswith("service."))
+        return Failure("bad_frame", msg, ("body",))
+    if isinstance(exc, PlanningTimeTooLong):
+        return Failure("validation_error", msg, ("body", "allowed_planning_time"))
+    assert isinstance(exc, ValidationError)
+    errors = field_errors(exc, ("body",))
+    return Failure("validation_error", validation_problem(exc).detail or "invalid request", None, {"errors": errors})
 
 
 def problem_from_failure(failure: Failure) -> ApiProblem:

@@ -8,20 +8,28 @@ timings, seconds).
 
 ``BodySizeLimit``: refuses a body above ``max_bytes`` with 413, early from
 Content-Length and while streaming by counting ``http.request`` bytes (a
-chunked upload without Content-Length is cut off as soon as it passes the cap).
+chunked upload without Content-Length is cut off as soon as it passes the cap),
+and a body that has not arrived ``timeout`` seconds after its headers with 408
+(slowloris: the connection is closed and nothing of it is kept). Both answers
+close the connection, so the rest of a refused body is never read.
+
+A client that goes away before its answer is logged (status 499, no answer sent),
+not reported as a server error.
 """
 
 from __future__ import annotations
 
+import asyncio
 import re
 import time
 import uuid
 from typing import Any
 
 from starlette.datastructures import MutableHeaders
+from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from .errors import BodyTooLarge, problem_response
+from .errors import BodyTimeout, BodyTooLarge, problem_response
 from .logs import get_logger
 from .metrics import Metrics
 
@@ -61,6 +69,10 @@ class RequestContext:
 
         try:
             await self.app(scope, receive, send_with_id)
+        except ClientDisconnect:  # the client left while its body was being read: nobody to answer
+            state["problem_code"] = "client_disconnected"
+            if not status["started"]:
+                status["code"] = 499
         except Exception:
             _log.exception("unhandled error", extra={"request_id": rid, "path": scope.get("path")})
             state["problem_code"] = "internal_error"
@@ -71,7 +83,8 @@ class RequestContext:
             seconds = time.perf_counter() - t0
             route = getattr(scope.get("route"), "path", None) or "unmatched"
             code = state.get("error_code") or state.get("problem_code")
-            self.metrics.observe_request(route, scope.get("method", ""), status["code"], seconds, code)
+            self.metrics.observe_request(route, scope.get("method", ""), status["code"], seconds, code,
+                                         state.get("planner"), state.get("sampler"))
             fields = {
                 "request_id": rid,
                 "method": scope.get("method"),
@@ -90,9 +103,10 @@ class RequestContext:
 
 
 class BodySizeLimit:
-    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, max_bytes: int, timeout: float | None = None) -> None:
         self.app = app
         self.max_bytes = int(max_bytes)
+        self.timeout = timeout
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -109,14 +123,25 @@ class BodySizeLimit:
                 return
         seen = 0
         started = False
+        body_done = False
+        loop = asyncio.get_running_loop()
+        deadline = None if self.timeout is None else loop.time() + self.timeout
 
         async def counting_receive() -> Message:
-            nonlocal seen
-            message = await receive()
+            nonlocal seen, body_done
+            if body_done or deadline is None:
+                message = await receive()  # after the body: waits for the disconnect, no deadline
+            else:
+                try:
+                    message = await asyncio.wait_for(receive(), max(0.0, deadline - loop.time()))
+                except TimeoutError:
+                    raise BodyTimeout(self.timeout or 0.0, seen) from None
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > self.max_bytes:
                     raise BodyTooLarge(self.max_bytes)
+                if not message.get("more_body", False):
+                    body_done = True
             return message
 
         async def watch_send(message: Message) -> None:
@@ -131,6 +156,13 @@ class BodySizeLimit:
             if started:
                 raise
             await self._refuse(scope, receive, send)
+        except BodyTimeout as exc:
+            if started:
+                raise
+            state = scope.setdefault("state", {})
+            state["problem_code"] = exc.code
+            await problem_response(exc.code, exc.detail, request_id=state.get("request_id"),
+                                   headers=exc.headers)(scope, receive, send)
 
     async def _refuse(self, scope: Scope, receive: Receive, send: Send) -> None:
         state = scope.setdefault("state", {})

@@ -23,7 +23,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from ganplan_client.models import ImageData, PlanRequest
 from service import codec
 
-from .errors import ApiProblem, validation_problem
+from .errors import ApiProblem, excerpt, validation_problem
 from .worker import PlanJob
 
 JSON_TYPES = frozenset({"application/json"})
@@ -40,17 +40,27 @@ def body_kind(content_type: str | None) -> str:
         return "multipart"
     raise ApiProblem(
         "unsupported_media_type",
-        f"Content-Type {media or '(none)'!r} is not accepted: send application/json or multipart/form-data",
+        f"Content-Type {excerpt(media, 100) or '(none)'!r} is not accepted: send application/json or "
+        "multipart/form-data",
     )
 
 
 def _json(raw: bytes | str, what: str) -> Any:
+    """Parse JSON (nesting is capped by pydantic-core's recursion limit: deep JSON is refused, not a crash)."""
     if not raw:
         raise ApiProblem("bad_json", f"{what} is empty")
     try:
         return pydantic_core.from_json(raw, allow_inf_nan=True)  # NaN/Infinity parse, then fail validation (422)
     except ValueError as exc:
-        raise ApiProblem("bad_json", f"{what} is not valid JSON: {exc}") from None
+        raise ApiProblem("bad_json", f"{what} is not valid JSON: {excerpt(exc)}") from None
+
+
+def _part_json(raw: bytes, what: str) -> Any:
+    """A multipart part's JSON: the body itself parsed, so a bad part is a field error (422)."""
+    try:
+        return _json(raw, what)
+    except ApiProblem as exc:
+        raise _field_problem("validation_error", exc.detail or "not JSON", "request") from None
 
 
 def _validate(obj: Any, prefix: tuple[str, ...]) -> PlanRequest:
@@ -100,16 +110,16 @@ async def _multipart_job(request: Request, request_id: str) -> PlanJob:
     try:
         form = await request.form(max_files=3, max_fields=3, max_part_size=1024 * 1024)
     except StarletteHTTPException as exc:
-        raise ApiProblem("bad_multipart", f"cannot parse the multipart body: {exc.detail}") from None
+        raise ApiProblem("bad_multipart", f"cannot parse the multipart body: {excerpt(exc.detail)}") from None
     try:
-        unknown = sorted(set(form.keys()) - {"request", "rgb", "depth"})
+        unknown = sorted(excerpt(k, 40) for k in set(form.keys()) - {"request", "rgb", "depth"})
         if unknown:
             raise _field_problem("validation_error", f"unknown multipart parts {unknown}; expected request, rgb, depth",
                                  unknown[0])
         if "request" not in form:
             raise _field_problem("validation_error", "multipart part 'request' (the plan request JSON) is missing",
                                  "request")
-        obj = _json(await _part_bytes(form["request"]), "multipart part 'request'")
+        obj = _part_json(await _part_bytes(form["request"]), "multipart part 'request'")
         if not isinstance(obj, dict):
             raise _field_problem("validation_error", "part 'request' must be a JSON object", "request")
         files: dict[str, tuple[bytes, str]] = {}

@@ -14,13 +14,23 @@ plan times). Admitted requests wait FIFO for an idle worker.
 
 Hard cap (``request_timeout``, from admission, queueing included):
   * still waiting for a worker -> 503 ``queue_timeout`` (nothing ran; retry);
-  * running -> the worker is killed and replaced, 504 ``plan_timeout``.
+  * a job that starts late gets the time that is left as its planning budget
+    (less a margin for decoding and perception), so it answers TIMED_OUT in time
+    rather than being killed; with no time left it does not start (503);
+  * running past the cap all the same -> the worker is killed and replaced, 504
+    ``plan_timeout``.
+
+Client gone (the route cancels ``Ticket.run``): a queued job leaves the queue and
+never runs; a running one ends at its own planning deadline and its worker goes
+back to the pool then (logged: ``plan finished after its client left``, with how
+far past its deadline it stopped).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import math
 import multiprocessing
 import time
@@ -38,6 +48,9 @@ from .settings import Settings
 
 _log = get_logger("pool")
 _MAX_BACKOFF = 60.0
+#: Seconds kept back from a late job's planning budget for decoding, perception and inference.
+_PRE_PLANNING_MARGIN = 0.5
+_MIN_BUDGET = 0.05
 
 
 @dataclass(eq=False)
@@ -257,9 +270,27 @@ class PlannerPool:
                 if not self._alive(slot):  # died while idle: replace it, take the next one
                     self._replace(slot, "crash")
                     slot = None
+        except asyncio.CancelledError:
+            if slot is not None:
+                self._release(slot)
+            self.metrics.cancelled.labels("queued").inc()
+            _log.info("queued plan dropped: its client left", extra={"request_id": job.request_id})
+            raise
         finally:
             self._waiting -= 1
             self._update_gauges()
+
+        left = deadline - loop.time() - _PRE_PLANNING_MARGIN
+        budget = float(job.request.allowed_planning_time)
+        if left < budget:  # started late: plan with the time that is left, answer before the hard cap
+            if left < _MIN_BUDGET:
+                self._release(slot)
+                self.metrics.rejected.labels("queue_timeout").inc()
+                raise ApiProblem("queue_timeout", f"no time left to plan within the {self.request_timeout:g} s "
+                                 "request limit after waiting for a worker",
+                                 headers={"Retry-After": str(self.retry_after())})
+            budget = left
+            job = dataclasses.replace(job, request=job.request.model_copy(update={"allowed_planning_time": left}))
 
         t0 = loop.time()
         try:
@@ -284,10 +315,14 @@ class PlannerPool:
                 "worker_crashed", "the planning worker handling this request died; it has been replaced"
             ) from None
         except asyncio.CancelledError:
-            # The caller went away; the worker finishes this job, then goes back to the pool.
+            # The caller went away; the worker ends this job at its own deadline, then goes back to the pool.
+            self.metrics.cancelled.labels("running").inc()
+            t_cancel = loop.time()
+
             def _after(f: asyncio.Future, s: _Slot = slot) -> None:
                 broken = not f.cancelled() and isinstance(f.exception(), BrokenProcessPool)
                 self._replace(s, "crash") if broken else self._release(s)
+                self._log_abandoned(job, f, budget, t0, t_cancel, loop.time())
 
             afut.add_done_callback(_after)
             raise
@@ -297,6 +332,26 @@ class PlannerPool:
         self._release(slot)
         self._ewma = 0.8 * self._ewma + 0.2 * (loop.time() - t0)
         return result
+
+    @staticmethod
+    def _log_abandoned(job: worker.PlanJob, f: asyncio.Future, budget: float, t_submit: float, t_cancel: float,
+                       t_done: float) -> None:
+        """Log how far past its deadline a job whose client left went on.
+
+        The job's deadline is when its planner started (after decoding, perception, inference) plus its
+        budget. ``planning_overrun_ms``: the planner's own time past its budget; ``stopped_after_deadline_ms``:
+        when this process saw the job end, past that deadline (worker start-up and the answer's way back
+        included, so an upper bound)."""
+        extra: dict[str, Any] = {"request_id": job.request_id, "budget": round(budget, 4),
+                                 "seconds_after_cancel": round(t_done - t_cancel, 4)}
+        result = None if f.cancelled() or f.exception() is not None else f.result()
+        timings = getattr(result, "timings", None) or {}
+        planning = getattr(result, "planning_time", None)
+        if planning is not None and "total" in timings:
+            before_planner = timings["total"] - planning
+            extra["planning_overrun_ms"] = round(1e3 * (planning - budget), 2)
+            extra["stopped_after_deadline_ms"] = round(1e3 * (t_done - t_submit - before_planner - budget), 2)
+        _log.info("plan finished after its client left", extra=extra)
 
 
 @dataclass(frozen=True)

@@ -59,6 +59,10 @@ class Settings(BaseSettings):
     request_timeout: Annotated[float, Field(gt=0, le=3600)] | None = Field(
         None, description="hard wall-clock cap per plan request, queueing included (default: max_planning_time + 5 s)"
     )
+    body_timeout: Annotated[float, Field(gt=0, le=600)] = Field(
+        10.0, description="seconds a request body may take to arrive, from the end of its headers (408 after); "
+        "a plan request takes a planning slot only once its body is in"
+    )
     worker_start_timeout: Annotated[float, Field(gt=0)] = Field(
         300.0, description="seconds a worker may take to load and warm its pipeline"
     )

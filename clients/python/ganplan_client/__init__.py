@@ -14,6 +14,7 @@ from ._exceptions import (
 from ._version import __version__
 from .models import (
     DEFAULT_JOINT_NAMES,
+    MAX_JOINT_NAME_LENGTH,
     MAX_JOINTS,
     CameraInfo,
     DepthEncoding,
@@ -23,6 +24,7 @@ from .models import (
     ImageEncoding,
     JointState,
     JointTrajectory,
+    Limits,
     ModelCard,
     MoveItErrorCode,
     PlannerName,
@@ -54,6 +56,7 @@ __all__ = [
     "Unauthorized",
     # wire models
     "DEFAULT_JOINT_NAMES",
+    "MAX_JOINT_NAME_LENGTH",
     "MAX_JOINTS",
     "CameraInfo",
     "DepthEncoding",
@@ -63,6 +66,7 @@ __all__ = [
     "ImageEncoding",
     "JointState",
     "JointTrajectory",
+    "Limits",
     "ModelCard",
     "MoveItErrorCode",
     "PlanRequest",

@@ -1,7 +1,9 @@
 """HTTP clients for the GANPlan service: ``Client`` (blocking) and ``AsyncClient`` (async).
 
 Both have the same surface, modelled on httpx: ``plan``, ``plan_request``, ``model``,
-``health``, ``ready``, context managers and ``close``/``aclose``. Configuration comes
+``limits``, ``health``, ``ready``, context managers and ``close``/``aclose``. ``plan`` and
+``plan_request`` take ``request_id`` (sent as ``X-Request-ID``, echoed in the answer, the
+service's logs and every error; the service makes one when it is not given). Configuration comes
 from arguments, else from the environment:
 
     GANPLAN_URL      base URL (default http://127.0.0.1:8000)
@@ -19,6 +21,7 @@ import email.utils
 import io
 import math
 import os
+import re
 import time as _time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -47,6 +50,7 @@ from .models import (
     Health,
     ImageData,
     JointState,
+    Limits,
     ModelCard,
     MoveItErrorCode,
     PlannerName,
@@ -71,7 +75,8 @@ DEFAULT_TIMEOUT = 30.0
 DEFAULT_MAX_RETRIES = 3
 DEFAULT_MAX_RETRY_WAIT = 10.0
 _RETRY_STATUSES = frozenset({429, 503})
-_BAD_REQUEST_STATUSES = frozenset({400, 404, 413, 415, 422})
+_BAD_REQUEST_STATUSES = frozenset({400, 404, 408, 413, 415, 422})
+_REQUEST_ID = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
 
 
 # ------------------------------------------------------------------------- encoding
@@ -137,6 +142,8 @@ def build_plan_request(
     sampler: SamplerName = "learned",
     time: float = 0.5,
     seed: int | None = None,
+    max_velocity_scaling_factor: float = 0.5,
+    max_acceleration_scaling_factor: float = 0.5,
 ) -> PlanRequest:
     """Build the ``PlanRequest`` that ``plan`` sends (see ``Client.plan`` for the arguments)."""
     if camera is not None and not isinstance(camera, CameraInfo):
@@ -151,7 +158,19 @@ def build_plan_request(
         sampler=sampler,
         allowed_planning_time=time,
         seed=seed,
+        max_velocity_scaling_factor=max_velocity_scaling_factor,
+        max_acceleration_scaling_factor=max_acceleration_scaling_factor,
     )
+
+
+def _request_id_headers(request_id: str | None) -> dict[str, str]:
+    """``X-Request-ID`` for one call; the service accepts 1-128 of ``A-Z a-z 0-9 . _ : -``."""
+    if request_id is None:
+        return {}
+    if not isinstance(request_id, str) or not _REQUEST_ID.match(request_id):
+        raise ValueError("request_id must be 1-128 characters of A-Z a-z 0-9 . _ : - "
+                         f"(got {str(request_id)[:40]!r})")
+    return {"X-Request-ID": request_id}
 
 
 # --------------------------------------------------------------------------- result
@@ -358,7 +377,11 @@ _PLAN_DOC = """Plan a path from ``start`` to ``goal`` in the scene seen by one R
             (``model().installed_camera``), and ``BadRequest`` (422 ``no_camera``) from a
             service without one.
         planner: "rrt" | "rrtstar" | "rrtconnect"; sampler: "learned" | "uniform".
-        time: allowed planning time in seconds (0 < time <= 60); seed: 0 .. 2**32-1 or None.
+        time: allowed planning time in seconds (0 < time <= 60, and at most the service's cap,
+            ``limits().max_planning_time``); seed: 0 .. 2**32-1 or None.
+        max_velocity_scaling_factor, max_acceleration_scaling_factor: (0, 1], MoveIt's names:
+            the fraction of each joint's velocity / acceleration limit the timed path may use.
+        request_id: sent as ``X-Request-ID`` (1-128 of A-Z a-z 0-9 . _ : -); None: the service makes one.
 
         Returns a ``PlanResult`` (``.ok`` False with an ``error_code`` when no path was
         found). Raises ValueError for bad arguments, ``BadRequest`` when the service
@@ -425,26 +448,34 @@ class Client(_BaseClient):
         sampler: SamplerName = "learned",
         time: float = 0.5,
         seed: int | None = None,
+        max_velocity_scaling_factor: float = 0.5,
+        max_acceleration_scaling_factor: float = 0.5,
+        request_id: str | None = None,
     ) -> PlanResult:
         request = build_plan_request(
             rgb, depth, start, goal, camera=camera, planner=planner, sampler=sampler,
-            time=time, seed=seed,
+            time=time, seed=seed, max_velocity_scaling_factor=max_velocity_scaling_factor,
+            max_acceleration_scaling_factor=max_acceleration_scaling_factor,
         )
-        return self.plan_request(request)
+        return self.plan_request(request, request_id=request_id)
 
     plan.__doc__ = _PLAN_DOC
 
-    def plan_request(self, request: PlanRequest) -> PlanResult:
+    def plan_request(self, request: PlanRequest, *, request_id: str | None = None) -> PlanResult:
         """Send a prebuilt ``PlanRequest`` (e.g. with joint names or simplify=False)."""
         response = self._send(
             "POST", "/v1/plan", content=request.model_dump_json(exclude_none=True),
-            headers={"Content-Type": "application/json"},
+            headers={"Content-Type": "application/json", **_request_id_headers(request_id)},
         )
         return PlanResult.from_response(self._parse(response, PlanResponse))
 
     def model(self) -> ModelCard:
         """The served generator's model card (``GET /v1/model``)."""
         return self._parse(self._send("GET", "/v1/model"), ModelCard)
+
+    def limits(self) -> Limits:
+        """The service's limits (``GET /v1/limits``): planning-time cap, body cap, image sizes, capacity."""
+        return self._parse(self._send("GET", "/v1/limits"), Limits)
 
     def health(self) -> Health:
         """``GET /healthz``: the process is alive. Raises on an error answer or no answer."""
@@ -525,26 +556,34 @@ class AsyncClient(_BaseClient):
         sampler: SamplerName = "learned",
         time: float = 0.5,
         seed: int | None = None,
+        max_velocity_scaling_factor: float = 0.5,
+        max_acceleration_scaling_factor: float = 0.5,
+        request_id: str | None = None,
     ) -> PlanResult:
         request = build_plan_request(
             rgb, depth, start, goal, camera=camera, planner=planner, sampler=sampler,
-            time=time, seed=seed,
+            time=time, seed=seed, max_velocity_scaling_factor=max_velocity_scaling_factor,
+            max_acceleration_scaling_factor=max_acceleration_scaling_factor,
         )
-        return await self.plan_request(request)
+        return await self.plan_request(request, request_id=request_id)
 
     plan.__doc__ = _PLAN_DOC
 
-    async def plan_request(self, request: PlanRequest) -> PlanResult:
+    async def plan_request(self, request: PlanRequest, *, request_id: str | None = None) -> PlanResult:
         """Send a prebuilt ``PlanRequest`` (e.g. with joint names or simplify=False)."""
         response = await self._send(
             "POST", "/v1/plan", content=request.model_dump_json(exclude_none=True),
-            headers={"Content-Type": "application/json"},
+            headers={"Content-Type": "application/json", **_request_id_headers(request_id)},
         )
         return PlanResult.from_response(self._parse(response, PlanResponse))
 
     async def model(self) -> ModelCard:
         """The served generator's model card (``GET /v1/model``)."""
         return self._parse(await self._send("GET", "/v1/model"), ModelCard)
+
+    async def limits(self) -> Limits:
+        """The service's limits (``GET /v1/limits``): planning-time cap, body cap, image sizes, capacity."""
+        return self._parse(await self._send("GET", "/v1/limits"), Limits)
 
     async def health(self) -> Health:
         """``GET /healthz``: the process is alive. Raises on an error answer or no answer."""

@@ -3,7 +3,7 @@
     GanplanError
     ├── TransportError          the service could not be reached (connect, timeout, protocol)
     └── APIError                the service answered with an error status (.status, .problem)
-        ├── BadRequest          400, 404, 413, 415, 422 and other 4xx: the request is wrong
+        ├── BadRequest          400, 404, 408, 413, 415, 422 and other 4xx: the request is wrong
         ├── Unauthorized        401, 403: missing or bad token
         ├── ServiceUnavailable  503 (and 429) after the retries ran out (.retry_after)
         └── ServerError         other 5xx
@@ -51,13 +51,18 @@ class APIError(GanplanError):
         super().__init__(text)
 
     @property
+    def code(self) -> str | None:
+        """The service's stable reason (``problem.code``, e.g. ``no_camera``, ``overloaded``), or None."""
+        return self.problem.code
+
+    @property
     def errors(self) -> list[dict[str, Any]]:
         """Field errors from the problem body (``[]`` when there are none)."""
         return list(self.problem.errors or [])
 
 
 class BadRequest(APIError):
-    """The request is malformed or out of range (400/404/413/415/422); do not retry it unchanged."""
+    """The request is malformed or out of range (400/404/408/413/415/422); do not retry it unchanged."""
 
 
 class Unauthorized(APIError):

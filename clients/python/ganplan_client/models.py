@@ -19,7 +19,7 @@ import math
 from enum import IntEnum
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
 
 __all__ = [
     "DEFAULT_JOINT_NAMES",
@@ -32,6 +32,8 @@ __all__ = [
     "ImageEncoding",
     "JointState",
     "JointTrajectory",
+    "Limits",
+    "MAX_JOINT_NAME_LENGTH",
     "ModelCard",
     "MoveItErrorCode",
     "PlanRequest",
@@ -56,15 +58,23 @@ DEFAULT_JOINT_NAMES: tuple[str, ...] = (
 )
 #: Upper bound on joints in one state (the robot's own count is checked by the service).
 MAX_JOINTS = 64
+#: Upper bound on one joint name's length (Baxter's longest is 26 characters).
+MAX_JOINT_NAME_LENGTH = 64
+#: Bounds on camera values: intrinsics in pixels, position in metres from the robot base.
+MAX_INTRINSIC = 1e6
+MAX_CAMERA_DISTANCE = 100.0
 
 ImageEncoding = Literal["png", "jpeg", "png16_mm", "npy_f32_m"]
 DepthEncoding = Literal["png16_mm", "npy_f32_m"]
 PlannerName = Literal["rrt", "rrtstar", "rrtconnect"]
 SamplerName = Literal["learned", "uniform"]
 
-Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
-Quat = Annotated[list[float], Field(min_length=4, max_length=4)]
-Mat3 = Annotated[list[float], Field(min_length=9, max_length=9)]
+Vec3 = Annotated[list[Annotated[float, Field(ge=-MAX_CAMERA_DISTANCE, le=MAX_CAMERA_DISTANCE)]],
+                 Field(min_length=3, max_length=3)]
+Quat = Annotated[list[Annotated[float, Field(ge=-2.0, le=2.0)]], Field(min_length=4, max_length=4)]
+Mat3 = Annotated[list[Annotated[float, Field(ge=-MAX_INTRINSIC, le=MAX_INTRINSIC)]], Field(min_length=9, max_length=9)]
+JointName = Annotated[str, Field(min_length=1, max_length=MAX_JOINT_NAME_LENGTH)]
+ScalingFactor = Annotated[float, Field(gt=0, le=1)]
 
 
 class _Request(BaseModel):
@@ -98,7 +108,7 @@ class MoveItErrorCode(IntEnum):
 class JointState(_Request):
     """Joint positions in radians; ``name`` omitted means ``DEFAULT_JOINT_NAMES`` order."""
 
-    name: Annotated[list[str], Field(min_length=1, max_length=MAX_JOINTS)] | None = None
+    name: Annotated[list[JointName], Field(min_length=1, max_length=MAX_JOINTS)] | None = None
     position: Annotated[list[float], Field(min_length=1, max_length=MAX_JOINTS)]
 
     @model_validator(mode="after")
@@ -138,7 +148,8 @@ class ImageData(_Request):
 
 
 class Pose(_Request):
-    """Position (metres) and orientation quaternion (x, y, z, w) of a frame."""
+    """Position (metres, each within 100 m of the base) and orientation quaternion (x, y, z, w; unit
+    norm within 1%) of a frame."""
 
     position: Vec3
     orientation: Quat
@@ -157,8 +168,8 @@ class CameraInfo(_Request):
     """Pinhole camera: image size in pixels, intrinsics K (row-major 3x3, pixels),
     pose of the optical frame (z forward, x right, y down) in the robot base frame."""
 
-    width: Annotated[int, Field(gt=0, le=16384)]
-    height: Annotated[int, Field(gt=0, le=16384)]
+    width: Annotated[int, Field(gt=0, le=4096)]
+    height: Annotated[int, Field(gt=0, le=4096)]
     k: Mat3
     pose: Pose
 
@@ -172,13 +183,24 @@ class CameraInfo(_Request):
         return self
 
 
+def _image_schema(encodings: tuple[str, ...], what: str) -> WithJsonSchema:
+    """The JSON schema of ``ImageData`` narrowed to the encodings one image of a request may have."""
+    return WithJsonSchema({
+        "type": "object", "title": "ImageData", "description": what,
+        "properties": {"encoding": {"enum": list(encodings), "type": "string"},
+                       "data": {"type": "string", "minLength": 1, "contentEncoding": "base64"}},
+        "required": ["encoding", "data"], "additionalProperties": False,
+    })
+
+
 class PlanRequest(_Request):
     """Body of ``POST /v1/plan``: one RGB-D frame plus start and goal states."""
 
     start_state: JointState
     goal_state: JointState
-    rgb: ImageData
-    depth: ImageData
+    rgb: Annotated[ImageData, _image_schema(("png", "jpeg"), "8-bit colour image, PNG or JPEG, base64")]
+    depth: Annotated[ImageData, _image_schema(("png16_mm", "npy_f32_m"),
+                                              "depth: 16-bit PNG in millimetres or numpy.save float32 metres, base64")]
     camera: CameraInfo | None = Field(
         None,
         description="the camera that took this frame; omitted: the service's installed camera "
@@ -186,7 +208,12 @@ class PlanRequest(_Request):
     )
     planner: PlannerName = "rrt"
     sampler: SamplerName = "learned"
-    allowed_planning_time: Annotated[float, Field(gt=0, le=60)] = 0.5
+    allowed_planning_time: Annotated[float, Field(gt=0, le=60)] = Field(
+        0.5, description="seconds; above the service's cap (GET /v1/limits) is 422")
+    max_velocity_scaling_factor: ScalingFactor = Field(
+        0.5, description="fraction of each joint's velocity limit the timed trajectory may reach (MoveIt's name)")
+    max_acceleration_scaling_factor: ScalingFactor = Field(
+        0.5, description="fraction of each joint's acceleration limit the timed trajectory may reach (MoveIt's name)")
     seed: Annotated[int, Field(ge=0, le=2**32 - 1)] | None = None
     simplify: bool = True
     time_parameterization: bool = True
@@ -217,9 +244,15 @@ class ErrorCode(_Response):
 
 
 class TrajectoryPoint(_Response):
-    """One waypoint: positions in radians, optional time from start in seconds."""
+    """One waypoint: positions (rad), velocities (rad/s), accelerations (rad/s^2), time from start (s).
+
+    A time-parameterised path stops at every waypoint (velocities and accelerations 0): each segment
+    is a rest-to-rest quintic that no joint follows faster than the scaled limits allow.
+    """
 
     positions: list[float]
+    velocities: list[float] | None = None
+    accelerations: list[float] | None = None
     time_from_start: float | None = None
 
 
@@ -304,8 +337,31 @@ class Problem(_Open):
     title: str
     status: int
     detail: str | None = None
+    #: The stable snake_case reason (e.g. ``no_camera``, ``overloaded``); ``type`` is ``urn:ganplan:problem:<code>``.
+    code: str | None = None
     errors: list[dict[str, Any]] | None = None
     request_id: str | None = None
+
+
+class Limits(_Open):
+    """Body of ``GET /v1/limits``: what this service accepts and how much it runs at once."""
+
+    max_planning_time: float = Field(description="cap on allowed_planning_time, seconds")
+    request_timeout: float = Field(description="hard wall-clock cap per plan request, queueing included, seconds")
+    body_timeout: float = Field(description="seconds a request body may take to arrive (408 after)")
+    max_body_bytes: int = Field(description="request body cap, bytes (413 above)")
+    max_image_pixels: int = Field(description="pixel cap per image (422 image_too_large above)")
+    min_image_side: int = Field(description="smallest image width or height, pixels")
+    max_camera_side: int = Field(description="largest camera width or height, pixels")
+    installed_camera_size: list[int] | None = Field(
+        None, description="[width, height] frames without `camera` must have; null: no installed camera")
+    max_joints: int = MAX_JOINTS
+    max_joint_name_length: int = MAX_JOINT_NAME_LENGTH
+    workers: int = Field(description="planning worker processes (plans run at once)")
+    queue_size: int = Field(description="admitted requests that may wait for a worker")
+    capacity: int = Field(description="workers + queue_size; one more request is answered 503 with Retry-After")
+    planners: list[str] = Field(default_factory=lambda: ["rrt", "rrtstar", "rrtconnect"])
+    samplers: list[str] = Field(default_factory=lambda: ["learned", "uniform"])
 
 
 class Health(_Open):
