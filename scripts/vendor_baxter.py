@@ -157,7 +157,8 @@ def main() -> None:
     print("sphere covers ...")
     collision.save_spheres(OUT / "spheres.npz", collision.sphere_covers(robot))
     print("distance grids ...")
-    grids = {key: collision.surface_distance_grid(mesh, args.grid) for key, mesh in robot.obstacle_meshes().items()}
+    grids = {key: collision.surface_distance_grid(mesh, args.grid, exact_band=0.08)
+             for key, mesh in robot.obstacle_meshes().items()}
     collision.save_grids(OUT / "body_distance.npz", grids)
     print("allowed pairs ...")
     allowed = collision.always_touching(robot, args.acm_states)

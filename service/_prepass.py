@@ -15,6 +15,11 @@ import numpy as np
 from numba import njit
 
 
+# Grid bounds are stored as uint8 in units of 2 mm, floored (a smaller bound stays conservative) and
+# capped at 0.51 m: a quarter of float32's memory, so the grids of a whole robot stay in cache.
+GRID_UNIT = 0.002
+
+
 @njit(cache=True, fastmath=False, nogil=True)
 def _lookup(data, offset, nx, ny, nz, lox, loy, loz, h, x, y, z):
     """Lower distance bound (>= 0) at the grid node nearest (x, y, z); -1 when outside the grid."""
@@ -23,7 +28,7 @@ def _lookup(data, offset, nx, ny, nz, lox, loy, loz, h, x, y, z):
     k = int(np.floor((z - loz) / h + 0.5))
     if i < 0 or j < 0 or k < 0 or i >= nx or j >= ny or k >= nz:
         return -1.0
-    return data[offset + (i * ny + j) * nz + k]
+    return data[offset + (i * ny + j) * nz + k] * GRID_UNIT
 
 
 @njit(cache=True, fastmath=False, nogil=True)
@@ -34,6 +39,25 @@ def _may_touch(data, meta, geo, pad, g, x, y, z, r):
     if lb < 0.0:  # outside the grid: everything there is at least pad away
         return r >= pad[g]
     return lb <= r
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _box_has_voxels(occ_sum, occ_lo, occ_v, x, y, z, r):
+    """True when some occupied voxel lies in the cube [x-r, x+r] x ... (summed-volume count)."""
+    nx = occ_sum.shape[0] - 1
+    ny = occ_sum.shape[1] - 1
+    nz = occ_sum.shape[2] - 1
+    i0 = max(int(np.floor((x - r - occ_lo[0]) / occ_v)), 0)
+    j0 = max(int(np.floor((y - r - occ_lo[1]) / occ_v)), 0)
+    k0 = max(int(np.floor((z - r - occ_lo[2]) / occ_v)), 0)
+    i1 = min(int(np.floor((x + r - occ_lo[0]) / occ_v)) + 1, nx)
+    j1 = min(int(np.floor((y + r - occ_lo[1]) / occ_v)) + 1, ny)
+    k1 = min(int(np.floor((z + r - occ_lo[2]) / occ_v)) + 1, nz)
+    if not (i0 < i1 and j0 < j1 and k0 < k1):
+        return False
+    cnt = (occ_sum[i1, j1, k1] - occ_sum[i0, j1, k1] - occ_sum[i1, j0, k1] - occ_sum[i1, j1, k0]
+           + occ_sum[i0, j0, k1] + occ_sum[i0, j1, k0] + occ_sum[i1, j0, k0] - occ_sum[i0, j0, k0])
+    return cnt > 0
 
 
 @njit(cache=True, fastmath=False, nogil=True)
@@ -75,7 +99,7 @@ def _sphere_hits_voxels(occ_sum, occ_grid, occ_lo, occ_v, x, y, z, r):
 @njit(cache=True, fastmath=False, nogil=True)
 def prepass(
     qs, base, origins,
-    sc, sr, sl, sb, boff,
+    sc, sr, sl, sb, boff, bsc, bsr,
     fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, wbound,
     scene_data, scene_meta, scene_geo, scene_pad,
     tab_data, tab_meta, tab_geo,
@@ -88,7 +112,8 @@ def prepass(
     """Per state, which exact tests might find a contact.
 
     qs (N, 7) rad; spheres sorted by body: sc (S, 3) centres in the frame of FK
-    link sl[k], radii sr, body sb[k], body b owns spheres boff[b]:boff[b+1].
+    link sl[k], radii sr, body sb[k], body b owns spheres boff[b]:boff[b+1] and
+    is inside the bounding sphere bsc[b] (same frame), bsr[b].
     World bodies g: distance grid in the body's frame, winv[g] (4, 4) base->body,
     wbound[g] = bounding sphere (x, y, z, R) in the base frame. need (N, NB + F + P):
     body vs scene, fixed_pairs (body, world body), self_pairs (body, body).
@@ -105,7 +130,10 @@ def prepass(
     nscene = scene_meta.shape[0]
     ntab = tab_meta.shape[0]
     wc = np.empty((ns, 3))
+    bcw = np.empty((nb, 3))
+    near_body = np.zeros(nfix, np.bool_)
     near_fixed = np.zeros((nfix, nb), np.bool_)
+    tab_clear = np.zeros((nfix, nb), np.bool_)
     checked = np.zeros((nfix, nb), np.bool_)
     for f in range(fixed_pairs.shape[0]):
         checked[fixed_pairs[f, 1], fixed_pairs[f, 0]] = True
@@ -139,50 +167,11 @@ def prepass(
         for c in range(need.shape[1]):
             need[s_i, c] = False
         near_fixed[:, :] = False
-        for k in range(ns):
-            L = sl[k]
-            B = sb[k]
-            p = poses[s_i, L]
-            x = p[0, 0] * sc[k, 0] + p[0, 1] * sc[k, 1] + p[0, 2] * sc[k, 2] + p[0, 3]
-            y = p[1, 0] * sc[k, 0] + p[1, 1] * sc[k, 1] + p[1, 2] * sc[k, 2] + p[1, 3]
-            z = p[2, 0] * sc[k, 0] + p[2, 1] * sc[k, 1] + p[2, 2] * sc[k, 2] + p[2, 3]
-            wc[k, 0] = x
-            wc[k, 1] = y
-            wc[k, 2] = z
-            r = sr[k]
-            # scene: floor, voxels, grids
-            if not need[s_i, B]:
-                if z - r <= floor_z:
-                    need[s_i, B] = True
-                elif occ_v > 0.0 and _sphere_hits_voxels(occ_sum, occ_grid, occ_lo, occ_v, x, y, z, r):
-                    need[s_i, B] = True
-                else:
-                    for g in range(nscene):
-                        if _may_touch(scene_data, scene_meta, scene_geo, scene_pad, g, x, y, z, r):
-                            need[s_i, B] = True
-                            break
-            # the robot's other bodies, each in its own frame
-            for g in range(nfix):
-                if near_fixed[g, B] or not checked[g, B]:
-                    continue
-                dx = x - wbound[g, 0]
-                dy = y - wbound[g, 1]
-                dz = z - wbound[g, 2]
-                rr = r + wbound[g, 3]
-                if dx * dx + dy * dy + dz * dz > rr * rr:
-                    continue
-                m = winv[g]
-                bx = m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + m[0, 3]
-                by = m[1, 0] * x + m[1, 1] * y + m[1, 2] * z + m[1, 3]
-                bz = m[2, 0] * x + m[2, 1] * y + m[2, 2] * z + m[2, 3]
-                if _may_touch(fixed_data, fixed_meta, fixed_geo, fixed_pad, g, bx, by, bz, r):
-                    near_fixed[g, B] = True
-        # joint-space clearance tables override the sphere bound for proximal bodies
+        # joint-space clearance tables of the proximal links first: a clear entry skips their sphere tests
+        tab_clear[:, :] = False
         for t in range(ntab):
             L = tab_meta[t, 0]
             g = tab_meta[t, 1]
-            if not near_fixed[g, L]:
-                continue
             off = tab_meta[t, 2]
             idx = 0
             for d in range(L + 1):
@@ -193,8 +182,67 @@ def prepass(
                 if v >= cnt:
                     v = cnt - 1
                 idx = idx * cnt + v
-            if tab_data[off + idx] > 0.0:
-                near_fixed[g, L] = False
+            tab_clear[g, L] = tab_data[off + idx] > 0.0
+        for B in range(nb):
+            # body level first: one bounding sphere decides for all of the body's spheres when it is clear
+            L = sl[boff[B]]
+            p = poses[s_i, L]
+            bx = p[0, 0] * bsc[B, 0] + p[0, 1] * bsc[B, 1] + p[0, 2] * bsc[B, 2] + p[0, 3]
+            by = p[1, 0] * bsc[B, 0] + p[1, 1] * bsc[B, 1] + p[1, 2] * bsc[B, 2] + p[1, 3]
+            bz = p[2, 0] * bsc[B, 0] + p[2, 1] * bsc[B, 1] + p[2, 2] * bsc[B, 2] + p[2, 3]
+            bcw[B, 0] = bx
+            bcw[B, 1] = by
+            bcw[B, 2] = bz
+            R = bsr[B]
+            scene_clear = bz - R > floor_z
+            if scene_clear and occ_v > 0.0:
+                scene_clear = not _box_has_voxels(occ_sum, occ_lo, occ_v, bx, by, bz, R)
+            if scene_clear:
+                for g in range(nscene):
+                    if _may_touch(scene_data, scene_meta, scene_geo, scene_pad, g, bx, by, bz, R):
+                        scene_clear = False
+                        break
+            for g in range(nfix):
+                dx = bx - wbound[g, 0]
+                dy = by - wbound[g, 1]
+                dz = bz - wbound[g, 2]
+                rr = R + wbound[g, 3]
+                near_body[g] = rr > 0.0 and checked[g, B] and not tab_clear[g, B] and dx * dx + dy * dy + dz * dz <= rr * rr
+            for k in range(boff[B], boff[B + 1]):
+                x = p[0, 0] * sc[k, 0] + p[0, 1] * sc[k, 1] + p[0, 2] * sc[k, 2] + p[0, 3]
+                y = p[1, 0] * sc[k, 0] + p[1, 1] * sc[k, 1] + p[1, 2] * sc[k, 2] + p[1, 3]
+                z = p[2, 0] * sc[k, 0] + p[2, 1] * sc[k, 1] + p[2, 2] * sc[k, 2] + p[2, 3]
+                wc[k, 0] = x
+                wc[k, 1] = y
+                wc[k, 2] = z
+                r = sr[k]
+                # scene: floor, voxels, grids
+                if not scene_clear and not need[s_i, B]:
+                    if z - r <= floor_z:
+                        need[s_i, B] = True
+                    elif occ_v > 0.0 and _sphere_hits_voxels(occ_sum, occ_grid, occ_lo, occ_v, x, y, z, r):
+                        need[s_i, B] = True
+                    else:
+                        for g in range(nscene):
+                            if _may_touch(scene_data, scene_meta, scene_geo, scene_pad, g, x, y, z, r):
+                                need[s_i, B] = True
+                                break
+                # the robot's other bodies, each in its own frame
+                for g in range(nfix):
+                    if not near_body[g] or near_fixed[g, B]:
+                        continue
+                    dx = x - wbound[g, 0]
+                    dy = y - wbound[g, 1]
+                    dz = z - wbound[g, 2]
+                    rr = r + wbound[g, 3]
+                    if dx * dx + dy * dy + dz * dz > rr * rr:
+                        continue
+                    m = winv[g]
+                    gx = m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + m[0, 3]
+                    gy = m[1, 0] * x + m[1, 1] * y + m[1, 2] * z + m[1, 3]
+                    gz = m[2, 0] * x + m[2, 1] * y + m[2, 2] * z + m[2, 3]
+                    if _may_touch(fixed_data, fixed_meta, fixed_geo, fixed_pad, g, gx, gy, gz, r):
+                        near_fixed[g, B] = True
         col = nb
         for f in range(fixed_pairs.shape[0]):
             need[s_i, col] = near_fixed[fixed_pairs[f, 1], fixed_pairs[f, 0]]
@@ -203,7 +251,33 @@ def prepass(
             a = self_pairs[pidx, 0]
             b = self_pairs[pidx, 1]
             hit = False
+            dx = bcw[a, 0] - bcw[b, 0]
+            dy = bcw[a, 1] - bcw[b, 1]
+            dz = bcw[a, 2] - bcw[b, 2]
+            rr = bsr[a] + bsr[b]
+            t = pair_tab[pidx]
+            clear = dx * dx + dy * dy + dz * dz > rr * rr
+            if not clear and t >= 0:
+                # links a and a + 2: the 2-D joint-space clearance table decides first (cheaper than spheres)
+                c1 = ptab_meta[t, 2]
+                c2 = ptab_meta[t, 3]
+                i1 = int(np.floor((qs[s_i, ptab_meta[t, 4]] - ptab_geo[t, 0]) / ptab_geo[t, 2] + 0.5))
+                i2 = int(np.floor((qs[s_i, ptab_meta[t, 5]] - ptab_geo[t, 1]) / ptab_geo[t, 3] + 0.5))
+                i1 = min(max(i1, 0), c1 - 1)
+                i2 = min(max(i2, 0), c2 - 1)
+                clear = ptab_data[ptab_meta[t, 1] + i1 * c2 + i2] > 0.0
+            if clear:
+                need[s_i, col] = False
+                col += 1
+                continue
             for k1 in range(boff[a], boff[a + 1]):
+                # this sphere against b's bounding sphere before b's spheres
+                dx = wc[k1, 0] - bcw[b, 0]
+                dy = wc[k1, 1] - bcw[b, 1]
+                dz = wc[k1, 2] - bcw[b, 2]
+                rr = sr[k1] + bsr[b]
+                if dx * dx + dy * dy + dz * dz > rr * rr:
+                    continue
                 for k2 in range(boff[b], boff[b + 1]):
                     dx = wc[k1, 0] - wc[k2, 0]
                     dy = wc[k1, 1] - wc[k2, 1]
@@ -214,17 +288,6 @@ def prepass(
                         break
                 if hit:
                     break
-            t = pair_tab[pidx]
-            if hit and t >= 0:
-                # links a and a + 2: the 2-D joint-space clearance table decides
-                c1 = ptab_meta[t, 2]
-                c2 = ptab_meta[t, 3]
-                i1 = int(np.floor((qs[s_i, ptab_meta[t, 4]] - ptab_geo[t, 0]) / ptab_geo[t, 2] + 0.5))
-                i2 = int(np.floor((qs[s_i, ptab_meta[t, 5]] - ptab_geo[t, 1]) / ptab_geo[t, 3] + 0.5))
-                i1 = min(max(i1, 0), c1 - 1)
-                i2 = min(max(i2, 0), c2 - 1)
-                if ptab_data[ptab_meta[t, 1] + i1 * c2 + i2] > 0.0:
-                    hit = False
             need[s_i, col] = hit
             col += 1
 
@@ -248,20 +311,20 @@ def occupancy_table(centers: np.ndarray, voxel_size: float) -> tuple[np.ndarray,
 
 
 def pack_grids(grids) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """GridCover list -> (flat float32 data, (G, 4) int64 offset/shape, (G, 4) lo/h, (G,) pad)."""
+    """GridCover list -> (flat uint8 data in GRID_UNIT, (G, 4) int64 offset/shape, (G, 4) lo/h, (G,) pad)."""
     from .collision import GRID_PAD
 
     data, meta, geo, pad = [], [], [], []
     offset = 0
     for g in grids:
-        arr = np.ascontiguousarray(g.lower, np.float32)
+        arr = np.ascontiguousarray(np.clip(np.floor(np.asarray(g.lower, np.float64) / GRID_UNIT), 0, 255), np.uint8)
         data.append(arr.reshape(-1))
         meta.append([offset, *arr.shape])
         geo.append([*g.lo, g.h])
         pad.append(getattr(g, "pad", GRID_PAD) - g.h)
         offset += arr.size
     if not data:
-        return np.zeros(1, np.float32), np.zeros((0, 4), np.int64), np.zeros((0, 4)), np.zeros(0)
+        return np.zeros(1, np.uint8), np.zeros((0, 4), np.int64), np.zeros((0, 4)), np.zeros(0)
     return np.concatenate(data), np.asarray(meta, np.int64), np.asarray(geo, float), np.asarray(pad, float)
 
 

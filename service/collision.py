@@ -98,13 +98,14 @@ class GridCover:
     pad: float = GRID_PAD
 
 
-def surface_distance_grid(mesh: trimesh.Trimesh, h: float = 0.01) -> GridCover:
+def surface_distance_grid(mesh: trimesh.Trimesh, h: float = 0.01, exact_band: float = 0.0) -> GridCover:
     """Conservative surface-distance grid of a mesh (exact Euclidean transform of its rasterised surface).
 
     Surface cells are those holding a vertex of the mesh subdivided to edges <= h;
     every surface point is within h/sqrt(3) of such a vertex and each vertex within
     h*sqrt(3)/2 of its cell's node; a query point is within h*sqrt(3)/2 of its
-    node. Hence lower = EDT - h*(sqrt(3) + 1/sqrt(3)).
+    node. Hence lower = EDT - h*(sqrt(3) + 1/sqrt(3)). Nodes within ``exact_band``
+    of the surface get the tighter exact bound: distance(node) - h*sqrt(3)/2.
     """
     from scipy import ndimage
 
@@ -115,8 +116,17 @@ def surface_distance_grid(mesh: trimesh.Trimesh, h: float = 0.01) -> GridCover:
     idx = np.rint((v - lo) / h).astype(int)
     occ[tuple(idx.T)] = True
     edt = ndimage.distance_transform_edt(~occ) * h
-    lower = np.maximum(edt - h * (np.sqrt(3.0) + 1.0 / np.sqrt(3.0)), 0.0).astype(np.float32)
-    return GridCover(lo=lo, h=h, lower=lower)
+    lower = np.maximum(edt - h * (np.sqrt(3.0) + 1.0 / np.sqrt(3.0)), 0.0)
+    if exact_band > 0:
+        # Near the surface, where the bound decides, use the exact node distance: a query within
+        # h*sqrt(3)/2 of its node is at most that much closer.
+        band = np.argwhere(edt < exact_band)
+        nodes = lo + band * h
+        exact = np.empty(len(band))
+        for s in range(0, len(band), 200_000):
+            _, exact[s:s + 200_000], _ = trimesh.proximity.closest_point(mesh, nodes[s:s + 200_000])
+        lower[tuple(band.T)] = np.maximum(exact - h * SQRT3_2, 0.0)
+    return GridCover(lo=lo, h=h, lower=lower.astype(np.float32))
 
 
 def points_distance_grid(points: np.ndarray, h: float, point_margin: float, pad: float = GRID_PAD) -> GridCover:
@@ -508,7 +518,15 @@ class CollisionChecker:
         tables = [t for (link, name), t in g.tables.items() if name in body_of_key.values()]
         td, tm, tg = pack_tables(tables, {name: grid_index[self._world_keys[name]] for name in WORLD_BODIES})
         pd, pm, pg = pack_pair_tables(g.pair_tables, self_pairs)
+        sc_all, sr_all = np.concatenate(centres), np.concatenate(radii)
+        bsc = np.zeros((nb, 3))
+        bsr = np.zeros(nb)
+        for b in range(nb):
+            c, r_ = sc_all[boff[b]:boff[b + 1]], sr_all[boff[b]:boff[b + 1]]
+            bsc[b] = 0.5 * ((c - r_[:, None]).min(0) + (c + r_[:, None]).max(0))
+            bsr[b] = float((np.linalg.norm(c - bsc[b], axis=1) + r_).max())
         self._packed = dict(
+            bsc=bsc, bsr=bsr,
             base=np.ascontiguousarray(robot.base_to_mount), origins=np.ascontiguousarray(robot.joint_origins),
             sc=np.ascontiguousarray(np.concatenate(centres)), sr=np.concatenate(radii).astype(np.float64),
             sl=np.concatenate(frame).astype(np.int64), sb=np.concatenate(body).astype(np.int64),
@@ -573,7 +591,7 @@ class CollisionChecker:
         p = self._packed
         sd, sm, sg, spad = self._scene_packed
         prepass(
-            qs, p["base"], p["origins"], p["sc"], p["sr"], p["sl"], p["sb"], p["boff"],
+            qs, p["base"], p["origins"], p["sc"], p["sr"], p["sl"], p["sb"], p["boff"], p["bsc"], p["bsr"],
             p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"], p["winv"], p["wbound"],
             sd, sm, sg, spad, p["tab_data"], p["tab_meta"], p["tab_geo"], p["ptab_data"], p["ptab_meta"], p["ptab_geo"],
             p["fixed_pairs"], p["self_pairs"], self._floor_z, *self._occ, need, poses,
