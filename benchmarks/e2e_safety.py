@@ -20,6 +20,12 @@ against the world's true meshes, paths interpolated at <= 0.005 rad):
 * other failures: every other outcome (PLANNING_FAILED, TIMED_OUT, HTTP errors,
   a returned path that does not start at the start or end at the goal).
 
+A baseline row ``peer/uniform`` (``benchmarks.peer``, skip with ``--no-peer``)
+plans the same problems in-process with what a user would write in an
+afternoon: OMPL's C++ RRTConnect, a python-fcl validity checker on the same
+collision meshes and the same perceived occupancy, OMPL's default motion
+validator and PathSimplifier.
+
     python -m benchmarks.e2e_safety --quick                  # 8 problems x 12 configurations (a smoke test)
     python -m benchmarks.e2e_safety --problems 300 --seed 0  # the full run (issue 10's must-show; ~1-2 h on 2 cores)
     python -m benchmarks.e2e_safety --quick --arm-only       # for services older than the full-state contract
@@ -307,13 +313,16 @@ def _run(args, url: str) -> dict:
     robot = truth.TruthRobot.load()
     configs = _configs(args)
     rows: list[dict] = []
-    bar = progress_bar(args, "requests", args.problems * len(configs))
+    bar = progress_bar(args, "requests", args.problems * (len(configs) + (len(args.budgets) if args.peer else 0)))
     with httpx.Client(base_url=url, timeout=max(args.budgets) + 120.0) as http:
         model = http.get("/v1/model").json()
         for i in range(args.problems):
             problem = hard_problem(args.seed, i, robot)
             checker = truth.TruthChecker(robot, list(problem.meshes), floor_z=truth.FLOOR_Z, names=problem.names)
             body = base_body(problem, args.arm_only)
+            if args.peer:
+                rows.extend(_peer_rows(problem, checker, args, i))
+                bar.update(len(args.budgets))
             for c, (planner, sampler, budget) in enumerate(configs):
                 req = dict(body, planner=planner, sampler=sampler, allowed_planning_time=budget,
                            seed=(args.seed * 1_000_003 + i * 101 + c) % 2**32)
@@ -327,7 +336,43 @@ def _run(args, url: str) -> dict:
     return _results(rows, configs, url, model, args)
 
 
+def _peer_rows(problem, checker, args, i: int) -> list[dict]:
+    """The plain OMPL RRTConnect peer (benchmarks.peer) on the same frame, judged by the same truth."""
+    import numpy as np
+
+    from benchmarks.peer import PeerPlanner
+    from service.robot import load_robot
+
+    robot = load_robot()
+    start = robot.parse_state(list(problem.start), list(problem.start.values()))
+    depth = problem.frame.depth.astype(np.float32)
+    depth[depth == 0] = np.nan
+    peer = PeerPlanner.from_frame(depth, problem.camera, start, robot)
+    rows = []
+    for budget in args.budgets:
+        row: dict[str, Any] = {"outcome": "other", "links": [], "others": [], "path_length": None}
+        if not peer.valid(problem.start_arm) or not peer.valid(problem.goal_arm):
+            row.update(outcome="false_refusal", code="START/GOAL_IN_COLLISION", planning_time=0.0)
+        else:
+            res = peer.plan(problem.start_arm, problem.goal_arm, budget, seed=args.seed * 7919 + i)
+            row.update(planning_time=res.planning_time, code="SUCCESS" if res.path is not None else "TIMED_OUT")
+            if res.path is not None:
+                row["path_length"] = float(np.linalg.norm(np.diff(res.path, axis=0), axis=1).sum())
+                hit = checker.path_collisions(res.path, problem.other, resolution=args.resolution)
+                if hit is not None:
+                    row.update(outcome="claimed_colliding", links=list(hit.links),
+                               others=sorted({c.other for c in hit.contacts}))
+                else:
+                    row["outcome"] = "true_success"
+        row.update(problem=i, kind=problem.kind, camera=problem.camera_kind, left_arm=problem.left_kind,
+                   config=f"peer/uniform/{budget:g}", info=problem.info)
+        rows.append(row)
+    return rows
+
+
 def _results(rows: list[dict], configs, url: str, model: dict, args) -> dict:
+    if args.peer:
+        configs = [("peer", "uniform", b) for b in args.budgets] + list(configs)
     by_config = {f"{p}/{s}/{b:g}": _summary([r for r in rows if r["config"] == f"{p}/{s}/{b:g}"])
                  for p, s, b in configs}
     by_kind = {k: _summary([r for r in rows if r["kind"] == k]) for k in sorted({r["kind"] for r in rows})}
@@ -366,6 +411,9 @@ def _body(argv: list[str]) -> int:
     p.add_argument("--samplers", default=",".join(SAMPLERS), help="comma-separated: learned, uniform")
     p.add_argument("--budgets", default=",".join(f"{b:g}" for b in BUDGETS), help="allowed_planning_time values, s")
     p.add_argument("--resolution", type=float, default=0.005, help="truth path interpolation, rad (max-norm)")
+    p.add_argument("--no-peer", dest="peer", action="store_false",
+                   help="skip the baseline row: OMPL's C++ RRTConnect over python-fcl on the same occupancy "
+                        "(benchmarks.peer), judged by the same truth")
     p.add_argument("--arm-only", action="store_true",
                    help="send only the 7 right-arm joints: for services older than the full-state contract")
     p.add_argument("--url", default=None, help="use a running service at this URL instead of starting one")
