@@ -141,16 +141,17 @@ def test_self_collision_free_fraction_is_well_above_eight_percent(empty):
 # ----------------------------------------------------------------------------- fast == exact
 
 
-def _near_states(rng, distance_fn, n_near=3000, n_random=1000, batch=6000):
-    """States with some bounding sphere within 10 cm of the obstacles (by ``distance_fn``), plus random ones."""
+def _near_states(rng, distance_fn, n_near=5000, n_random=1000, batch=6000, within=0.02):
+    """States with some bounding sphere within ``within`` (2 cm) of the obstacles (by ``distance_fn``),
+    plus random ones."""
     r = robot()
     near, rand = [], []
     while sum(map(len, near)) < n_near or sum(map(len, rand)) < n_random:
         qs = r.sample_uniform(rng, batch)
         c, rad = sphere_centres(qs)
         d = (distance_fn(c.reshape(-1, 3)).reshape(c.shape[:2]) - rad).min(axis=1)
-        near.append(qs[d < 0.10])
-        rand.append(qs[d >= 0.10])
+        near.append(qs[d < within])
+        rand.append(qs[d >= within])
     return np.concatenate([np.concatenate(near)[:n_near], np.concatenate(rand)[:n_random]])
 
 
@@ -209,19 +210,35 @@ def test_fast_path_equals_exact_fcl_near_obstacles(make):
     rng = np.random.default_rng(99)
     scene, dist = make(rng)
     qs = _near_states(rng, dist)
-    assert len(qs) >= 4000
+    assert len(qs) >= 6000
     fast = CollisionChecker(robot(), scene)
     exact = CollisionChecker(robot(), scene, fast=False)
     vf = fast.check(qs)
     ve = exact.check(qs)
     mismatch = np.nonzero(vf != ve)[0]
     assert len(mismatch) == 0, f"{len(mismatch)} verdicts differ, e.g. state {qs[mismatch[0]].tolist()}"
-    # both verdicts are well represented and the fast path really skipped FCL work
+    # both verdicts are well represented and the fast path really skipped FCL work (these states are
+    # within 2 cm of contact by their spheres, so most of them do need FCL)
     assert 0.1 < ve.mean() < 0.9, ve.mean()
-    assert fast.stats.exact_states < 0.9 * len(qs)
+    assert fast.stats.exact_states < 0.97 * len(qs)
     assert fast.stats.fcl_calls < exact.stats.fcl_calls
     print(f"\n{make.__name__}: {len(qs)} states, {ve.mean():.2f} free, fast path sent "
           f"{fast.stats.exact_states} states to FCL")
+
+
+def test_fast_path_equals_exact_fcl_against_the_robot_itself():
+    """Self and other-body contacts (left arm at zero, head turned, gripper half open): 5,000 random states,
+    the fast verdict equals FCL on the meshes (with the three scenes above: > 20,000 near-contact states)."""
+    from service.robot import RobotState
+
+    state = RobotState(arm=np.zeros(7), left=np.zeros(7), head_pan=0.6, right_gripper=0.01, left_gripper=0.02)
+    qs = robot().sample_uniform(np.random.default_rng(31), 5000)
+    fast = CollisionChecker(robot(), state=state)
+    exact = CollisionChecker(robot(), state=state, fast=False)
+    vf, ve = fast.check(qs), exact.check(qs)
+    assert np.array_equal(vf, ve), f"{int((vf != ve).sum())} verdicts differ"
+    assert 0.1 < ve.mean() < 0.95
+    assert fast.stats.exact_states < 0.6 * len(qs)
 
 
 # ----------------------------------------------------------------------------- motions and paths
