@@ -406,7 +406,7 @@ def _load_pipeline(args):
 
 def _render_for_learned(problem: Problem, robot, card, rng):
     """Render the scene as the problem's camera (else the training camera) sees it, arm at the start state:
-    (rgb, depth float32 m, render s)."""
+    (rgb, depth float32 m, camera, render s)."""
     try:
         from trainer.render import RenderError, render_rgbd, require_embree
         from trainer.worlds import World
@@ -427,14 +427,14 @@ def _render_for_learned(problem: Problem, robot, card, rng):
         camera = Camera.from_dict(card.camera) if card.camera else DEFAULT_CAMERA
     t = time.perf_counter()
     frame = render_rgbd(World(seed=0, obstacles=problem.scene.obstacles), robot, problem.start, camera, rng)
-    return frame.rgb, frame.depth.astype(np.float32), time.perf_counter() - t
+    return frame.rgb, frame.depth.astype(np.float32), camera, time.perf_counter() - t
 
 
 def _run_scene(problem: Problem, args: argparse.Namespace, robot):
     from ganplan_client import models as wire
 
     from . import encoding
-    from .camera import DEFAULT_DEPTH_RANGE
+    from .camera import DEFAULT_DEPTH_RANGE, Camera
     from .collision import CollisionChecker
     from .inference import Generator, InferenceError
     from .perception import depth_to_metres
@@ -454,11 +454,12 @@ def _run_scene(problem: Problem, args: argparse.Namespace, robot):
         except (InferenceError, OSError) as exc:
             raise ProblemError(f"cannot load the model: {exc}") from None
         model_name = f"{gen.card.name}:{gen.card.version}"
-        rgb, depth, timings["render"] = _render_for_learned(problem, robot, gen.card, rng)
+        rgb, depth, camera, timings["render"] = _render_for_learned(problem, robot, gen.card, rng)
         t = time.perf_counter()
         depth_range = tuple(gen.card.depth_range) if gen.card.depth_range else DEFAULT_DEPTH_RANGE
-        y0 = encoding.encode_rgbd(rgb, np.nan_to_num(depth_to_metres(depth), nan=0.0), problem.start, problem.goal,
-                                  robot.joint_limits, depth_range)
+        canonical = Camera.from_dict(gen.card.camera) if gen.card.camera else None
+        y0 = encoding.encode_frame(rgb, np.nan_to_num(depth_to_metres(depth), nan=0.0), camera, canonical,
+                                   problem.start, problem.goal, robot.joint_limits, depth_range)
         timings["encoding"] = time.perf_counter() - t
         t = time.perf_counter()
         exemplars = gen.exemplars(y0, args.proposals, rng)

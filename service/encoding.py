@@ -16,6 +16,20 @@ Layout of the RGB-D+ image ``y0``: (5, 32, 32) float32 in [0, 1]
 
 Exemplar matrix: (K, 7) float32 in [0, 1], one row per affinity-propagation
 exemplar of the shortest path, in path order, scaled by the joint limits.
+
+Camera invariance (:func:`encode_frame`, what trainer and service call): the
+frame's points are first re-projected into the model card's canonical
+(training) camera with a z-buffer (``service.reproject``) at
+``REPROJECT_FACTOR`` x 32 pixels a side, then averaged to 32 x 32 over the
+cells that received a point (RGB and depth alike; a cell with none is 0 in
+all four channels). Every camera mount thus yields the canonical view of the
+scene, with holes where the real camera saw nothing. The robot's own pixels
+are kept: the trainer's frames show the robot at the start state too, and the
+start state is already in channel 4, so they carry no information the model
+could be misled by (the self-filter is for the occupancy, not for this).
+:func:`encode_rgbd` is the paper's direct encoding (no re-projection), kept
+for frames that already come from the canonical camera and for models whose
+card has no camera.
 """
 
 from __future__ import annotations
@@ -23,6 +37,9 @@ from __future__ import annotations
 from typing import Final
 
 import numpy as np
+
+from .camera import Camera
+from .reproject import ReprojectError, reproject
 
 IMAGE_SIZE: Final = 32
 CHANNELS: Final = 5
@@ -38,6 +55,8 @@ DIFFUSION_STEPS: Final = 1000
 DIFFUSION_BETA_START: Final = 1e-4
 DIFFUSION_BETA_END: Final = 0.02
 DIFFUSION_T_MAX: Final = 100
+# Side of the re-projection's z-buffer as a multiple of IMAGE_SIZE (then averaged down).
+REPROJECT_FACTOR: Final = 2
 
 
 class EncodingError(ValueError):
@@ -141,6 +160,27 @@ def _area_resize(img: np.ndarray, size: int, valid: np.ndarray | None = None) ->
     return out.reshape(size, size, img.shape[2])
 
 
+def _check_frame(rgb: np.ndarray, depth_m: np.ndarray, depth_range) -> tuple[float, float]:
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise EncodingError(f"rgb must be (H, W, 3), got {rgb.shape}")
+    if depth_m.shape != rgb.shape[:2]:
+        raise EncodingError(f"depth {depth_m.shape} and rgb {rgb.shape[:2]} differ in size")
+    d_min, d_max = float(depth_range[0]), float(depth_range[1])
+    if not d_max > d_min:
+        raise EncodingError("depth_range must be (min, max) with max > min")
+    return d_min, d_max
+
+
+def _assemble(rgb_small: np.ndarray, depth_small: np.ndarray, has_depth: np.ndarray, start, goal,
+              joint_limits, d_min: float, d_max: float) -> np.ndarray:
+    depth_norm = np.where(has_depth, np.clip((depth_small - d_min) / (d_max - d_min), 0.0, 1.0), 0.0)
+    y0 = np.empty((CHANNELS, IMAGE_SIZE, IMAGE_SIZE), dtype=np.float32)
+    y0[0:3] = np.transpose(rgb_small, (2, 0, 1))
+    y0[3] = depth_norm
+    y0[4] = condition_channel(start, goal, joint_limits)
+    return y0
+
+
 def encode_rgbd(
     rgb: np.ndarray,
     depth_m: np.ndarray,
@@ -149,7 +189,7 @@ def encode_rgbd(
     joint_limits: np.ndarray,
     depth_range: tuple[float, float],
 ) -> np.ndarray:
-    """Build the RGB-D+ image y0.
+    """Build the RGB-D+ image y0 from a frame as it is (the paper's encoding, no re-projection).
 
     rgb: (H, W, 3) uint8; depth_m: (H, W) float metres, 0/NaN = no reading;
     start, goal: (7,) radians; joint_limits: (7, 2); depth_range: (min, max) m.
@@ -157,24 +197,62 @@ def encode_rgbd(
     """
     rgb = np.asarray(rgb)
     depth_m = np.asarray(depth_m)
-    if rgb.ndim != 3 or rgb.shape[2] != 3:
-        raise EncodingError(f"rgb must be (H, W, 3), got {rgb.shape}")
-    if depth_m.shape != rgb.shape[:2]:
-        raise EncodingError(f"depth {depth_m.shape} and rgb {rgb.shape[:2]} differ in size")
-    d_min, d_max = float(depth_range[0]), float(depth_range[1])
-    if not d_max > d_min:
-        raise EncodingError("depth_range must be (min, max) with max > min")
+    d_min, d_max = _check_frame(rgb, depth_m, depth_range)
     valid = np.isfinite(depth_m) & (depth_m > 0)
     depth_clean = np.where(valid, depth_m, 0.0)
     rgb_small = _area_resize(rgb, IMAGE_SIZE) / 255.0
     depth_small = _area_resize(depth_clean, IMAGE_SIZE, valid)[..., 0]
     has_depth = _area_resize(valid.astype(np.float64), IMAGE_SIZE)[..., 0] > 0
-    depth_norm = np.where(has_depth, np.clip((depth_small - d_min) / (d_max - d_min), 0.0, 1.0), 0.0)
-    y0 = np.empty((CHANNELS, IMAGE_SIZE, IMAGE_SIZE), dtype=np.float32)
-    y0[0:3] = np.transpose(rgb_small, (2, 0, 1))
-    y0[3] = depth_norm
-    y0[4] = condition_channel(start, goal, joint_limits)
-    return y0
+    return _assemble(rgb_small, depth_small, has_depth, start, goal, joint_limits, d_min, d_max)
+
+
+def canonical_view(rgb: np.ndarray, depth_m: np.ndarray, camera: Camera, canonical_camera: Camera,
+                   factor: int = REPROJECT_FACTOR) -> tuple[np.ndarray, np.ndarray]:
+    """The frame drawn into the canonical camera at (32 * factor)^2: (rgb (S, S, 3) float32 0..255,
+    depth (S, S) float32 metres, 0 = hole). See :func:`encode_frame`."""
+    rgb = np.asarray(rgb)
+    depth_m = np.asarray(depth_m)
+    _check_frame(rgb, depth_m, (0.0, 1.0))
+    size = IMAGE_SIZE * int(factor)
+    try:
+        return reproject(rgb, depth_m, camera, canonical_camera, size, size)
+    except ReprojectError as exc:
+        raise EncodingError(str(exc)) from None
+
+
+def encode_frame(
+    rgb: np.ndarray,
+    depth_m: np.ndarray,
+    camera: Camera,
+    canonical_camera: Camera | None,
+    start: np.ndarray,
+    goal: np.ndarray,
+    joint_limits: np.ndarray,
+    depth_range: tuple[float, float],
+) -> np.ndarray:
+    """THE encoding of a frame for the generator, in training and in the service.
+
+    rgb: (H, W, 3) uint8; depth_m: (H, W) float metres along ``camera``'s
+    optical axis, 0/NaN = no reading; camera: the frame's camera (pose in the
+    base frame, K for H x W); canonical_camera: the model card's training
+    camera (None = no re-projection: :func:`encode_rgbd`, the paper's input);
+    start, goal: (7,) radians; joint_limits: (7, 2); depth_range: (min, max) m.
+    The frame is re-projected into ``canonical_camera`` (z-buffer at
+    ``REPROJECT_FACTOR * 32`` a side), then area-averaged to 32 x 32 over the
+    cells a point reached; cells none reached are 0 in RGB and depth.
+    Returns (5, 32, 32) float32 in [0, 1]. Raises EncodingError.
+    """
+    if canonical_camera is None:
+        return encode_rgbd(rgb, depth_m, start, goal, joint_limits, depth_range)
+    rgb = np.asarray(rgb)
+    depth_m = np.asarray(depth_m)
+    d_min, d_max = _check_frame(rgb, depth_m, depth_range)
+    rgb_c, depth_c = canonical_view(rgb, depth_m, camera, canonical_camera)
+    valid = depth_c > 0
+    rgb_small = _area_resize(rgb_c, IMAGE_SIZE, valid) / 255.0
+    depth_small = _area_resize(depth_c, IMAGE_SIZE, valid)[..., 0]
+    has_depth = _area_resize(valid.astype(np.float32), IMAGE_SIZE)[..., 0] > 0
+    return _assemble(rgb_small, depth_small, has_depth, start, goal, joint_limits, d_min, d_max)
 
 
 def beta_hat(t: int | np.ndarray) -> np.ndarray:
