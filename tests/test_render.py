@@ -133,3 +133,65 @@ def test_missing_embree_is_a_clear_error(robot, monkeypatch):
     monkeypatch.setattr(render, "_rtcs", None)
     with pytest.raises(EmbreeMissing, match="embreex"):
         render_depth_only(World(seed=0), robot, REST, SMALL)
+
+
+# ----------------------------------------------------------------------------- the whole robot, camera mounts
+
+
+def _independent_depth(mesh: trimesh.Trimesh, cam) -> np.ndarray:
+    d_cam = cam.ray_directions().reshape(-1, 3)
+    dirs = d_cam @ cam.pose[:3, :3].T
+    origins = np.broadcast_to(cam.pose[:3, 3], dirs.shape)
+    loc, idx_ray, _ = trimesh.ray.ray_pyembree.RayMeshIntersector(mesh).intersects_location(
+        origins, dirs, multiple_hits=False)
+    ref = np.zeros(len(dirs))
+    ref[idx_ray] = (loc - cam.pose[:3, 3]) @ cam.pose[:3, 2]
+    return ref.reshape(cam.height, cam.width)
+
+
+def test_whole_robot_is_drawn_at_its_full_state(robot):
+    """Left arm, head pan and fingers at the given state: the depth of robot pixels is a ray cast of
+    trimesh.util.concatenate(robot.body_meshes_at(state)) alone; moving the left arm moves its pixels."""
+    from service.robot import RobotState
+
+    w = World(seed=0)
+    cam = realsense_d435(200, 150, look_at(np.array([2.2, 0.6, 1.0]), np.array([0.2, 0.1, 0.1])))  # sees the left arm
+    state = RobotState(arm=REST, left=np.array([0.5, -0.3, 0.0, 1.0, 0.0, 0.5, 0.0]), head_pan=0.8,
+                       right_gripper=0.02, left_gripper=0.0)
+    f = render_rgbd(w, robot, state, cam, noise=False)
+    assert f.state.same_fixed_joints(state) and np.array_equal(f.q_start, REST)
+    ref = _independent_depth(trimesh.util.concatenate(list(robot.body_meshes_at(state).values())), cam)
+    mask = f.robot_mask
+    assert mask.sum() > 1500
+    np.testing.assert_allclose(f.depth[mask], ref[mask], atol=2e-3)
+    assert np.mean(ref[mask] > 0) == 1.0 and np.mean(mask[ref > 0]) > 0.99
+    moved = render_rgbd(w, robot, RobotState(arm=REST, head_pan=0.8, right_gripper=0.02, left_gripper=0.0), cam,
+                        noise=False)
+    assert np.sum(moved.robot_mask != mask) > 200
+    # a plain (7,) start still renders, with RobotState's defaults for the rest
+    default = render_rgbd(w, robot, REST, cam, noise=False)
+    assert default.state is not None and default.state.right_gripper is None
+
+
+def test_random_mounts(robot):
+    from trainer.render import MOUNTS, WORKSPACE_TARGET, random_mount
+
+    rng = np.random.default_rng(0)
+    draws = [random_mount(rng, 160, 120) for _ in range(600)]
+    kinds = [k for k, _ in draws]
+    share = {k: kinds.count(k) / len(kinds) for k in MOUNTS}
+    assert abs(share["training"] - 0.5) < 0.07 and abs(share["jittered"] - 1 / 6) < 0.05
+    assert abs(share["other"] - 1 / 3) < 0.06
+    for kind, cam in draws:
+        assert (cam.width, cam.height) == (160, 120)
+        if kind == "training":
+            np.testing.assert_array_equal(cam.pose, DEFAULT_CAMERA.pose)
+            continue
+        assert cam.pose[0, 3] >= -1.3  # in front of the back wall
+        p = np.linalg.inv(cam.pose) @ np.append(WORKSPACE_TARGET, 1.0)  # the workspace is in view
+        u, v = cam.k[0, 0] * p[0] / p[2] + cam.k[0, 2], cam.k[1, 1] * p[1] / p[2] + cam.k[1, 2]
+        assert p[2] > 0.5 and 0 <= u < 160 and 0 <= v < 120
+    others = np.array([cam.pose[:3, 3] for k, cam in draws if k == "other"])
+    assert np.ptp(others[:, 1]) > 3.0 and np.ptp(others[:, 2]) > 1.5  # spread round the workspace
+    with pytest.raises(RenderError):
+        random_mount(3)

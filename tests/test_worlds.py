@@ -153,3 +153,64 @@ def test_no_free_states_is_a_typed_error(robot):
     walled = World(seed=0, obstacles=(Box(size=(0.5, 0.5, 0.5), pose=translation([0.06, -0.26, 0.25])),))
     with pytest.raises(WorldGenerationError):
         random_problems(walled, robot, np.random.default_rng(0), 2, max_tries=64)
+
+
+# ----------------------------------------------------------------------------- the whole robot
+
+
+def test_random_robot_state_draws_the_other_joints(robot, world_with_table):
+    from service.robot import LEFT_ARM_REST, LEFT_JOINTS
+    from trainer.worlds import left_arm_free, random_robot_state
+
+    rng = np.random.default_rng(0)
+    states = [random_robot_state(robot, rng, world_with_table) for _ in range(45)]
+    untuck = [np.allclose(s.left, LEFT_ARM_REST) for s in states]
+    assert 5 <= sum(untuck) <= 25  # 1/3 expected (15 of 45)
+    b = robot.joint_bounds
+    for s in states:
+        assert all(b[j][0] <= v <= b[j][1] for j, v in zip(LEFT_JOINTS, s.left))
+        assert b["head_pan"][0] <= s.head_pan <= b["head_pan"][1]
+        assert 0.0 <= s.right_gripper <= b["r_gripper_l_finger_joint"][1]
+        assert 0.0 <= s.left_gripper <= b["l_gripper_l_finger_joint"][1]
+        assert left_arm_free(robot, s, world_with_table)
+    assert len({round(s.head_pan, 6) for s in states}) == len(states)
+    with pytest.raises(WorldError):
+        random_robot_state(robot, 0)
+
+
+def test_left_arm_free_sees_the_torso_and_the_world(robot):
+    from service.robot import RobotState
+    from trainer.worlds import left_arm_free
+
+    untuck = RobotState.default()
+    assert left_arm_free(robot, untuck)
+    # the left arm folded into the torso: s1 forward-down with the elbow bent back
+    rng = np.random.default_rng(1)
+    lo = np.array([robot.joint_bounds[j][0] for j in ("left_s0", "left_s1", "left_e0", "left_e1", "left_w0",
+                                                       "left_w1", "left_w2")])
+    hi = np.array([robot.joint_bounds[j][1] for j in ("left_s0", "left_s1", "left_e0", "left_e1", "left_w0",
+                                                       "left_w1", "left_w2")])
+    verdicts = [left_arm_free(robot, RobotState(arm=np.zeros(7), left=rng.uniform(lo, hi))) for _ in range(60)]
+    assert 0 < sum(verdicts) < 60  # some random left-arm poses hit the robot, most do not
+    # an obstacle where the untucked left hand is
+    hand = robot.body_poses(untuck)["left_wrist"][:3, 3]
+    blocked = World(seed=0, obstacles=(Box(size=(0.2, 0.2, 0.2), pose=translation(hand), name="box"),))
+    assert not left_arm_free(robot, untuck, blocked)
+
+
+def test_full_problems_are_free_for_the_whole_robot_at_their_state(robot, world_with_table):
+    from trainer.worlds import random_full_problems
+
+    problems = random_full_problems(world_with_table, robot, np.random.default_rng(2), 6, per_state=3)
+    assert len(problems) == 6
+    states = [p.state for p, _ in problems]
+    checkers = [c for _, c in problems]
+    assert checkers[0] is checkers[2] and checkers[2] is not checkers[3]  # 3 problems per state
+    assert states[0].same_fixed_joints(states[1]) and not states[0].same_fixed_joints(states[3])
+    for p, c in problems:
+        np.testing.assert_array_equal(p.state.arm, p.start)
+        exact = CollisionChecker(robot, world_with_table.to_scene(), state=p.state, fast=False)
+        assert exact.check(np.stack([p.start, p.goal])).all()
+        assert c.state.same_fixed_joints(p.state)
+    with pytest.raises(WorldError):
+        random_full_problems(world_with_table, robot, np.random.default_rng(2), 2, per_state=0)

@@ -33,6 +33,10 @@ def _add_dataset_args(p: argparse.ArgumentParser, with_out: bool = True) -> None
     p.add_argument("--rrtstar-time", type=float, default=0.7, help="RRT* seconds per problem (default: %(default)s)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (default: %(default)s)")
     p.add_argument("--engine", choices=("process", "ray"), default="process", help="parallel engine (default: %(default)s)")
+    p.add_argument("--pairs-per-state", type=int, default=5,
+                   help="consecutive pairs sharing one random full robot state (default: %(default)s)")
+    p.add_argument("--training-camera-only", action="store_true",
+                   help="every frame from the training camera (no random mounts; the paper's setting)")
 
 
 def _add_fit_args(p: argparse.ArgumentParser, run_flag: str = "--out") -> None:
@@ -53,19 +57,31 @@ def cmd_dataset(args) -> int:
     from trainer.dataset import DatasetConfig, build_dataset
 
     cfg = DatasetConfig(worlds=args.worlds, pairs_per_world=args.pairs, seed=args.seed, rrtstar_time=args.rrtstar_time,
-                        workers=args.workers, engine=args.engine)
+                        workers=args.workers, engine=args.engine, pairs_per_state=args.pairs_per_state,
+                        random_mounts=not args.training_camera_only)
     manifest = build_dataset(cfg, args.data_out)
     print(json.dumps({k: manifest[k] for k in ("worlds", "pairs", "digest", "failed_ground_truth")}))
     return 0
 
 
-def _checkers(data_dir: str, worlds: np.ndarray) -> dict:
+def _checkers(data_dir: str, data: dict) -> tuple[dict, str]:
+    """(checkers, key): one service checker per world (dataset format 1: the default robot state) or per
+    state group (format 2: the world's scene with the robot's other joints as that group's problems had them)."""
     from service.collision import CollisionChecker
     from service.robot import load_robot
-    from trainer.dataset import load_world
+    from trainer.dataset import load_world, sample_state
 
     robot = load_robot()
-    return {int(w): CollisionChecker(robot, load_world(data_dir, int(w)).to_scene()) for w in np.unique(worlds)}
+    if "state_group" not in data:
+        return {int(w): CollisionChecker(robot, load_world(data_dir, int(w)).to_scene())
+                for w in np.unique(data["world"])}, "world"
+    out, scenes = {}, {}
+    for g in np.unique(data["state_group"]):
+        i = int(np.flatnonzero(data["state_group"] == g)[0])
+        w = int(data["world"][i])
+        scene = scenes.setdefault(w, load_world(data_dir, w).to_scene())
+        out[int(g)] = CollisionChecker(robot, scene, state=sample_state(data, i))
+    return out, "state_group"
 
 
 def load_split(data_dir: str, val_fraction: float, seed: int, max_samples: int | None = None):
@@ -95,7 +111,8 @@ def run_fit(data_dir: str, run: str, args, progress: bool = True):
         kw["aux_l1_weight"] = args.aux_l1
     cfg = WGANConfig(**kw)
     robot = load_robot()
-    validate = collision_validate_fn(val, _checkers(data_dir, val["world"]), robot.joint_limits)
+    checkers, key = _checkers(data_dir, val)
+    validate = collision_validate_fn(val, checkers, robot.joint_limits, key=key)
     return fit(cfg, train, val, run, validate_fn=validate, progress=progress), len(train["y0"]), len(val["y0"])
 
 

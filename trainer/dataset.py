@@ -1,11 +1,17 @@
 """Ground-truth dataset: worlds -> RGB-D -> RRT* shortest paths -> affinity-propagation exemplars -> shards.
 
-One work unit is one world: its obstacles, ``pairs_per_world`` collision-free
-start/goal pairs, an RRT* path per pair (OMPL RRT* for ``rrtstar_time`` s, then
-shortcutting), the path's waypoints clustered by affinity propagation
-(scikit-learn) into exemplars kept in path order and fixed to K rows, and the
-RGB-D+ image of the frame rendered with the arm at the start state
-(``service.encoding`` only). Each world becomes ``shard-NNNNN.npz``; existing
+One work unit is one world: its obstacles, ``pairs_per_world`` start/goal
+pairs, each with a random full robot state (left arm, head pan, grippers;
+``trainer.worlds.random_full_problems``, one state per ``pairs_per_state``
+consecutive pairs) in which both are collision-free for the whole robot, an
+RRT* path per pair (OMPL RRT* for ``rrtstar_time`` s, then shortcutting)
+checked by ``CollisionChecker(robot, scene, state=...)``, the path's
+waypoints clustered by affinity propagation (scikit-learn) into exemplars
+kept in path order and fixed to K rows, and the RGB-D+ image of a frame
+rendered with the whole robot at the start state from a random camera mount
+(``trainer.render.random_mount``: the training pose half of the time),
+re-projected into the canonical (training) camera by
+``service.encoding.encode_frame``, the function the service calls. Each world becomes ``shard-NNNNN.npz``; existing
 shards are skipped, so an interrupted run resumes where it stopped. A
 ``manifest.json`` records the seed, counts and a digest of the shards.
 
@@ -13,7 +19,14 @@ Arrays per shard (N = pairs kept):
   y0 (N, 5, 32, 32) float32, exemplars (N, K, 7) float32 in [0, 1],
   start, goal (N, 7) float64 rad, world (N,) int64, path_length (N,) float64,
   path_points (P, 7) + path_offsets (N + 1,) the ground-truth paths (rad),
-  gt_connect (N,) True where RRT* found nothing and RRT-Connect + shortcutting stood in.
+  gt_connect (N,) True where RRT* found nothing and RRT-Connect + shortcutting stood in,
+  left (N, 7) rad, head_pan (N,) rad, grippers (N, 2) m (right, left): the robot's other joints,
+  state_group (N,) int64 world * 1000 + the state's number (pairs sharing one state),
+  camera_kind (N,) int8 index into trainer.render.MOUNTS, camera_pose (N, 4, 4) the frame's camera.
+
+Seeds: world ``i`` of seed ``s`` draws everything (world, states, pairs,
+mounts, noise) from ``numpy.random.default_rng([s, i])``: a two-word stream,
+never one of ``benchmarks.hard_worlds``' three-word ``[SEED_TAG, s, i]``.
 """
 
 from __future__ import annotations
@@ -28,12 +41,12 @@ from pathlib import Path
 import numpy as np
 
 from service import encoding
-from service.camera import DEFAULT_CAMERA, DEFAULT_DEPTH_RANGE, realsense_d435
+from service.camera import DEFAULT_CAMERA, DEFAULT_DEPTH_RANGE, Camera, realsense_d435
 from service.collision import CollisionChecker
 from service.planner import PlannerKind, PlanSettings, PlanningProblem, SamplerKind, plan
 from service.robot import load_robot
 
-FORMAT = 1
+FORMAT = 2
 
 
 class DatasetConfigError(ValueError):
@@ -52,10 +65,14 @@ class DatasetConfig:
     render_height: int = 240
     workers: int = 2
     engine: str = "process"  # "process" (local pool) or "ray"
+    pairs_per_state: int = 5  # consecutive pairs sharing one random full robot state
+    random_mounts: bool = True  # False: every frame from the training camera (the paper's setting)
 
     def __post_init__(self) -> None:
         if self.worlds < 1 or self.pairs_per_world < 1:
             raise DatasetConfigError("worlds and pairs_per_world must be >= 1")
+        if self.pairs_per_state < 1:
+            raise DatasetConfigError("pairs_per_state must be >= 1")
         if not (0.01 <= self.rrtstar_time <= 120):
             raise DatasetConfigError("rrtstar_time must be within [0.01, 120] s")
         if self.engine not in ("process", "ray"):
@@ -65,7 +82,13 @@ class DatasetConfig:
 
     @property
     def camera(self):
+        """The training camera at the render resolution."""
         return realsense_d435(self.render_width, self.render_height, DEFAULT_CAMERA.pose)
+
+    @property
+    def canonical_camera(self) -> Camera:
+        """The camera every frame is re-projected into (the model card's ``camera``)."""
+        return DEFAULT_CAMERA
 
 
 def densify(path: np.ndarray, step: float) -> np.ndarray:
@@ -127,7 +150,7 @@ def _world_rng(seed: int, index: int) -> np.random.Generator:
 def build_world_shard(config: DatasetConfig, index: int, out_dir: str) -> dict:
     """Make (or skip, if present) the shard of world ``index``. Returns its summary."""
     from trainer.render import render_rgbd
-    from trainer.worlds import random_problems, random_world
+    from trainer.worlds import random_world
 
     out = Path(out_dir)
     shard = out / f"shard-{index:05d}.npz"
@@ -135,30 +158,48 @@ def build_world_shard(config: DatasetConfig, index: int, out_dir: str) -> dict:
     if shard.exists() and world_file.exists():
         with np.load(shard) as d:
             return {"world": index, "pairs": int(len(d["start"])), "skipped": True}
+    from trainer.render import MOUNTS, random_mount
+    from trainer.worlds import random_full_problems
+
     t0 = time.perf_counter()
     robot = load_robot()
     rng = _world_rng(config.seed, index)
     world = random_world(rng, robot=robot)
-    checker = CollisionChecker(robot, world.to_scene())
-    problems = random_problems(world, robot, rng, config.pairs_per_world, checker=checker)
-    camera = config.camera
-    rows = {k: [] for k in ("y0", "exemplars", "start", "goal", "path_length", "gt_connect")}
+    problems = random_full_problems(world, robot, rng, config.pairs_per_world, per_state=config.pairs_per_state)
+    canonical = config.canonical_camera
+    keys = ("y0", "exemplars", "start", "goal", "path_length", "gt_connect", "left", "head_pan", "grippers",
+            "state_group", "camera_kind", "camera_pose")
+    rows = {k: [] for k in keys}
     paths = []
     failed = 0
-    for start, goal in problems:
+    groups: dict[int, int] = {}
+    for problem, checker in problems:
+        group = groups.setdefault(id(checker), len(groups))
+        start, goal, state = problem.start, problem.goal, problem.state
         res, gt_planner = ground_truth(checker, start, goal, config.rrtstar_time, rng)
+        if config.random_mounts:
+            kind, camera = random_mount(rng, config.render_width, config.render_height)
+        else:
+            kind, camera = "training", config.camera
         if not res.ok:
             failed += 1
             continue
         ex = affinity_exemplars(res.path, robot.joint_limits, config.waypoint_step)
-        frame = render_rgbd(world, robot, start, camera, rng)
-        y0 = encoding.encode_rgbd(frame.rgb, frame.depth, start, goal, robot.joint_limits, DEFAULT_DEPTH_RANGE)
+        frame = render_rgbd(world, robot, state, camera, rng)
+        y0 = encoding.encode_frame(frame.rgb, frame.depth, camera, canonical, start, goal, robot.joint_limits,
+                                   DEFAULT_DEPTH_RANGE)
         rows["y0"].append(y0)
         rows["exemplars"].append(encoding.exemplars_to_matrix(ex, config.k, robot.joint_limits))
         rows["start"].append(start)
         rows["goal"].append(goal)
         rows["path_length"].append(res.path_length)
         rows["gt_connect"].append(gt_planner == "rrtconnect")
+        rows["left"].append(state.left)
+        rows["head_pan"].append(state.head_pan)
+        rows["grippers"].append((state.right_gripper, state.left_gripper))
+        rows["state_group"].append(index * 1000 + group)
+        rows["camera_kind"].append(MOUNTS.index(kind))
+        rows["camera_pose"].append(camera.pose)
         paths.append(res.path)
     n = len(paths)
     arrays = {
@@ -171,6 +212,12 @@ def build_world_shard(config: DatasetConfig, index: int, out_dir: str) -> dict:
         "gt_connect": np.asarray(rows["gt_connect"], bool),
         "path_points": np.concatenate(paths) if paths else np.zeros((0, robot.dof)),
         "path_offsets": np.concatenate([[0], np.cumsum([len(p) for p in paths])]).astype(np.int64),
+        "left": np.asarray(rows["left"], float).reshape(n, 7),
+        "head_pan": np.asarray(rows["head_pan"], float).reshape(n),
+        "grippers": np.asarray(rows["grippers"], float).reshape(n, 2),
+        "state_group": np.asarray(rows["state_group"], np.int64).reshape(n),
+        "camera_kind": np.asarray(rows["camera_kind"], np.int8).reshape(n),
+        "camera_pose": np.asarray(rows["camera_pose"], float).reshape(n, 4, 4),
     }
     (out / "worlds").mkdir(parents=True, exist_ok=True)
     world_file.write_text(json.dumps(world.to_dict()))
@@ -203,6 +250,8 @@ def write_manifest(config: DatasetConfig, out_dir: str | os.PathLike, summaries:
         "k": config.k,
         "digest": shard_digest(out),
         "camera": config.camera.to_dict(),
+        "canonical_camera": config.canonical_camera.to_dict(),
+        "encoding": {"function": "service.encoding.encode_frame", "reproject_factor": encoding.REPROJECT_FACTOR},
         "depth_range": list(DEFAULT_DEPTH_RANGE),
         "failed_ground_truth": int(sum(s.get("failed", 0) for s in summaries)),
     }
@@ -259,3 +308,18 @@ def ground_truth_paths(data: dict, i: int) -> np.ndarray:
     """The i-th ground-truth path (rad) of a loaded shard dict."""
     off = data["path_offsets"]
     return data["path_points"][off[i] : off[i + 1]]
+
+
+def sample_state(data: dict, i: int):
+    """The full robot state (service.robot.RobotState) of sample i of a loaded shard dict, at its start.
+
+    Datasets of format 1 (no state arrays) give RobotState.default(start).
+    """
+    from service.robot import RobotState
+
+    start = np.asarray(data["start"][i], float)
+    if "left" not in data:
+        return RobotState.default(start)
+    g = data["grippers"][i]
+    return RobotState(arm=start, left=np.asarray(data["left"][i], float), head_pan=float(data["head_pan"][i]),
+                      right_gripper=float(g[0]), left_gripper=float(g[1]))

@@ -2,18 +2,27 @@
 
 One ray per pixel centre from the camera's optical centre (pose: optical frame,
 z forward, x right, y down, in Baxter's base frame). The scene is the robot as
-a real sensor sees it (fixed bodies plus the right arm at the start state),
-the world's obstacles, a floor and, optionally, a back wall; nothing else, so
+a real sensor sees it (every body of ``Robot.body_meshes_at(state)`` at the
+full start state: torso, pedestal, head at its pan, both arms, the grippers'
+fingers at their opening), the world's obstacles, a floor and, optionally, a
+back wall; nothing else, so
 rays that miss everything give no reading. Colour = the hit triangle's colour
 with Lambertian shading (a light at the camera plus a little light from above).
 Depth = distance along the optical axis (REP 118), float32 metres, 0 = no
 reading. The sensor model adds depth noise with sigma growing as z^2 (2 cm at
 3 m), random dropouts, no reading beyond max range or at grazing angles.
 
-Speed: Embree scenes are built once per robot (fixed bodies + floor + wall;
-each arm body in its own link frame) and once per world; the noise-free image
-of everything but the arm is cached per (world, camera), so a frame casts only
-the rays inside the arm bodies' projected bounding boxes, then adds noise.
+Speed: Embree scenes are built once per robot (floor + wall; each body mesh
+in its own frame, posed per frame by ``Robot.body_poses``, which is what
+``body_meshes_at`` does without copying meshes) and once per world; the
+noise-free image of the room and the world is cached per (world, camera), so
+a frame casts only the rays inside the robot bodies' projected bounding
+boxes, then adds noise.
+
+``random_mount`` draws the camera a training frame is taken with: the
+training pose half of the time, else a jittered training pose or another
+mount around the workspace (the encoding re-projects every frame into the
+model card's canonical camera, ``service.encoding.encode_frame``).
 640x480: ~0.5 s for a world's first frame, then ~0.05 s noise-free or ~0.1 s
 with noise (one core). The embree backend (``embreex``) is required:
 trimesh's numpy ray engine takes minutes per frame.
@@ -28,8 +37,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
-from service.camera import DEFAULT_CAMERA, Camera
-from service.robot import Robot
+from service.camera import DEFAULT_CAMERA, Camera, look_at, realsense_d435
+from service.robot import ARM_BODIES, Robot, RobotState
 
 from .worlds import FLOOR_Z, World
 
@@ -55,18 +64,16 @@ LABEL_NONE, LABEL_ROBOT_FIXED, LABEL_ARM, LABEL_OBSTACLE, LABEL_FLOOR, LABEL_WAL
 # Baxter: red arm covers, dark grey joints/torso, black pedestal and head screen.
 BAXTER_RED = (170, 30, 35)
 BAXTER_DARK = (55, 55, 60)
+GRIPPER_GREY = (120, 120, 125)
 ROBOT_COLORS = {
-    "fixed_torso": (70, 70, 75),
-    "fixed_pedestal": (35, 35, 40),
-    "fixed_head": (25, 25, 28),
-    "fixed_left_arm": BAXTER_RED,
-    "right_upper_shoulder": BAXTER_DARK,
-    "right_lower_shoulder": BAXTER_RED,
-    "right_upper_elbow": BAXTER_RED,
-    "right_lower_elbow": BAXTER_DARK,
-    "right_upper_forearm": BAXTER_RED,
-    "right_lower_forearm": BAXTER_DARK,
-    "right_wrist": (120, 120, 125),
+    "torso": (70, 70, 75),
+    "pedestal": (35, 35, 40),
+    "head": (25, 25, 28),
+    **{f"{side}_{link}": color for side in ("right", "left") for link, color in (
+        ("upper_shoulder", BAXTER_DARK), ("lower_shoulder", BAXTER_RED), ("upper_elbow", BAXTER_RED),
+        ("lower_elbow", BAXTER_DARK), ("upper_forearm", BAXTER_RED), ("lower_forearm", BAXTER_DARK),
+        ("wrist", GRIPPER_GREY))},
+    **{f"{s}_gripper_{f}_finger": GRIPPER_GREY for s in "rl" for f in "lr"},
 }
 FLOOR_COLOR = (150, 148, 140)
 WALL_COLOR = (215, 210, 196)
@@ -101,13 +108,15 @@ DEFAULT_SENSOR = SensorModel()
 class Frame:
     """One RGB-D frame. rgb (H, W, 3) uint8; depth (H, W) float32 metres, 0 = no reading;
     labels (H, W) uint8 (LABEL_*, ground truth of the first hit, before dropouts);
-    camera: the camera it was taken with; q_start: (7,) the arm state shown."""
+    camera: the camera it was taken with; q_start: (7,) the right arm shown;
+    state: the whole robot shown (``state.arm`` is q_start)."""
 
     rgb: np.ndarray = field(repr=False)
     depth: np.ndarray = field(repr=False)
     camera: Camera = field(repr=False)
     labels: np.ndarray = field(repr=False)
     q_start: np.ndarray = field(repr=False)
+    state: RobotState | None = field(default=None, repr=False)
 
     @property
     def robot_mask(self) -> np.ndarray:
@@ -155,7 +164,7 @@ def _quad(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(corners, float), np.array([[0, 1, 2], [0, 2, 3]])
 
 
-def _static_parts(robot: Robot, wall_x: float | None):
+def _static_parts(wall_x: float | None):
     verts, faces, colors, labels = [], [], [], []
     offset = 0
 
@@ -167,8 +176,6 @@ def _static_parts(robot: Robot, wall_x: float | None):
         labels.append(np.full(len(f), label, np.uint8))
         offset += len(v)
 
-    for name, mesh in robot.fixed_meshes.items():
-        add(mesh.vertices, mesh.faces, ROBOT_COLORS.get(name, BAXTER_DARK), LABEL_ROBOT_FIXED)
     big = 12.0
     add(*_quad([[-big, -big, FLOOR_Z], [big, -big, FLOOR_Z], [big, big, FLOOR_Z], [-big, big, FLOOR_Z]]),
         FLOOR_COLOR, LABEL_FLOOR)
@@ -180,16 +187,28 @@ def _static_parts(robot: Robot, wall_x: float | None):
 
 
 @functools.lru_cache(maxsize=4)
-def _robot_sources(robot: Robot, wall_x: float | None) -> tuple[_Source, tuple[_Source, ...]]:
-    """(static source: fixed bodies + floor (+ wall), base frame; one source per arm body, link frame)."""
+def _room_source(wall_x: float | None) -> _Source:
+    """Floor (+ wall), base frame."""
     require_embree()
-    static = _Source(*_static_parts(robot, wall_x))
-    links = tuple(
-        _Source(m.vertices, m.faces, np.tile(ROBOT_COLORS.get(n, BAXTER_RED), (len(m.faces), 1)),
-                np.full(len(m.faces), LABEL_ARM, np.uint8))
-        for n, m in zip(robot.link_names, robot.link_meshes)
-    )
-    return static, links
+    return _Source(*_static_parts(wall_x))
+
+
+@functools.lru_cache(maxsize=4)
+def _robot_sources(robot: Robot) -> dict[str, _Source]:
+    """One source per body mesh (``Robot.body_meshes`` keys, finger envelopes included), in its own frame."""
+    require_embree()
+    out = {}
+    for key, m in robot.body_meshes.items():
+        body = key.split("@")[0]
+        label = LABEL_ARM if body in ARM_BODIES else LABEL_ROBOT_FIXED
+        out[key] = _Source(m.vertices, m.faces, np.tile(ROBOT_COLORS.get(body, BAXTER_RED), (len(m.faces), 1)),
+                           np.full(len(m.faces), label, np.uint8))
+    return out
+
+
+def posed_robot(robot: Robot, state: RobotState) -> list[tuple[str, str, np.ndarray]]:
+    """(body, mesh key, base-frame pose) of every body at ``state``: the placement ``Robot.body_meshes_at`` makes."""
+    return [(name, robot.mesh_key(name, state), pose) for name, pose in robot.body_poses(state).items()]
 
 
 _WORLD_CACHE: OrderedDict[int, tuple[World, _Source | None]] = OrderedDict()
@@ -321,13 +340,13 @@ _BACKGROUND_CACHE: OrderedDict[tuple, tuple] = OrderedDict()
 
 
 def _background(world: World, robot: Robot, camera: Camera, wall_x: float | None) -> _Image:
-    """Everything but the arm (fixed bodies, floor, wall, world), noise-free, cached per world and camera."""
+    """Everything but the robot (floor, wall, world), noise-free, cached per world and camera."""
     key = (id(world), id(robot), wall_x, camera.width, camera.height, camera.k.tobytes(), camera.pose.tobytes())
     hit = _BACKGROUND_CACHE.get(key)
     if hit is not None and hit[0] is world and hit[1] is robot:
         _BACKGROUND_CACHE.move_to_end(key)
         return hit[2]
-    static, _ = _robot_sources(robot, wall_x)
+    static = _room_source(wall_x)
     rays = _rays_of(camera)
     n = len(rays.world)
     img = _Image(np.full(n, np.inf), np.zeros(n), np.zeros(n, np.float32),
@@ -346,28 +365,33 @@ def _background(world: World, robot: Robot, camera: Camera, wall_x: float | None
     return img
 
 
-def _cast(world: World, robot: Robot, q: np.ndarray, camera: Camera, wall_x: float | None, colors: bool) -> _Image:
-    """Noise-free image of the world with the arm at q."""
+def _cast(world: World, robot: Robot, state: RobotState, camera: Camera, wall_x: float | None,
+          colors: bool) -> _Image:
+    """Noise-free image of the world with the whole robot at ``state``."""
     require_embree()
-    _, links = _robot_sources(robot, wall_x)
+    sources = _robot_sources(robot)
     rays = _rays_of(camera)
     bg = _background(world, robot, camera, wall_x)
     img = _Image(bg.t.copy(), bg.z.copy(), bg.dots.copy(), bg.rgb.copy() if colors else None, bg.label.copy())
-    for src, pose in zip(links, robot.fk(q)):
+    for _, key, pose in posed_robot(robot, state):
+        src = sources[key]
         window = _pixel_window(camera, pose, src.box)
         if window is not None:
             _paint(img, src, rays, pose, _window_indices(camera.width, *window))
     return img
 
 
-def _check_inputs(world, robot, q_start, camera, rng) -> np.ndarray:
+def _check_inputs(world, robot, q_start, camera, rng) -> RobotState:
+    """The full state to draw: a RobotState as given (its arm validated), or (7,) right arm + the defaults."""
     if not isinstance(world, World):
         raise RenderError(f"world must be a trainer.worlds.World, got {type(world).__name__}")
     if not isinstance(camera, Camera):
         raise RenderError(f"camera must be a service.camera.Camera, got {type(camera).__name__}")
     if rng is not None and not isinstance(rng, np.random.Generator):
         raise RenderError(f"rng must be a numpy Generator or None, got {type(rng).__name__}")
-    return robot.validate(q_start, what="start state")
+    if isinstance(q_start, RobotState):
+        return q_start.with_arm(robot.validate(q_start.arm, what="start state"))
+    return RobotState.default(robot.validate(q_start, what="start state"))
 
 
 def _depth(img: _Image, sensor: SensorModel, rng: np.random.Generator | None, noise: bool) -> np.ndarray:
@@ -391,7 +415,10 @@ def render_rgbd(
     sensor: SensorModel = DEFAULT_SENSOR,
     wall_x: float | None = -1.6,
 ) -> Frame:
-    """Render the world with the robot's arm at ``q_start`` (7,) radians as the camera sees it.
+    """Render the world with the robot at ``q_start`` as the camera sees it.
+
+    q_start: a full :class:`RobotState` (left arm, head pan, grippers), or the
+    right arm (7,) radians with the other joints at ``RobotState``'s defaults.
 
     noise: apply the sensor model's depth noise, dropouts, grazing-angle loss
     and colour noise (drawn from ``rng``; None = a fresh unseeded Generator).
@@ -400,17 +427,18 @@ def render_rgbd(
     (metres; None = open space behind the robot).
     Raises RenderError (bad inputs), EmbreeMissing, InvalidRobotState.
     """
-    q = _check_inputs(world, robot, q_start, camera, rng)
+    state = _check_inputs(world, robot, q_start, camera, rng)
     if noise and rng is None:
         rng = np.random.default_rng()
-    img = _cast(world, robot, q, camera, wall_x, colors=True)
+    img = _cast(world, robot, state, camera, wall_x, colors=True)
     depth = _depth(img, sensor, rng, noise)
     rgb = img.rgb
     if noise and sensor.rgb_sigma > 0:
         rgb += rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(sensor.rgb_sigma)
     h, w = camera.height, camera.width
     rgb8 = np.clip(rgb + 0.5, 0, 255).astype(np.uint8).reshape(h, w, 3)
-    return Frame(rgb=rgb8, depth=depth.reshape(h, w), camera=camera, labels=img.label.reshape(h, w), q_start=q)
+    return Frame(rgb=rgb8, depth=depth.reshape(h, w), camera=camera, labels=img.label.reshape(h, w),
+                 q_start=state.arm, state=state)
 
 
 def render_depth_only(
@@ -425,8 +453,49 @@ def render_depth_only(
     wall_x: float | None = -1.6,
 ) -> np.ndarray:
     """Depth image only, (H, W) float32 metres (0 = none); same geometry and sensor model as ``render_rgbd``."""
-    q = _check_inputs(world, robot, q_start, camera, rng)
+    state = _check_inputs(world, robot, q_start, camera, rng)
     if noise and rng is None:
         rng = np.random.default_rng()
-    img = _cast(world, robot, q, camera, wall_x, colors=False)
+    img = _cast(world, robot, state, camera, wall_x, colors=False)
     return _depth(img, sensor, rng, noise).reshape(camera.height, camera.width)
+
+
+# ----------------------------------------------------------------------------- camera mounts
+
+MOUNTS = ("training", "jittered", "other")
+#: Where every mount looks (base frame, metres): the right arm's workspace.
+WORKSPACE_TARGET = np.array([0.55, -0.45, 0.05])
+
+
+def random_mount(rng: np.random.Generator, width: int = 640, height: int = 480,
+                 training: Camera = DEFAULT_CAMERA) -> tuple[str, Camera]:
+    """(kind, camera) of one training frame: a D435-like camera of width x height pixels.
+
+    "training" (probability 1/2): the training camera's pose; "jittered" (1/6):
+    its eye moved by N(0, 0.15 m) and its target by N(0, 0.08 m) per axis
+    (clipped at 2 sigma); "other" (1/3): an eye anywhere in front of or to the
+    right of the robot (azimuth -140..+60 deg from the robot's forward axis
+    around the workspace, 1.0-3.8 m away horizontally, 0.2-2.4 m above the
+    base frame's origin; eyes nearer than 1.8 m look down from 1.8-2.5 m),
+    aimed at the workspace +-0.15 m. The training camera's pose is ``training.pose``.
+    """
+    if not isinstance(rng, np.random.Generator):
+        raise RenderError(f"rng must be a numpy Generator, got {type(rng).__name__}")
+    k = realsense_d435(width, height, training.pose)
+    u = rng.random()
+    if u < 0.5:
+        return "training", k
+    if u < 0.5 + 1.0 / 6.0:
+        eye0 = training.pose[:3, 3]
+        fwd = training.pose[:3, 2]
+        target0 = eye0 + fwd * (np.dot(WORKSPACE_TARGET - eye0, fwd))  # on the training axis near the workspace
+        eye = eye0 + rng.normal(0.0, 0.15, 3).clip(-0.3, 0.3)
+        target = target0 + rng.normal(0.0, 0.08, 3).clip(-0.16, 0.16)
+        return "jittered", realsense_d435(width, height, look_at(eye, target))
+    azimuth = rng.uniform(np.radians(-140.0), np.radians(60.0))
+    dist = rng.uniform(1.0, 3.8)
+    z = rng.uniform(1.8, 2.5) if dist < 1.8 else rng.uniform(0.2, 2.4)
+    eye = np.array([WORKSPACE_TARGET[0] + dist * np.cos(azimuth), WORKSPACE_TARGET[1] + dist * np.sin(azimuth), z])
+    eye[0] = max(eye[0], -1.3)  # in front of the back wall
+    target = WORKSPACE_TARGET + rng.uniform(-0.15, 0.15, 3)
+    return "other", realsense_d435(width, height, look_at(eye, target))

@@ -1,11 +1,12 @@
 """Validation hooks for ``trainer.wgan.fit``: are generated exemplars collision-free on held-out scenes?
 
 ``collision_validate_fn`` builds the ``validate_fn`` that ``fit`` calls once per
-epoch. It only needs, per validation world, an object with
+epoch. It only needs, per validation world (or, with ``key="state_group"``,
+per world and full robot state), an object with
 ``check(qs (M, 7) rad) -> (M,) bool`` (True = collision-free), such as
-``service.collision.CollisionChecker`` built on the true scene meshes. The
-uniform-random baseline is computed once, so every epoch's number can be read
-against it.
+``service.collision.CollisionChecker`` built on the true scene meshes at the
+robot's full state. The uniform-random baseline is computed once, so every
+epoch's number can be read against it.
 """
 
 from __future__ import annotations
@@ -28,17 +29,19 @@ def collision_validate_fn(
     n: int = 4,
     max_samples: int = 256,
     seed: int = 0,
+    key: str = "world",
 ) -> Callable[[Callable], dict[str, float]]:
     """validate_fn(gen_fn) -> {collision_free, collision_free_uniform}.
 
-    val_data: the shard arrays of the validation split (``y0``, ``world``);
-    checkers: world index -> checker for that world's true scene; joint_limits
+    val_data: the shard arrays of the validation split (``y0``, and ``key``);
+    checkers: value of ``val_data[key]`` (a world index, or a state group) ->
+    checker for that world's true scene (at that group's robot state); joint_limits
     (7, 2) rad. Each epoch: n proposals per sample (up to max_samples samples
     whose world has a checker), every row of every matrix checked;
     collision_free is the fraction of valid rows. collision_free_uniform is the
     same fraction for uniform random states (fixed across epochs).
     """
-    worlds = np.asarray(val_data["world"])
+    worlds = np.asarray(val_data[key])
     keep = np.flatnonzero(np.isin(worlds, list(checkers)))
     if len(keep) == 0:
         raise ValueError("no validation sample has a checker for its world")

@@ -54,6 +54,8 @@ PAPER_LR: Final = 4e-5
 DEFAULT_LR: Final = 1e-4
 DEFAULT_LR_CRITIC: Final = 4e-4
 DATA_KEYS: Final = ("y0", "exemplars", "start", "goal", "world", "path_length")
+# Loaded too when every shard has them (dataset format 2: the robot's full state and the frame's camera).
+OPTIONAL_KEYS: Final = ("left", "head_pan", "grippers", "state_group", "camera_kind", "camera_pose", "gt_connect")
 CHECKPOINT_RE: Final = re.compile(r"^checkpoint-(\d{4,})\.pt$")
 
 # generator_callable(y0 (B, 5, 32, 32), n, rng) -> (B, n, K, 7) matrices in [0, 1]
@@ -105,22 +107,26 @@ def load_shards(folder: str | os.PathLike) -> dict[str, np.ndarray]:
     """All ``shard-*.npz`` of a dataset folder, concatenated in shard order.
 
     Returns {y0 (N,5,32,32) f32, exemplars (N,K,7) f32, start/goal (N,7) f64 rad,
-    world (N,) i64, path_length (N,) f64}.
+    world (N,) i64, path_length (N,) f64}, plus the OPTIONAL_KEYS every shard holds.
     """
     folder = Path(folder)
     shards = sorted(folder.glob("shard-*.npz"))
     if not shards:
         raise DatasetError(f"no shard-*.npz in {folder.name}")
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in DATA_KEYS}
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in DATA_KEYS + OPTIONAL_KEYS}
     for s in shards:
         with np.load(s) as z:
             for k in DATA_KEYS:
                 if k not in z:
                     raise DatasetError(f"{s.name} lacks {k!r}")
                 parts[k].append(z[k])
+            for k in OPTIONAL_KEYS:
+                if k in z:
+                    parts[k].append(z[k])
     dtypes = {"y0": np.float32, "exemplars": np.float32, "start": np.float64, "goal": np.float64,
               "world": np.int64, "path_length": np.float64}
-    data = {k: np.concatenate(v).astype(dtypes[k], copy=False) for k, v in parts.items()}
+    data = {k: np.concatenate(v).astype(dtypes.get(k, v[0].dtype), copy=False) for k, v in parts.items()
+            if len(v) == len(shards)}
     check_data(data)
     return data
 

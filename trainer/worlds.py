@@ -21,6 +21,14 @@ cabinet) stands within reach, with up to ``max_boxes`` boxes on it.
 ``random_problems`` draws start/goal pairs that are collision-free in the
 world; ``straight_line_report`` says which have a blocked straight segment
 (the interesting ones).
+
+The whole robot (issue 9): ``random_robot_state`` draws the joints a plan
+does not move (left arm at untuck 1/3 of the time, else uniform within its
+limits and free of the robot's other bodies and the world; head pan uniform;
+each gripper at a uniform opening), and ``random_full_problems`` gives
+problems that carry such a state: start and goal are free for the right arm
+against the world *and* the rest of the robot posed at that state
+(``CollisionChecker(robot, scene, state=...)``), fingers included.
 """
 
 from __future__ import annotations
@@ -34,7 +42,7 @@ import fcl
 import numpy as np
 
 from service.collision import CollisionChecker
-from service.robot import Robot, load_robot
+from service.robot import ARM_BODIES, LEFT_ARM_REST, LEFT_GRIPPER, LEFT_JOINTS, RIGHT_GRIPPER, Robot, RobotState, load_robot
 from service.scene import Box, Capsule, Cylinder, MeshObstacle, Scene, SceneError, Sphere
 
 # The floor under Baxter's pedestal (base frame z, metres), shared with perception.
@@ -537,6 +545,131 @@ def random_problems(
             f"only {len(found)} of {need} collision-free states in {drawn} draws (world seed {world.seed})"
         )
     return [(found[2 * i], found[2 * i + 1]) for i in range(int(n))]
+
+
+# ----------------------------------------------------------------------------- the whole robot
+
+#: Share of problems whose left arm sits at untuck (Baxter's neutral pose, the service's default).
+LEFT_UNTUCK_PROBABILITY = 1.0 / 3.0
+_LEFT_BODIES = tuple(b.replace("right_", "left_") for b in ARM_BODIES[:7]) + ("l_gripper_l_finger", "l_gripper_r_finger")
+
+
+@functools.lru_cache(maxsize=4)
+def _bvh_of(robot: Robot) -> dict:
+    from service.collision import robot_geometry
+
+    return robot_geometry(robot).bvh
+
+
+def left_arm_free(robot: Robot, state: RobotState, world: "World | None" = None) -> bool:
+    """True if the left arm (7 links and both left fingers) at ``state`` touches neither the torso,
+    pedestal, head, its own non-adjacent bodies, the world's obstacles nor the floor.
+
+    The right arm is not looked at (each right-arm state is checked against this left arm later).
+    """
+    bvh = _bvh_of(robot)
+    poses = robot.body_poses(state)
+
+    def obj(name):
+        pose = poses[name]
+        return fcl.CollisionObject(bvh[robot.mesh_key(name, state)], fcl.Transform(pose[:3, :3], pose[:3, 3]))
+
+    left = {name: obj(name) for name in _LEFT_BODIES}
+    others = {name: obj(name) for name in ("torso", "pedestal", "head")}
+    req = fcl.CollisionRequest()
+    names = list(left)
+    for i, a in enumerate(names):
+        for b in list(others) + names[i + 1:]:
+            if robot.allowed(a, b) or {a, b} == {"l_gripper_l_finger", "l_gripper_r_finger"}:
+                continue  # (the two fingers of a gripper move apart together; their envelopes overlap)
+            if fcl.collide(left[a], others.get(b) or left[b], req, fcl.CollisionResult()) > 0:
+                return False
+    for name in _LEFT_BODIES:  # the floor
+        pose = poses[name]
+        verts = robot.body_meshes[robot.mesh_key(name, state)].vertices
+        if float((verts @ pose[2, :3] + pose[2, 3]).min()) < FLOOR_Z:
+            return False
+    if world is not None and world.obstacles:
+        manager, _ = Scene(world.obstacles).fcl_manager()
+        for ob in left.values():
+            data = fcl.CollisionData(request=req)
+            manager.collide(ob, data, fcl.defaultCollisionCallback)
+            if data.result.is_collision:
+                return False
+    return True
+
+
+def random_robot_state(robot: Robot, rng: np.random.Generator, world: "World | None" = None, *,
+                       max_tries: int = 500) -> RobotState:
+    """The joints a plan does not move, drawn at random (right arm at zeros: the planner's to set).
+
+    Left arm: untuck with probability LEFT_UNTUCK_PROBABILITY, else uniform
+    within its limits and free (:func:`left_arm_free`, against ``world`` too);
+    head pan uniform within its limits; both grippers at a uniform opening
+    (metres, 0 = closed). Raises WorldGenerationError when no free left arm is
+    found in ``max_tries`` draws.
+    """
+    if not isinstance(rng, np.random.Generator):
+        raise WorldError(f"rng must be a numpy Generator, got {type(rng).__name__}")
+    b = robot.joint_bounds
+    head = float(rng.uniform(*b["head_pan"]))
+    grippers = [float(rng.uniform(*b[j[0]])) for j in (RIGHT_GRIPPER, LEFT_GRIPPER)]
+    base = RobotState(arm=np.zeros(robot.dof), left=np.asarray(LEFT_ARM_REST, float), head_pan=head,
+                      right_gripper=grippers[0], left_gripper=grippers[1])
+    if rng.random() < LEFT_UNTUCK_PROBABILITY:
+        return base
+    lo = np.array([b[j][0] for j in LEFT_JOINTS])
+    hi = np.array([b[j][1] for j in LEFT_JOINTS])
+    for _ in range(max_tries):
+        state = RobotState(arm=base.arm, left=rng.uniform(lo, hi), head_pan=head, right_gripper=grippers[0],
+                           left_gripper=grippers[1])
+        if left_arm_free(robot, state, world):
+            return state
+    raise WorldGenerationError(f"no free left-arm pose in {max_tries} draws (world seed "
+                               f"{getattr(world, 'seed', None)})")
+
+
+@dataclass(frozen=True, eq=False)
+class Problem:
+    """One planning problem: start and goal (7,) right arm radians, the rest of the robot at ``state``
+    (``state.arm`` is the start)."""
+
+    start: np.ndarray
+    goal: np.ndarray
+    state: RobotState
+
+
+def random_full_problems(
+    world: World,
+    robot: Robot,
+    rng: np.random.Generator,
+    n: int,
+    *,
+    per_state: int = 5,
+    max_tries: int | None = None,
+) -> list[tuple[Problem, CollisionChecker]]:
+    """n problems with random full robot states, each state shared by ``per_state`` consecutive problems.
+
+    For each state (:func:`random_robot_state`), a checker
+    ``CollisionChecker(robot, world.to_scene(), state=state)`` draws the
+    start/goal pairs (:func:`random_problems`), so both are free against the
+    world and the whole robot at that state. (Sharing a state among a few
+    problems amortises the checker's ~0.4 s of scene set-up.) Returns
+    [(problem, its checker)]. Raises WorldError, WorldGenerationError.
+    """
+    if isinstance(per_state, bool) or not isinstance(per_state, (int, np.integer)) or per_state < 1:
+        raise WorldError(f"per_state must be a positive int, got {per_state!r}")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise WorldError(f"n must be a positive int, got {n!r}")
+    scene = world.to_scene()
+    out: list[tuple[Problem, CollisionChecker]] = []
+    while len(out) < n:
+        m = min(int(per_state), int(n) - len(out))
+        state = random_robot_state(robot, rng, world)
+        checker = CollisionChecker(robot, scene, state=state)
+        for start, goal in random_problems(world, robot, rng, m, max_tries=max_tries, checker=checker):
+            out.append((Problem(start, goal, state.with_arm(start)), checker))
+    return out
 
 
 @dataclass(frozen=True)
