@@ -7,6 +7,12 @@
     oracle       Algorithm 1 with ground-truth exemplars vs uniform RRT / RRT-Connect
     run          all of the above
 
+Reliability (not part of ``run``; they start their own local servers):
+
+    fuzz         schemathesis, every check, against the published OpenAPI (schema and deep passes)
+    load         overload at 1x, 2x, 4x measured capacity; clients that leave
+    faults       worker killed / hung, corrupt model, SIGTERM drain, timed
+
 Every script has ``--quick`` (a smoke-sized run), prints the machine it ran on
 and writes ``benchmarks/results/<name>[-quick].json`` and ``.md``.
 """

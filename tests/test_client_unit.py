@@ -24,9 +24,11 @@ from ganplan_client import (
     Client,
     GanplanError,
     JointState,
+    Limits,
     MoveItErrorCode,
     PlanRequest,
     PlanResponse,
+    Problem,
     ServerError,
     ServiceUnavailable,
     TransportError,
@@ -124,8 +126,10 @@ def test_depth_uint16_png16_round_trip():
     depth = np.random.default_rng(1).integers(0, 65536, size=(H, W), dtype=np.uint16)
     img = encode_depth(depth)
     assert img.encoding == "png16_mm"
-    back = np.asarray(Image.open(io.BytesIO(img.to_bytes())))
-    assert back.dtype == np.uint16 and np.array_equal(back, depth)
+    raw = img.to_bytes()
+    assert raw[24] == 16 and raw[25] == 0  # IHDR: 16-bit greyscale
+    back = np.asarray(Image.open(io.BytesIO(raw)))  # Pillow < 10.1 reads it as int32 ("I"), newer as "I;16"
+    assert np.array_equal(back.astype(np.int64), depth.astype(np.int64))
 
 
 @pytest.mark.parametrize(
@@ -469,3 +473,63 @@ def test_py_typed_shipped():
     from importlib.resources import files
 
     assert files("ganplan_client").joinpath("py.typed").is_file()
+
+
+# ------------------------------------------------------- request ids, limits, problem codes
+
+
+LIMITS = {"max_planning_time": 10.0, "request_timeout": 15.0, "body_timeout": 10.0, "max_body_bytes": 20971520,
+          "max_image_pixels": 2304000, "min_image_side": 32, "max_camera_side": 4096,
+          "installed_camera_size": [640, 480], "max_joints": 64, "max_joint_name_length": 64, "workers": 2,
+          "queue_size": 4, "capacity": 6, "planners": ["rrt", "rrtstar", "rrtconnect"],
+          "samplers": ["learned", "uniform"], "a_newer_field": 1}
+
+
+def test_request_id_and_scaling_factors_are_sent():
+    rec = Recorder(httpx.Response(200, json=success_body()), httpx.Response(200, json=success_body()))
+    rgb, depth = frame()
+    with client_with(rec) as client:
+        client.plan(rgb, depth, START, GOAL, request_id="cell-7:pick.42", max_velocity_scaling_factor=0.2,
+                    max_acceleration_scaling_factor=0.1)
+        client.plan(rgb, depth, START, GOAL)
+        with pytest.raises(ValueError, match="request_id"):
+            client.plan(rgb, depth, START, GOAL, request_id="has spaces")
+        with pytest.raises(ValueError, match="request_id"):
+            client.plan_request(build_plan_request(rgb, depth, START, GOAL), request_id="x" * 129)
+        with pytest.raises(ValidationError):
+            client.plan(rgb, depth, START, GOAL, max_velocity_scaling_factor=0.0)
+    first, second = rec.requests
+    assert first.headers["x-request-id"] == "cell-7:pick.42" and "x-request-id" not in second.headers
+    body = json.loads(first.content)
+    assert body["max_velocity_scaling_factor"] == 0.2 and body["max_acceleration_scaling_factor"] == 0.1
+    assert json.loads(second.content)["max_velocity_scaling_factor"] == 0.5
+    assert len(rec.requests) == 2  # nothing was sent for the refused arguments
+
+
+@pytest.mark.anyio
+async def test_async_request_id_and_limits():
+    rec = Recorder(httpx.Response(200, json=success_body()), httpx.Response(200, json=LIMITS))
+    rgb, depth = frame()
+    async with AsyncClient("http://planner.test", transport=httpx.MockTransport(rec)) as client:
+        await client.plan(rgb, depth, START, GOAL, request_id="async-1")
+        limits = await client.limits()
+    assert rec.requests[0].headers["x-request-id"] == "async-1"
+    assert rec.requests[1].url.path == "/v1/limits"
+    assert limits.max_planning_time == 10.0 and limits.capacity == 6 and limits.installed_camera_size == [640, 480]
+
+
+def test_limits_and_problem_code():
+    rec = Recorder(httpx.Response(200, json=LIMITS),
+                   problem(422, "No camera for this frame", code="no_camera", detail="set GANPLAN_CAMERA"),
+                   problem(408, "Request body not received in time", code="body_timeout"))
+    rgb, depth = frame()
+    with client_with(rec) as client:
+        limits = client.limits()
+        assert isinstance(limits, Limits) and limits.body_timeout == 10.0
+        with pytest.raises(BadRequest) as info:
+            client.plan(rgb, depth, START, GOAL)
+        assert info.value.code == "no_camera" and info.value.problem.code == "no_camera"
+        with pytest.raises(BadRequest) as info:
+            client.plan(rgb, depth, START, GOAL)
+        assert info.value.status == 408 and info.value.code == "body_timeout"
+    assert Problem(title="t", status=500).code is None

@@ -351,5 +351,9 @@ def test_memory_stays_bounded_after_every_hostile_class(hostile, http):
         assert_problem(http.post("/v1/plan", content=near_cap, headers={"content-type": "application/json"}), 422,
                        "validation_error")
     peak = vm_hwm_mib(hostile.pid)
+    workers = [vm_hwm_mib(p) for p in hostile.worker_pids()]
+    print(f"peak RSS after the hostile classes: HTTP process {peak:.0f} MiB, worker(s) "
+          f"{', '.join(f'{w:.0f}' for w in workers)} MiB")
     assert peak < 500, f"HTTP process peak RSS {peak:.0f} MiB"
+    assert all(w < 1500 for w in workers), workers
     good_plan_works(http)
