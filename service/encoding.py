@@ -265,13 +265,22 @@ def beta_hat(t: int | np.ndarray) -> np.ndarray:
     return cum[t - 1]
 
 
-def diffuse(y0: np.ndarray, beta_hat_t: float | np.ndarray, eps: np.ndarray) -> np.ndarray:
+def diffuse(y0: np.ndarray, beta_hat_t: float | np.ndarray, eps: np.ndarray, *,
+            clean_condition: bool = False) -> np.ndarray:
     """One forward-diffusion step y_t = sqrt(b) y0 + sqrt(1 - b) eps (Algorithm 1, line 3).
 
     y0: (..., 5, 32, 32); beta_hat_t: scalar or broadcastable (..., 1, 1, 1); eps like y0.
+    clean_condition: keep channel 4 (start, goal, positional encoding) as it is in y0 and
+    diffuse the image channels only (not in the paper; a model card says so in its
+    hyper-parameters as ``clean_condition``). At the paper's setting the noise on the 14
+    condition cells alone moves a straight start-goal line by ~0.24 (mean row distance in
+    scaled joint space at t = 25), twice the ground truth's own distance from that line.
     """
     b = np.asarray(beta_hat_t, dtype=np.float32)
-    return (np.sqrt(b) * y0 + np.sqrt(1.0 - b) * eps).astype(np.float32)
+    y_t = (np.sqrt(b) * y0 + np.sqrt(1.0 - b) * eps).astype(np.float32)
+    if clean_condition:
+        y_t[..., 4, :, :] = np.asarray(y0, dtype=np.float32)[..., 4, :, :]
+    return y_t
 
 
 def exemplars_to_matrix(exemplars: np.ndarray, k: int, joint_limits: np.ndarray) -> np.ndarray:

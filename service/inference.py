@@ -333,7 +333,8 @@ class Generator:
 
         y0: (5, 32, 32) float in [0, 1] from ``encoding.encode_rgbd``; n: 1..MAX_PROPOSALS;
         rng: draws eps ~ N(0, I) per proposal, y_t = diffuse(y0, card.beta_hat_t, eps),
-        all n in one batch. Returns (n, K, 7) float32 in [0, 1] (scaled joints).
+        all n in one batch (the condition channel kept exact when the card's
+        hyper-parameters say ``clean_condition``). Returns (n, K, 7) float32 in [0, 1] (scaled joints).
         """
         y0 = self._check_y0(y0)
         if isinstance(n, bool) or not isinstance(n, numbers.Integral) or not 1 <= n <= MAX_PROPOSALS:
@@ -341,7 +342,8 @@ class Generator:
         if not isinstance(rng, np.random.Generator):
             raise InferenceInputError("rng must be a numpy.random.Generator")
         eps = rng.standard_normal((int(n), *INPUT_SHAPE), dtype=np.float32)
-        y_t = encoding.diffuse(y0[None], self.card.beta_hat_t, eps)
+        clean = bool(self.card.hyperparameters.get("clean_condition", False))  # trained so (beyond the paper)
+        y_t = encoding.diffuse(y0[None], self.card.beta_hat_t, eps, clean_condition=clean)
         out = self.run(y_t)
         if not np.all(np.isfinite(out)):
             raise InferenceError("model produced non-finite exemplars")

@@ -227,6 +227,24 @@ def test_propose_uses_the_encoding_diffusion(gen, y0):
     np.testing.assert_allclose(gen.propose(y0, n, np.random.default_rng(5)), expected, rtol=0, atol=1e-6)
 
 
+def test_a_clean_condition_card_diffuses_the_image_channels_only(tmp_path, y0):
+    """A card whose hyper-parameters say clean_condition: the model sees channel 4 exactly as encoded."""
+    card = make_card(hyperparameters={"lr": 2e-4, "clean_condition": True})
+    path = tmp_path / "clean.onnx"
+    onnx.save(linear_model(card), str(path))
+    g = Generator(path, joint_names=JOINTS, joint_limits=LIMITS)
+    seen = []
+    run = g.run
+    g.run = lambda y_t: (seen.append(np.array(y_t)), run(y_t))[1]
+    g.propose(y0, 3, np.random.default_rng(5))
+    y_t = seen[0]
+    np.testing.assert_array_equal(y_t[:, 4], np.broadcast_to(y0[4], y_t[:, 4].shape))
+    assert np.abs(y_t[:, :4] - np.sqrt(g.card.beta_hat_t) * y0[None, :4]).max() > 0.1  # images still diffused
+    eps = np.random.default_rng(5).standard_normal((3, 5, 32, 32), dtype=np.float32)
+    np.testing.assert_allclose(y_t, encoding.diffuse(y0[None], g.card.beta_hat_t, eps, clean_condition=True))
+    assert not np.allclose(y_t[:, 4], encoding.diffuse(y0[None], g.card.beta_hat_t, eps)[:, 4])
+
+
 def test_exemplars_are_radians_within_limits(gen, y0):
     q = gen.exemplars(y0, 5, np.random.default_rng(1))
     assert q.shape == (5, K, 7)

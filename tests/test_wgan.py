@@ -249,3 +249,21 @@ def test_warm_start_records_the_zero_step_baseline_and_moves_the_generator(tmp_p
         before = (g0(y) - real).abs().mean().item()
         after = (res.generator(y) - real).abs().mean().item()
     assert after < before
+
+
+def test_clean_condition_keeps_start_and_goal_exact_in_training_and_on_the_card(data):
+    from service.robot import load_robot
+    from trainer.export import build_card
+    from trainer.wgan import diffuse_batch
+
+    y0 = data["y0"][:4]
+    noisy = diffuse_batch(y0, 50, np.random.default_rng(0))
+    clean = diffuse_batch(y0, 50, np.random.default_rng(0), clean_condition=True)
+    np.testing.assert_array_equal(clean[:, 4], y0[:, 4])
+    np.testing.assert_array_equal(clean[:, :4], noisy[:, :4])
+    assert np.abs(noisy[:, 4] - y0[:, 4]).max() > 0.1
+    robot = load_robot()
+    card = build_card("x", "0", robot.joint_names, robot.joint_limits, WGANConfig(clean_condition=True))
+    assert card.hyperparameters["clean_condition"] is True
+    assert build_card("x", "0", robot.joint_names, robot.joint_limits, WGANConfig()).hyperparameters[
+        "clean_condition"] is False

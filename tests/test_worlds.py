@@ -214,3 +214,23 @@ def test_full_problems_are_free_for_the_whole_robot_at_their_state(robot, world_
         assert c.state.same_fixed_joints(p.state)
     with pytest.raises(WorldError):
         random_full_problems(world_with_table, robot, np.random.default_rng(2), 2, per_state=0)
+
+
+def test_a_state_that_leaves_the_right_arm_no_room_is_replaced(robot, world_with_table, monkeypatch):
+    import trainer.worlds as W
+
+    calls = []
+    real = W.random_problems
+
+    def flaky(*a, **kw):
+        calls.append(1)
+        if len(calls) == 1:
+            raise WorldGenerationError("only 0 of 4 collision-free states")
+        return real(*a, **kw)
+
+    monkeypatch.setattr(W, "random_problems", flaky)
+    problems = W.random_full_problems(world_with_table, robot, np.random.default_rng(4), 2, per_state=2)
+    assert len(problems) == 2 and len(calls) == 2
+    monkeypatch.setattr(W, "random_problems", lambda *a, **kw: (_ for _ in ()).throw(WorldGenerationError("none")))
+    with pytest.raises(WorldGenerationError):
+        W.random_full_problems(world_with_table, robot, np.random.default_rng(4), 2, per_state=2)

@@ -51,6 +51,8 @@ def _add_fit_args(p: argparse.ArgumentParser, run_flag: str = "--out") -> None:
     p.add_argument("--max-samples", type=int, default=None, help="train on at most this many samples")
     p.add_argument("--threads", type=int, default=2, help="torch threads (default: %(default)s)")
     p.add_argument("--train-seed", type=int, default=0, help="training seed (default: %(default)s)")
+    p.add_argument("--clean-condition", action="store_true",
+                   help="diffuse the image channels only; start/goal stay exact (beyond the paper)")
 
 
 def cmd_dataset(args) -> int:
@@ -104,7 +106,7 @@ def run_fit(data_dir: str, run: str, args, progress: bool = True):
 
     train, val = load_split(data_dir, args.val_worlds, args.train_seed, args.max_samples)
     kw = dict(epochs=args.epochs, batch_size=args.batch_size, seed=args.train_seed, threads=args.threads,
-              pretrain_steps=args.pretrain_steps)
+              pretrain_steps=args.pretrain_steps, clean_condition=args.clean_condition)
     if args.lr is not None:
         kw["lr"] = args.lr
     if args.aux_l1 is not None:

@@ -383,6 +383,9 @@ class WGANConfig:
     # so on two CPU cores the adversarial loop alone moves the generator very little.
     pretrain_steps: int = 0  # ganplan-train fit uses 1000
     pretrain_lr: float = 1e-3
+    # Beyond the paper: diffuse the image channels only, the condition channel (start, goal) stays
+    # exact (encoding.diffuse(clean_condition=True)); the card's hyper-parameters tell the service.
+    clean_condition: bool = False
 
     def __post_init__(self) -> None:
         self.betas = tuple(float(b) for b in self.betas)  # type: ignore[assignment]
@@ -428,12 +431,13 @@ def make_optimizers(g: nn.Module, d: nn.Module, config: WGANConfig) -> tuple[tor
             torch.optim.Adam(d.parameters(), lr=lr_d, betas=config.betas))
 
 
-def diffuse_batch(y0: np.ndarray, t: np.ndarray | int, rng: np.random.Generator) -> np.ndarray:
+def diffuse_batch(y0: np.ndarray, t: np.ndarray | int, rng: np.random.Generator,
+                  clean_condition: bool = False) -> np.ndarray:
     """y_t for a batch through ``encoding.diffuse`` (the serving code path). y0: (N, 5, 32, 32); t: (N,) or int."""
     t = np.broadcast_to(np.asarray(t), (y0.shape[0],))
     b = encoding.beta_hat(t).reshape(-1, 1, 1, 1)
     eps = rng.standard_normal(y0.shape, dtype=np.float32)
-    return encoding.diffuse(y0, b, eps)
+    return encoding.diffuse(y0, b, eps, clean_condition=clean_condition)
 
 
 class Trainer:
@@ -448,7 +452,7 @@ class Trainer:
     def _batch(self, y0: np.ndarray, rng: np.random.Generator):
         c = self.config
         t = rng.integers(c.t_min, c.t_max + 1, size=y0.shape[0])
-        y_t = torch.from_numpy(diffuse_batch(y0, t, rng))
+        y_t = torch.from_numpy(diffuse_batch(y0, t, rng, c.clean_condition))
         cond = torch.from_numpy(np.ascontiguousarray(y0)) if c.critic_condition == "y0" else y_t
         return y_t, cond
 
@@ -499,7 +503,7 @@ class Trainer:
 # --------------------------------------------------------------------------- validation
 
 
-def make_callable(generator: nn.Module, t: int, batch: int = 1024) -> GeneratorCallable:
+def make_callable(generator: nn.Module, t: int, batch: int = 1024, clean_condition: bool = False) -> GeneratorCallable:
     """Wrap a torch generator like the service does: (y0 (B,5,32,32), n, rng) -> (B, n, K, 7) in [0, 1]."""
     b = float(encoding.beta_hat(t))
 
@@ -507,7 +511,7 @@ def make_callable(generator: nn.Module, t: int, batch: int = 1024) -> GeneratorC
         y0 = np.asarray(y0, dtype=np.float32)
         big = np.repeat(y0, n, axis=0)
         eps = rng.standard_normal(big.shape, dtype=np.float32)
-        y_t = encoding.diffuse(big, b, eps)
+        y_t = encoding.diffuse(big, b, eps, clean_condition=clean_condition)
         was_training = generator.training
         generator.eval()
         with torch.no_grad():
@@ -615,7 +619,7 @@ def plot_history(history: list[dict[str, float]], path: str | os.PathLike) -> No
 
 def _validate(g: nn.Module, config: WGANConfig, val_data: dict[str, np.ndarray], validate_fn) -> dict[str, float]:
     """Validation metrics at the inference diffusion step, plus ``validate_fn``'s (keys prefixed ``val_``)."""
-    gen_fn = make_callable(g, config.inference_t)
+    gen_fn = make_callable(g, config.inference_t, clean_condition=config.clean_condition)
     row = validation_metrics(gen_fn, val_data, config.val_proposals, np.random.default_rng([config.seed, 7919]),
                              config.val_max_samples)
     if validate_fn is not None:
@@ -643,7 +647,7 @@ def pretrain_supervised(generator: nn.Module, train_data: dict[str, np.ndarray],
     for _ in tqdm(range(config.pretrain_steps), desc="warm start", disable=not progress, leave=False):
         idx = rng.integers(0, n, bs)
         t = rng.integers(config.t_min, config.t_max + 1, bs)
-        y_t = torch.from_numpy(diffuse_batch(train_data["y0"][idx], t, rng))
+        y_t = torch.from_numpy(diffuse_batch(train_data["y0"][idx], t, rng, config.clean_condition))
         real = torch.from_numpy(np.asarray(train_data["exemplars"][idx], np.float32))
         loss = (generator(y_t) - real).abs().mean()
         opt.zero_grad()

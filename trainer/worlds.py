@@ -654,7 +654,9 @@ def random_full_problems(
     ``CollisionChecker(robot, world.to_scene(), state=state)`` draws the
     start/goal pairs (:func:`random_problems`), so both are free against the
     world and the whole robot at that state. (Sharing a state among a few
-    problems amortises the checker's ~0.4 s of scene set-up.) Returns
+    problems amortises the checker's ~0.4 s of scene set-up.) A state that
+    leaves too few free right-arm states (a left arm reaching over the right
+    shoulder) is replaced by another, up to 20 times. Returns
     [(problem, its checker)]. Raises WorldError, WorldGenerationError.
     """
     if isinstance(per_state, bool) or not isinstance(per_state, (int, np.integer)) or per_state < 1:
@@ -663,11 +665,20 @@ def random_full_problems(
         raise WorldError(f"n must be a positive int, got {n!r}")
     scene = world.to_scene()
     out: list[tuple[Problem, CollisionChecker]] = []
+    refused = 0
     while len(out) < n:
         m = min(int(per_state), int(n) - len(out))
         state = random_robot_state(robot, rng, world)
         checker = CollisionChecker(robot, scene, state=state)
-        for start, goal in random_problems(world, robot, rng, m, max_tries=max_tries, checker=checker):
+        try:
+            pairs = random_problems(world, robot, rng, m, max_tries=max_tries, checker=checker)
+        except WorldGenerationError:
+            # e.g. a left arm reaching over the right shoulder leaves the right arm no free state: another state
+            refused += 1
+            if refused > 20:
+                raise
+            continue
+        for start, goal in pairs:
             out.append((Problem(start, goal, state.with_arm(start)), checker))
     return out
 
