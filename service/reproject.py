@@ -23,8 +23,15 @@ and brings its colour. A sample stands for the pixel at its position, no
 averaging, so depth keeps sharp edges. Pixel (u, v) is read at its centre
 (u + 0.5, v + 0.5), as ``trainer.render`` and ``service.selfmask`` do.
 
-Pure functions over arrays; the kernel is numba (compiled once, cached on
-disk). Cost on this project's machine: ~1 ms for 640 x 480 into 64 x 64.
+Where a surface the canonical camera would see in front of a cell's point
+was hidden from the real camera (it lies up to ``OBJECT_DEPTH`` behind a
+surface that camera saw), the cell is a hole too, instead of showing what
+lies behind it (``carve_unseen``; a person seen from the side would otherwise
+let the canonical view look through their chest at the robot behind).
+
+Pure functions over arrays; the kernels are numba (compiled once, cached on
+disk). Cost on this project's machine (one core, 640 x 480 into 64 x 64):
+~0.5 ms from the training pose, ~1.7 ms from another mount (the carving).
 """
 
 from __future__ import annotations
@@ -44,7 +51,7 @@ MAX_SPLAT: Final = 3
 #: Points nearer than this to the target's optical centre (metres, along its axis) are dropped.
 NEAR: Final = 0.05
 #: Step (metres) along the target's rays when looking for space the source camera did not see.
-RAY_STEP: Final = 0.03
+RAY_STEP: Final = 0.05
 #: A point counts as hidden from the source when it lies beyond the seen surface by more than
 #: a + b z^2 metres (z the seen depth): 3 sigma of a RealSense-like sensor's noise plus 2 cm.
 SHADOW_MARGIN: Final = (0.02, 0.0066)
@@ -122,20 +129,37 @@ def _splat(depth, rgb, su, sv, m, fxs, fys, cxs, cys, fxt, fyt, cxt, cyt, near, 
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _carve_unseen(depth, mi, fxs, fys, cxs, cys, fxt, fyt, cxt, cyt, step, margin0, margin2, thickness, near, zbuf):
+def _clip(lo, hi, a, b):
+    """Narrow [lo, hi] to the s with a + b s >= 0."""
+    if abs(b) < 1e-12:
+        return (lo, hi) if a >= 0.0 else (1.0, 0.0)
+    r = -a / b
+    if b > 0.0:
+        return (max(lo, r), hi)
+    return (lo, min(hi, r))
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _carve_unseen(depth, mi, fxs, fys, cxs, cys, fxt, fyt, cxt, cyt, step, margin0, margin2, thickness, near, zfar,
+                  zbuf):
     """Holes where the target's ray to its cell's point crosses space the source camera did not see.
 
     For every filled cell, points every ``step`` metres along the target ray in
     front of the cell's point are looked up in the source depth image (mi:
-    target optical frame -> source's, 3 x 4); a point farther from the source
-    than the surface it saw there (by more than margin0 + margin2 z^2) lies in
-    that surface's shadow, so something the target would see might hide there:
-    the cell becomes a hole (zbuf 0). Points outside the source's view or on
-    pixels without a reading are no evidence either way.
+    target optical frame -> source's, 3 x 4); a point beyond the surface the
+    source saw there (by more than margin0 + margin2 z^2, and less than
+    ``thickness``) may be inside that surface's object, which the target
+    would see in front of the cell's point: the cell becomes a hole (zbuf 0).
+    Farther behind a surface is taken as free, as perception does (objects
+    are at most ``thickness`` deep); points outside the source's view or on
+    pixels without a reading are no evidence either way, so only the part of
+    the ray inside the source's view frustum (near .. zfar) is marched.
     """
     h_s, w_s = depth.shape
     h_t, w_t = zbuf.shape
     ox, oy, oz = mi[0, 3], mi[1, 3], mi[2, 3]
+    left, right = cxs / fxs, (w_s - cxs) / fxs
+    top, bottom = cys / fys, (h_s - cys) / fys
     for b in range(h_t):
         for a in range(w_t):
             Z = zbuf[b, a]
@@ -143,30 +167,34 @@ def _carve_unseen(depth, mi, fxs, fys, cxs, cys, fxt, fyt, cxt, cyt, step, margi
                 continue
             xt = (a + 0.5 - cxt) / fxt * Z
             yt = (b + 0.5 - cyt) / fyt * Z
-            px = mi[0, 0] * xt + mi[0, 1] * yt + mi[0, 2] * Z + ox
-            py = mi[1, 0] * xt + mi[1, 1] * yt + mi[1, 2] * Z + oy
-            pz = mi[2, 0] * xt + mi[2, 1] * yt + mi[2, 2] * Z + oz
+            dx = mi[0, 0] * xt + mi[0, 1] * yt + mi[0, 2] * Z
+            dy = mi[1, 0] * xt + mi[1, 1] * yt + mi[1, 2] * Z
+            dz = mi[2, 0] * xt + mi[2, 1] * yt + mi[2, 2] * Z
             length = math.sqrt(xt * xt + yt * yt + Z * Z)
             n = int(length / step)
-            stop = 1.0 - (margin0 + margin2 * Z * Z) / length  # stay clear of the cell's own surface
-            for k in range(1, n):
+            lo, hi = 0.0, 1.0 - (margin0 + margin2 * Z * Z) / length  # stay clear of the cell's own surface
+            # q(s) = o + s d must lie inside the source's frustum: 6 half-spaces, each linear in s
+            lo, hi = _clip(lo, hi, oz - near, dz)
+            lo, hi = _clip(lo, hi, zfar - oz, -dz)
+            lo, hi = _clip(lo, hi, ox + left * oz, dx + left * dz)
+            lo, hi = _clip(lo, hi, right * oz - ox, right * dz - dx)
+            lo, hi = _clip(lo, hi, oy + top * oz, dy + top * dz)
+            lo, hi = _clip(lo, hi, bottom * oz - oy, bottom * dz - dy)
+            if hi <= lo or n < 2:
+                continue
+            for k in range(max(1, int(math.ceil(lo * n))), min(n - 1, int(hi * n)) + 1):
                 s = k / n
-                if s > stop:
-                    break
-                qz = oz + s * (pz - oz)
+                qz = oz + s * dz
                 if qz < near:
                     continue
-                qx = ox + s * (px - ox)
-                qy = oy + s * (py - oy)
-                u = int(math.floor(fxs * qx / qz + cxs))
-                v = int(math.floor(fys * qy / qz + cys))
+                u = int(math.floor(fxs * (ox + s * dx) / qz + cxs))
+                v = int(math.floor(fys * (oy + s * dy) / qz + cys))
                 if u < 0 or v < 0 or u >= w_s or v >= h_s:
                     continue
                 d = depth[v, u]
                 if d > 0.0 and d + margin0 + margin2 * d * d < qz < d + thickness:
                     zbuf[b, a] = 0.0
                     break
-
 
 def reproject(
     rgb: np.ndarray,
@@ -216,7 +244,14 @@ def reproject(
     zbuf[~np.isfinite(zbuf)] = 0.0
     if carve_unseen and not np.array_equal(camera.pose, target.pose):
         mi = np.ascontiguousarray((np.linalg.inv(camera.pose) @ target.pose)[:3])
-        _carve_unseen(np.ascontiguousarray(depth, dtype=np.float32), mi, ks[0, 0], ks[1, 1], ks[0, 2], ks[1, 2],
-                      kt[0, 0], kt[1, 1], kt[0, 2], kt[1, 2], RAY_STEP, SHADOW_MARGIN[0], SHADOW_MARGIN[1], OBJECT_DEPTH, NEAR, zbuf)
+        # looked up on the sampled grid (every su-th column, sv-th row): small enough to stay in cache
+        d32 = np.ascontiguousarray(depth[sv // 2::sv, su // 2::su], dtype=np.float32)
+        seen = d32[np.isfinite(d32) & (d32 > 0)]
+        if seen.size:
+            zfar = float(seen.max()) + OBJECT_DEPTH
+            fx, fy = ks[0, 0] / su, ks[1, 1] / sv
+            cx, cy = (ks[0, 2] - su // 2 - 0.5) / su + 0.5, (ks[1, 2] - sv // 2 - 0.5) / sv + 0.5
+            _carve_unseen(d32, mi, fx, fy, cx, cy, kt[0, 0], kt[1, 1], kt[0, 2], kt[1, 2],
+                          RAY_STEP, SHADOW_MARGIN[0], SHADOW_MARGIN[1], OBJECT_DEPTH, NEAR, zfar, zbuf)
     cbuf[zbuf == 0.0] = 0.0
     return cbuf, zbuf
