@@ -80,6 +80,7 @@ class Problem:
     camera: dict | None = None  # as on the wire (validated); frames always get one (see resolve_camera)
     camera_source: str | None = None  # where the camera came from: "the problem file", "--camera ...", ...
     names: dict = field(default_factory=dict)  # start/goal joint names as given (None = robot order)
+    state: Any = None  # service.robot.RobotState at the start: left arm, head, grippers for collision
 
     @property
     def kind(self) -> str:
@@ -160,7 +161,7 @@ def parse_primitive(d: Any, where: str):
         raise ProblemError(f"{where}: {exc}") from None
 
 
-def _joint_state(value: Any, where: str, robot) -> tuple[np.ndarray, list | None]:
+def _joint_state(value: Any, where: str, robot) -> tuple[Any, list | None]:
     from .robot import InvalidRobotState
 
     names = None
@@ -177,9 +178,22 @@ def _joint_state(value: Any, where: str, robot) -> tuple[np.ndarray, list | None
         raise ProblemError(f"{where} must be a list of {robot.dof} joint positions (rad)")
     q = [_number(v, f"{where}[{i}]") for i, v in enumerate(value)]
     try:
-        return robot.validate(q, names=names, what=where), names
+        # any of Baxter's movable joints by name (the right arm's 7 required), as on the wire
+        return robot.parse_state(names, q, what=where), names
     except InvalidRobotState as exc:  # JointLimitError included
         raise ProblemError(str(exc)) from None
+
+
+def _wire_state(state):
+    """A RobotState as a named wire JointState (grippers only when given)."""
+    from ganplan_client import models as wire
+
+    values = state.joint_dict()
+    return wire.JointState(name=list(values), position=list(values.values()))
+
+
+def _positions(value: Any) -> list:
+    return list(value["position"] if isinstance(value, dict) else value)
 
 
 def _read_bytes(base: Path, rel: Any, where: str) -> tuple[Path, bytes]:
@@ -281,8 +295,20 @@ def load_problem(path: Path, robot) -> Problem:
     if has_scene == has_frame:
         raise ProblemError("give either 'scene' (a list of primitives) or 'frame' (RGB-D image files), "
                            + ("not both" if has_scene else "neither is present"))
-    start, start_names = _joint_state(d["start"], "start", robot)
-    goal, goal_names = _joint_state(d["goal"], "goal", robot)
+    start_state, start_names = _joint_state(d["start"], "start", robot)
+    goal_state, goal_names = _joint_state(d["goal"], "goal", robot)
+    try:  # only the right arm moves: the goal's other joints must equal the start's (as over HTTP)
+        from ganplan_client import models as wire
+
+        from .pipeline import parse_states
+        from .robot import InvalidRobotState
+
+        as_wire = [wire.JointState(name=n, position=list(v)) if n is not None else wire.JointState(position=list(v))
+                   for n, v in ((start_names, _positions(d["start"])), (goal_names, _positions(d["goal"])))]
+        start_state, goal_state = parse_states(robot, *as_wire)
+    except InvalidRobotState as exc:
+        raise ProblemError(str(exc)) from None
+    start, goal = start_state.arm, goal_state.arm
     settings = {}
     for key, choices in (("planner", PLANNERS), ("sampler", SAMPLERS)):
         value = d.get(key, DEFAULTS[key])
@@ -298,7 +324,7 @@ def load_problem(path: Path, robot) -> Problem:
             raise ProblemError(f"{key} must be true or false")
     problem = Problem(path=Path(path), start=start, goal=goal, seed=seed,
                       simplify=d.get("simplify", True), time_parameterization=d.get("time_parameterization", True),
-                      names={"start": start_names, "goal": goal_names}, **settings)
+                      names={"start": start_names, "goal": goal_names}, state=start_state, **settings)
     base = Path(path).resolve().parent
     if has_scene:
         if not isinstance(d["scene"], list):
@@ -374,8 +400,8 @@ def _run_frame(problem: Problem, args: argparse.Namespace):
 
     pipeline = _load_pipeline(args)
     request = wire.PlanRequest(
-        start_state=wire.JointState(position=problem.start.tolist()),
-        goal_state=wire.JointState(position=problem.goal.tolist()),
+        start_state=_wire_state(problem.state),
+        goal_state=_wire_state(problem.state.with_arm(problem.goal)),
         rgb=_placeholder_image("png"),
         depth=_placeholder_image("npy_f32_m"),
         camera=problem.camera,
@@ -465,7 +491,7 @@ def _run_scene(problem: Problem, args: argparse.Namespace, robot):
         exemplars = gen.exemplars(y0, args.proposals, rng)
         timings["inference"] = time.perf_counter() - t
     t = time.perf_counter()
-    checker = CollisionChecker(robot, problem.scene)
+    checker = CollisionChecker(robot, problem.scene, state=problem.state)
     # Load the compiled collision kernel now, not inside the planning budget (as Pipeline.warm_up does).
     checker.check(np.stack([problem.start, problem.goal]))
     checker.motion_valid(problem.start, problem.start + 0.01 * (problem.goal - problem.start), 0.01)

@@ -34,13 +34,15 @@ _log = get_logger("app")
 def load_card(settings: Settings) -> ModelCard:
     """The served model's card, checked against the robot. Raises ModelLoadError / ModelMismatch."""
     from service.inference import check_card, read_card
-    from service.robot import load_robot
+    from service.robot import ALL_JOINTS, load_robot
 
     path = settings.resolved_model_path()
     card = read_card(path)
     robot = load_robot()
     check_card(card, robot.joint_names, robot.joint_limits)
-    return ModelCard.model_validate(card.to_dict())
+    # plus what a JointState may name and what absent joints are taken to be
+    return ModelCard.model_validate({**card.to_dict(), "movable_joints": list(ALL_JOINTS),
+                                     "default_joint_state": robot.default_state_dict()})
 
 
 def with_installed_camera(card: ModelCard, settings: Settings) -> ModelCard:
