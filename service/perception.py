@@ -1,34 +1,99 @@
 """RGB-D frame + camera -> point cloud -> self-filter -> conservative voxel occupancy.
 
-Steps (all numpy, one frame):
+Steps (numpy and two numba kernels, one frame):
 1. depth (REP 118: uint16 millimetres or float32 metres, 0/NaN = no reading)
    -> points in the base frame, readings outside [min_range, max_range] dropped;
-2. crop to the arm's workspace, bin into voxels (``voxel_size``);
-3. self-filter: points within a noise-aware margin of the robot's own surface
-   (arm at the start state, torso, head, left arm) are removed: depth noise
-   grows with z^2 (sigma ~ 2 cm at 3 m), so the margin does too;
+2. crop to the arm's workspace, bin into voxels (``voxel_size``); readings
+   within the noise band of the known floor are floor, not voxels;
+3. self-filter (``self_filter="image"``, the default): the whole robot (every
+   body at the request's start state) is rendered into the request's camera
+   (``service.selfmask``, a z-buffer with the same pixel centres as the
+   back-projection here). A reading is "robot" and dropped only when its pixel
+   lies inside the rendered silhouette dilated by ``image_filter_dilate_px``
+   (mesh and calibration error) AND its depth lies within the band
+   [z_min - m, z_max + m], z_min the nearest and z_max the farthest rendered
+   robot surface in that window (a reading between them can be the robot
+   seen through a gap between its covers), m = image_filter_base + the render
+   mesh's error + self_filter_sigmas * sigma(z), sigma(z) = depth_noise_coeff
+   * z^2. Consequences, by design:
+   * a pixel outside the (dilated) silhouette is never dropped: a person 2 cm
+     beside the arm stays an obstacle (if the start touches it, the start is
+     in collision, which is the true answer);
+   * inside the silhouette, a reading clearly IN FRONT of the robot (z <
+     z_min - m) is something between the camera and the robot: an obstacle;
+   * inside the silhouette, a reading clearly BEHIND the robot's farthest
+     rendered surface (z > z_max + m) cannot happen if the model and
+     calibration are right (the robot occludes it); it is kept as an obstacle
+     too, the conservative reading of a contradiction.
+   The old 3-D filter (``self_filter="radius"``: drop points within
+   self_filter_base + self_filter_sigmas * sigma(z) of the robot's surface)
+   is kept as a fallback only: at 2.6 m its 6.7 cm margin deletes a forearm
+   next to the elbow;
 4. voxels seen by fewer than ``min_points`` points are dropped (speckle);
 5. occlusion: one depth frame hides the back of every obstacle, so each
    occupied voxel is extended away from the camera by ``shadow_depth``; for
    person-sized clusters (taller than ``tall_cluster_height``) by the longer
    ``tall_shadow_depth`` (a body-shaped prior: a person is ~0.3 m deep and may
-   hold arms out behind what the camera sees).
+   hold arms out behind what the camera sees);
+6. unknown space behind the robot (image filter, ``robot_shadow``): the robot
+   hides what is behind it just as an obstacle does, and the same shadow rule
+   applies there (``shadow_depth`` along the camera ray, every voxel the ray
+   passes through), starting from the rendered robot surface (exact, never a
+   noisy reading):
+   * behind the bodies that stay put during a plan (torso, pedestal, head, the
+     left arm), everywhere they are in view, from their own surface (also
+     where the planned arm is in front of them);
+   * behind the planned (right) arm, "extend" (the default) assumes what is
+     seen beside it continues behind it: at each pixel where the arm is the
+     nearest robot surface, the nearest obstacle reading farther than the arm
+     there, within ``robot_shadow_reach`` (at the arm's depth) of that pixel,
+     is taken as a surface behind the arm at that depth, with its shadow. A
+     person or box partly hidden by the arm is thus occupied where the arm
+     hides it. An object hidden *entirely* behind the arm, with nothing of it
+     in view nearby, is not seen (the limit of this rule);
+   * ``robot_shadow="all"`` applies the plain rule behind the arm too (from
+     its nearest surface at every silhouette pixel): that also covers objects
+     hidden entirely behind it, but the arm then hides its own way out: every
+     motion that sweeps its back into the space behind it is refused, and in
+     an empty workspace ~90% of 0.15 rad moves from the start are (measured in
+     ``benchmarks/perception.py``, where "fixed" (the static bodies only)
+     and "off" are measured too);
+7. carve: the robot itself fills part of the hidden space at the start state,
+   and nothing else can be there, so hidden voxels (never seen ones) inside
+   the volume the robot fills are released: a voxel is released when its cube
+   may reach a robot body (voxel centre within half a voxel diagonal plus the
+   surface-sampling and lookup errors of a body's surface, about 5.5 cm for 3
+   cm voxels) or lies inside a body. Seen surface voxels are never carved.
+   (The radius fallback keeps its own rule: hidden voxels within its 3-D noise
+   margin of the robot are released.)
+
+The cost of rule 6 (voxels it adds, states it refuses, its time) is measured by
+``benchmarks/perception.py``. Robot bodies come from one helper,
+``_robot_bodies``, which reads the robot model's per-body meshes (in body
+frames, cached) and poses at the start state (a ``RobotState`` or the right
+arm's (7,) joints with the model's defaults for the rest).
 """
 
 from __future__ import annotations
 
 import functools
 import time
+import weakref
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 import trimesh
+from numba import njit
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from . import selfmask
 from .camera import Camera
-from .robot import FLOOR_Z, Robot
+from .robot import ARM_BODIES, FLOOR_Z, Robot, RobotState
 from .scene import Scene, VoxelOccupancy
+
+SELF_FILTERS = ("image", "radius")
+ROBOT_SHADOWS = ("extend", "all", "fixed", "off")
 
 
 class BadFrame(ValueError):
@@ -46,9 +111,28 @@ class PerceptionSettings:
     # workspace crop in the base frame: (min xyz, max xyz)
     workspace: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-0.6, -1.7, -0.95), (1.9, 1.2, 1.4))
     min_points: int = 2
+    # Self-filter: "image" (render the robot, drop only pixels inside its silhouette and within the
+    # depth band) or "radius" (the old 3-D margin around the robot's surface; a fallback).
+    self_filter: str = "image"
+    # radius filter's (and its carve's) fixed margin; both filters add self_filter_sigmas * sigma(z)
     self_filter_base: float = 0.03
     self_filter_sigmas: float = 2.5
     depth_noise_coeff: float = 0.0022  # sigma(z) = coeff * z^2 (RealSense D435-like)
+    # image filter: fixed part of the depth band (calibration), silhouette dilation in full-resolution
+    # pixels (mesh and calibration error), the render's resolution as a fraction 1/scale of the image,
+    # and the cell of the vertex clustering that simplifies the robot's meshes for rendering (its error,
+    # cell * sqrt(3), is added to the depth band)
+    image_filter_base: float = 0.012
+    image_filter_dilate_px: int = 2
+    image_filter_scale: int = 1
+    image_filter_mesh_cell: float = 0.004
+    # Unknown space behind the robot's own body gets the shadow rule (image filter only; module doc,
+    # rule 6): "extend" (behind the bodies that stay put during a plan: torso, pedestal, head, left arm;
+    # behind the planned arm, surfaces seen beside it within robot_shadow_reach continue behind it),
+    # "all" (behind every body, the planned arm too: it then hides its own way out), "fixed" (behind
+    # the bodies that stay put only), "off".
+    robot_shadow: str = "extend"
+    robot_shadow_reach: float = 0.15
     shadow_depth: float = 0.32
     tall_cluster_height: float = 1.0
     tall_shadow_depth: float = 0.42
@@ -64,6 +148,25 @@ class PerceptionSettings:
             raise ValueError("need 0 < min_range < max_range")
         if self.pixel_stride < 1:
             raise ValueError("pixel_stride must be >= 1")
+        if self.self_filter not in SELF_FILTERS:
+            raise ValueError(f"self_filter must be one of {SELF_FILTERS}, got {self.self_filter!r}")
+        if self.robot_shadow not in ROBOT_SHADOWS:
+            raise ValueError(f"robot_shadow must be one of {ROBOT_SHADOWS}, got {self.robot_shadow!r}")
+        if not (0.0 <= self.image_filter_base <= 0.2):
+            raise ValueError("image_filter_base must be within [0, 0.2] m")
+        if not (isinstance(self.image_filter_dilate_px, (int, np.integer)) and 0 <= self.image_filter_dilate_px <= 32):
+            raise ValueError("image_filter_dilate_px must be an integer within [0, 32]")
+        if not (isinstance(self.image_filter_scale, (int, np.integer)) and 1 <= self.image_filter_scale <= 8):
+            raise ValueError("image_filter_scale must be an integer within [1, 8]")
+        if not (0.0 < self.robot_shadow_reach <= 1.0):
+            raise ValueError("robot_shadow_reach must be within (0, 1] m")
+        if not (0.0 <= self.image_filter_mesh_cell <= 0.02):
+            raise ValueError("image_filter_mesh_cell must be within [0, 0.02] m")
+
+    @property
+    def image_band_base(self) -> float:
+        """Fixed part of the image filter's depth band: image_filter_base + the render mesh's error."""
+        return self.image_filter_base + self.image_filter_mesh_cell * np.sqrt(3.0)
 
     def noise_sigma(self, z: np.ndarray) -> np.ndarray:
         return self.depth_noise_coeff * np.square(z)
@@ -87,27 +190,28 @@ class PerceptionResult:
         return Scene((self.occupancy,), floor_z=self.floor_z)
 
 
-def carve_state(result: PerceptionResult, robot: Robot, q: np.ndarray, margin: float | None = None) -> PerceptionResult:
+def carve_state(result: PerceptionResult, robot: Robot, q, margin: float | None = None) -> PerceptionResult:
     """Free the hidden voxels that the arm at ``q`` itself would fill (the caller's goal, typically).
 
     A goal behind a person is in space the camera could not see, which perception
     treats as occupied. The caller asserts the goal pose is free, so the hidden
-    voxels the arm occupies there are released, and only those: voxels whose cube
-    reaches the arm's surface (``margin`` defaults to the voxel's half-diagonal plus
-    the surface-sampling error). Seen surfaces are never carved, and the approach
-    to the goal still has to pass through space that is seen to be free.
-    Returns a new result; ``stats["voxels_goal_carved"]`` counts what was freed.
+    voxels the arm (its links and gripper fingers) occupies there are released, and
+    only those: voxels whose cube may reach the arm's surface (``margin`` defaults to
+    the voxel's half-diagonal; the surface-sampling and lookup errors are added) or
+    that lie inside one of its bodies. Seen surfaces are never carved, and the
+    approach to the goal still has to pass through space that is seen to be free.
+    ``q``: (7,) right-arm joints or a RobotState. Returns a new result;
+    ``stats["voxels_goal_carved"]`` counts what was freed.
     """
+    _, bodies = _robot_bodies(robot, q, what="goal")
     if result.hidden is None or not result.hidden.any():
         return result
-    q = robot.validate(q, what="goal")
-    arm_tree, _, sample_err = robot_surface_tree(robot, q)
     vs = result.occupancy.voxel_size
-    m = vs * np.sqrt(3.0) / 2.0 + sample_err if margin is None else float(margin)
+    m = vs * np.sqrt(3.0) / 2.0 if margin is None else float(margin)
     centres = result.occupancy.centers
     idx = np.nonzero(result.hidden)[0]
-    d = _near_query(arm_tree, centres[idx], m)
-    drop = idx[d <= m]
+    inside = _inside_volume([b for b in bodies if b.moving], centres[idx], m)
+    drop = idx[inside]
     if len(drop) == 0:
         return result
     keep = np.ones(len(centres), bool)
@@ -137,13 +241,17 @@ def back_project(depth_m: np.ndarray, camera: Camera, stride: int = 1) -> tuple[
 
     Pixels with NaN are skipped. ``stride`` subsamples rows and columns.
     """
-    if depth_m.shape != (camera.height, camera.width):
-        raise BadFrame(f"depth is {depth_m.shape[1]}x{depth_m.shape[0]} but the camera is {camera.width}x{camera.height}")
+    _check_size(depth_m, camera)
     rays = _pixel_rays(camera.width, camera.height, camera.k.tobytes(), camera.pose.tobytes(), stride)
     z = depth_m[::stride, ::stride].reshape(-1)
     ok = np.isfinite(z)
     z = z[ok].astype(np.float64)
     return rays[ok] * z[:, None] + camera.pose[:3, 3], z
+
+
+def _check_size(depth_m: np.ndarray, camera: Camera) -> None:
+    if depth_m.shape != (camera.height, camera.width):
+        raise BadFrame(f"depth is {depth_m.shape[1]}x{depth_m.shape[0]} but the camera is {camera.width}x{camera.height}")
 
 
 @functools.lru_cache(maxsize=8)
@@ -154,62 +262,244 @@ def _pixel_rays(width: int, height: int, k_bytes: bytes, pose_bytes: bytes, stri
     v, u = np.mgrid[0:height:stride, 0:width:stride]
     x = (u.reshape(-1) + 0.5 - k[0, 2]) / k[0, 0]
     y = (v.reshape(-1) + 0.5 - k[1, 2]) / k[1, 1]
-    return np.stack([x, y, np.ones_like(x)], axis=1) @ pose[:3, :3].T
+    rays = np.stack([x, y, np.ones_like(x)], axis=1) @ pose[:3, :3].T
+    rays.setflags(write=False)
+    return rays
 
 
-@functools.lru_cache(maxsize=4)
-def _robot_surface(robot: Robot, spacing: float = 0.03):
-    """Surface samples: per arm body in its link frame, and the fixed bodies in the base frame."""
-    links = []
-    for m in robot.link_meshes:
-        v, _ = trimesh.remesh.subdivide_to_size(m.vertices, m.faces, max_edge=spacing, max_iter=30)
-        links.append(np.unique(np.round(v, 4), axis=0))
-    fixed = []
-    for m in robot.fixed_meshes.values():
-        v, _ = trimesh.remesh.subdivide_to_size(m.vertices, m.faces, max_edge=spacing, max_iter=30)
-        fixed.append(np.unique(np.round(v, 4), axis=0))
-    fixed_pts = np.concatenate(fixed)
-    return links, cKDTree(fixed_pts), spacing / np.sqrt(3.0)
+# ----------------------------------------------------------------------------- the robot's bodies
 
 
-def _near_query(tree: cKDTree, pts: np.ndarray, bound: float) -> np.ndarray:
-    """Nearest distances (inf beyond ``bound``), querying only points inside the tree's box grown by bound."""
-    out = np.full(len(pts), np.inf)
-    if len(pts) == 0:
+@dataclass(frozen=True, eq=False)
+class _Body:
+    robot: Robot = field(repr=False)
+    key: str  # the mesh's name in the robot model (a finger's envelope has its own)
+    mesh: trimesh.Trimesh = field(repr=False)  # in the body's own frame
+    pose: np.ndarray = field(repr=False)  # body frame -> base frame at the start state
+    moving: bool  # moves with the planned (right) arm
+
+
+def _robot_bodies(robot: Robot, q, what: str = "q_start") -> tuple[np.ndarray, list[_Body]]:
+    """The one place that reads the robot model: (right arm (7,), every body at state ``q``).
+
+    ``q``: a RobotState (left arm, head pan and grippers as given) or (7,) right-arm
+    joints (the rest at RobotState's defaults). Raises InvalidRobotState / JointLimitError.
+    """
+    if isinstance(q, RobotState):
+        arm = robot.validate(q.arm, what=what)
+        state = q
+    else:
+        arm = robot.validate(q, what=what)
+        state = RobotState.default(arm)
+    moving = set(ARM_BODIES)
+    bodies = []
+    for name, pose in robot.body_poses(state).items():
+        key = robot.mesh_key(name, state)
+        bodies.append(_Body(robot, key, robot.body_meshes[key], np.asarray(pose, np.float64), name in moving))
+    return arm, bodies
+
+
+def _cluster_vertices(vertices: np.ndarray, faces: np.ndarray, cell: float) -> np.ndarray:
+    """Vertex clustering: vertices snapped to the mean of their ``cell`` grid cell, collapsed faces dropped.
+    Returns the triangles (T, 3, 3). Every vertex moves by at most cell * sqrt(3)."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    if cell <= 0:
+        return v[f]
+    _, inv, cnt = np.unique(np.floor(v / cell).astype(np.int64), axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    rep = np.zeros((len(cnt), 3))
+    np.add.at(rep, inv, v)
+    rep /= cnt[:, None]
+    ff = inv[f]
+    ff = ff[(ff[:, 0] != ff[:, 1]) & (ff[:, 1] != ff[:, 2]) & (ff[:, 0] != ff[:, 2])]
+    ff = np.unique(np.sort(ff, axis=1), axis=0)
+    return rep[ff]
+
+
+@functools.lru_cache(maxsize=16)
+def _raster(robot: Robot, static_keys: tuple[str, ...], moving_keys: tuple[str, ...],
+            cell: float) -> selfmask.RobotRaster:
+    """The robot's bodies for the z-buffer: meshes simplified by vertex clustering, in their own frames."""
+    def tris(key):
+        m = robot.body_meshes[key]
+        return _cluster_vertices(m.vertices, m.faces, cell)
+    raster = selfmask.RobotRaster([tris(k) for k in static_keys], [tris(k) for k in moving_keys])
+    _RASTERS.add(raster)
+    return raster
+
+
+_RASTERS: "weakref.WeakSet[selfmask.RobotRaster]" = weakref.WeakSet()
+
+
+def render_robot(robot: Robot, q, camera: Camera, settings: "PerceptionSettings" = None) -> selfmask.RobotImage:
+    """The whole robot at state ``q`` rendered into ``camera`` as perception's image filter sees it
+    (``.near`` / ``.far``: (H/s, W/s) float32 depth of the nearest / farthest robot surface, inf = none)."""
+    settings = settings or PerceptionSettings()
+    _, bodies = _robot_bodies(robot, q)
+    return _render_bodies(robot, bodies, camera, settings)
+
+
+def _render_bodies(robot: Robot, bodies: list[_Body], camera: Camera, settings) -> selfmask.RobotImage:
+    static = [b for b in bodies if not b.moving]
+    moving = [b for b in bodies if b.moving]
+    raster = _raster(robot, tuple(b.key for b in static), tuple(b.key for b in moving),
+                     float(settings.image_filter_mesh_cell))
+    sp = np.stack([b.pose for b in static]) if static else np.zeros((0, 4, 4))
+    mp = np.stack([b.pose for b in moving]) if moving else np.zeros((0, 4, 4))
+    return raster.render(sp, mp, camera, settings.image_filter_scale)
+
+
+def clear_render_cache() -> None:
+    """Forget the cached images of the static bodies (benchmarks time the uncached render with it)."""
+    for raster in list(_RASTERS):
+        raster.clear_cache()
+
+
+# Surface samples of a body: every triangle sampled on a barycentric grid of step <= SAMPLE_EDGE,
+# then thinned to one sample per SAMPLE_CELL cube. Any surface point is within SAMPLE_ERR of a sample.
+SAMPLE_EDGE = 0.015
+SAMPLE_CELL = 0.005
+SAMPLE_ERR = SAMPLE_EDGE / np.sqrt(3.0) + SAMPLE_CELL * np.sqrt(3.0)
+# Body-frame lookup grid of "within a margin of the body, or inside it" (see _volume_grid).
+VOLUME_CELL = 0.015
+
+
+def _surface_samples(mesh: trimesh.Trimesh) -> np.ndarray:
+    tri = np.asarray(mesh.triangles, np.float64)
+    if len(tri) == 0:
+        return np.zeros((0, 3))
+    edges = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+    n = np.maximum(1, np.ceil(edges / SAMPLE_EDGE)).astype(np.int64)
+    out = []
+    for k in np.unique(n):
+        i, j = np.meshgrid(np.arange(k + 1), np.arange(k + 1), indexing="ij")
+        sel = (i + j) <= k
+        w = np.stack([i[sel], j[sel], k - i[sel] - j[sel]], axis=1) / k  # (P, 3) barycentric
+        t = tri[n == k]
+        out.append(np.einsum("pc,tcx->tpx", w, t).reshape(-1, 3))
+    pts = np.concatenate(out)
+    _, first = np.unique(np.floor(pts / SAMPLE_CELL).astype(np.int64), axis=0, return_index=True)
+    return pts[np.sort(first)]
+
+
+@functools.lru_cache(maxsize=64)
+def _body_tree(robot: Robot, key: str) -> tuple[cKDTree, np.ndarray, np.ndarray]:
+    """KD-tree of a body's surface samples in its own frame, and their bounding box (lo, hi)."""
+    pts = _surface_samples(robot.body_meshes[key])
+    return cKDTree(pts), pts.min(0), pts.max(0)
+
+
+@functools.lru_cache(maxsize=128)
+def _volume_grid(robot: Robot, key: str, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """(origin (3,), grid (nx, ny, nz) bool) in the body's frame: True for a cell of edge VOLUME_CELL
+    that may hold a point within ``margin`` of the body's surface, or that is enclosed by such cells
+    (the body's inside). Conservative: a point within ``margin`` of the surface always looks up True."""
+    tree, lo, hi = _body_tree(robot, key)
+    half = VOLUME_CELL * np.sqrt(3.0) / 2.0
+    thr = margin + half + SAMPLE_ERR
+    origin = lo - thr - VOLUME_CELL
+    dims = np.ceil((hi + thr + VOLUME_CELL - origin) / VOLUME_CELL).astype(np.int64)
+    ii = np.stack(np.meshgrid(*[np.arange(d) for d in dims], indexing="ij"), axis=-1).reshape(-1, 3)
+    d, _ = tree.query(origin + (ii + 0.5) * VOLUME_CELL, distance_upper_bound=thr)
+    near = (d <= thr).reshape(tuple(dims))
+    grid = ndimage.binary_fill_holes(near)
+    grid.setflags(write=False)
+    return origin, grid
+
+
+def _inside_volume(bodies: list[_Body], pts: np.ndarray, margin: float) -> np.ndarray:
+    """(N,) True where a base-frame point may lie within ``margin`` of some body's surface, or inside it."""
+    out = np.zeros(len(pts), np.bool_)
+    if len(pts) == 0 or not bodies:
         return out
-    lo = tree.mins - bound
-    hi = tree.maxes + bound
-    inside = np.all((pts >= lo) & (pts <= hi), axis=1)
-    if inside.any():
-        out[inside], _ = tree.query(pts[inside], distance_upper_bound=bound)
+    flat, meta, origins = _volume_pack(bodies[0].robot, tuple(b.key for b in bodies), float(margin))
+    poses = np.stack([b.pose for b in bodies])
+    _volume_lookup(np.ascontiguousarray(pts, np.float64), np.ascontiguousarray(poses[:, :3, :3]),
+                   np.ascontiguousarray(poses[:, :3, 3]), origins, meta, flat, VOLUME_CELL, out)
     return out
 
 
-def robot_surface_tree(robot: Robot, q: np.ndarray) -> tuple[cKDTree, cKDTree, float]:
-    """KD-trees of the robot's surface at q: (arm at q, fixed bodies), and their sampling error bound."""
-    links, fixed_tree, err = _robot_surface(robot)
-    poses = robot.fk(np.asarray(q, float))
-    arm = np.concatenate([pts @ p[:3, :3].T + p[:3, 3] for pts, p in zip(links, poses)])
-    return cKDTree(arm), fixed_tree, err
+@functools.lru_cache(maxsize=16)
+def _volume_pack(robot: Robot, keys: tuple[str, ...], margin: float):
+    """The bodies' volume grids (``_volume_grid``) packed for ``_volume_lookup``: (flat uint8, meta (B, 4)
+    int64: offset, nx, ny, nz; origins (B, 3))."""
+    grids = [_volume_grid(robot, k, margin) for k in keys]
+    sizes = [g.size for _, g in grids]
+    offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    meta = np.array([[o, *g.shape] for o, (_, g) in zip(offsets, grids)], np.int64)
+    flat = np.concatenate([g.reshape(-1) for _, g in grids]).astype(np.uint8)
+    origins = np.stack([o for o, _ in grids]).astype(np.float64)
+    return flat, meta, origins
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _volume_lookup(pts, rot, trans, origins, meta, flat, cell, out):
+    """out[i] = some body's grid holds True at point i (moved into the body's frame: R^T (p - t))."""
+    for i in range(pts.shape[0]):
+        for b in range(rot.shape[0]):
+            dx = pts[i, 0] - trans[b, 0]
+            dy = pts[i, 1] - trans[b, 1]
+            dz = pts[i, 2] - trans[b, 2]
+            x = rot[b, 0, 0] * dx + rot[b, 1, 0] * dy + rot[b, 2, 0] * dz
+            y = rot[b, 0, 1] * dx + rot[b, 1, 1] * dy + rot[b, 2, 1] * dz
+            z = rot[b, 0, 2] * dx + rot[b, 1, 2] * dy + rot[b, 2, 2] * dz
+            ix = int(np.floor((x - origins[b, 0]) / cell))
+            iy = int(np.floor((y - origins[b, 1]) / cell))
+            iz = int(np.floor((z - origins[b, 2]) / cell))
+            if ix < 0 or iy < 0 or iz < 0 or ix >= meta[b, 1] or iy >= meta[b, 2] or iz >= meta[b, 3]:
+                continue
+            if flat[meta[b, 0] + (ix * meta[b, 2] + iy) * meta[b, 3] + iz]:
+                out[i] = True
+                break
+
+
+def _distance_to_bodies(bodies: list[_Body], pts: np.ndarray, bound: float) -> np.ndarray:
+    """(N,) distance from base-frame points to the nearest surface sample of any body (inf beyond ``bound``)."""
+    out = np.full(len(pts), np.inf)
+    if len(pts) == 0:
+        return out
+    for b in bodies:
+        tree, lo, hi = _body_tree(b.robot, b.key)
+        r, t = b.pose[:3, :3], b.pose[:3, 3]
+        local = (pts - t) @ r
+        inside = np.all((local >= lo - bound) & (local <= hi + bound), axis=1)
+        if inside.any():
+            d, _ = tree.query(local[inside], distance_upper_bound=bound)
+            out[inside] = np.minimum(out[inside], d)
+    return out
+# ----------------------------------------------------------------------------- perception
 
 
 def perceive(
     depth: np.ndarray,
     camera: Camera,
     robot: Robot,
-    q_start: np.ndarray,
+    q_start,
     settings: PerceptionSettings = PerceptionSettings(),
 ) -> PerceptionResult:
     """One depth frame -> conservative occupancy in the base frame.
 
-    depth: (H, W) uint16 mm or float32 m; camera: intrinsics + pose; q_start: (7,) rad,
-    the arm's state when the frame was taken (for the self-filter).
+    depth: (H, W) uint16 mm or float32 m; camera: intrinsics + pose; q_start: the robot's
+    state when the frame was taken (for the self-filter): a RobotState, or (7,) right-arm
+    radians with the model's defaults for the left arm, head and grippers.
+    ``stats``: self_filter, seconds_image_filter (render + pixel test), static_cache_hit,
+    pixels_silhouette, voxels_robot_shadow (voxels hidden by the robot itself, before the carve),
+    voxels_carved.
     """
     t0 = time.perf_counter()
-    q_start = robot.validate(q_start, what="q_start")
+    _, bodies = _robot_bodies(robot, q_start)
     depth_m = depth_to_metres(depth)
-    pts, z = back_project(depth_m, camera, settings.pixel_stride)
-    total = int(np.ceil(camera.height / settings.pixel_stride) * np.ceil(camera.width / settings.pixel_stride))
+    _check_size(depth_m, camera)
+    stride = settings.pixel_stride
+    rays = _pixel_rays(camera.width, camera.height, camera.k.tobytes(), camera.pose.tobytes(), stride)
+    eye = camera.pose[:3, 3]
+    z_grid = depth_m[::stride, ::stride]
+    z_all = z_grid.reshape(-1).astype(np.float64)
+    total = len(z_all)
+    pix = np.flatnonzero(np.isfinite(z_all))
+    z = z_all[pix]
+    pts = rays[pix] * z[:, None] + eye
     rng_ok = (z >= settings.min_range) & (z <= settings.max_range)
     lo = np.asarray(settings.workspace[0], float)
     hi = np.asarray(settings.workspace[1], float)
@@ -218,64 +508,67 @@ def perceive(
     if settings.floor_z is not None:
         band = settings.floor_band + settings.self_filter_sigmas * settings.noise_sigma(z)
         keep &= pts[:, 2] > settings.floor_z + band
-    pts, z = pts[keep], z[keep]
     n_valid = int(rng_ok.sum())
     if n_valid == 0:
         raise BadFrame("the depth image has no valid reading within range")
 
     vs = settings.voxel_size
     dims = np.ceil((hi - lo) / vs).astype(np.int64)
-    idx = np.floor((pts - lo) / vs).astype(np.int64)
-    idx = np.minimum(idx, dims - 1)
-    key = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
-
-    # Self-filter. Voxels decide wholesale where they can (certainly inside or
-    # outside the margin); only voxels straddling the margin test their points.
-    n_self = 0
-    if len(pts):
-        arm_tree, fixed_tree, sample_err = robot_surface_tree(robot, q_start)
-        ukey, inv = np.unique(key, return_inverse=True)
-        ucent = lo + (np.stack(np.unravel_index(ukey, tuple(dims)), axis=1) + 0.5) * vs
-        half_diag = vs * np.sqrt(3.0) / 2.0
-        zc = (ucent - camera.pose[:3, 3]) @ camera.pose[:3, 2]
-        m_lo = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(np.maximum(zc - half_diag, 0))
-        m_hi = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(zc + half_diag) + sample_err
-        reach = float(m_hi.max()) + half_diag
-        dc = np.full(len(ukey), np.inf)
-        for tree in (arm_tree, fixed_tree):
-            dc = np.minimum(dc, _near_query(tree, ucent, reach))
-        all_self = dc + half_diag <= m_lo
-        no_self = dc - half_diag > m_hi
-        is_self = all_self[inv]
-        cand = ~(all_self | no_self)[inv]
-        if cand.any():
-            margin = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(z[cand]) + sample_err
-            dmin = np.full(int(cand.sum()), np.inf)
-            for tree in (arm_tree, fixed_tree):
-                dmin = np.minimum(dmin, _near_query(tree, pts[cand], float(margin.max())))
-            is_self[np.nonzero(cand)[0][dmin <= margin]] = True
+    stats: dict = {"self_filter": settings.self_filter}
+    robot_origin = None
+    if settings.self_filter == "image":
+        t = time.perf_counter()
+        img = _render_bodies(robot, bodies, camera, settings)
+        is_robot, own, zsurf = selfmask.classify(
+            img.near, img.far, settings.image_filter_scale, settings.image_filter_dilate_px, z_grid, stride,
+            settings.image_band_base, settings.self_filter_sigmas, settings.depth_noise_coeff)
+        stats["seconds_image_filter"] = time.perf_counter() - t
+        stats["static_cache_hit"] = bool(img.static_cached)
+        stats["pixels_silhouette"] = int(own.sum())
+        is_self = is_robot[pix] & keep
         n_self = int(is_self.sum())
-        key = key[~is_self]
+        keep &= ~is_self
+        if settings.robot_shadow != "off":
+            obstacle_z = np.full(total, np.inf)
+            obstacle_z[pix[keep]] = z[keep]
+            start = _robot_shadow_starts(img, is_robot, own, zsurf, obstacle_z, rays, eye, camera, settings)
+            unit = start - eye
+            unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+            robot_origin = np.zeros(tuple(dims), np.bool_)
+            _mark_segments(np.ascontiguousarray(start), np.ascontiguousarray(start + unit * settings.shadow_depth),
+                           lo, float(vs), dims, robot_origin)
+            stats["voxels_robot_shadow"] = int(robot_origin.sum())
+        pts, z = pts[keep], z[keep]
+        idx = np.minimum(np.floor((pts - lo) / vs).astype(np.int64), dims - 1)
+        key = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
+    else:
+        pts, z = pts[keep], z[keep]
+        idx = np.minimum(np.floor((pts - lo) / vs).astype(np.int64), dims - 1)
+        key = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
+        key, n_self = _radius_filter(bodies, pts, z, key, lo, dims, camera, settings)
 
     counts = np.bincount(key, minlength=int(np.prod(dims))).reshape(tuple(dims))
     surface = counts >= settings.min_points
     n_surface = int(surface.sum())
-    shadow = _shadow(surface, lo, vs, camera.pose[:3, 3], settings) if n_surface else np.zeros_like(surface)
+    if n_surface or (robot_origin is not None and robot_origin.any()):
+        shadow = _shadow(surface, robot_origin, lo, vs, eye, settings)
+    else:
+        shadow = np.zeros_like(surface)
     hidden = lo + (np.argwhere(shadow) + 0.5) * vs
     n_carved = 0
-    if len(hidden) and len(pts):
-        # The robot itself fills the space around it at the start state, so no
-        # obstacle can be there: carve hidden voxels (space behind other objects)
-        # out where the robot is known to be. Seen surface voxels stay: their
-        # points already passed the self-filter.
-        zc = (hidden - camera.pose[:3, 3]) @ camera.pose[:3, 2]
-        margin = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(zc) + sample_err
-        d = np.full(len(hidden), np.inf)
-        for tree in (arm_tree, fixed_tree):
-            d = np.minimum(d, _near_query(tree, hidden, float(margin.max())))
-        inside = d <= margin
+    if len(hidden):
+        # The robot itself fills part of the hidden space at the start state, so no obstacle can be
+        # there: carve those hidden voxels (space behind other objects or behind the robot). Seen
+        # surface voxels stay: their points already passed the self-filter.
+        if settings.self_filter == "image":
+            inside = _inside_volume(bodies, hidden, vs * np.sqrt(3.0) / 2.0)
+        else:
+            zc = (hidden - eye) @ camera.pose[:3, 2]
+            margin = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(zc) + SAMPLE_ERR
+            inside = _distance_to_bodies(bodies, hidden, float(margin.max())) <= margin
         n_carved = int(inside.sum())
         hidden = hidden[~inside]
+    stats["voxels_carved"] = n_carved
     seen = lo + (np.argwhere(surface) + 0.5) * vs
     centres = np.concatenate([seen, hidden])
     occ = VoxelOccupancy(centres, vs)
@@ -289,49 +582,204 @@ def perceive(
         voxels_surface=n_surface,
         voxels_shadow=len(hidden),
         seconds=time.perf_counter() - t0,
-        stats={"voxels_carved": n_carved},
+        stats=stats,
     )
 
 
-def _shadow(surface: np.ndarray, lo: np.ndarray, vs: float, eye: np.ndarray, settings: PerceptionSettings) -> np.ndarray:
-    """Voxels behind each surface voxel (seen from ``eye``) up to the cluster's shadow depth."""
-    occ_idx = np.argwhere(surface)
-    b0 = occ_idx.min(0)
-    b1 = occ_idx.max(0) + 1
-    labels, n = ndimage.label(surface[b0[0] : b1[0], b0[1] : b1[1], b0[2] : b1[2]], structure=np.ones((3, 3, 3)))
-    lab = labels[tuple((occ_idx - b0).T)]
-    # Cluster heights decide which prior applies.
-    zmin = ndimage.minimum(occ_idx[:, 2], lab, index=np.arange(1, n + 1))
-    zmax = ndimage.maximum(occ_idx[:, 2], lab, index=np.arange(1, n + 1))
-    height = (np.asarray(zmax) - np.asarray(zmin) + 1) * vs
-    depth_of = np.where(height >= settings.tall_cluster_height, settings.tall_shadow_depth, settings.shadow_depth)
-    shadow_len = depth_of[lab - 1]
-    centres = lo + (occ_idx + 0.5) * vs
-    ray = centres - eye
-    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-    step = vs * 0.5
-    n_steps = int(np.ceil(settings.tall_shadow_depth / step))
-    out = np.zeros_like(surface)
+@njit(cache=True, nogil=True, error_model="numpy")
+def _mark_segments(starts, ends, lo, vs, dims, out):
+    """Mark in ``out`` (nx, ny, nz) every voxel (edge vs, grid origin lo) that a segment starts[i] ->
+    ends[i] passes through (3-D DDA, Amanatides & Woo); parts outside the grid are skipped."""
+    for n in range(starts.shape[0]):
+        p = np.empty(3)
+        d = np.empty(3)
+        for a in range(3):
+            p[a] = (starts[n, a] - lo[a]) / vs
+            d[a] = (ends[n, a] - lo[a]) / vs - p[a]
+        # clip the segment (parameter t in [0, 1]) to the grid box [0, dims]
+        t0 = 0.0
+        t1 = 1.0
+        for a in range(3):
+            if d[a] == 0.0:
+                if p[a] < 0.0 or p[a] >= dims[a]:
+                    t1 = -1.0
+            else:
+                ta = (0.0 - p[a]) / d[a]
+                tb = (dims[a] - p[a]) / d[a]
+                if ta > tb:
+                    ta, tb = tb, ta
+                t0 = max(t0, ta)
+                t1 = min(t1, tb)
+        if t0 > t1:
+            continue
+        cell = np.empty(3, np.int64)
+        step = np.empty(3, np.int64)
+        tmax = np.empty(3)
+        tdelta = np.empty(3)
+        for a in range(3):
+            x = p[a] + d[a] * t0
+            c = int(np.floor(x))
+            c = min(max(c, 0), dims[a] - 1)
+            cell[a] = c
+            if d[a] > 0.0:
+                step[a] = 1
+                tmax[a] = t0 + (c + 1 - x) / d[a]
+                tdelta[a] = 1.0 / d[a]
+            elif d[a] < 0.0:
+                step[a] = -1
+                tmax[a] = t0 + (c - x) / d[a]
+                tdelta[a] = -1.0 / d[a]
+            else:
+                step[a] = 0
+                tmax[a] = np.inf
+                tdelta[a] = np.inf
+        while True:
+            out[cell[0], cell[1], cell[2]] = True
+            a = 0
+            if tmax[1] < tmax[a]:
+                a = 1
+            if tmax[2] < tmax[a]:
+                a = 2
+            if tmax[a] > t1:
+                break
+            cell[a] += step[a]
+            if cell[a] < 0 or cell[a] >= dims[a]:
+                break
+            tmax[a] += tdelta[a]
+
+
+def _robot_shadow_starts(img, is_robot, own, zsurf, obstacle_z, rays, eye, camera: Camera,
+                         settings: PerceptionSettings) -> np.ndarray:
+    """Base-frame points (N, 3) where the space hidden by the robot begins, one per strided pixel ray
+    (the shadow_depth behind each is hidden): see rule 6 of the module doc.
+
+    "all": the nearest rendered robot surface at every pixel of the silhouette (and every rim pixel
+    dropped as robot). "fixed" and "extend": the static bodies' own rendered surface wherever they
+    are in view (whether or not the arm is in front). "extend" adds, at the pixels where the planned
+    arm is the nearest robot surface, the nearest obstacle reading farther than the arm there within
+    robot_shadow_reach (at the arm's depth): a surface seen beside and behind the arm is taken to
+    continue behind it.
+    """
+    stride = settings.pixel_stride
+    if settings.robot_shadow == "all":
+        o = np.flatnonzero(own | is_robot)
+        return rays[o] * zsurf[o, None].astype(np.float64) + eye
+    zstatic = img.static_near
+    if zstatic is None:
+        zs = np.full(len(zsurf), np.inf, np.float32)
+    else:
+        sc = settings.image_filter_scale
+        zs = zstatic[np.ix_(np.arange(0, camera.height, stride) // sc,
+                            np.arange(0, camera.width, stride) // sc)].reshape(-1)
+    o = np.flatnonzero(np.isfinite(zs))
+    starts = [rays[o] * zs[o, None].astype(np.float64) + eye]
+    if settings.robot_shadow == "extend":
+        arm = own & (zsurf < zs)  # the planned arm is the nearest robot surface there
+        if arm.any():
+            rows, cols = -(-camera.height // stride), -(-camera.width // stride)
+            behind = np.full(len(zsurf), np.inf)
+            _nearest_behind(obstacle_z.reshape(rows, cols), np.where(arm, zsurf, np.inf).astype(np.float64).reshape(
+                rows, cols), settings.robot_shadow_reach * camera.k[0, 0] / stride, behind.reshape(rows, cols))
+            a = np.flatnonzero(np.isfinite(behind))
+            starts.append(rays[a] * behind[a, None] + eye)
+    return np.concatenate(starts)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _nearest_behind(obstacle_z, arm_z, reach_px_m, out):
+    """For each pixel with a finite arm depth: the nearest obstacle depth farther than the arm within a window
+    of reach_px_m / arm depth pixels (robot_shadow_reach at the arm's depth) -> out (inf = none)."""
+    rows, cols = arm_z.shape
+    for i in range(rows):
+        for j in range(cols):
+            za = arm_z[i, j]
+            if za == np.inf:
+                continue
+            r = int(np.ceil(reach_px_m / za))
+            best = np.inf
+            for ii in range(max(i - r, 0), min(i + r + 1, rows)):
+                for jj in range(max(j - r, 0), min(j + r + 1, cols)):
+                    zo = obstacle_z[ii, jj]
+                    if za < zo < best:
+                        best = zo
+            out[i, j] = best
+
+
+def _radius_filter(bodies, pts, z, key, lo, dims, camera, settings) -> tuple[np.ndarray, int]:
+    """The 3-D fallback: drop points within self_filter_base + self_filter_sigmas * sigma(z) (+ the
+    surface-sampling error) of any robot body. Voxels decide wholesale where they can (certainly
+    inside or outside the margin); only voxels straddling the margin test their points.
+    Returns (voxel keys of the points kept, points dropped)."""
+    if len(pts) == 0:
+        return key, 0
+    vs = settings.voxel_size
+    ukey, inv = np.unique(key, return_inverse=True)
+    ucent = lo + (np.stack(np.unravel_index(ukey, tuple(dims)), axis=1) + 0.5) * vs
+    half_diag = vs * np.sqrt(3.0) / 2.0
+    zc = (ucent - camera.pose[:3, 3]) @ camera.pose[:3, 2]
+    m_lo = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(np.maximum(zc - half_diag, 0))
+    m_hi = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(zc + half_diag) + SAMPLE_ERR
+    reach = float(m_hi.max()) + half_diag
+    dc = _distance_to_bodies(bodies, ucent, reach)
+    all_self = dc + half_diag <= m_lo
+    no_self = dc - half_diag > m_hi
+    is_self = all_self[inv]
+    cand = ~(all_self | no_self)[inv]
+    if cand.any():
+        margin = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(z[cand]) + SAMPLE_ERR
+        dmin = _distance_to_bodies(bodies, pts[cand], float(margin.max()))
+        is_self[np.nonzero(cand)[0][dmin <= margin]] = True
+    return key[~is_self], int(is_self.sum())
+
+
+def _shadow(surface: np.ndarray, robot_hidden: np.ndarray | None, lo: np.ndarray, vs: float, eye: np.ndarray,
+            settings: PerceptionSettings) -> np.ndarray:
+    """Voxels behind each surface voxel (seen from ``eye``) up to its cluster's shadow depth, joined with
+    ``robot_hidden`` (a grid of the voxels hidden by the robot itself, or None), gaps closed."""
+    out = robot_hidden.copy() if robot_hidden is not None else np.zeros_like(surface)
     dims = np.asarray(surface.shape)
-    for s in range(1, n_steps + 1):
-        dist = s * step
-        active = shadow_len >= dist
-        if not active.any():
-            break
-        p = centres[active] + ray[active] * dist
-        ii = np.floor((p - lo) / vs).astype(np.int64)
-        ok = np.all((ii >= 0) & (ii < dims), axis=1)
-        ii = ii[ok]
-        out[ii[:, 0], ii[:, 1], ii[:, 2]] = True
+    occ_idx = np.argwhere(surface)
+    if len(occ_idx):
+        b0 = occ_idx.min(0)
+        b1 = occ_idx.max(0) + 1
+        labels, n = ndimage.label(surface[b0[0] : b1[0], b0[1] : b1[1], b0[2] : b1[2]], structure=np.ones((3, 3, 3)))
+        lab = labels[tuple((occ_idx - b0).T)]
+        # Cluster heights decide which prior applies.
+        zmin = ndimage.minimum(occ_idx[:, 2], lab, index=np.arange(1, n + 1))
+        zmax = ndimage.maximum(occ_idx[:, 2], lab, index=np.arange(1, n + 1))
+        height = (np.asarray(zmax) - np.asarray(zmin) + 1) * vs
+        depth_of = np.where(height >= settings.tall_cluster_height, settings.tall_shadow_depth, settings.shadow_depth)
+        shadow_len = depth_of[lab - 1].astype(np.float64)
+        centres = lo + (occ_idx + 0.5) * vs
+        ray = centres - eye
+        ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+        _march(centres, ray, shadow_len, vs * 0.5, lo, float(vs), dims, out)
     # Rays from voxel centres leave isolated gaps between them: close voxels that
     # have at least 4 of their 6 neighbours in the hidden volume.
     occ = out | surface
-    b0 = np.maximum(np.argwhere(occ).min(0) - 1, 0)
-    b1 = np.argwhere(occ).max(0) + 2
-    sub = occ[b0[0] : b1[0], b0[1] : b1[1], b0[2] : b1[2]].astype(np.uint8)
-    cross = np.zeros((3, 3, 3), np.uint8)
-    cross[1, 1, :] = cross[1, :, 1] = cross[:, 1, 1] = 1
-    cross[1, 1, 1] = 0
-    count = ndimage.convolve(sub, cross, mode="constant")
-    out[b0[0] : b1[0], b0[1] : b1[1], b0[2] : b1[2]] |= (count >= 4) & (sub == 0)
+    box = [np.flatnonzero(np.any(occ, axis=tuple(j for j in range(3) if j != a))) for a in range(3)]
+    if any(len(x) == 0 for x in box):
+        return out & ~surface
+    b0 = np.array([x[0] for x in box])
+    b1 = np.array([x[-1] + 1 for x in box])
+    sub = occ[b0[0] : b1[0], b0[1] : b1[1], b0[2] : b1[2]]
+    p = np.pad(sub, 1).astype(np.uint8)
+    count = (p[2:, 1:-1, 1:-1] + p[:-2, 1:-1, 1:-1] + p[1:-1, 2:, 1:-1] + p[1:-1, :-2, 1:-1]
+             + p[1:-1, 1:-1, 2:] + p[1:-1, 1:-1, :-2])
+    out[b0[0] : b1[0], b0[1] : b1[1], b0[2] : b1[2]] |= (count >= 4) & ~sub
     return out & ~surface
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _march(centres, ray, lengths, step, lo, vs, dims, out):
+    """Mark the voxels at centres[i] + ray[i] * s * step, s = 1, 2, ... while s * step <= lengths[i]."""
+    for i in range(centres.shape[0]):
+        s = 1
+        while s * step <= lengths[i]:
+            dist = s * step
+            ix = int(np.floor((centres[i, 0] + ray[i, 0] * dist - lo[0]) / vs))
+            iy = int(np.floor((centres[i, 1] + ray[i, 1] * dist - lo[1]) / vs))
+            iz = int(np.floor((centres[i, 2] + ray[i, 2] * dist - lo[2]) / vs))
+            if 0 <= ix < dims[0] and 0 <= iy < dims[1] and 0 <= iz < dims[2]:
+                out[ix, iy, iz] = True
+            s += 1
