@@ -144,7 +144,10 @@ def cmd_export(args) -> int:
     if manifest_path.exists():
         m = json.loads(manifest_path.read_text())
         dataset = {"digest": m["digest"], "size": m["pairs"], "worlds": m["worlds"], "seed": m["config"]["seed"],
-                   "rrtstar_time": m["config"]["rrtstar_time"], "camera": m.get("camera")}
+                   "rrtstar_time": m["config"]["rrtstar_time"], "camera": m.get("camera"),
+                   "encoding": m.get("encoding"), "canonical_camera": m.get("canonical_camera"),
+                   "pairs_per_state": m["config"].get("pairs_per_state"),
+                   "random_mounts": m["config"].get("random_mounts", False)}
     history = state.get("history", [])
     best = next((r for r in history if r.get("epoch") == state.get("best_epoch")), history[-1] if history else {})
     metrics = {k: float(v) for k, v in best.items() if k.startswith("val_") and isinstance(v, (int, float))}

@@ -533,13 +533,19 @@ def matrix_distance(generated: np.ndarray, truth: np.ndarray) -> np.ndarray:
 
 def validation_metrics(gen_fn: GeneratorCallable, val_data: dict[str, np.ndarray], n: int,
                        rng: np.random.Generator, max_samples: int | None = None) -> dict[str, float]:
-    """val_l2: mean matrix distance over samples and n proposals; val_best_of_n_l2: mean of the best proposal."""
+    """val_l2: mean matrix distance over samples and n proposals; val_best_of_n_l2: mean of the best proposal;
+    val_l2_straight_line: the exact start -> goal line's distance (no diffusion noise on start and goal)."""
     y0, truth = val_data["y0"], val_data["exemplars"]
     if max_samples is not None and len(y0) > max_samples:
         idx = np.random.default_rng(0).choice(len(y0), max_samples, replace=False)
         y0, truth = y0[idx], truth[idx]
     dist = matrix_distance(gen_fn(y0, n, rng), truth)
-    return {"val_l2": float(dist.mean()), "val_best_of_n_l2": float(dist.min(axis=1).mean())}
+    # the exact straight line start -> goal (read from the clean condition cells): the baseline to beat
+    cond = np.asarray(y0)[:, 4].reshape(len(y0), -1)[:, : encoding.CONDITION_LENGTH]
+    s = np.linspace(0.0, 1.0, truth.shape[1])[None, :, None]
+    line = (1.0 - s) * cond[:, None, : encoding.N_JOINTS] + s * cond[:, None, encoding.N_JOINTS:]
+    return {"val_l2": float(dist.mean()), "val_best_of_n_l2": float(dist.min(axis=1).mean()),
+            "val_l2_straight_line": float(matrix_distance(line[:, None], truth).mean())}
 
 
 # --------------------------------------------------------------------------- fit
