@@ -19,7 +19,8 @@ the closed and the open limit (a translation's swept volume lies in that hull).
 Written here, all read by ``service.robot.load_robot``:
 - ``bodies.npz``: per body its mesh (float32 vertices, int32 faces) in the frame
   of the link that carries it; fingers also ``@envelope``.
-- ``spheres.npz``: per body (and variant) a conservative sphere cover of the mesh.
+- ``spheres.npz``: per body (and variant) a conservative sphere cover of the mesh;
+  ``sphere_triangles.npz``: per sphere the mesh triangles that meet it.
 - ``body_distance.npz``: per body that is an obstacle to the right arm (torso,
   pedestal, head, left arm, left fingers) a conservative surface-distance grid
   in the body's own frame.
@@ -155,7 +156,9 @@ def main() -> None:
     load_robot.cache_clear()
     robot = load_robot(str(OUT))
     print("sphere covers ...")
-    collision.save_spheres(OUT / "spheres.npz", collision.sphere_covers(robot))
+    covers = collision.sphere_covers(robot)
+    collision.save_spheres(OUT / "spheres.npz", covers)
+    collision.save_sphere_triangles(OUT / "sphere_triangles.npz", robot, covers)
     print("distance grids ...")
     grids = {key: collision.surface_distance_grid(mesh, args.grid, exact_band=0.08)
              for key, mesh in robot.obstacle_meshes().items()}
@@ -176,7 +179,7 @@ def main() -> None:
     print("pair tables (links a, a + 2) ...")
     # only where the sphere covers flag the pair in >= 1% of random states (the others are far apart)
     checker = collision.CollisionChecker(robot)
-    _, need = checker._need(robot.sample_uniform(np.random.default_rng(0), 2000))
+    _, need, _ = checker._need(robot.sample_uniform(np.random.default_rng(0), 2000))
     rates = {checker._self_pairs[c - len(checker._checks) + len(checker._self_pairs)]: float(need[:, c].mean())
              for c in range(len(checker._checks) - len(checker._self_pairs), len(checker._checks))}
     chosen = [a for a in range(5) if rates.get((a, a + 2), 0.0) >= 0.01]

@@ -97,9 +97,95 @@ def _sphere_hits_voxels(occ_sum, occ_grid, occ_lo, occ_v, x, y, z, r):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
+def _axis_separates(ax, ay, az, v0x, v0y, v0z, v1x, v1y, v1z, v2x, v2y, v2z, h):
+    """True when the axis separates the triangle (box-centred vertices) from the cube of half-size h."""
+    p0 = ax * v0x + ay * v0y + az * v0z
+    p1 = ax * v1x + ay * v1y + az * v1z
+    p2 = ax * v2x + ay * v2y + az * v2z
+    r = h * (abs(ax) + abs(ay) + abs(az))
+    lo = min(p0, p1, p2)
+    hi = max(p0, p1, p2)
+    return lo > r or hi < -r
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _tri_cube(v0x, v0y, v0z, v1x, v1y, v1z, v2x, v2y, v2z, h):
+    """Exact triangle vs axis-aligned cube overlap (separating axes, Akenine-Moeller); vertices relative
+    to the cube's centre, h its half-size. A tiny slack (1e-9 m) keeps touching contacts."""
+    h = h + 1e-9
+    if min(v0x, v1x, v2x) > h or max(v0x, v1x, v2x) < -h:
+        return False
+    if min(v0y, v1y, v2y) > h or max(v0y, v1y, v2y) < -h:
+        return False
+    if min(v0z, v1z, v2z) > h or max(v0z, v1z, v2z) < -h:
+        return False
+    e0x, e0y, e0z = v1x - v0x, v1y - v0y, v1z - v0z
+    e1x, e1y, e1z = v2x - v1x, v2y - v1y, v2z - v1z
+    e2x, e2y, e2z = v0x - v2x, v0y - v2y, v0z - v2z
+    # triangle plane
+    nx = e0y * e1z - e0z * e1y
+    ny = e0z * e1x - e0x * e1z
+    nz = e0x * e1y - e0y * e1x
+    d = nx * v0x + ny * v0y + nz * v0z
+    if abs(d) > h * (abs(nx) + abs(ny) + abs(nz)):
+        return False
+    # the nine edge x box-axis cross products
+    for ex, ey, ez in ((e0x, e0y, e0z), (e1x, e1y, e1z), (e2x, e2y, e2z)):
+        if _axis_separates(0.0, -ez, ey, v0x, v0y, v0z, v1x, v1y, v1z, v2x, v2y, v2z, h):
+            return False
+        if _axis_separates(ez, 0.0, -ex, v0x, v0y, v0z, v1x, v1y, v1z, v2x, v2y, v2z, h):
+            return False
+        if _axis_separates(-ey, ex, 0.0, v0x, v0y, v0z, v1x, v1y, v1z, v2x, v2y, v2z, h):
+            return False
+    return True
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _triangles_hit(p, tris, tidx, t0, t1, floor_z, occ_grid, occ_lo, occ_v):
+    """True when one of triangles tidx[t0:t1] (tris (T, 3, 3), frame posed by p) touches the floor
+    half-space or an occupied voxel: the exact verdict the body's mesh would get from FCL."""
+    nx = occ_grid.shape[0]
+    ny = occ_grid.shape[1]
+    nz = occ_grid.shape[2]
+    hv = 0.5 * occ_v
+    w = np.empty((3, 3))
+    for ti in range(t0, t1):
+        t = tidx[ti]
+        for a in range(3):
+            vx = tris[t, a, 0]
+            vy = tris[t, a, 1]
+            vz = tris[t, a, 2]
+            w[a, 0] = p[0, 0] * vx + p[0, 1] * vy + p[0, 2] * vz + p[0, 3]
+            w[a, 1] = p[1, 0] * vx + p[1, 1] * vy + p[1, 2] * vz + p[1, 3]
+            w[a, 2] = p[2, 0] * vx + p[2, 1] * vy + p[2, 2] * vz + p[2, 3]
+        if min(w[0, 2], w[1, 2], w[2, 2]) <= floor_z:
+            return True
+        if occ_v <= 0.0:
+            continue
+        i0 = max(int(np.floor((min(w[0, 0], w[1, 0], w[2, 0]) - occ_lo[0]) / occ_v)), 0)
+        i1 = min(int(np.floor((max(w[0, 0], w[1, 0], w[2, 0]) - occ_lo[0]) / occ_v)), nx - 1)
+        j0 = max(int(np.floor((min(w[0, 1], w[1, 1], w[2, 1]) - occ_lo[1]) / occ_v)), 0)
+        j1 = min(int(np.floor((max(w[0, 1], w[1, 1], w[2, 1]) - occ_lo[1]) / occ_v)), ny - 1)
+        k0 = max(int(np.floor((min(w[0, 2], w[1, 2], w[2, 2]) - occ_lo[2]) / occ_v)), 0)
+        k1 = min(int(np.floor((max(w[0, 2], w[1, 2], w[2, 2]) - occ_lo[2]) / occ_v)), nz - 1)
+        for ii in range(i0, i1 + 1):
+            cx = occ_lo[0] + (ii + 0.5) * occ_v
+            for jj in range(j0, j1 + 1):
+                cy = occ_lo[1] + (jj + 0.5) * occ_v
+                for kk in range(k0, k1 + 1):
+                    if occ_grid[ii, jj, kk] == 0:
+                        continue
+                    cz = occ_lo[2] + (kk + 0.5) * occ_v
+                    if _tri_cube(w[0, 0] - cx, w[0, 1] - cy, w[0, 2] - cz, w[1, 0] - cx, w[1, 1] - cy, w[1, 2] - cz,
+                                 w[2, 0] - cx, w[2, 1] - cy, w[2, 2] - cz, hv):
+                        return True
+    return False
+
+
+@njit(cache=True, fastmath=False, nogil=True)
 def prepass(
     qs, base, origins,
-    sc, sr, sl, sb, boff, bsc, bsr,
+    sc, sr, sl, sb, boff, bsc, bsr, tris, toff, tidx, hit_scene,
     fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, wbound,
     scene_data, scene_meta, scene_geo, scene_pad,
     tab_data, tab_meta, tab_geo,
@@ -113,7 +199,11 @@ def prepass(
 
     qs (N, 7) rad; spheres sorted by body: sc (S, 3) centres in the frame of FK
     link sl[k], radii sr, body sb[k], body b owns spheres boff[b]:boff[b+1] and
-    is inside the bounding sphere bsc[b] (same frame), bsr[b].
+    is inside the bounding sphere bsc[b] (same frame), bsr[b]. tris (T, 3, 3): the
+    arm bodies' mesh triangles (same frames); sphere k's are tidx[toff[k]:toff[k+1]]
+    (every triangle that meets the sphere). With no scene grids (floor and one
+    voxel occupancy only) the scene is decided here exactly, triangle by voxel:
+    hit_scene (N,) True = the state collides with the scene.
     World bodies g: distance grid in the body's frame, winv[g] (4, 4) base->body,
     wbound[g] = bounding sphere (x, y, z, R) in the base frame. need (N, NB + F + P):
     body vs scene, fixed_pairs (body, world body), self_pairs (body, body).
@@ -166,6 +256,7 @@ def prepass(
                     poses[s_i, i, a, b] = tf[a, b]
         for c in range(need.shape[1]):
             need[s_i, c] = False
+        hit_scene[s_i] = False
         near_fixed[:, :] = False
         # joint-space clearance tables of the proximal links first: a clear entry skips their sphere tests
         tab_clear[:, :] = False
@@ -217,10 +308,15 @@ def prepass(
                 wc[k, 2] = z
                 r = sr[k]
                 # scene: floor, voxels, grids
-                if not scene_clear and not need[s_i, B]:
-                    if z - r <= floor_z:
-                        need[s_i, B] = True
-                    elif occ_v > 0.0 and _sphere_hits_voxels(occ_sum, occ_grid, occ_lo, occ_v, x, y, z, r):
+                if not scene_clear and not need[s_i, B] and not hit_scene[s_i]:
+                    near = z - r <= floor_z
+                    if not near and occ_v > 0.0:
+                        near = _sphere_hits_voxels(occ_sum, occ_grid, occ_lo, occ_v, x, y, z, r)
+                    if near and nscene == 0:
+                        # floor and voxels only: the sphere's triangles decide exactly, no FCL
+                        if _triangles_hit(p, tris, tidx, toff[k], toff[k + 1], floor_z, occ_grid, occ_lo, occ_v):
+                            hit_scene[s_i] = True
+                    elif near:
                         need[s_i, B] = True
                     else:
                         for g in range(nscene):

@@ -361,6 +361,15 @@ def sphere_covers(robot: Robot) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return out
 
 
+def save_sphere_triangles(path, robot: Robot, covers: dict) -> None:
+    """Per sphere, the triangles of its body that meet it (see sphere_triangles), for the exact scene test."""
+    arrays = {}
+    for k, (c, r) in covers.items():
+        _, off, idx = sphere_triangles(robot.body_meshes[k], c, r)
+        arrays[k + ".off"], arrays[k + ".idx"] = off, idx.astype(np.int32)
+    np.savez_compressed(path, **arrays)
+
+
 def save_spheres(path, covers: dict) -> None:
     np.savez_compressed(path, **{f"{k}.c": c for k, (c, r) in covers.items()}, **{f"{k}.r": r for k, (c, r) in covers.items()})
 
@@ -410,8 +419,31 @@ class RobotGeometry:
     bounds: dict = field(repr=False)  # world mesh key -> (centre (3,) in body frame, radius)
     tables: dict = field(default_factory=dict, repr=False)  # (link, world body) -> ClearanceTable
     pair_tables: dict = field(default_factory=dict, repr=False)  # a -> PairTable of links (a, a + 2)
+    triangles: dict = field(default_factory=dict, repr=False)  # arm mesh key -> sphere_triangles(...)
     packed_grids: tuple = ()  # pack_grids over ``grid_keys``
     grid_keys: tuple = ()
+
+
+def sphere_triangles(mesh: trimesh.Trimesh, centres: np.ndarray, radii: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The mesh's triangles (T, 3, 3) and, per sphere, the triangles that meet it (CSR: offsets (S+1,), indices).
+
+    Every surface point lies in some sphere of the cover, so a contact between the
+    mesh and anything is found among the triangles of a sphere that meets it.
+    """
+    tris = np.asarray(mesh.triangles, float)
+    lo, hi = tris.min(1), tris.max(1)
+    offsets, index = [0], []
+    for c, r in zip(centres, radii):
+        cand = np.nonzero(np.all((lo <= c + r) & (hi >= c - r), axis=1))[0]
+        if len(cand):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                closest = trimesh.triangles.closest_point(tris[cand], np.broadcast_to(c, (len(cand), 3)))
+            # degenerate triangles give NaN: keep them (a superset stays exact)
+            cand = cand[~(np.linalg.norm(closest - c, axis=1) > r + 1e-9)]
+        index.append(cand)
+        offsets.append(offsets[-1] + len(cand))
+    return tris, np.asarray(offsets, np.int64), np.concatenate(index).astype(np.int64)
 
 
 @functools.lru_cache(maxsize=4)
@@ -430,8 +462,15 @@ def robot_geometry(robot: Robot) -> RobotGeometry:
     pair_file = d / "pair_clearance.npz"
     pair_tables = load_pair_tables(pair_file) if pair_file.exists() else {}
     keys = tuple(sorted(grids))
+    tri_file = d / "sphere_triangles.npz"
+    if tri_file.exists():  # written by scripts/vendor_baxter.py with the spheres
+        data = np.load(tri_file)
+        triangles = {k: (np.asarray(robot.body_meshes[k].triangles, float), data[k + ".off"], data[k + ".idx"])
+                     for k in spheres}
+    else:
+        triangles = {k: sphere_triangles(robot.body_meshes[k], c, r) for k, (c, r) in spheres.items()}
     return RobotGeometry(
-        pair_tables=pair_tables,
+        pair_tables=pair_tables, triangles=triangles,
         robot=robot,
         bvh={k: bvh_model(m) for k, m in robot.body_meshes.items()},
         spheres=spheres, grids=grids, bounds=bounds, tables=tables,
@@ -476,11 +515,19 @@ class CollisionChecker:
         self._links = [fcl.CollisionObject(g.bvh[k], fcl.Transform()) for k in self._arm_keys]
         self._finger_offsets = robot.finger_offsets(st)
         centres, radii, frame, body, boff = [], [], [], [], [0]
+        tris, toffs, tidxs, n_tri, n_ref = [], [np.zeros(1, np.int64)], [], 0, 0
         for b, (name, key) in enumerate(zip(ARM_BODIES, self._arm_keys)):
             c, r = g.spheres[key]
-            if b >= 7:  # finger spheres expressed in the wrist frame
+            t, toff, tidx = g.triangles[key]
+            if b >= 7:  # finger spheres and triangles expressed in the wrist frame
                 off = self._finger_offsets[name]
                 c = c @ off[:3, :3].T + off[:3, 3]
+                t = t @ off[:3, :3].T + off[:3, 3]
+            tris.append(t)
+            tidxs.append(tidx + n_tri)
+            toffs.append(toff[1:] + n_ref)
+            n_tri += len(t)
+            n_ref += len(tidx)
             centres.append(c)
             radii.append(r)
             frame.append(np.full(len(r), min(b, 6)))
@@ -526,7 +573,8 @@ class CollisionChecker:
             bsc[b] = 0.5 * ((c - r_[:, None]).min(0) + (c + r_[:, None]).max(0))
             bsr[b] = float((np.linalg.norm(c - bsc[b], axis=1) + r_).max())
         self._packed = dict(
-            bsc=bsc, bsr=bsr,
+            bsc=bsc, bsr=bsr, tris=np.ascontiguousarray(np.concatenate(tris)),
+            toff=np.concatenate(toffs).astype(np.int64), tidx=np.concatenate(tidxs).astype(np.int64),
             base=np.ascontiguousarray(robot.base_to_mount), origins=np.ascontiguousarray(robot.joint_origins),
             sc=np.ascontiguousarray(np.concatenate(centres)), sr=np.concatenate(radii).astype(np.float64),
             sl=np.concatenate(frame).astype(np.int64), sb=np.concatenate(body).astype(np.int64),
@@ -583,24 +631,28 @@ class CollisionChecker:
         return bool(data.result.is_collision)
 
     # ------------------------------------------------------------------ batch
-    def _need(self, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Link poses (N, 7, 4, 4) and (N, C) True where check c (``self._checks``) might find a contact."""
+    def _need(self, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Link poses (N, 7, 4, 4), (N, C) True where check c (``self._checks``) might find a contact, and
+        (N,) True where the pre-pass proved a scene contact itself (floor and voxels: exact triangle tests)."""
         n = len(qs)
         need = np.empty((n, len(self._checks)), np.bool_)
+        hit_scene = np.zeros(n, np.bool_)
         poses = np.empty((n, self.robot.dof, 4, 4))
         p = self._packed
         sd, sm, sg, spad = self._scene_packed
         prepass(
             qs, p["base"], p["origins"], p["sc"], p["sr"], p["sl"], p["sb"], p["boff"], p["bsc"], p["bsr"],
+            p["tris"], p["toff"], p["tidx"], hit_scene,
             p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"], p["winv"], p["wbound"],
             sd, sm, sg, spad, p["tab_data"], p["tab_meta"], p["tab_geo"], p["ptab_data"], p["ptab_meta"], p["ptab_geo"],
             p["fixed_pairs"], p["self_pairs"], self._floor_z, *self._occ, need, poses,
         )
         if not self.fast:
             need[:] = True
+            hit_scene[:] = False
         if not self._has_scene:
             need[:, : len(ARM_BODIES)] = False
-        return poses, need
+        return poses, need, hit_scene
 
     def check(self, qs: np.ndarray) -> np.ndarray:
         """Validity of states. qs: (N, 7) radians -> (N,) bool, True = collision-free."""
@@ -613,8 +665,9 @@ class CollisionChecker:
         if not np.all(np.isfinite(qs)):
             raise CollisionInputError("states contain NaN or inf")
         n = len(qs)
-        poses, need = self._need(np.ascontiguousarray(qs))
-        valid = np.ones(n, bool)
+        poses, need, hit_scene = self._need(np.ascontiguousarray(qs))
+        valid = ~hit_scene
+        need[hit_scene] = False
         checks = self._checks
         world = self._world_objects
         for k in np.nonzero(need.any(axis=1))[0]:
