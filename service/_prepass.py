@@ -185,7 +185,7 @@ def _triangles_hit(p, tris, tidx, t0, t1, floor_z, occ_grid, occ_lo, occ_v):
 @njit(cache=True, fastmath=False, nogil=True)
 def prepass(
     qs, base, origins,
-    sc, sr, sl, sb, boff, bsc, bsr, tris, toff, tidx, hit_scene,
+    sc, sr, sl, sb, boff, bsc, bsr, cc, cr, coff, tris, toff, tidx, hit_scene,
     fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, wbound,
     scene_data, scene_meta, scene_geo, scene_pad,
     tab_data, tab_meta, tab_geo,
@@ -199,9 +199,10 @@ def prepass(
 
     qs (N, 7) rad; spheres sorted by body: sc (S, 3) centres in the frame of FK
     link sl[k], radii sr, body sb[k], body b owns spheres boff[b]:boff[b+1] and
-    is inside the bounding sphere bsc[b] (same frame), bsr[b]. tris (T, 3, 3): the
-    arm bodies' mesh triangles (same frames); sphere k's are tidx[toff[k]:toff[k+1]]
-    (every triangle that meets the sphere). With no scene grids (floor and one
+    is inside the bounding sphere bsc[b] (same frame), bsr[b]. Sphere k's triangles
+    are also covered by its children cc[coff[k]:coff[k+1]], radii cr. tris (T, 3, 3):
+    the arm bodies' mesh triangles (same frames); child j's are tidx[toff[j]:toff[j+1]]
+    (every triangle that meets the child). With no scene grids (floor and one
     voxel occupancy only) the scene is decided here exactly, triangle by voxel:
     hit_scene (N,) True = the state collides with the scene.
     World bodies g: distance grid in the body's frame, winv[g] (4, 4) base->body,
@@ -313,9 +314,18 @@ def prepass(
                     if not near and occ_v > 0.0:
                         near = _sphere_hits_voxels(occ_sum, occ_grid, occ_lo, occ_v, x, y, z, r)
                     if near and nscene == 0:
-                        # floor and voxels only: the sphere's triangles decide exactly, no FCL
-                        if _triangles_hit(p, tris, tidx, toff[k], toff[k + 1], floor_z, occ_grid, occ_lo, occ_v):
-                            hit_scene[s_i] = True
+                        # floor and voxels only: the sphere's children that meet a voxel test their own
+                        # triangles exactly, no FCL
+                        for j in range(coff[k], coff[k + 1]):
+                            jx = p[0, 0] * cc[j, 0] + p[0, 1] * cc[j, 1] + p[0, 2] * cc[j, 2] + p[0, 3]
+                            jy = p[1, 0] * cc[j, 0] + p[1, 1] * cc[j, 1] + p[1, 2] * cc[j, 2] + p[1, 3]
+                            jz = p[2, 0] * cc[j, 0] + p[2, 1] * cc[j, 1] + p[2, 2] * cc[j, 2] + p[2, 3]
+                            if jz - cr[j] > floor_z and not (occ_v > 0.0 and _sphere_hits_voxels(
+                                    occ_sum, occ_grid, occ_lo, occ_v, jx, jy, jz, cr[j])):
+                                continue
+                            if _triangles_hit(p, tris, tidx, toff[j], toff[j + 1], floor_z, occ_grid, occ_lo, occ_v):
+                                hit_scene[s_i] = True
+                                break
                     elif near:
                         need[s_i, B] = True
                     else:

@@ -40,28 +40,53 @@ class CollisionInputError(ValueError):
     """Malformed input to a validity query (shape, NaN)."""
 
 
-def bounding_spheres(mesh: trimesh.Trimesh, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def _enclosing(tri: np.ndarray) -> tuple[np.ndarray, float]:
+    """A sphere containing every vertex of triangles (T, 3, 3): box centre, farthest vertex (+0.1 mm)."""
+    pts = tri.reshape(-1, 3)
+    c = 0.5 * (pts.min(0) + pts.max(0))
+    return c, float(np.linalg.norm(pts - c, axis=1).max() + 1e-4)
+
+
+def bounding_spheres(mesh: trimesh.Trimesh, n: int, seed: int = 0, children: int = 0,
+                     edge: float = 0.015) -> tuple[np.ndarray, ...]:
     """Cover a mesh with n spheres, each containing every vertex of its triangles.
 
     A sphere is convex, so containing a triangle's 3 vertices means containing the
-    triangle: the union covers the whole surface. Returns centres (n, 3), radii (n,).
+    triangle: the union covers the whole surface. Returns centres (n, 3), radii (n,);
+    with ``children`` > 0 also a second level: each sphere's triangles split into
+    up to ``children`` tighter spheres (child centres (C, 3), radii (C,), and
+    offsets (n + 1,): sphere k's children are offsets[k]:offsets[k+1]). A
+    triangle belongs to one child of the sphere that holds it, so the children
+    of a sphere cover everything the sphere is there for.
     """
     # Small triangles make compact clusters (a long sliver would stretch its sphere).
-    v, f = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=0.015, max_iter=20)
+    v, f = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=edge, max_iter=30)
     tri = v[f]  # (F, 3, 3)
     cent = tri.mean(axis=1)
     n = max(1, min(n, len(cent)))
     rng = np.random.default_rng(seed)
     _, label = kmeans2(cent, n, minit="++", seed=rng)
-    centres, radii = [], []
+    centres, radii, kids_c, kids_r, offsets = [], [], [], [], [0]
     for k in range(n):
-        sel = tri[label == k].reshape(-1, 3)
-        if len(sel) == 0:
+        mine = label == k
+        if not mine.any():
             continue
-        c = 0.5 * (sel.min(0) + sel.max(0))
+        c, r = _enclosing(tri[mine])
         centres.append(c)
-        radii.append(np.linalg.norm(sel - c, axis=1).max() + 1e-4)
-    return np.asarray(centres), np.asarray(radii)
+        radii.append(r)
+        if children:
+            sub_tri, sub_cent = tri[mine], cent[mine]
+            m = max(1, min(children, len(sub_cent)))
+            _, sub = kmeans2(sub_cent, m, minit="++", seed=rng) if m > 1 else (None, np.zeros(len(sub_cent), int))
+            for j in range(m):
+                if (sub == j).any():
+                    cc, rr = _enclosing(sub_tri[sub == j])
+                    kids_c.append(cc)
+                    kids_r.append(rr)
+            offsets.append(len(kids_r))
+    if not children:
+        return np.asarray(centres), np.asarray(radii)
+    return np.asarray(centres), np.asarray(radii), np.asarray(kids_c), np.asarray(kids_r), np.asarray(offsets, np.int64)
 
 
 def _cover_points(mesh: trimesh.Trimesh, pitch: float) -> tuple[np.ndarray, float]:
@@ -351,33 +376,41 @@ SPHERES_PER_BODY = {"right_upper_shoulder": 24, "right_lower_shoulder": 16, "rig
                     "right_wrist": 20, "r_gripper_l_finger": 8, "r_gripper_r_finger": 8}
 
 
-def sphere_covers(robot: Robot) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Conservative sphere cover of every arm body's mesh (and finger envelope), in its own frame."""
+CHILDREN_PER_SPHERE = 8
+
+
+def sphere_covers(robot: Robot) -> dict[str, tuple[np.ndarray, ...]]:
+    """Two-level conservative sphere cover of every arm body's mesh (and finger envelope), in its own frame:
+    (centres, radii, child centres, child radii, child offsets)."""
     out = {}
     for key, mesh in robot.body_meshes.items():
         body = key.split(ENVELOPE)[0]
         if body in SPHERES_PER_BODY:
-            out[key] = bounding_spheres(mesh, SPHERES_PER_BODY[body])
+            out[key] = bounding_spheres(mesh, SPHERES_PER_BODY[body], children=CHILDREN_PER_SPHERE, edge=0.006)
     return out
 
 
 def save_sphere_triangles(path, robot: Robot, covers: dict) -> None:
-    """Per sphere, the triangles of its body that meet it (see sphere_triangles), for the exact scene test."""
+    """Per child sphere, the triangles of its body that meet it (see sphere_triangles), for the exact scene test."""
     arrays = {}
-    for k, (c, r) in covers.items():
-        _, off, idx = sphere_triangles(robot.body_meshes[k], c, r)
+    for k, (c, r, cc, cr, coff) in covers.items():
+        _, off, idx = sphere_triangles(robot.body_meshes[k], cc, cr)
         arrays[k + ".off"], arrays[k + ".idx"] = off, idx.astype(np.int32)
     np.savez_compressed(path, **arrays)
 
 
+_SPHERE_PARTS = ("c", "r", "cc", "cr", "coff")
+
+
 def save_spheres(path, covers: dict) -> None:
-    np.savez_compressed(path, **{f"{k}.c": c for k, (c, r) in covers.items()}, **{f"{k}.r": r for k, (c, r) in covers.items()})
+    np.savez_compressed(path, **{f"{k}.{part}": arr for k, cover in covers.items()
+                                 for part, arr in zip(_SPHERE_PARTS, cover)})
 
 
-def load_spheres(path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def load_spheres(path) -> dict[str, tuple[np.ndarray, ...]]:
     data = np.load(path)
     keys = sorted({k.rsplit(".", 1)[0] for k in data.files})
-    return {k: (data[k + ".c"], data[k + ".r"]) for k in keys}
+    return {k: tuple(data[f"{k}.{part}"] for part in _SPHERE_PARTS) for k in keys}
 
 
 def always_touching(robot: Robot, n: int = 2000, rng: np.random.Generator | None = None) -> list[tuple[str, str]]:
@@ -414,7 +447,7 @@ class RobotGeometry:
 
     robot: Robot
     bvh: dict = field(repr=False)  # mesh key -> fcl.BVHModel
-    spheres: dict = field(repr=False)  # arm mesh key -> (centres (S, 3), radii (S,))
+    spheres: dict = field(repr=False)  # arm mesh key -> (centres, radii, child centres, child radii, child offsets)
     grids: dict = field(repr=False)  # world mesh key -> GridCover in the body's frame
     bounds: dict = field(repr=False)  # world mesh key -> (centre (3,) in body frame, radius)
     tables: dict = field(default_factory=dict, repr=False)  # (link, world body) -> ClearanceTable
@@ -468,7 +501,7 @@ def robot_geometry(robot: Robot) -> RobotGeometry:
         triangles = {k: (np.asarray(robot.body_meshes[k].triangles, float), data[k + ".off"], data[k + ".idx"])
                      for k in spheres}
     else:
-        triangles = {k: sphere_triangles(robot.body_meshes[k], c, r) for k, (c, r) in spheres.items()}
+        triangles = {k: sphere_triangles(robot.body_meshes[k], sp[2], sp[3]) for k, sp in spheres.items()}
     return RobotGeometry(
         pair_tables=pair_tables, triangles=triangles,
         robot=robot,
@@ -516,13 +549,18 @@ class CollisionChecker:
         self._finger_offsets = robot.finger_offsets(st)
         centres, radii, frame, body, boff = [], [], [], [], [0]
         tris, toffs, tidxs, n_tri, n_ref = [], [np.zeros(1, np.int64)], [], 0, 0
+        kid_c, kid_r, kid_off = [], [], [np.zeros(1, np.int64)]
         for b, (name, key) in enumerate(zip(ARM_BODIES, self._arm_keys)):
-            c, r = g.spheres[key]
-            t, toff, tidx = g.triangles[key]
+            c, r, cc, cr, coff = g.spheres[key]
+            t, toff, tidx = g.triangles[key]  # per child sphere
             if b >= 7:  # finger spheres and triangles expressed in the wrist frame
                 off = self._finger_offsets[name]
                 c = c @ off[:3, :3].T + off[:3, 3]
+                cc = cc @ off[:3, :3].T + off[:3, 3]
                 t = t @ off[:3, :3].T + off[:3, 3]
+            kid_off.append(coff[1:] + kid_off[-1][-1])
+            kid_c.append(cc)
+            kid_r.append(cr)
             tris.append(t)
             tidxs.append(tidx + n_tri)
             toffs.append(toff[1:] + n_ref)
@@ -573,7 +611,8 @@ class CollisionChecker:
             bsc[b] = 0.5 * ((c - r_[:, None]).min(0) + (c + r_[:, None]).max(0))
             bsr[b] = float((np.linalg.norm(c - bsc[b], axis=1) + r_).max())
         self._packed = dict(
-            bsc=bsc, bsr=bsr, tris=np.ascontiguousarray(np.concatenate(tris)),
+            bsc=bsc, bsr=bsr, cc=np.ascontiguousarray(np.concatenate(kid_c)), cr=np.concatenate(kid_r).astype(np.float64),
+            coff=np.concatenate(kid_off).astype(np.int64), tris=np.ascontiguousarray(np.concatenate(tris)),
             toff=np.concatenate(toffs).astype(np.int64), tidx=np.concatenate(tidxs).astype(np.int64),
             base=np.ascontiguousarray(robot.base_to_mount), origins=np.ascontiguousarray(robot.joint_origins),
             sc=np.ascontiguousarray(np.concatenate(centres)), sr=np.concatenate(radii).astype(np.float64),
@@ -642,7 +681,7 @@ class CollisionChecker:
         sd, sm, sg, spad = self._scene_packed
         prepass(
             qs, p["base"], p["origins"], p["sc"], p["sr"], p["sl"], p["sb"], p["boff"], p["bsc"], p["bsr"],
-            p["tris"], p["toff"], p["tidx"], hit_scene,
+            p["cc"], p["cr"], p["coff"], p["tris"], p["toff"], p["tidx"], hit_scene,
             p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"], p["winv"], p["wbound"],
             sd, sm, sg, spad, p["tab_data"], p["tab_meta"], p["tab_geo"], p["ptab_data"], p["ptab_meta"], p["ptab_geo"],
             p["fixed_pairs"], p["self_pairs"], self._floor_z, *self._occ, need, poses,
