@@ -30,6 +30,8 @@ validator and PathSimplifier.
     python -m benchmarks.e2e_safety --problems 300 --seed 0  # the full run (issue 10's must-show; ~1-2 h on 2 cores)
     python -m benchmarks.e2e_safety --quick --arm-only       # for services older than the full-state contract
     python -m benchmarks.e2e_safety --url http://127.0.0.1:8000 --problems 40   # a service already running
+    python -m benchmarks.e2e_safety --first 150 --problems 150 --out /tmp/b   # a shard; then merge the shards:
+    python -m benchmarks.e2e_safety --merge /tmp/a/e2e_safety.json /tmp/b/e2e_safety.json
 
 ``--arm-only`` sends only the 7 right-arm joints (the wire before the
 full-state contract); the service then assumes its own defaults for the left
@@ -308,16 +310,22 @@ def _run(args, url: str) -> dict:
     import httpx
 
     from benchmarks import truth
-    from benchmarks.hard_worlds import hard_problem
+    from benchmarks.hard_worlds import HardWorldError, hard_problem
 
     robot = truth.TruthRobot.load()
     configs = _configs(args)
     rows: list[dict] = []
+    skipped: list[dict] = []
     bar = progress_bar(args, "requests", args.problems * (len(configs) + (len(args.budgets) if args.peer else 0)))
     with httpx.Client(base_url=url, timeout=max(args.budgets) + 120.0) as http:
         model = http.get("/v1/model").json()
-        for i in range(args.problems):
-            problem = hard_problem(args.seed, i, robot)
+        for i in range(args.first, args.first + args.problems):
+            try:
+                problem = hard_problem(args.seed, i, robot)
+            except HardWorldError as exc:  # no such problem for this draw: skip it, say so
+                skipped.append({"problem": i, "reason": str(exc)})
+                bar.update(len(configs) + (len(args.budgets) if args.peer else 0))
+                continue
             checker = truth.TruthChecker(robot, list(problem.meshes), floor_z=truth.FLOOR_Z, names=problem.names)
             body = base_body(problem, args.arm_only)
             if args.peer:
@@ -333,7 +341,9 @@ def _run(args, url: str) -> dict:
                 rows.append(row)
                 bar.update(1)
     bar.close()
-    return _results(rows, configs, url, model, args)
+    out = _results(rows, configs, url, model, args)
+    out["skipped"] = skipped
+    return out
 
 
 def _peer_rows(problem, checker, args, i: int) -> list[dict]:
@@ -410,6 +420,10 @@ def _body(argv: list[str]) -> int:
     p.add_argument("--planners", default=",".join(PLANNERS), help="comma-separated: rrt, rrtstar, rrtconnect")
     p.add_argument("--samplers", default=",".join(SAMPLERS), help="comma-separated: learned, uniform")
     p.add_argument("--budgets", default=",".join(f"{b:g}" for b in BUDGETS), help="allowed_planning_time values, s")
+    p.add_argument("--first", type=int, default=0,
+                   help="index of the first problem (shards: --first 0 --problems 150, --first 150 ...)")
+    p.add_argument("--merge", nargs="+", type=Path, default=None, metavar="JSON",
+                   help="no planning: merge the rows of shard result files into one report")
     p.add_argument("--resolution", type=float, default=0.005, help="truth path interpolation, rad (max-norm)")
     p.add_argument("--no-peer", dest="peer", action="store_false",
                    help="skip the baseline row: OMPL's C++ RRTConnect over python-fcl on the same occupancy "
@@ -428,6 +442,15 @@ def _body(argv: list[str]) -> int:
     if args.problems < 1 or not all(0 < b <= 60 for b in args.budgets) or not args.resolution > 0 or args.workers < 1:
         raise UsageError("--problems and --workers must be >= 1, budgets in (0, 60], --resolution > 0")
     info = machine_info()
+    if args.merge:
+        import json
+
+        shards = [json.loads(f.read_text()) for f in args.merge]
+        rows = [r for sh in shards for r in sh["results"]["rows"]]
+        args.problems = len({r["problem"] for r in rows})
+        model = {"name": shards[0]["results"]["model"]}
+        results = _results(rows, _configs(args), "a local server", model, args)
+        return finish(NAME, args, info, results, _markdown(results, args))
     if args.url:
         results = _run(args, args.url.rstrip("/"))
     else:
