@@ -340,9 +340,32 @@ def _run(args, url: str) -> dict:
                            config=f"{planner}/{sampler}/{budget:g}", info=problem.info)
                 rows.append(row)
                 bar.update(1)
+            _checkpoint(args, rows)
     bar.close()
-    out = _results(rows, configs, url, model, args)
+    out = _results(_over_budget(rows), configs, url, model, args)
     out["skipped"] = skipped
+    return out
+
+
+def _checkpoint(args, rows: list[dict]) -> None:
+    """The rows so far, after every problem (a long run that is stopped keeps them; --merge reads them)."""
+    import json
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    tmp = args.out / f"{NAME}.rows.json.tmp"
+    tmp.write_text(json.dumps({"results": {"rows": rows, "model": "?"}}, default=str))
+    tmp.replace(args.out / f"{NAME}.rows.json")
+
+
+def _over_budget(rows: list[dict]) -> list[dict]:
+    """Peer answers that came after their budget (OMPL's simplifySolution can overrun it) count as TIMED_OUT."""
+    out = []
+    for r in rows:
+        if r["config"].startswith("peer/") and r.get("planning_time") is not None:
+            budget = float(r["config"].rsplit("/", 1)[1])
+            if r["outcome"] == "true_success" and r["planning_time"] > 1.2 * budget:
+                r = dict(r, outcome="other", code="TIMED_OUT (answer after the budget)")
+        out.append(r)
     return out
 
 
@@ -446,9 +469,10 @@ def _body(argv: list[str]) -> int:
         import json
 
         shards = [json.loads(f.read_text()) for f in args.merge]
-        rows = [r for sh in shards for r in sh["results"]["rows"]]
+        rows = _over_budget([r for sh in shards for r in sh["results"]["rows"]])
         args.problems = len({r["problem"] for r in rows})
-        model = {"name": shards[0]["results"]["model"]}
+        model = {"name": next((sh["results"]["model"] for sh in shards if sh["results"]["model"] != "?"),
+                              "ganplan-baxter")}
         results = _results(rows, _configs(args), "a local server", model, args)
         return finish(NAME, args, info, results, _markdown(results, args))
     if args.url:
