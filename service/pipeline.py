@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from ganplan_client import models as wire
 
-from . import encoding
+from . import encoding, reproject
 from .camera import (DEFAULT_CAMERA, DEFAULT_DEPTH_RANGE, NO_CAMERA, Camera, CameraError, CameraSizeMismatch,
                      NoCameraError)
 from .collision import CollisionChecker
@@ -142,6 +142,7 @@ class Pipeline:
         checker = CollisionChecker(self.robot, seen.scene())
         checker.check(np.stack([q, q]))
         checker.motion_valid(q, q + 0.05, 0.01)
+        reproject.warm_up()  # the encoding's re-projection kernels
 
     def model_card(self) -> wire.ModelCard:
         card = self.card.to_dict()

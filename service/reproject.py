@@ -255,3 +255,13 @@ def reproject(
                           RAY_STEP, SHADOW_MARGIN[0], SHADOW_MARGIN[1], OBJECT_DEPTH, NEAR, zfar, zbuf)
     cbuf[zbuf == 0.0] = 0.0
     return cbuf, zbuf
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's disk cache) both kernels on a tiny frame, so no request pays for it
+    (~0.4 s from the cache, ~2 s cold)."""
+    k = np.array([[8.0, 0.0, 4.0], [0.0, 8.0, 3.0], [0.0, 0.0, 1.0]])
+    src = Camera(8, 6, k, np.eye(4))
+    moved = np.eye(4)
+    moved[0, 3] = 0.1
+    reproject(np.zeros((6, 8, 3), np.uint8), np.full((6, 8), 2.0, np.float32), src, Camera(8, 6, k, moved), 4, 4)

@@ -251,3 +251,13 @@ def test_pipeline_encodes_through_encode_frame_with_the_requests_and_the_cards_c
     pipe.plan(request, rgb, depth)
     np.testing.assert_allclose(seen["camera"].pose, cam.pose, atol=1e-9)
     np.testing.assert_allclose(seen["canonical"].pose, Camera.from_dict(gen.card.camera).pose, atol=1e-9)
+
+
+def test_warm_up_compiles_both_kernels():
+    import subprocess
+    import sys
+
+    code = ("from service import reproject as R; assert not R._splat.signatures; R.warm_up(); "
+            "print(len(R._splat.signatures), len(R._carve_unseen.signatures))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.split() == ["1", "1"]
