@@ -26,6 +26,21 @@ from benchmarks._common import UsageError, finish, machine_info, md_table, parse
 SCENES = ("none", "world", "perceived")
 
 
+def _world_scene(robot, seed: int = 0):
+    """A person and a table (and maybe a box) from ``trainer.worlds.random_world(seed)`` plus the floor."""
+    from service.robot import FLOOR_Z
+    from service.scene import Scene
+    from trainer.worlds import random_world
+
+    world = random_world(seed, table_probability=1.0, robot=robot)
+    kinds: dict[str, int] = {}
+    for ob in world.obstacles:
+        kind = "human" if ob.name.startswith("human") else "table" if ob.name.startswith("table") else "box"
+        kinds[kind] = kinds.get(kind, 0) + 1
+    parts = ", ".join(f"{k} ({n} primitives)" for k, n in kinds.items())
+    return Scene(world.obstacles, floor_z=FLOOR_Z), f"trainer.worlds seed {seed}: {parts}, floor at z={FLOOR_Z:.2f} m"
+
+
 def _perceived_scene(robot):
     import json
     from pathlib import Path
@@ -119,7 +134,7 @@ def _body(argv: list[str]) -> int:
 
     import numpy as np
 
-    from service.cli_check import motion_pairs, motions_per_second, sample_scene
+    from service.cli_check import motion_pairs, motions_per_second
     from service.collision import CollisionChecker
     from service.planner import DEFAULT_MOTION_RESOLUTION
     from service.robot import load_robot
@@ -135,7 +150,7 @@ def _body(argv: list[str]) -> int:
         if name == "none":
             scene, described = Scene(), "no obstacles: the arm vs itself and the fixed bodies"
         elif name == "world":
-            scene, described = sample_scene(robot)
+            scene, described = _world_scene(robot)
         else:
             scene, described = _perceived_scene(robot)
         t = time.perf_counter()

@@ -7,17 +7,19 @@
     ganplan bench oracle      Algorithm 1 with ground-truth exemplars vs uniform RRT / RRT-Connect
     ganplan bench all         every benchmark in turn
 
-Each is also ``python -m benchmarks.<name>``; ``--quick`` makes a small run,
-``ganplan bench NAME --help`` lists its options. Results go to
-``benchmarks/results/<name>[-quick].json`` and ``.md``. The benchmarks live in
-the source tree, not in an installed wheel (they need the ``[train]`` extra
-for rendered frames and random worlds).
+Each is ``python -m benchmarks.<name>``, and this command runs exactly that in a
+child process (``service`` never imports ``benchmarks``): ``--quick`` makes a small run,
+``ganplan bench NAME --help`` lists its options, the exit status is the benchmark's.
+Results go to ``benchmarks/results/<name>[-quick].json`` and ``.md``. The benchmarks
+live in the source tree, not in an installed wheel (they need the ``[train]`` extra
+for rendered frames and random worlds): the current directory's ``benchmarks/``, else
+the checkout this file belongs to.
 """
 
 from __future__ import annotations
 
-import importlib
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -28,17 +30,11 @@ def _usage() -> str:
     return __doc__.split("\n\n")[1].rstrip() + "\n\n" + " ".join(__doc__.split("\n\n")[2].split()) + "\n"
 
 
-def _import_benchmarks():
-    """The ``benchmarks`` package: importable from the current directory, else from this checkout's root."""
-    try:
-        return importlib.import_module("benchmarks")
-    except ModuleNotFoundError as exc:
-        if exc.name != "benchmarks":
-            raise
-    root = Path(__file__).resolve().parents[1]
-    if (root / "benchmarks" / "__init__.py").is_file():
-        sys.path.insert(0, str(root))
-        return importlib.import_module("benchmarks")
+def benchmarks_root() -> Path | None:
+    """The folder that holds the ``benchmarks`` package: the current directory, else this checkout's root."""
+    for root in (Path.cwd(), Path(__file__).resolve().parents[1]):
+        if (root / "benchmarks" / "__init__.py").is_file():
+            return root
     return None
 
 
@@ -55,13 +51,21 @@ def main(argv: list[str] | None = None) -> int:
     if name not in NAMES + ("all",):
         print(f"ganplan bench: unknown benchmark {name!r}; choose from {', '.join(NAMES)}, all", file=sys.stderr)
         return 2
-    if _import_benchmarks() is None:
+    root = benchmarks_root()
+    if root is None:
         print("ganplan bench: the benchmarks are not in this installation (run from a source checkout)",
               file=sys.stderr)
         return 2
-    module = importlib.import_module("benchmarks.run" if name == "all" else f"benchmarks.{name}")
-    os.environ.setdefault("PYTHONUNBUFFERED", "1")
-    return int(module.main(rest) or 0)
+    module = "benchmarks.run" if name == "all" else f"benchmarks.{name}"
+    path = os.pathsep.join(p for p in (str(root), os.environ.get("PYTHONPATH", "")) if p)
+    env = {**os.environ, "PYTHONPATH": path, "PYTHONUNBUFFERED": os.environ.get("PYTHONUNBUFFERED", "1")}
+    sys.stdout.flush()
+    sys.stderr.flush()
+    child = subprocess.Popen([sys.executable, "-m", module, *rest], env=env)
+    try:
+        return child.wait()
+    except KeyboardInterrupt:  # the child got the same SIGINT: let it write its one line and stop
+        return child.wait() or 130
 
 
 if __name__ == "__main__":

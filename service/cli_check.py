@@ -2,8 +2,7 @@
 
 Loads the robot, prints its joint limits, measures the self-collision-free
 fraction of uniformly random arm states, builds a sample scene (a person and
-a table from ``trainer.worlds`` when the trainer is installed, else a few
-service primitives standing in), measures state checks per second with exact
+a table from service primitives), measures state checks per second with exact
 FCL and with the fast path (and that both give the same verdicts), motion
 checks per second, and reads the model card of the generator file.
 
@@ -21,9 +20,6 @@ from pathlib import Path
 
 import numpy as np
 
-SAMPLE_WORLD_SEED = 0
-
-
 class _Usage(Exception):
     """Bad input: one line on stderr, exit 2."""
 
@@ -33,33 +29,20 @@ class _Parser(argparse.ArgumentParser):
         raise _Usage(message)
 
 
-def sample_scene(robot, seed: int = SAMPLE_WORLD_SEED):
+def sample_scene():
     """A person and a table in the right arm's reach, plus the floor: (Scene, one-line description).
 
-    From ``trainer.worlds.random_world(seed)`` when the trainer is importable;
-    otherwise a 1.75 m capsule for the person and a box for the table.
+    Service primitives only (``service`` never imports the trainer): a 1.75 m capsule for the
+    person and a box for the table top. ``python -m benchmarks.collision`` measures the same
+    checks on a random ``trainer.worlds`` world as well.
     """
     from .robot import FLOOR_Z
     from .scene import Box, Capsule, Scene, translation
 
-    try:
-        from trainer.worlds import random_world
-    except ImportError:
-        random_world = None
-    if random_world is not None:
-        world = random_world(seed, table_probability=1.0, robot=robot)
-        kinds: dict[str, int] = {}
-        for ob in world.obstacles:
-            kind = "human" if ob.name.startswith("human") else "table" if ob.name.startswith("table") else "box"
-            kinds[kind] = kinds.get(kind, 0) + 1
-        parts = ", ".join(f"{k} ({n} primitives)" for k, n in kinds.items())
-        return (Scene(world.obstacles, floor_z=FLOOR_Z),
-                f"trainer.worlds seed {seed}: {parts}, floor at z={FLOOR_Z:.2f} m")
     person = Capsule(radius=0.22, length=1.75 - 0.44, pose=translation([0.75, -0.95, FLOOR_Z + 0.875]), name="human")
     table = Box(size=(0.6, 0.8, 0.05), pose=translation([0.95, 0.05, -0.2]), name="table_top")
     return (Scene((person, table), floor_z=FLOOR_Z),
-            f"service primitives (trainer not installed): human capsule r=0.22 m h=1.75 m, table top 0.6x0.8 m, "
-            f"floor at z={FLOOR_Z:.2f} m")
+            f"human capsule r=0.22 m h=1.75 m, table top 0.6x0.8 m, floor at z={FLOOR_Z:.2f} m")
 
 
 def states_per_second(checker, qs: np.ndarray, batch: int = 256) -> tuple[float, np.ndarray, float]:
@@ -168,7 +151,7 @@ def _run(args: argparse.Namespace) -> int:
     if free <= 0.0:
         report["problems"].append("no uniform state is self-collision free")
 
-    scene, described = sample_scene(robot)
+    scene, described = sample_scene()
     report["scene"] = described
     say(f"sample scene: {described}")
     fast = CollisionChecker(robot, scene, fast=True)

@@ -53,50 +53,30 @@ def installed_camera() -> dict:
 
 
 def export_tiny_model(path: Path, seed: int = 0) -> Path:
-    """An untrained linear generator with a card for this robot and the training camera."""
+    """An untrained linear generator (tests/tiny_model.py) with a card for this robot and the training camera."""
     import onnx
-    from onnx import TensorProto, helper, numpy_helper
 
     from service import encoding
     from service.camera import DEFAULT_CAMERA, DEFAULT_DEPTH_RANGE
-    from service.inference import INPUT_SHAPE, ModelCard
+    from service.inference import ModelCard
     from service.robot import load_robot
 
+    from .tiny_model import linear_generator
+
     robot = load_robot()
-    k = encoding.EXEMPLAR_ROWS
     card = ModelCard(
         name="ganplan-test-tiny",
         version="0.0.0-test",
         joint_names=tuple(robot.joint_names),
         joint_limits=tuple(map(tuple, np.asarray(robot.joint_limits, float).tolist())),
-        k=k,
+        k=encoding.EXEMPLAR_ROWS,
         camera=DEFAULT_CAMERA.to_dict(),
         depth_range=tuple(DEFAULT_DEPTH_RANGE),
         dataset={"digest": "none", "size": 0},
         metrics={"note": "untrained, for tests"},
     )
-    rng = np.random.default_rng(seed)
-    d = int(np.prod(INPUT_SHAPE))
-    w = (rng.standard_normal((d, k * 7)) * 0.01).astype(np.float32)
-    nodes = [
-        helper.make_node("Flatten", ["y_t"], ["flat"], axis=1),
-        helper.make_node("MatMul", ["flat", "W"], ["mm"]),
-        helper.make_node("Add", ["mm", "B"], ["lin"]),
-        helper.make_node("Sigmoid", ["lin"], ["sig"]),
-        helper.make_node("Reshape", ["sig", "shape"], ["exemplars"]),
-    ]
-    graph = helper.make_graph(
-        nodes, "tiny",
-        [helper.make_tensor_value_info("y_t", TensorProto.FLOAT, ["N", *INPUT_SHAPE])],
-        [helper.make_tensor_value_info("exemplars", TensorProto.FLOAT, ["N", k, 7])],
-        [numpy_helper.from_array(w, "W"), numpy_helper.from_array(np.zeros(k * 7, np.float32), "B"),
-         numpy_helper.from_array(np.array([-1, k, 7], np.int64), "shape")],
-    )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    helper.set_model_props(model, card.metadata())
     path.parent.mkdir(parents=True, exist_ok=True)
-    onnx.save(model, str(path))
+    onnx.save(linear_generator(card, seed=seed, scale=0.01), str(path))
     return path
 
 
@@ -107,7 +87,6 @@ def model_path(tmp_path_factory) -> Path:
         return Path(env)
     if SHIPPED_MODEL.is_file():
         return SHIPPED_MODEL
-    pytest.importorskip("onnx")
     return export_tiny_model(tmp_path_factory.mktemp("model") / "tiny.onnx")
 
 

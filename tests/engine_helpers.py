@@ -12,9 +12,9 @@ import fcl
 import numpy as np
 import trimesh
 
-from service.collision import CollisionChecker, robot_geometry
-from service.robot import Robot, load_robot
-from service.scene import Box, Scene, translation
+from service.collision import CollisionChecker
+from service.robot import Robot, RobotState, load_robot
+from service.scene import Box, Scene, bvh_model, translation
 
 # A start and a goal whose straight joint-space segment sweeps the forearm and
 # wrist horizontally in front of the robot (right_s0 from -0.7 to 0.7 rad).
@@ -29,14 +29,9 @@ def robot() -> Robot:
 
 def fcl_mesh_object(mesh: trimesh.Trimesh) -> fcl.CollisionObject:
     """A BVH collision object of a trimesh (identity transform)."""
-    bvh = fcl.BVHModel()
-    bvh.beginModel(len(mesh.vertices), len(mesh.faces))
-    bvh.addSubModel(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
-    bvh.endModel()
-    return fcl.CollisionObject(bvh, fcl.Transform())
+    return fcl.CollisionObject(bvh_model(mesh), fcl.Transform())
 
 
-@functools.lru_cache(maxsize=1)
 @functools.lru_cache(maxsize=1)
 def _direct_objects():
     r = robot()
@@ -113,3 +108,44 @@ def free_states(rng: np.random.Generator, n: int, checker: CollisionChecker | No
         qs = robot().sample_uniform(rng, 4 * n)
         out.append(qs[checker.check(qs)])
     return np.concatenate(out)[:n]
+
+
+# ----------------------------------------------------------------------------- the independent judge
+
+
+@functools.lru_cache(maxsize=1)
+def truth_robot():
+    """benchmarks.truth's robot: yourdfpy FK + every raw visual mesh; shares no code with service.robot."""
+    from benchmarks.truth import TruthRobot
+
+    return TruthRobot.load()
+
+
+def truth_checker(scene: Scene):
+    """A benchmarks.truth.TruthChecker of ``scene``'s primitives (exact tessellations) and its floor (if any)."""
+    from benchmarks.truth import TruthChecker, world_meshes
+
+    meshes, names = world_meshes(scene.obstacles)
+    return TruthChecker(truth_robot(), meshes, floor_z=scene.floor_z, names=names)
+
+
+def truth_path_hits(judge, path: np.ndarray, state: RobotState | None = None) -> list:
+    """Contacts the independent truth finds along a right-arm path (M, 7), every 5 mrad, [] when free.
+
+    The other joints are ``state``'s (default RobotState.default(): left arm untucked, head 0).
+    A state without gripper openings means "any opening" to the service (it checks their
+    envelope), so the path is judged with both grippers closed and with both fully open.
+    Returns [((right, left) opening m, PathHit), ...].
+    """
+    from benchmarks.truth import FINGER_MAX, full_state, other_joints
+
+    st = state or RobotState.default()
+    openings = {(g if st.right_gripper is None else st.right_gripper, g if st.left_gripper is None else st.left_gripper)
+                for g in (0.0, FINGER_MAX)}
+    hits = []
+    for right, left in sorted(openings):
+        other = other_joints(full_state(left=st.left, head_pan=st.head_pan, right_gripper=right, left_gripper=left))
+        hit = judge.path_collisions(np.asarray(path, float), other)
+        if hit is not None:
+            hits.append(((right, left), hit))
+    return hits

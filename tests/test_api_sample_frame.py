@@ -18,8 +18,7 @@ import pytest
 from ganplan_client.models import PlanResponse
 
 ROOT = Path(__file__).resolve().parents[1]
-SAMPLE = ROOT / "examples" / "sample_frame.npz"
-pytestmark = pytest.mark.skipif(not SAMPLE.is_file(), reason="examples/sample_frame.npz is missing")
+SAMPLE = ROOT / "examples" / "sample_frame.npz"  # shipped with the repository: a missing file fails these tests
 
 
 @pytest.fixture(scope="module")

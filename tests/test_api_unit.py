@@ -139,12 +139,23 @@ def test_classify_exception_bad_input_vs_bugs():
     no_camera = classify_exception(NoCameraError(NO_CAMERA))
     assert no_camera.code == "no_camera" and no_camera.loc == ("body", "camera") and "GANPLAN_CAMERA" in no_camera.detail
     assert classify_exception(CameraSizeMismatch("images are 320x240")).code == "size_mismatch"
-    # a ValueError raised by service code is bad input ...
-    with pytest.raises(ValueError) as info:
-        load_robot().validate(np.zeros(3))
-    assert classify_exception(info.value).code.startswith("invalid")
-    # ... one out of a library is a bug: 500, and its message is not echoed
-    with pytest.raises(ValueError) as info:
+    # Decided by the exception's type, never by where it was raised: a caller-fault type raised by service code
+    # is bad input ...
+    with pytest.raises(InvalidRobotState) as info:
+        load_robot().validate(np.zeros(3), what="start state")
+    assert type(info.value) is InvalidRobotState
+    bad = classify_exception(info.value)
+    assert (bad.code, bad.loc) == ("invalid_robot_state", ("body", "start_state", "position"))
+    # ... while a plain ValueError is a bug (500, its message not echoed), raised by service code ...
+    from service.planner import PlanSettings
+
+    with pytest.raises(ValueError, match="time_limit") as info:
+        PlanSettings(time_limit=0.0)
+    assert type(info.value) is ValueError
+    failure = classify_exception(info.value)
+    assert failure.code == "internal_error" and "time_limit" not in failure.detail
+    # ... or by a library
+    with pytest.raises(ValueError, match="reshape") as info:
         np.zeros(3).reshape(2, 2)
     failure = classify_exception(info.value)
     assert failure.code == "internal_error" and "reshape" not in failure.detail
@@ -217,8 +228,18 @@ def test_cli_serve_refuses_missing_model_and_bad_settings(tmp_path):
 def test_cli_other_subcommands_delegate():
     out = _cli("--help")
     assert out.returncode == 0 and all(c in out.stdout for c in ("serve", "plan", "bench", "check"))
-    for name in ("plan", "bench", "check"):
-        if (ROOT / "service" / f"cli_{name}.py").exists():
-            continue
-        out = _cli(name, "--whatever")
-        assert out.returncode == 2 and out.stderr.strip().count("\n") == 0 and "not available" in out.stderr
+    # each subcommand reaches its own module's parser (its prog name in the usage line), --help included
+    for name in ("plan", "check"):
+        out = _cli(name, "--help")
+        assert out.returncode == 0 and f"usage: ganplan {name}" in out.stdout, (name, out.stdout[:300], out.stderr)
+    out = _cli("bench", "--help")
+    assert out.returncode == 0 and out.stdout.startswith("usage: ganplan bench {"), out.stdout[:300]
+
+
+def test_cli_subcommand_missing_from_the_build_is_one_line(monkeypatch, capsys):
+    from service import cli
+
+    monkeypatch.setitem(cli._DELEGATED, "plan", ("service.cli_no_such_module", "plan one problem"))
+    assert cli.main(["plan", "--whatever"]) == 2
+    err = capsys.readouterr().err
+    assert err.strip().count("\n") == 0 and "ganplan plan: not available in this build" in err, err

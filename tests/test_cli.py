@@ -13,14 +13,16 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+
+from .conftest import START
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"
 SCENE_FILE = EXAMPLES / "problem_scene.json"
 FRAME_FILE = EXAMPLES / "problem_frame.json"
-CODES = {"SUCCESS", "PLANNING_FAILED", "TIMED_OUT", "START_STATE_IN_COLLISION", "GOAL_IN_COLLISION"}
-ZEROS = [0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0]
+ZEROS = list(START)
 
 
 def ganplan(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
@@ -67,26 +69,37 @@ def test_check_bad_option_is_one_line():
 # ----------------------------------------------------------------------------- plan
 
 
+def _positions(body: dict) -> np.ndarray:
+    return np.array([p["positions"] for p in body["trajectory"]["points"]])
+
+
 def test_plan_scene_uniform_json():
+    """The example scene's straight line goes through the person: exit 0, SUCCESS, a detour from start to goal."""
+    problem = json.loads(SCENE_FILE.read_text())
     r = ganplan("plan", str(SCENE_FILE.relative_to(ROOT)), "--sampler", "uniform", "--json")
-    assert r.returncode in (0, 1), r.stderr
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     body = json.loads(r.stdout)
-    assert body["error_code"]["name"] in CODES
-    assert (r.returncode == 0) == (body["error_code"]["name"] == "SUCCESS")
-    if body["error_code"]["name"] == "SUCCESS":
-        pts = body["trajectory"]["points"]
-        assert len(pts) >= 2 and len(pts[0]["positions"]) == 7
-        assert body["path_length"] > 0 and body["planning_time"] <= 1.0 + 0.1
+    assert body["error_code"] == {"val": 1, "name": "SUCCESS"}, body.get("message")
+    path = _positions(body)
+    assert path.shape[1] == 7 and len(path) >= 3  # not the straight line
+    np.testing.assert_allclose(path[0], problem["start"], atol=1e-6)
+    np.testing.assert_allclose(path[-1], problem["goal"]["position"], atol=1e-6)
+    assert body["path_length"] == pytest.approx(np.linalg.norm(np.diff(path, axis=0), axis=1).sum(), rel=1e-6)
+    assert body["planning_time"] <= 1.0 + 0.1
 
 
 def test_plan_frame_uniform_json(capsys):
     from service.cli_plan import main
 
+    problem = json.loads(FRAME_FILE.read_text())
     rc = main([str(FRAME_FILE), "--sampler", "uniform", "--planner", "rrtconnect", "--time", "1", "--json"])
     out = capsys.readouterr()
-    assert rc in (0, 1), out.err
+    assert rc == 0, out.out[-2000:] + out.err[-2000:]
     body = json.loads(out.out)
-    assert body["error_code"]["name"] in CODES
+    assert body["error_code"]["name"] == "SUCCESS", body.get("message")
+    path = _positions(body)
+    np.testing.assert_allclose(path[0], problem["start"], atol=1e-6)
+    np.testing.assert_allclose(path[-1], problem["goal"], atol=1e-6)
     assert body["stats"]["occupied_voxels"] > 0 and "perception" in body["timings"]
 
 
@@ -233,8 +246,8 @@ def test_plan_frame_uses_the_installed_camera(frame_without_camera, tmp_path, ca
     monkeypatch.setenv("GANPLAN_CAMERA", str(path))
     rc = main([str(problem)])
     out = capsys.readouterr()
-    assert rc in (0, 1), out.err
-    assert f"camera    GANPLAN_CAMERA file {path}" in out.out and "status" in out.out
+    assert rc == 0, out.out[-2000:] + out.err[-2000:]
+    assert f"camera    GANPLAN_CAMERA file {path}" in out.out and "SUCCESS" in out.out
 
 
 # ----------------------------------------------------------------------------- bench
@@ -254,8 +267,22 @@ def test_bench_collision_quick(tmp_path):
 
 
 @pytest.mark.parametrize("argv", [[], ["nope"], ["collision", "--scenes", "moon"], ["oracle", "--budgets", "x"]])
-def test_bench_bad_input_is_one_line(argv, capsys):
+def test_bench_bad_input_is_one_line(argv, capfd):
+    """In-process for the names it refuses itself, from the benchmark's own child process for its options."""
     from service.cli_bench import main
 
     assert main(argv) == 2
-    one_line_error(capsys.readouterr().err, "ganplan bench")
+    line = one_line_error(capfd.readouterr().err, "ganplan bench")
+    if len(argv) > 1:
+        assert line.startswith(f"ganplan bench {argv[0]}: {argv[1]}"), line
+
+
+def test_bench_runs_the_benchmark_in_a_child_process(tmp_path, monkeypatch, capfd):
+    """``ganplan bench NAME`` is ``python -m benchmarks.NAME`` in a child: the benchmarks are never imported here."""
+    from service.cli_bench import main
+
+    for name in [m for m in sys.modules if m.split(".")[0] == "benchmarks"]:
+        monkeypatch.delitem(sys.modules, name)
+    assert main(["planner", "--help"]) == 0
+    assert "usage: ganplan bench planner" in capfd.readouterr().out
+    assert not [m for m in sys.modules if m.split(".")[0] == "benchmarks"]

@@ -7,7 +7,6 @@ for auth and overload, ``server_factory`` servers with their own GANPLAN_* setti
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import anyio
 import httpx
@@ -28,10 +27,11 @@ from ganplan_client import (
     build_plan_request,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
+from . import conftest
+
+ROOT = conftest.ROOT
 SAMPLE = ROOT / "examples" / "sample_frame.npz"
-START = np.array([0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0])
-GOAL = np.array([0.6, -0.3, 0.2, 1.0, -0.2, 0.9, 0.3])
+START, GOAL = np.array(conftest.START), np.array(conftest.GOAL)
 TIMING_KEYS = {"decode", "perception", "encoding", "inference", "planning", "total"}
 
 
@@ -56,8 +56,8 @@ def _check_success(result, start, goal) -> None:
     assert np.allclose(result.positions[0], start, atol=1e-6)
     assert np.allclose(result.positions[-1], goal, atol=1e-6)
     assert result.joint_names[0] == "right_s0" and len(result.joint_names) == 7
-    if result.times is not None:
-        assert result.times[0] == 0 and np.all(np.diff(result.times) > 0)
+    assert result.times is not None  # the service times every path it returns
+    assert result.times.shape == (len(result.positions),) and result.times[0] == 0 and np.all(np.diff(result.times) > 0)
     assert result.planning_time > 0 and result.path_length is not None
     steps = np.linalg.norm(np.diff(result.positions, axis=0), axis=1).sum()
     assert math.isclose(result.path_length, steps, rel_tol=1e-6)
@@ -77,11 +77,8 @@ def test_sync_plan(live_server):
 
 
 def test_sync_plan_sample_frame_uint16_depth(live_server):
-    if SAMPLE.is_file():
-        with np.load(SAMPLE) as f:
-            rgb, depth, start, goal = f["rgb"], f["depth"], f["start"], f["goal"]
-    else:
-        (rgb, depth), start, goal = empty_frame(), START, GOAL
+    with np.load(SAMPLE) as f:  # shipped with the repository: a missing file is a failure
+        rgb, depth, start, goal = f["rgb"], f["depth"], f["start"], f["goal"]
     depth_mm = np.nan_to_num(depth * 1000.0, nan=0.0).clip(0, 65535).astype(np.uint16)
     with Client(live_server, timeout=60) as client:
         result = client.plan(rgb, depth_mm, start, goal, planner="rrtconnect", time=5.0, seed=2)
@@ -244,34 +241,60 @@ def test_token_required_when_set(server_factory):
 
 @pytest.mark.anyio
 async def test_overload_503_retry_after_then_stop(server_factory):
-    """One worker, a queue of one: concurrent RRT* plans (they use all their time) overflow it."""
+    """One worker, a queue of one: concurrent RRT* plans (they use all their time) overflow it. Once the service
+    has refused one, a client with max_retries=1 is refused too, waits what Retry-After says (>= 1 s, capped at
+    its max_retry_wait of 1 s) exactly once, tries again, and then stops."""
     rgb, depth = empty_frame()
     with server_factory(GANPLAN_WORKERS="1", GANPLAN_QUEUE_SIZE="1") as srv:
         url = srv.url
-        waits: list[float] = []
+
+        class Counting(httpx.AsyncHTTPTransport):
+            def __init__(self):
+                super().__init__()
+                self.plans = 0
+
+            async def handle_async_request(self, request):
+                self.plans += request.url.path == "/v1/plan"
+                return await super().handle_async_request(request)
 
         class Recording(AsyncClient):
+            def __init__(self, *args, **kwargs):
+                self.transport = Counting()
+                super().__init__(*args, transport=self.transport, **kwargs)
+                self.waits: list[float] = []
+
             async def _sleep(self, seconds: float) -> None:
-                waits.append(seconds)
+                self.waits.append(seconds)
                 await super()._sleep(seconds)
+
+        outcomes: dict[int, object] = {}
+        refused = anyio.Event()
 
         async def one(client: AsyncClient, seed: int):
             try:
-                return await client.plan(rgb, depth, START, GOAL, planner="rrtstar", time=2.0, seed=seed)
+                outcomes[seed] = await client.plan(rgb, depth, START, GOAL, planner="rrtstar", time=2.0, seed=seed)
             except ServiceUnavailable as exc:
-                return exc
+                outcomes[seed] = exc
+                refused.set()
 
-        async with AsyncClient(url, timeout=60, max_retries=0) as no_retry, \
+        async with Recording(url, timeout=60, max_retries=0) as no_retry, \
                 Recording(url, timeout=60, max_retries=1, max_retry_wait=1.0) as retrying:
-            outcomes = await _gather(*(one(no_retry, s) for s in range(4)), one(retrying, 9))
+            async with anyio.create_task_group() as tg:
+                for s in range(4):
+                    tg.start_soon(one, no_retry, s)
+                with anyio.fail_after(60):
+                    await refused.wait()  # the service is full now: two RRT* plans of 2 s each
+                tg.start_soon(one, retrying, 9)
 
-        refused = [o for o in outcomes[:4] if isinstance(o, ServiceUnavailable)]
-        assert refused, "no 503 from an overloaded service"
-        for exc in refused:
-            assert exc.status == 503 and exc.retry_after is not None and exc.retry_after >= 0
-        served = [o for o in outcomes if not isinstance(o, Exception)]
-        assert served and all(o.error_code in set(MoveItErrorCode) for o in served)
-        # the retrying client waited what the service said (capped), at most max_retries times
-        assert len(waits) <= 1 and all(0 <= w <= 1.0 for w in waits)
-        if isinstance(outcomes[4], ServiceUnavailable):
-            assert len(waits) == 1  # it retried once, then stopped
+        first = [outcomes[s] for s in range(4)]
+        refused_first = [o for o in first if isinstance(o, ServiceUnavailable)]
+        served = [o for o in first if not isinstance(o, ServiceUnavailable)]
+        assert len(refused_first) == 2 and len(served) == 2, first  # capacity = 1 worker + 1 queued
+        for exc in refused_first:
+            assert exc.status == 503 and exc.retry_after is not None and exc.retry_after >= 1
+        assert all(o.error_code is MoveItErrorCode.SUCCESS for o in served), [o.error_code for o in served]
+        assert no_retry.waits == [] and no_retry.transport.plans == 4
+        # the retrying client was refused, waited min(Retry-After, 1 s) once, and sent the request once more
+        assert retrying.waits == [1.0] and retrying.transport.plans == 2
+        last = outcomes[9]
+        assert isinstance(last, ServiceUnavailable) or last.error_code is MoveItErrorCode.SUCCESS, last

@@ -375,6 +375,53 @@ def test_retry_after_http_date_and_missing():
     assert info.value.retry_after == 0.0
 
 
+def test_only_connection_failures_are_retried():
+    """Nothing reached the service: retried with backoff (0.25 s, 0.5 s, ...). A read timeout may have: not retried."""
+    calls: list[httpx.Request] = []
+
+    def slow(request):
+        calls.append(request)
+        raise httpx.ReadTimeout("slow", request=request)
+
+    sleeps: list[float] = []
+    with client_with(slow, max_retries=3) as client:
+        client._sleep = sleeps.append
+        with pytest.raises(TransportError, match="GET /v1/model failed"):
+            client.model()
+    assert len(calls) == 1 and sleeps == []
+
+
+@pytest.mark.anyio
+async def test_async_client_retries_by_the_same_policy():
+    answers = [httpx.ConnectError("refused"), busy("3"), httpx.Response(200, json=success_body())]
+    seen: list[httpx.Request] = []
+
+    def handler(request):
+        seen.append(request)
+        answer = answers.pop(0)
+        if isinstance(answer, Exception):
+            raise answer
+        return answer
+
+    sleeps: list[float] = []
+
+    async def fake_sleep(s: float) -> None:
+        sleeps.append(s)
+
+    async with AsyncClient("http://planner.test", transport=httpx.MockTransport(handler), max_retries=2,
+                           max_retry_wait=2.0) as client:
+        client._sleep = fake_sleep
+        rgb, depth = frame()
+        result = await client.plan(rgb, depth, START, GOAL)
+    assert result.ok and len(seen) == 3 and sleeps == [0.25, 2.0]  # backoff, then Retry-After capped at 2 s
+    refused = AsyncClient("http://planner.test", transport=httpx.MockTransport(handler), max_retries=1)
+    answers[:] = [httpx.ConnectError("refused")] * 2
+    refused._sleep = fake_sleep
+    with pytest.raises(TransportError, match="cannot reach http://planner.test"):
+        await refused.model()
+    await refused.aclose()
+
+
 def test_no_retry_on_4xx():
     rec = Recorder(problem(422, "Bad"))
     with client_with(rec) as client:
@@ -440,7 +487,7 @@ def test_async_surface_equals_sync_surface():
 
 def test_all_is_honest():
     for mod_name in ("ganplan_client", "ganplan_client.models", "ganplan_client._client",
-                     "ganplan_client._exceptions"):
+                     "ganplan_client._encoding", "ganplan_client._exceptions"):
         mod = importlib.import_module(mod_name)
         names = set(mod.__all__)
         assert len(names) == len(mod.__all__), f"{mod_name}: duplicates in __all__"
@@ -453,7 +500,8 @@ def test_all_is_honest():
         }
         assert defined_here <= names, f"{mod_name}: public names not in __all__: {defined_here - names}"
     top = set(ganplan_client.__all__)
-    for sub in ("ganplan_client.models", "ganplan_client._client", "ganplan_client._exceptions"):
+    for sub in ("ganplan_client.models", "ganplan_client._client", "ganplan_client._encoding",
+                "ganplan_client._exceptions"):
         missing = set(importlib.import_module(sub).__all__) - top
         assert not missing, f"ganplan_client does not re-export {missing}"
     public_top = {n for n in dir(ganplan_client) if not n.startswith("_")} - {"models"}

@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -24,7 +23,7 @@ import pytest
 
 from ganplan_client import Client, MoveItErrorCode
 
-from .conftest import installed_camera
+from .conftest import free_port, installed_camera
 
 pytestmark = [pytest.mark.container, pytest.mark.slow]
 
@@ -59,12 +58,6 @@ def _ensure_podman() -> None:
                 "CI=true as root installs it)")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def image() -> dict:
     _ensure_podman()
@@ -83,7 +76,7 @@ def image() -> dict:
 @pytest.fixture(scope="module")
 def container(image, model_path):
     name = f"ganplan-test-{uuid.uuid4().hex[:8]}"
-    port = _free_port()
+    port = free_port()
     # the installed camera (inline JSON): requests without `camera` are perceived from it
     extra: list[str] = ["-e", f"GANPLAN_CAMERA={json.dumps(installed_camera())}"]
     if Path(model_path).resolve() != SHIPPED_MODEL.resolve():
@@ -107,13 +100,8 @@ def container(image, model_path):
 
 
 def _frame() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    if SAMPLE.is_file():
-        with np.load(SAMPLE) as f:
-            return f["rgb"], f["depth"].astype(np.float32), f["start"], f["goal"]
-    rgb = np.full((480, 640, 3), 90, np.uint8)
-    depth = np.full((480, 640), 4.2, np.float32)  # a far wall behind the robot, out of reach
-    return rgb, depth, np.array([0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0]), \
-        np.array([0.6, -0.3, 0.2, 1.0, -0.2, 0.9, 0.3])
+    with np.load(SAMPLE) as f:  # shipped with the repository: a missing file is a failure
+        return f["rgb"], f["depth"].astype(np.float32), f["start"], f["goal"]
 
 
 def test_image_plans_through_client(container):

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import json
 
+import embreex  # noqa: F401  (the [train] extra, which `make test` always installs: without it this fails)
 import numpy as np
 import pytest
-
-pytest.importorskip("embreex")
-pytest.importorskip("sklearn")
+import sklearn  # noqa: F401
 
 
 @pytest.fixture(scope="module")

@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+import onnx  # the [train] extra, which `make test` always installs: without it this module fails
 import pytest
+import torch
 
-torch = pytest.importorskip("torch")
-onnx = pytest.importorskip("onnx")
-
-from service import encoding  # noqa: E402
-from service.inference import Generator, ModelMismatch, read_card  # noqa: E402
-from trainer.export import MAX_FILE_BYTES, ExportError, build_card, export_onnx, parity  # noqa: E402
-from trainer.wgan import ExemplarGenerator, WGANConfig  # noqa: E402
+from service import encoding
+from service.inference import Generator, ModelMismatch, read_card
+from trainer.export import MAX_FILE_BYTES, ExportError, build_card, export_onnx, parity
+from trainer.wgan import ExemplarGenerator, WGANConfig
 
 JOINTS = ("right_s0", "right_s1", "right_e0", "right_e1", "right_w0", "right_w1", "right_w2")
 LIMITS = np.array(

@@ -129,8 +129,7 @@ def test_corrupt_model_never_ready_one_clear_line(tmp_path):
 
 
 def test_mismatched_model_never_ready_one_clear_line(tmp_path):
-    pytest.importorskip("onnx")  # the [train] extra, which `make test` installs
-    import onnx
+    import onnx  # the [train] extra, which `make test` always installs
 
     path = export_tiny_model(tmp_path / "other-robot.onnx")
     model = onnx.load(str(path))

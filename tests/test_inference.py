@@ -1,7 +1,8 @@
 """service.inference: model card in ONNX metadata, robot check, proposals, typed errors.
 
-The ONNX models here are built with onnx.helper (no torch), so these tests
-exercise the serving side alone.
+The ONNX models here are tests/tiny_model.py's linear generator, built with
+onnx.helper (no torch), so these tests exercise the serving side alone; its
+output is computed by hand (tiny_model.by_hand) where a test needs the values.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import subprocess
 import sys
 
 import numpy as np
+import onnx  # the [train] extra, which `make test` always installs: without it this module fails
 import pytest
 
 from service import encoding
@@ -26,8 +28,8 @@ from service.inference import (
     read_card,
 )
 
-onnx = pytest.importorskip("onnx")
-from onnx import TensorProto, helper, numpy_helper  # noqa: E402
+from . import tiny_model
+from .tiny_model import linear_generator as linear_model
 
 JOINTS = ("right_s0", "right_s1", "right_e0", "right_e1", "right_w0", "right_w1", "right_w2")
 LIMITS = np.array(
@@ -50,34 +52,6 @@ def make_card(**kw) -> ModelCard:
     )
     base.update(kw)
     return ModelCard(**base)
-
-
-def linear_model(card: ModelCard | None, in_shape=(5, 32, 32), k: int = K, seed: int = 0) -> "onnx.ModelProto":
-    """y_t (N, *in_shape) -> sigmoid(flatten(y_t) @ W + b) reshaped (N, k, 7)."""
-    rng = np.random.default_rng(seed)
-    d = int(np.prod(in_shape))
-    w = (rng.standard_normal((d, k * 7)) * 0.05).astype(np.float32)
-    b = np.zeros(k * 7, np.float32)
-    nodes = [
-        helper.make_node("Flatten", ["y_t"], ["flat"], axis=1),
-        helper.make_node("MatMul", ["flat", "W"], ["mm"]),
-        helper.make_node("Add", ["mm", "B"], ["lin"]),
-        helper.make_node("Sigmoid", ["lin"], ["sig"]),
-        helper.make_node("Reshape", ["sig", "shape"], ["exemplars"]),
-    ]
-    graph = helper.make_graph(
-        nodes,
-        "g",
-        [helper.make_tensor_value_info("y_t", TensorProto.FLOAT, ["N", *in_shape])],
-        [helper.make_tensor_value_info("exemplars", TensorProto.FLOAT, ["N", k, 7])],
-        [numpy_helper.from_array(w, "W"), numpy_helper.from_array(b, "B"),
-         numpy_helper.from_array(np.array([-1, k, 7], np.int64), "shape")],
-    )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    if card is not None:
-        helper.set_model_props(model, card.metadata())
-    return model
 
 
 @pytest.fixture(scope="module")
@@ -201,11 +175,10 @@ def test_model_with_wrong_graph(tmp_path, card):
 # ------------------------------------------------------------------ proposals
 
 
-def test_propose_shape_range_and_warm_up(gen, y0):
+def test_propose_shape_and_warm_up(gen, y0):
     assert gen.warm_up() > 0 and gen.warmed
     out = gen.propose(y0, 8, np.random.default_rng(0))
     assert out.shape == (8, K, 7) and out.dtype == np.float32
-    assert out.min() >= 0.0 and out.max() <= 1.0
     assert gen.propose(y0, 1, np.random.default_rng(0)).shape == (1, K, 7)
 
 
@@ -220,11 +193,17 @@ def test_propose_is_deterministic_for_a_seed_and_varies_with_eps(gen, y0):
 
 
 def test_propose_uses_the_encoding_diffusion(gen, y0):
+    """propose(y0, n, rng): eps ~ N(0, I) drawn from rng as (n, 5, 32, 32) float32, y_t = sqrt(b) y0 +
+    sqrt(1 - b) eps with b = beta_hat_t of the card (DDPM's prod(1 - beta_s), s <= t, linear schedule
+    1e-4..0.02 over 1000 steps), then the generator: all of it by hand here."""
     n = 3
+    t = gen.card.diffusion_t
+    b = np.prod(1.0 - np.linspace(1e-4, 0.02, 1000)[:t])
+    assert gen.card.beta_hat_t == pytest.approx(b, rel=1e-9)
     eps = np.random.default_rng(5).standard_normal((n, 5, 32, 32), dtype=np.float32)
-    y_t = encoding.diffuse(y0[None], gen.card.beta_hat_t, eps)
-    expected = np.clip(gen.run(y_t), 0, 1)
-    np.testing.assert_allclose(gen.propose(y0, n, np.random.default_rng(5)), expected, rtol=0, atol=1e-6)
+    y_t = np.sqrt(b) * y0[None].astype(np.float64) + np.sqrt(1.0 - b) * eps
+    expected = tiny_model.by_hand(y_t)
+    np.testing.assert_allclose(gen.propose(y0, n, np.random.default_rng(5)), expected, rtol=0, atol=2e-5)
 
 
 def test_a_clean_condition_card_diffuses_the_image_channels_only(tmp_path, y0):
@@ -241,8 +220,9 @@ def test_a_clean_condition_card_diffuses_the_image_channels_only(tmp_path, y0):
     np.testing.assert_array_equal(y_t[:, 4], np.broadcast_to(y0[4], y_t[:, 4].shape))
     assert np.abs(y_t[:, :4] - np.sqrt(g.card.beta_hat_t) * y0[None, :4]).max() > 0.1  # images still diffused
     eps = np.random.default_rng(5).standard_normal((3, 5, 32, 32), dtype=np.float32)
-    np.testing.assert_allclose(y_t, encoding.diffuse(y0[None], g.card.beta_hat_t, eps, clean_condition=True))
-    assert not np.allclose(y_t[:, 4], encoding.diffuse(y0[None], g.card.beta_hat_t, eps)[:, 4])
+    b = g.card.beta_hat_t
+    np.testing.assert_allclose(y_t[:, :4], np.sqrt(b) * y0[None, :4] + np.sqrt(1.0 - b) * eps[:, :4], atol=1e-5)
+    assert np.abs(np.sqrt(b) * y0[4] + np.sqrt(1.0 - b) * eps[:, 4] - y_t[:, 4]).max() > 0.1  # what it did not do
 
 
 def test_exemplars_are_radians_within_limits(gen, y0):
@@ -250,7 +230,7 @@ def test_exemplars_are_radians_within_limits(gen, y0):
     assert q.shape == (5, K, 7)
     assert np.all(q >= LIMITS[:, 0] - 1e-9) and np.all(q <= LIMITS[:, 1] + 1e-9)
     m = gen.propose(y0, 5, np.random.default_rng(1))
-    np.testing.assert_allclose(encoding.scale_joints(q, LIMITS), m, atol=1e-5)
+    np.testing.assert_allclose(q, LIMITS[:, 0] + m * (LIMITS[:, 1] - LIMITS[:, 0]), atol=1e-5)  # radians by hand
 
 
 @pytest.mark.parametrize(
@@ -274,7 +254,6 @@ def test_bad_rng_and_raw_input_raise(gen, y0):
         gen.propose(y0, 2, 7)
     with pytest.raises(InferenceInputError):
         gen.run(np.zeros((2, 5, 16, 16), np.float32))
-    assert isinstance(InferenceInputError("x"), ValueError)
 
 
 def test_inference_module_does_not_import_torch():

@@ -1,5 +1,10 @@
 """service.planner with real OMPL + FCL: paths around obstacles, MoveIt error codes, budgets, Algorithm 1 inside
-OMPL's RRT / RRT*, fallback, reproducibility, time parameterisation."""
+OMPL's RRT / RRT*, fallback, reproducibility, time parameterisation.
+
+Every plan here runs on one fixed seed (no retries: a planner that succeeds one time in three
+fails), and every returned path is judged by benchmarks.truth, which shares no code with the
+service's robot model or collision checker (yourdfpy + the raw visual meshes + FCL).
+"""
 
 from __future__ import annotations
 
@@ -25,10 +30,8 @@ from service.planner import (
 from service.sampler import ExemplarSampler, SampleKind, SamplerSettings
 from service.scene import Box, Scene, translation
 
-from .engine_helpers import BLOCKED_GOAL, BLOCKED_START, blocked_scene, link_points, robot
-
-# The resolution the planner guarantees: its dense re-validation step (finer than the motion checks).
-RECHECK = planner_mod.DEFAULT_VALIDATION_RESOLUTION
+from .engine_helpers import (BLOCKED_GOAL, BLOCKED_START, blocked_scene, link_points, robot, truth_checker,
+                             truth_path_hits)
 
 PLANNERS = ("rrt", "rrtstar", "rrtconnect")
 
@@ -39,18 +42,23 @@ def scene():
 
 
 @pytest.fixture(scope="module")
-def checker(scene):
-    c = CollisionChecker(robot(), scene)
-    # the problem is a real one: start and goal free, the straight segment blocked by the box
-    assert c.is_valid(BLOCKED_START) and c.is_valid(BLOCKED_GOAL)
-    assert not c.motion_valid(BLOCKED_START, BLOCKED_GOAL, 0.002)
-    assert CollisionChecker(robot(), Scene()).motion_valid(BLOCKED_START, BLOCKED_GOAL, 0.01)
-    return c
+def judge(scene):
+    """The independent truth for the blocked scene (benchmarks.truth; imports nothing from service)."""
+    return truth_checker(scene)
 
 
 @pytest.fixture(scope="module")
-def exact(scene):
-    return CollisionChecker(robot(), scene, fast=False)
+def checker(scene, judge):
+    c = CollisionChecker(robot(), scene)
+    # the problem is a real one, for the service and for the truth alike: start and goal free,
+    # the straight segment blocked by the box, free without it
+    assert c.is_valid(BLOCKED_START) and c.is_valid(BLOCKED_GOAL)
+    assert not c.motion_valid(BLOCKED_START, BLOCKED_GOAL, 0.002)
+    assert CollisionChecker(robot(), Scene()).motion_valid(BLOCKED_START, BLOCKED_GOAL, 0.01)
+    assert truth_path_hits(judge, np.array([BLOCKED_START, BLOCKED_GOAL]))
+    assert not truth_path_hits(judge, np.array([BLOCKED_START, BLOCKED_START]))
+    assert not truth_path_hits(truth_checker(Scene()), np.array([BLOCKED_START, BLOCKED_GOAL]))
+    return c
 
 
 def _resample(path: np.ndarray, k: int) -> np.ndarray:
@@ -63,13 +71,10 @@ def _resample(path: np.ndarray, k: int) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def rrtstar_exemplars(checker):
-    """Oracle exemplars: 8 states along an RRT* path of this very problem."""
-    for seed in range(3):
-        res = plan(PlanningProblem(BLOCKED_START, BLOCKED_GOAL, checker),
-                   PlanSettings(planner="rrtstar", sampler="uniform", time_limit=3.0), np.random.default_rng(seed))
-        if res.ok:
-            return _resample(res.path, 8)
-    pytest.fail("RRT* found no path for the oracle exemplars")
+    """Oracle exemplars: 8 states along an RRT* path of this very problem (seed 0)."""
+    res = _plan(checker, "rrtstar", "uniform")
+    assert res.ok, f"RRT* found no path for the oracle exemplars: {res.status.name} {res.message}"
+    return _resample(res.path, 8)
 
 
 EXEMPLARS = {
@@ -78,18 +83,25 @@ EXEMPLARS = {
 }
 
 
-def _plan(checker, planner, sampler="uniform", exemplars=None, *, seed=0, tries=3, **settings):
-    """Plan, retrying with the next seeds on a failure (sampling planners may be unlucky within a budget)."""
-    settings.setdefault("time_limit", 3.0)
-    for s in range(seed, seed + tries):
-        res = plan(PlanningProblem(BLOCKED_START, BLOCKED_GOAL, checker, exemplars=exemplars),
-                   PlanSettings(planner=planner, sampler=sampler, **settings), np.random.default_rng(s))
-        if res.ok:
-            return res
+def _plan(checker, planner, sampler="uniform", exemplars=None, *, seed=0, again_if_timed_out=True, **settings):
+    """One plan of the blocked problem on one seed: never another seed, so a planner that finds no path
+    for this seed fails.
+
+    RRT and RRT-Connect stop at their first solution (~0.1-1 s here), so their generous default
+    budget only matters on a loaded machine; RRT* uses all of its budget and leaves 0.15 s for
+    shortcutting and dense validation, which a busy machine (2 shared cores at load 3+) can overrun
+    (TIMED_OUT "while re-validating"). TIMED_OUT is the one outcome that depends on the machine and
+    not on the seed, so it alone gets one more try, with the same seed (the same draws).
+    """
+    settings.setdefault("time_limit", 3.0 if planner == "rrtstar" else 10.0)
+    problem = PlanningProblem(BLOCKED_START, BLOCKED_GOAL, checker, exemplars=exemplars)
+    res = plan(problem, PlanSettings(planner=planner, sampler=sampler, **settings), np.random.default_rng(seed))
+    if again_if_timed_out and res.status is PlanStatus.TIMED_OUT:
+        res = plan(problem, PlanSettings(planner=planner, sampler=sampler, **settings), np.random.default_rng(seed))
     return res
 
 
-def _assert_good_path(res, exact):
+def _assert_good_path(res, judge):
     assert res.status is PlanStatus.SUCCESS, (res.status, res.message)
     path = res.path
     assert path.ndim == 2 and path.shape[1] == 7 and len(path) >= 3  # it had to go around
@@ -97,8 +109,9 @@ def _assert_good_path(res, exact):
     np.testing.assert_allclose(path[-1], BLOCKED_GOAL, atol=1e-6)
     lim = robot().joint_limits
     assert np.all(path >= lim[:, 0] - 1e-9) and np.all(path <= lim[:, 1] + 1e-9)
-    # dense re-check, exact FCL, the true scene
-    assert exact.path_valid(path, RECHECK) is True, f"path collides when re-checked at {RECHECK} rad: {path.tolist()}"
+    # the independent truth, every 5 mrad, both finger limits: not the planner's own acceptance step
+    hits = truth_path_hits(judge, path)
+    assert not hits, f"the truth finds a contact along the path: {hits[0]}; path {path.tolist()}"
     assert res.path_length == pytest.approx(float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()), rel=1e-12)
     assert res.path_length > np.linalg.norm(BLOCKED_GOAL - BLOCKED_START)  # a detour
 
@@ -107,18 +120,18 @@ def _assert_good_path(res, exact):
 
 
 @pytest.mark.parametrize("planner", PLANNERS)
-def test_uniform_planners_find_a_path_around_the_box(checker, exact, planner):
+def test_uniform_planners_find_a_path_around_the_box(checker, judge, planner):
     res = _plan(checker, planner, "uniform")
-    _assert_good_path(res, exact)
+    _assert_good_path(res, judge)
     assert res.sampler.learned == 0 and sum(res.sampler.draws_per_level) == 0
 
 
 @pytest.mark.parametrize("source", ["line", "rrtstar"])
 @pytest.mark.parametrize("planner", PLANNERS)
-def test_learned_planners_find_a_path_around_the_box(request, checker, exact, planner, source):
+def test_learned_planners_find_a_path_around_the_box(request, checker, judge, planner, source):
     ex = EXEMPLARS[source](request)
     res = _plan(checker, planner, "learned", ex)
-    _assert_good_path(res, exact)
+    _assert_good_path(res, judge)
     st = res.sampler
     assert st.exemplars == 8 and st.learned > 0 and st.draws_per_level[0] > 0
     assert st.learned + st.uniform + st.goal > 0
@@ -222,12 +235,12 @@ def _inside_box_exemplars(checker) -> np.ndarray:
 
 
 @pytest.mark.parametrize("planner", PLANNERS)
-def test_exemplars_inside_the_obstacle_fall_back_and_still_solve(checker, exact, planner):
+def test_exemplars_inside_the_obstacle_fall_back_and_still_solve(checker, judge, planner):
     ex = _inside_box_exemplars(checker)
     assert not checker.check(ex).any()
     m = SamplerSettings().samples_per_level
     res = _plan(checker, planner, "learned", ex)
-    _assert_good_path(res, exact)
+    _assert_good_path(res, judge)
     st = res.sampler
     assert st.fell_back and not st.exhausted
     assert st.valid_per_level[0] == 0 and st.learned == 0
@@ -267,7 +280,7 @@ def sample_log(monkeypatch):
 @pytest.mark.parametrize("planner", ["rrt", "rrtstar"])
 def test_ompl_rrt_and_rrtstar_draw_every_sample_from_algorithm_1(checker, goal_regions, sample_log, planner,
                                                                   rrtstar_exemplars):
-    res = _plan(checker, planner, "learned", rrtstar_exemplars, tries=1, time_limit=1.5)
+    res = _plan(checker, planner, "learned", rrtstar_exemplars, time_limit=1.5, again_if_timed_out=False)
     assert len(goal_regions) == 1
     goal = goal_regions[0]
     st = res.sampler
@@ -281,7 +294,7 @@ def test_ompl_rrt_and_rrtstar_draw_every_sample_from_algorithm_1(checker, goal_r
 def test_uniform_ompl_planners_draw_only_uniform_and_goal_samples(checker, goal_regions):
     """Uniform RRT also samples through our goal region (so the caller's rng decides every draw):
     Algorithm 1's uniform branch plus the 5% true-goal bias, never a learned sample."""
-    res = _plan(checker, "rrt", "uniform", tries=1, time_limit=0.5)
+    res = _plan(checker, "rrt", "uniform", time_limit=0.5, again_if_timed_out=False)
     assert len(goal_regions) == 1
     st = res.sampler
     assert st.learned == 0 and st.uniform > 0
@@ -294,7 +307,8 @@ def test_sample_mix_is_algorithm_1s(checker, sample_log, rrtstar_exemplars, plan
     m = 8
     ss = SamplerSettings(samples_per_level=m)
     # RRT* keeps sampling for its whole budget, so it also shows the uniform phase.
-    res = _plan(checker, planner, "learned", rrtstar_exemplars, tries=1, time_limit=1.5, sampler_settings=ss)
+    res = _plan(checker, planner, "learned", rrtstar_exemplars, time_limit=1.5, sampler_settings=ss,
+                again_if_timed_out=False)
     st = res.sampler
     kinds = [k for k in sample_log if k is not SampleKind.GOAL]
     n_goal = len(sample_log) - len(kinds)
@@ -412,25 +426,59 @@ def test_dense_revalidation_failure_is_not_reported_as_a_planning_failure():
     (PLANNING_FAILED after ~0.3 s of a 2 s budget) in ~5% of problems. Learned RRT is deterministic per seed."""
     r = robot()
     mid = 0.5 * (BLOCKED_START + BLOCKED_GOAL)
-    box = Box((0.08, 0.08, 0.08), translation(link_points(mid, 6).mean(0)))
-    checker = CollisionChecker(r, Scene((box,)))
+    scene = Scene((Box((0.08, 0.08, 0.08), translation(link_points(mid, 6).mean(0))),))
+    checker = CollisionChecker(r, scene)
+    judge = truth_checker(scene)
     ex = np.linspace(BLOCKED_START, BLOCKED_GOAL, 8)
     outcomes = []
     for seed in range(4):
         res = plan(PlanningProblem(BLOCKED_START, BLOCKED_GOAL, checker, exemplars=ex),
-                   PlanSettings(planner="rrt", sampler="learned", time_limit=2.0), np.random.default_rng(seed))
-        outcomes.append((seed, res.status.name, round(res.planning_time, 2), res.message))
-    assert all(o[1] == "SUCCESS" for o in outcomes), outcomes
+                   PlanSettings(planner="rrt", sampler="learned", time_limit=5.0), np.random.default_rng(seed))
+        hits = truth_path_hits(judge, res.path) if res.ok else None
+        outcomes.append((seed, res.status.name, round(res.planning_time, 2), res.message, hits))
+    assert all(o[1] == "SUCCESS" and o[4] == [] for o in outcomes), outcomes
 
 
-def test_returned_paths_are_free_when_rechecked_densely(checker, exact):
-    """Learned RRT, seeds 6-9 (deterministic): every returned path survives an exact re-check at the
-    resolution the planner guarantees (its dense validation step, finer than the motion checks)."""
+def test_returned_paths_are_free_by_the_truth(checker, judge):
+    """Learned RRT, seeds 6-9 (deterministic): every plan succeeds and every path is free by the independent
+    truth, checked every 5 mrad at both finger limits."""
     ex = np.linspace(BLOCKED_START, BLOCKED_GOAL, 8)
     bad = []
     for seed in range(6, 10):
         res = plan(PlanningProblem(BLOCKED_START, BLOCKED_GOAL, checker, exemplars=ex),
-                   PlanSettings(planner="rrt", sampler="learned", time_limit=2.0), np.random.default_rng(seed))
-        if res.ok and not exact.path_valid(res.path, RECHECK):
-            bad.append(seed)
-    assert bad == [], f"seeds whose validated path collides at {RECHECK} rad: {bad}"
+                   PlanSettings(planner="rrt", sampler="learned", time_limit=5.0), np.random.default_rng(seed))
+        if not res.ok:
+            bad.append((seed, res.status.name, res.message))
+        elif hits := truth_path_hits(judge, res.path):
+            bad.append((seed, "collides", hits[0]))
+    assert bad == [], bad
+
+
+# The README's promise for the motion checks: collision meshes are padded by >= 5 mm and no point of the arm
+# moves more than ~2 cm between two states a motion check looks at (0.01 rad steps, max-norm).
+MAX_GAP = 0.025
+
+
+def test_motion_checks_leave_no_gap_wider_than_2cm(checker, monkeypatch):
+    """Every segment the planner motion-checks (OMPL's validator, RRT-Connect, shortcutting) is looked at in steps
+    under which no vertex of the arm's 7 link meshes moves more than MAX_GAP. Measured with the robot's FK on the
+    meshes' vertices, from the steps each call asks for (``motion_valid`` checks every ``resolution`` rad,
+    max-norm)."""
+    calls = []
+    original = CollisionChecker.motion_valid
+
+    def recording(self, q0, q1, resolution):
+        calls.append((np.array(q0, float), np.array(q1, float), float(resolution)))
+        return original(self, q0, q1, resolution)
+
+    monkeypatch.setattr(CollisionChecker, "motion_valid", recording)
+    for planner in ("rrt", "rrtconnect"):
+        assert _plan(checker, planner, "uniform").ok
+    assert len(calls) > 20
+    gaps = []
+    for q0, q1, res in calls[:: max(1, len(calls) // 40)]:
+        steps = max(1, int(np.ceil(np.abs(q1 - q0).max() / res)))
+        for k in {0, steps // 2, steps - 1}:  # a step at either end and one in the middle
+            qa, qb = q0 + (q1 - q0) * (k / steps), q0 + (q1 - q0) * ((k + 1) / steps)
+            gaps.append(max(np.linalg.norm(link_points(qb, b) - link_points(qa, b), axis=1).max() for b in range(7)))
+    assert max(gaps) < MAX_GAP, f"largest move between checked states {max(gaps):.3f} m"

@@ -1,4 +1,9 @@
-"""trainer.render: simulated RealSense RGB-D by Embree ray casting (small cameras for speed)."""
+"""trainer.render: simulated RealSense RGB-D by Embree ray casting (small cameras for speed).
+
+The reference depths here come from the test's own pinhole model (:func:`_pinhole_rays`, written
+from K and the pose alone) and trimesh's Embree intersector: nothing of the renderer's camera
+code. The [train] extra (embreex) is always installed by ``make test``: without it these fail.
+"""
 
 from __future__ import annotations
 
@@ -22,8 +27,6 @@ from trainer.render import (
 )
 from trainer.worlds import RIGHT_ARM_REST, World, random_world
 
-pytest.importorskip("embreex")
-
 SMALL = realsense_d435(160, 120, DEFAULT_CAMERA.pose)
 REST = np.asarray(RIGHT_ARM_REST)
 
@@ -31,6 +34,30 @@ REST = np.asarray(RIGHT_ARM_REST)
 @pytest.fixture(scope="module")
 def robot():
     return load_robot()
+
+
+def _pinhole_rays(cam) -> tuple[np.ndarray, np.ndarray]:
+    """(origin (3,), unit directions (H*W, 3) in the base frame) of a pinhole camera, row-major pixels.
+
+    Written here from the camera's K and optical-frame pose only: pixel (row i, column j) is the
+    square [j, j+1) x [i, i+1) of image coordinates and its ray goes through its centre,
+    K^-1 (j + 1/2, i + 1/2, 1); the optical frame has z forward, x right, y down.
+    """
+    j, i = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
+    pix = np.stack([j.ravel() + 0.5, i.ravel() + 0.5, np.ones(j.size)])  # (3, H*W) homogeneous pixel centres
+    d = (np.linalg.inv(np.asarray(cam.k, float)) @ pix).T  # camera frame, z = 1
+    d = d @ np.asarray(cam.pose, float)[:3, :3].T
+    return np.asarray(cam.pose, float)[:3, 3], d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _independent_depth(mesh: trimesh.Trimesh, cam) -> np.ndarray:
+    """(H, W) z-depth (metres along the optical axis) of ``mesh`` alone, 0 where no ray hits it."""
+    origin, dirs = _pinhole_rays(cam)
+    loc, idx_ray, _ = trimesh.ray.ray_pyembree.RayMeshIntersector(mesh).intersects_location(
+        np.broadcast_to(origin, dirs.shape), dirs, multiple_hits=False)
+    ref = np.zeros(len(dirs))
+    ref[idx_ray] = (loc - origin) @ np.asarray(cam.pose, float)[:3, 2]
+    return ref.reshape(cam.height, cam.width)
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +86,15 @@ def test_box_depth_is_z_along_the_optical_axis(robot, box_scene):
     assert on_box[40:80, 60:100].all()  # the box fills the image centre
     # every pixel on the flat face has the same z (a ray length would grow off-axis)
     np.testing.assert_allclose(f.depth[on_box], 1.4, atol=1e-4)
+    # the face, projected by hand: camera x = world x - 3, camera y = -(world z - 0.3), z = 1.4 m, so its
+    # corners (x in [2.5, 3.5], z in [-0.2, 0.8]) land at u = cx +- fx * 0.5 / 1.4, v = cy +- fy * 0.5 / 1.4
+    fx, fy, cx, cy = cam.k[0, 0], cam.k[1, 1], cam.k[0, 2], cam.k[1, 2]
+    u0, u1, v0, v1 = cx - fx * 0.5 / 1.4, cx + fx * 0.5 / 1.4, cy - fy * 0.5 / 1.4, cy + fy * 0.5 / 1.4
+    uc, vc = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)  # pixel centres
+    inside = (uc > u0 + 0.5) & (uc < u1 - 0.5) & (vc > v0 + 0.5) & (vc < v1 - 0.5)
+    outside = (uc < u0 - 0.5) | (uc > u1 + 0.5) | (vc < v0 - 0.5) | (vc > v1 + 0.5)
+    assert inside.sum() > 5000 and outside.sum() > 2000
+    assert on_box[inside].all() and not on_box[outside].any()
     # with noise: sigma ~ 2 cm * (1.4 / 3)^2 = 4.4 mm, 1 % dropouts
     noisy = render_rgbd(world, robot, REST, cam, np.random.default_rng(0)).depth[on_box]
     read = noisy[noisy > 0]
@@ -73,17 +109,8 @@ def test_robot_appears_where_its_mesh_is(robot):
     f = render_rgbd(w, robot, q, SMALL, noise=False)
     mask = f.robot_mask
     assert mask.sum() > 500 and (f.labels == LABEL_ARM).sum() > 100
-    # Independent ray cast of robot.meshes_at(q) alone through trimesh's own intersector.
-    mesh = robot.meshes_at(q)
-    d_cam = SMALL.ray_directions().reshape(-1, 3)
-    dirs = d_cam @ SMALL.pose[:3, :3].T
-    origins = np.broadcast_to(SMALL.pose[:3, 3], dirs.shape)
-    loc, idx_ray, _ = trimesh.ray.ray_pyembree.RayMeshIntersector(mesh).intersects_location(
-        origins, dirs, multiple_hits=False
-    )
-    ref = np.zeros(len(dirs))
-    ref[idx_ray] = (loc - SMALL.pose[:3, 3]) @ SMALL.pose[:3, 2]
-    ref = ref.reshape(SMALL.height, SMALL.width)
+    # Independent ray cast of robot.meshes_at(q) alone: the test's pinhole rays, trimesh's own intersector.
+    ref = _independent_depth(robot.meshes_at(q), SMALL)
     np.testing.assert_allclose(f.depth[mask], ref[mask], atol=2e-3)
     assert np.mean(ref[mask] > 0) == 1.0
     # robot colours: the arm's red covers are redder than they are green
@@ -136,17 +163,6 @@ def test_missing_embree_is_a_clear_error(robot, monkeypatch):
 
 
 # ----------------------------------------------------------------------------- the whole robot, camera mounts
-
-
-def _independent_depth(mesh: trimesh.Trimesh, cam) -> np.ndarray:
-    d_cam = cam.ray_directions().reshape(-1, 3)
-    dirs = d_cam @ cam.pose[:3, :3].T
-    origins = np.broadcast_to(cam.pose[:3, 3], dirs.shape)
-    loc, idx_ray, _ = trimesh.ray.ray_pyembree.RayMeshIntersector(mesh).intersects_location(
-        origins, dirs, multiple_hits=False)
-    ref = np.zeros(len(dirs))
-    ref[idx_ray] = (loc - cam.pose[:3, 3]) @ cam.pose[:3, 2]
-    return ref.reshape(cam.height, cam.width)
 
 
 def test_whole_robot_is_drawn_at_its_full_state(robot):

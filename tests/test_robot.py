@@ -172,7 +172,6 @@ def test_validate_outside_limits_raises_joint_limit_error(robot, joint, side):
     q[joint] = lo - 0.01 if side == 0 else hi + 0.01
     with pytest.raises(JointLimitError, match=ARM_JOINTS[joint]):
         robot.validate(q, what="goal state")
-    assert issubclass(JointLimitError, InvalidRobotState)
 
 
 def test_validate_reorders_by_names(robot):

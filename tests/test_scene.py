@@ -90,9 +90,9 @@ def _deviation(ob) -> float:
     return 0.03 * (ob.radius)
 
 
-@pytest.mark.parametrize("kind", ["Box", "Sphere", "Capsule", "Cylinder"])
-def test_signed_distance_matches_trimesh_on_a_fine_mesh(kind):
-    rng = np.random.default_rng(abs(hash(kind)) % 2**32)
+@pytest.mark.parametrize("kind, seed", [("Box", 11), ("Sphere", 12), ("Capsule", 13), ("Cylinder", 14)])
+def test_signed_distance_matches_trimesh_on_a_fine_mesh(kind, seed):
+    rng = np.random.default_rng(seed)  # fixed: the same points every run
     ob = next(o for o in _primitives(rng) if type(o).__name__ == kind)
     fine = _fine_mesh(ob)
     centre = ob.pose[:3, 3]

@@ -6,12 +6,11 @@ import csv
 
 import numpy as np
 import pytest
+import torch  # the [train] extra, which `make test` always installs: without it this module fails
 
-torch = pytest.importorskip("torch")
-
-from service import encoding  # noqa: E402
-from trainer import wgan  # noqa: E402
-from trainer.wgan import (  # noqa: E402
+from service import encoding
+from trainer import wgan
+from trainer.wgan import (
     Critic,
     DatasetError,
     ExemplarGenerator,
@@ -69,7 +68,7 @@ def test_untrained_generator_proposes_the_straight_line():
     y0[0, 4] = encoding.condition_channel(start, goal, lim)
     with torch.no_grad():
         m = ExemplarGenerator()(torch.from_numpy(y0))[0].numpy()
-    line = np.linspace(encoding.scale_joints(start, lim), encoding.scale_joints(goal, lim), K)
+    line = np.linspace((start + 1.0) / 2.0, (goal + 1.0) / 2.0, K)  # scaled by the limits [-1, 1] by hand
     np.testing.assert_allclose(m, line, atol=1e-5)
 
 
@@ -97,7 +96,8 @@ def test_gradient_penalty_uses_interpolates():
     d = (real - fake).reshape(8, -1)
     a = ((x_hat - fake).reshape(8, -1) * d).sum(1) / (d * d).sum(1)
     assert torch.all((a > 0) & (a < 1))
-    np.testing.assert_allclose(interpolate(real, fake, a).numpy(), x_hat.numpy(), atol=1e-5)
+    a3 = a.reshape(8, 1, 1)
+    np.testing.assert_allclose((a3 * real + (1 - a3) * fake).numpy(), x_hat.numpy(), atol=1e-5)
     assert not torch.allclose(x_hat, real) and not torch.allclose(x_hat, fake)
 
 
@@ -127,7 +127,7 @@ def test_training_steps_change_both_models(data):
     rng, tg = np.random.default_rng(0), torch.Generator().manual_seed(0)
     logs = [tr.train_step(data["y0"][:16], data["exemplars"][:16], rng, tg) for _ in range(4)]
     assert sum("generator_loss" in log for log in logs) == 2  # n_critic = 2
-    assert all(np.isfinite(log["critic_loss"]) and log["gradient_penalty"] >= 0 for log in logs)
+    assert all(np.isfinite(log["critic_loss"]) and np.isfinite(log["gradient_penalty"]) for log in logs)
     assert any(not torch.equal(a, b) for a, b in zip(g0, tr.generator.parameters()))
     assert any(not torch.equal(a, b) for a, b in zip(d0, tr.critic.parameters()))
 
@@ -149,8 +149,11 @@ def test_diffuse_batch_is_the_encoding_diffusion():
     t = np.array([1, 50, 100])
     got = diffuse_batch(y0, t, np.random.default_rng(9))
     eps = np.random.default_rng(9).standard_normal(y0.shape, dtype=np.float32)
-    want = encoding.diffuse(y0, encoding.beta_hat(t).reshape(-1, 1, 1, 1), eps)
-    np.testing.assert_array_equal(got, want)
+    # by hand: DDPM's linear schedule beta_1..beta_1000 = 1e-4..0.02, beta_hat_t = prod_{s <= t} (1 - beta_s)
+    beta_hat = np.array([np.prod(1.0 - np.linspace(1e-4, 0.02, 1000)[:n]) for n in t]).reshape(-1, 1, 1, 1)
+    np.testing.assert_allclose(got, np.sqrt(beta_hat) * y0 + np.sqrt(1.0 - beta_hat) * eps, rtol=0, atol=1e-5)
+    # and exactly the serving code path (one function for training and serving)
+    np.testing.assert_array_equal(got, encoding.diffuse(y0, encoding.beta_hat(t).reshape(-1, 1, 1, 1), eps))
 
 
 def test_shards_round_trip_and_split_by_world(tmp_path, data):

@@ -117,7 +117,12 @@ def test_problems_are_collision_free(robot, world_with_table):
     rep = straight_line_report(w, robot, problems)
     assert rep.blocked.shape == rep.blocked_by_world.shape == (4,)
     assert not np.any(rep.blocked_by_world & ~rep.blocked)
-    assert 0.0 <= rep.fraction_blocked <= 1.0
+    # each verdict is the straight segment's, checked here state by state every 0.02 rad (max-norm)
+    exact = CollisionChecker(robot, w.to_scene(), fast=False)
+    for (a, b), blocked in zip(problems, rep.blocked):
+        n = int(np.ceil(np.abs(b - a).max() / 0.02))
+        assert blocked == (not exact.check(a + (b - a) * (np.arange(1, n + 1) / n)[:, None]).all())
+    assert rep.fraction_blocked == rep.blocked.sum() / 4
 
 
 def test_bad_inputs(robot, worlds):

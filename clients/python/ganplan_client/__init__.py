@@ -1,7 +1,8 @@
 """GANPlan client: ``Client``/``AsyncClient`` for the motion-planning service, and the
 wire models (``ganplan_client.models``, the single source of the HTTP schema)."""
 
-from ._client import AsyncClient, Client, PlanResult, build_plan_request, encode_depth, encode_rgb
+from ._client import AsyncClient, Client, PlanResult
+from ._encoding import build_plan_request, encode_depth, encode_rgb
 from ._exceptions import (
     APIError,
     BadRequest,

@@ -18,7 +18,6 @@ is raised. Connection failures are retried the same way (nothing reached the ser
 from __future__ import annotations
 
 import email.utils
-import io
 import math
 import os
 import re
@@ -31,9 +30,9 @@ from typing import Any
 import anyio
 import httpx
 import numpy as np
-from PIL import Image
 from pydantic import ValidationError
 
+from ._encoding import build_plan_request
 from ._version import __version__
 from ._exceptions import (
     APIError,
@@ -48,8 +47,6 @@ from .models import (
     DEFAULT_JOINT_NAMES,
     CameraInfo,
     Health,
-    ImageData,
-    JointState,
     Limits,
     ModelCard,
     MoveItErrorCode,
@@ -61,14 +58,7 @@ from .models import (
     SamplerStats,
 )
 
-__all__ = [
-    "AsyncClient",
-    "Client",
-    "PlanResult",
-    "build_plan_request",
-    "encode_depth",
-    "encode_rgb",
-]
+__all__ = ["AsyncClient", "Client", "PlanResult"]
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 DEFAULT_TIMEOUT = 30.0
@@ -77,90 +67,6 @@ DEFAULT_MAX_RETRY_WAIT = 10.0
 _RETRY_STATUSES = frozenset({429, 503})
 _BAD_REQUEST_STATUSES = frozenset({400, 404, 408, 413, 415, 422})
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
-
-
-# ------------------------------------------------------------------------- encoding
-
-
-def encode_rgb(rgb: np.ndarray) -> ImageData:
-    """(H, W, 3) uint8 RGB image -> ``ImageData`` with a PNG. Raises ValueError otherwise."""
-    if not isinstance(rgb, np.ndarray):
-        raise ValueError(f"rgb must be a numpy array, not {type(rgb).__name__}")
-    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[0] == 0 or rgb.shape[1] == 0:
-        raise ValueError(f"rgb must have shape (H, W, 3), got {rgb.shape}")
-    if rgb.dtype != np.uint8:
-        raise ValueError(f"rgb must be uint8, got {rgb.dtype}")
-    buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(rgb)).save(buf, format="PNG", compress_level=1)
-    return ImageData.from_bytes("png", buf.getvalue())
-
-
-def encode_depth(depth: np.ndarray) -> ImageData:
-    """(H, W) depth -> ``ImageData``.
-
-    float32 metres -> ``npy_f32_m`` (``numpy.save`` bytes; NaN or 0 = no reading);
-    uint16 millimetres -> ``png16_mm`` (16-bit grey PNG; 0 = no reading).
-    Any other dtype or shape raises ValueError (nothing is converted for you).
-    """
-    if not isinstance(depth, np.ndarray):
-        raise ValueError(f"depth must be a numpy array, not {type(depth).__name__}")
-    if depth.ndim != 2 or depth.shape[0] == 0 or depth.shape[1] == 0:
-        raise ValueError(f"depth must have shape (H, W), got {depth.shape}")
-    if depth.dtype == np.float32:
-        buf = io.BytesIO()
-        np.save(buf, np.ascontiguousarray(depth, dtype="<f4"), allow_pickle=False)
-        return ImageData.from_bytes("npy_f32_m", buf.getvalue())
-    if depth.dtype == np.uint16:
-        buf = io.BytesIO()
-        img = Image.fromarray(np.ascontiguousarray(depth, dtype="<u2"))  # mode I;16
-        img.save(buf, format="PNG", compress_level=1)
-        return ImageData.from_bytes("png16_mm", buf.getvalue())
-    raise ValueError(
-        f"depth must be float32 metres or uint16 millimetres, got {depth.dtype} "
-        "(convert explicitly, e.g. depth.astype(np.float32))"
-    )
-
-
-def _joint_state(q: Sequence[float] | np.ndarray, what: str) -> JointState:
-    arr = np.asarray(q, dtype=np.float64)
-    n = len(DEFAULT_JOINT_NAMES)
-    if arr.shape != (n,):
-        raise ValueError(f"{what} must be {n} joint positions in radians, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{what} must be finite, got {arr.tolist()}")
-    return JointState(position=arr.tolist())
-
-
-def build_plan_request(
-    rgb: np.ndarray,
-    depth: np.ndarray,
-    start: Sequence[float] | np.ndarray,
-    goal: Sequence[float] | np.ndarray,
-    *,
-    camera: CameraInfo | Mapping[str, Any] | None = None,
-    planner: PlannerName = "rrt",
-    sampler: SamplerName = "learned",
-    time: float = 0.5,
-    seed: int | None = None,
-    max_velocity_scaling_factor: float = 0.5,
-    max_acceleration_scaling_factor: float = 0.5,
-) -> PlanRequest:
-    """Build the ``PlanRequest`` that ``plan`` sends (see ``Client.plan`` for the arguments)."""
-    if camera is not None and not isinstance(camera, CameraInfo):
-        camera = CameraInfo.model_validate(camera)
-    return PlanRequest(
-        start_state=_joint_state(start, "start"),
-        goal_state=_joint_state(goal, "goal"),
-        rgb=encode_rgb(rgb),
-        depth=encode_depth(depth),
-        camera=camera,
-        planner=planner,
-        sampler=sampler,
-        allowed_planning_time=time,
-        seed=seed,
-        max_velocity_scaling_factor=max_velocity_scaling_factor,
-        max_acceleration_scaling_factor=max_acceleration_scaling_factor,
-    )
 
 
 def _request_id_headers(request_id: str | None) -> dict[str, str]:
@@ -308,6 +214,42 @@ def _env_timeout() -> float:
     return value
 
 
+class _Retry:
+    """The retry policy of one call, the same for ``Client`` and ``AsyncClient`` (they only do the I/O).
+
+    After each attempt the client asks what to do: ``after_response`` returns the seconds to wait
+    before the next attempt (a 503/429 answer with retries left), or None when the answer is final
+    (then raises the typed ``APIError`` for a status >= 400); ``after_error`` returns the seconds to
+    wait after a connection failure with retries left (nothing reached the service), else raises
+    ``TransportError``. Waits: the answer's Retry-After, else 0.25 s doubling per attempt; capped at
+    ``max_wait``.
+    """
+
+    def __init__(self, base_url: str, method: str, path: str, retries: int, max_wait: float) -> None:
+        self.base_url, self.method, self.path = base_url, method, path
+        self.retries, self.max_wait = retries, max_wait
+        self.attempt = 0
+
+    def after_response(self, response: httpx.Response) -> float | None:
+        if response.status_code in _RETRY_STATUSES and self.attempt < self.retries:
+            return self._next(_parse_retry_after(response.headers.get("retry-after")))
+        if response.status_code >= 400:
+            raise _api_error(response)
+        return None
+
+    def after_error(self, exc: httpx.HTTPError) -> float:
+        if not isinstance(exc, httpx.ConnectError):
+            raise TransportError(f"{self.method} {self.path} failed: {exc}") from exc
+        if self.attempt >= self.retries:
+            raise TransportError(f"cannot reach {self.base_url}: {exc}") from exc
+        return self._next(None)
+
+    def _next(self, retry_after: float | None) -> float:
+        wait = 0.25 * (2**self.attempt) if retry_after is None else retry_after
+        self.attempt += 1
+        return min(wait, self.max_wait)
+
+
 class _BaseClient:
     """Configuration, request building and answer parsing shared by both clients."""
 
@@ -337,20 +279,9 @@ class _BaseClient:
             headers["Authorization"] = f"Bearer {self.token}"
         return headers
 
-    def _wait(self, attempt: int, response: httpx.Response | None) -> float:
-        """Seconds to wait before retry ``attempt`` (0-based): Retry-After, else backoff; capped."""
-        after = None
-        if response is not None:
-            after = _parse_retry_after(response.headers.get("retry-after"))
-        if after is None:
-            after = 0.25 * (2**attempt)
-        return min(after, self.max_retry_wait)
-
-    @staticmethod
-    def _check(response: httpx.Response) -> httpx.Response:
-        if response.status_code >= 400:
-            raise _api_error(response)
-        return response
+    def _retry(self, method: str, path: str, retry: bool) -> _Retry:
+        """The retry policy of one call (``retry=False``: a single attempt)."""
+        return _Retry(self.base_url, method, path, self.max_retries if retry else 0, self.max_retry_wait)
 
     @staticmethod
     def _parse(response: httpx.Response, model: type[Any]) -> Any:
@@ -418,23 +349,17 @@ class Client(_BaseClient):
         _time.sleep(seconds)
 
     def _send(self, method: str, path: str, *, retry: bool = True, **kwargs: Any) -> httpx.Response:
-        attempts = self.max_retries + 1 if retry else 1
-        for attempt in range(attempts):
-            last = attempt == attempts - 1
+        policy = self._retry(method, path, retry)
+        while True:
             try:
                 response = self._http.request(method, path, **kwargs)
-            except httpx.ConnectError as exc:
-                if last:
-                    raise TransportError(f"cannot reach {self.base_url}: {exc}") from exc
-                self._sleep(self._wait(attempt, None))
-                continue
             except httpx.HTTPError as exc:
-                raise TransportError(f"{method} {path} failed: {exc}") from exc
-            if response.status_code in _RETRY_STATUSES and not last:
-                self._sleep(self._wait(attempt, response))
-                continue
-            return self._check(response)
-        raise AssertionError("unreachable")  # pragma: no cover
+                wait = policy.after_error(exc)
+            else:
+                wait = policy.after_response(response)
+                if wait is None:
+                    return response
+            self._sleep(wait)
 
     def plan(
         self,
@@ -523,26 +448,18 @@ class AsyncClient(_BaseClient):
     async def _sleep(self, seconds: float) -> None:
         await anyio.sleep(seconds)
 
-    async def _send(
-        self, method: str, path: str, *, retry: bool = True, **kwargs: Any
-    ) -> httpx.Response:
-        attempts = self.max_retries + 1 if retry else 1
-        for attempt in range(attempts):
-            last = attempt == attempts - 1
+    async def _send(self, method: str, path: str, *, retry: bool = True, **kwargs: Any) -> httpx.Response:
+        policy = self._retry(method, path, retry)
+        while True:
             try:
                 response = await self._http.request(method, path, **kwargs)
-            except httpx.ConnectError as exc:
-                if last:
-                    raise TransportError(f"cannot reach {self.base_url}: {exc}") from exc
-                await self._sleep(self._wait(attempt, None))
-                continue
             except httpx.HTTPError as exc:
-                raise TransportError(f"{method} {path} failed: {exc}") from exc
-            if response.status_code in _RETRY_STATUSES and not last:
-                await self._sleep(self._wait(attempt, response))
-                continue
-            return self._check(response)
-        raise AssertionError("unreachable")  # pragma: no cover
+                wait = policy.after_error(exc)
+            else:
+                wait = policy.after_response(response)
+                if wait is None:
+                    return response
+            await self._sleep(wait)
 
     async def plan(
         self,
