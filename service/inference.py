@@ -331,7 +331,7 @@ class Generator:
     def propose(self, y0: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
         """n exemplar matrices for one RGB-D+ image (Algorithm 1, lines 3-4).
 
-        y0: (5, 32, 32) float in [0, 1] from ``encoding.encode_rgbd``; n: 1..MAX_PROPOSALS;
+        y0: (5, 32, 32) float in [0, 1] from ``encoding.encode_frame``; n: 1..MAX_PROPOSALS;
         rng: draws eps ~ N(0, I) per proposal, y_t = diffuse(y0, card.beta_hat_t, eps),
         all n in one batch (the condition channel kept exact when the card's
         hyper-parameters say ``clean_condition``). Returns (n, K, 7) float32 in [0, 1] (scaled joints).
@@ -380,7 +380,7 @@ class Generator:
         if not np.all(np.isfinite(a)):
             raise InferenceInputError("y0 contains NaN or infinite values")
         if a.min() < -1e-4 or a.max() > 1.0 + 1e-4:
-            raise InferenceInputError("y0 values must lie in [0, 1] (use encoding.encode_rgbd)")
+            raise InferenceInputError("y0 values must lie in [0, 1] (use encoding.encode_frame)")
         return a
 
     def __repr__(self) -> str:
