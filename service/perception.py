@@ -109,7 +109,8 @@ class PerceptionSettings:
     max_range: float = 5.5
     pixel_stride: int = 2
     # workspace crop in the base frame: (min xyz, max xyz)
-    workspace: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-0.6, -1.7, -0.95), (1.9, 1.2, 1.4))
+    # the crop must hold everything the arm can reach (collision.REACH_BOX): behind the robot too
+    workspace: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-1.41, -1.7, -0.95), (1.9, 1.3, 1.5))
     min_points: int = 2
     # Self-filter: "image" (render the robot, drop only pixels inside its silhouette and within the
     # depth band) or "radius" (the old 3-D margin around the robot's surface; a fallback).
