@@ -42,8 +42,9 @@ def _may_touch(data, meta, geo, pad, g, x, y, z, r):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def _box_has_voxels(occ_sum, occ_lo, occ_v, x, y, z, r):
-    """True when some occupied voxel lies in the cube [x-r, x+r] x ... (summed-volume count)."""
+def _voxel_box(occ_sum, occ_lo, occ_v, x, y, z, r):
+    """Cell index ranges [i0, i1) x [j0, j1) x [k0, k1) of the cube [x-r, x+r] x ... and the number of
+    occupied voxels in it (summed-volume table: 8 lookups)."""
     nx = occ_sum.shape[0] - 1
     ny = occ_sum.shape[1] - 1
     nz = occ_sum.shape[2] - 1
@@ -54,28 +55,22 @@ def _box_has_voxels(occ_sum, occ_lo, occ_v, x, y, z, r):
     j1 = min(int(np.floor((y + r - occ_lo[1]) / occ_v)) + 1, ny)
     k1 = min(int(np.floor((z + r - occ_lo[2]) / occ_v)) + 1, nz)
     if not (i0 < i1 and j0 < j1 and k0 < k1):
-        return False
+        return i0, i1, j0, j1, k0, k1, 0
     cnt = (occ_sum[i1, j1, k1] - occ_sum[i0, j1, k1] - occ_sum[i1, j0, k1] - occ_sum[i1, j1, k0]
            + occ_sum[i0, j0, k1] + occ_sum[i0, j1, k0] + occ_sum[i1, j0, k0] - occ_sum[i0, j0, k0])
-    return cnt > 0
+    return i0, i1, j0, j1, k0, k1, cnt
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _box_has_voxels(occ_sum, occ_lo, occ_v, x, y, z, r):
+    """True when some occupied voxel lies in the cube [x-r, x+r] x ... (summed-volume count)."""
+    return _voxel_box(occ_sum, occ_lo, occ_v, x, y, z, r)[6] > 0
 
 
 @njit(cache=True, fastmath=False, nogil=True)
 def _sphere_hits_voxels(occ_sum, occ_grid, occ_lo, occ_v, x, y, z, r):
     """True when a sphere intersects an occupied voxel (summed-volume count, then exact sphere-vs-cube)."""
-    nx = occ_sum.shape[0] - 1
-    ny = occ_sum.shape[1] - 1
-    nz = occ_sum.shape[2] - 1
-    i0 = max(int(np.floor((x - r - occ_lo[0]) / occ_v)), 0)
-    j0 = max(int(np.floor((y - r - occ_lo[1]) / occ_v)), 0)
-    k0 = max(int(np.floor((z - r - occ_lo[2]) / occ_v)), 0)
-    i1 = min(int(np.floor((x + r - occ_lo[0]) / occ_v)) + 1, nx)
-    j1 = min(int(np.floor((y + r - occ_lo[1]) / occ_v)) + 1, ny)
-    k1 = min(int(np.floor((z + r - occ_lo[2]) / occ_v)) + 1, nz)
-    if not (i0 < i1 and j0 < j1 and k0 < k1):
-        return False
-    cnt = (occ_sum[i1, j1, k1] - occ_sum[i0, j1, k1] - occ_sum[i1, j0, k1] - occ_sum[i1, j1, k0]
-           + occ_sum[i0, j0, k1] + occ_sum[i0, j1, k0] + occ_sum[i1, j0, k0] - occ_sum[i0, j0, k0])
+    i0, i1, j0, j1, k0, k1, cnt = _voxel_box(occ_sum, occ_lo, occ_v, x, y, z, r)
     if cnt == 0:
         return False
     r2 = r * r
