@@ -279,8 +279,9 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
         problem.exemplars if learned else None, robot.joint_limits, checker.is_valid,
         settings.sampler_settings, rng, goal=goal,
     )
-    # Leave time for simplification and dense validation of the result.
-    reserve = float(np.clip(0.3 * settings.time_limit, 0.01, 0.15))
+    # Leave time for simplification and dense validation of the result (RRT* solves for all the rest):
+    # 0.3 s at most; on 2 busy cores (load 3x) validating an RRT* path alone took up to 0.17 s.
+    reserve = float(np.clip(0.3 * settings.time_limit, 0.01, 0.3))
     timings: dict[str, float] = {"solve": 0.0}
     resolution = settings.motion_resolution
     message = "no exact solution within the time limit"
@@ -300,11 +301,12 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
             break
         path = raw
         if settings.simplify and len(path) > 2:
-            # Simplify only with the time that dense validation of the raw path would not need.
+            # Simplify only with the time that dense validation of the raw path would not need, and with at
+            # most half of what is left: the per-state estimate is an average over mostly cheap states.
             per_state = checker.stats.seconds / max(checker.stats.states, 1)
             need = 1.5 * per_state * path_length(raw) / settings.validation_resolution
             t_s = time.perf_counter()
-            path = _shortcut(path, checker, resolution, rng, deadline - need)
+            path = _shortcut(path, checker, resolution, rng, min(deadline - need, t_s + 0.5 * (deadline - t_s)))
             timings["simplify"] = timings.get("simplify", 0.0) + time.perf_counter() - t_s
         t_v = time.perf_counter()
         ok = checker.path_valid(path, settings.validation_resolution, deadline)
