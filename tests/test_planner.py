@@ -88,10 +88,10 @@ def _plan(checker, planner, sampler="uniform", exemplars=None, *, seed=0, again_
     for this seed fails.
 
     RRT and RRT-Connect stop at their first solution (~0.1-1 s here), so their generous default
-    budget only matters on a loaded machine; RRT* uses all of its budget and leaves 0.15 s for
-    shortcutting and dense validation, which a busy machine (2 shared cores at load 3+) can overrun
-    (TIMED_OUT "while re-validating"). TIMED_OUT is the one outcome that depends on the machine and
-    not on the seed, so it alone gets one more try, with the same seed (the same draws).
+    budget only matters on a loaded machine; RRT* uses all of its budget but the last 0.3 s, for
+    shortcutting and dense validation, which a very busy machine can still overrun (TIMED_OUT "while
+    re-validating"). TIMED_OUT is the one outcome that depends on the machine and not on the seed, so
+    it alone gets one more try, with the same seed (the same draws).
     """
     settings.setdefault("time_limit", 3.0 if planner == "rrtstar" else 10.0)
     problem = PlanningProblem(BLOCKED_START, BLOCKED_GOAL, checker, exemplars=exemplars)
