@@ -149,22 +149,22 @@ def main() -> None:
         elif p.exists():
             p.unlink()
 
-    from service import collision
+    from service import collision, collision_assets
 
     # measure with no measured pairs allowed (an earlier run's list must not hide itself)
     (OUT / "collision_meshes.json").write_text(json.dumps({"always_touching": []}) + "\n")
     load_robot.cache_clear()
     robot = load_robot(str(OUT))
     print("sphere covers ...")
-    covers = collision.sphere_covers(robot)
-    collision.save_spheres(OUT / "spheres.npz", covers)
-    collision.save_sphere_triangles(OUT / "sphere_triangles.npz", robot, covers)
+    covers = collision_assets.sphere_covers(robot)
+    collision_assets.save_spheres(OUT / "spheres.npz", covers)
+    collision_assets.save_sphere_triangles(OUT / "sphere_triangles.npz", robot, covers)
     print("distance grids ...")
-    grids = {key: collision.surface_distance_grid(mesh, args.grid, exact_band=0.08)
+    grids = {key: collision_assets.surface_distance_grid(mesh, args.grid, exact_band=0.08)
              for key, mesh in robot.obstacle_meshes().items()}
-    collision.save_grids(OUT / "body_distance.npz", grids)
+    collision_assets.save_grids(OUT / "body_distance.npz", grids)
     print("allowed pairs ...")
-    allowed = collision.always_touching(robot, args.acm_states)
+    allowed = collision_assets.always_touching(robot, args.acm_states)
     print("  measured always-touching:", allowed)
     meta = {"bodies": report, "always_touching": [list(p) for p in allowed], "grid_m": args.grid,
             "default_state": RobotState.default().joint_dict()}
@@ -172,10 +172,10 @@ def main() -> None:
     load_robot.cache_clear()
     robot = load_robot(str(OUT))
     print("clearance tables ...")
-    tables = [collision.clearance_table(robot, link, name, step)
+    tables = [collision_assets.clearance_table(robot, link, name, step)
               for link, step in ((0, 0.01), (1, 0.02)) for name in ("torso", "pedestal")
               if not robot.allowed(ARM_BODIES[link], name)]
-    collision.save_tables(OUT / "proximal_clearance.npz", tables)
+    collision_assets.save_tables(OUT / "proximal_clearance.npz", tables)
     print("pair tables (links a, a + 2) ...")
     # only where the sphere covers flag the pair in >= 1% of random states (the others are far apart)
     checker = collision.CollisionChecker(robot)
@@ -184,8 +184,8 @@ def main() -> None:
              for c in range(len(checker._checks) - len(checker._self_pairs), len(checker._checks))}
     chosen = [a for a in range(5) if rates.get((a, a + 2), 0.0) >= 0.01]
     print("  pairs flagged by spheres:", {k: round(v, 3) for k, v in rates.items() if v > 0}, "-> tables for", chosen)
-    collision.save_pair_tables(OUT / "pair_clearance.npz", [collision.pair_table(robot, a, args.pair_step)
-                                                             for a in chosen])
+    collision_assets.save_pair_tables(OUT / "pair_clearance.npz", [collision_assets.pair_table(robot, a, args.pair_step)
+                                                                    for a in chosen])
 
 
 if __name__ == "__main__":
