@@ -9,6 +9,14 @@
 * RRTConnect grows two trees and would treat goal samples as new roots, so it
   is our own RRT-Connect over the same checker and the same sampler (uniform
   or learned), which also keeps every random draw in the caller's ``rng``.
+  Learned RRT-Connect first walks the exemplar chain start -> e_1 -> ... ->
+  e_K -> goal (:func:`exemplar_chain`): the exemplars joined to the start by
+  free segments seed the start tree, those joined to the goal seed the goal
+  tree, and Algorithm 1 then samples around the exemplars of the gap left
+  between the two ends only. Drawing the two trees' targets from all the
+  exemplars, as before, gave nothing over uniform on end-to-end problems: most
+  draws landed where a tree already was. The search is still RRT-Connect with
+  extra tree nodes, so it stays probabilistically complete.
 * Every planner uses the same validity checker and a motion validator that
   checks segments in batches at ``motion_resolution``. The returned path is
   re-checked at the finer ``validation_resolution``; an approximate solution is
@@ -29,7 +37,7 @@ from ompl import util as ou
 
 from .collision import CollisionChecker
 from .robot import InvalidRobotState, JointLimitError
-from .sampler import ExemplarSampler, SamplerSettings, SamplerStats
+from .sampler import ExemplarSampler, SamplerSettings, SamplerStats, unique_exemplars
 
 ou.setLogLevel(ou.LOG_WARN)
 
@@ -275,10 +283,24 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
     learned = settings.sampler is SamplerKind.LEARNED
     if learned and problem.exemplars is None:
         raise ValueError("the learned sampler needs exemplars")
+    generated = unique_exemplars(problem.exemplars) if learned else None
+    chain = None
+    if learned and settings.planner is PlannerKind.RRTCONNECT:
+        # The chain's checks count against the budget like every other check (deadline less the reserve below).
+        chain = exemplar_chain(start, goal, problem.exemplars, checker, settings.motion_resolution,
+                               deadline - float(np.clip(0.3 * settings.time_limit, 0.01, 0.3)))
+        centres = chain.gap
+    else:
+        centres = generated
     sampler = ExemplarSampler(
-        problem.exemplars if learned else None, robot.joint_limits, checker.is_valid,
-        settings.sampler_settings, rng, goal=goal,
+        centres, robot.joint_limits, checker.is_valid, settings.sampler_settings, rng, goal=goal,
     )
+    if generated is not None:
+        # What the generator proposed (radians), so a caller can judge the exemplars themselves.
+        sampler.stats.exemplar_states = np.round(generated, 6).tolist()
+    if chain is not None:
+        sampler.stats.chain_nodes = chain.nodes
+        sampler.stats.chain_complete = chain.complete
     # Leave time for simplification and dense validation of the result (RRT* solves for all the rest):
     # 0.3 s at most; on 2 busy cores (load 3x) validating an RRT* path alone took up to 0.17 s.
     reserve = float(np.clip(0.3 * settings.time_limit, 0.01, 0.3))
@@ -292,7 +314,15 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
             break
         t_solve = time.perf_counter()
         if settings.planner is PlannerKind.RRTCONNECT:
-            raw = _rrt_connect(start, goal, checker, sampler, settings, solve_budget, resolution)
+            if chain is not None and resolution != settings.motion_resolution:
+                # A re-plan at a finer step: the chain's segments were checked at the coarser one.
+                chain = exemplar_chain(start, goal, problem.exemplars, checker, resolution,
+                                       time.perf_counter() + solve_budget)
+            seeds = None if chain is None else (chain.prefix, chain.suffix)
+            if chain is not None and chain.complete:
+                raw = np.array(chain.prefix + chain.suffix[::-1])
+            else:
+                raw = _rrt_connect(start, goal, checker, sampler, settings, solve_budget, resolution, seeds)
         else:
             raw = _solve_ompl(start, goal, checker, sampler, settings, solve_budget, resolution)
         timings["solve"] += time.perf_counter() - t_solve
@@ -408,17 +438,79 @@ def _shortcut(path: np.ndarray, checker: CollisionChecker, resolution: float, rn
     return path
 
 
+@dataclass(frozen=True)
+class ExemplarChain:
+    """What walking start -> e_1 -> ... -> e_K -> goal with motion checks gave.
+
+    prefix: start, then the exemplars joined to it one after the other by free segments;
+    suffix: goal, then the exemplars joined to it walking the chain backwards;
+    gap: (P, G, 7) the exemplar rows of every proposal strictly between the two ends (None if G = 0);
+    complete: the last state of the prefix reaches the last of the suffix by a free segment, so
+    prefix + reversed suffix is a path.
+    """
+
+    prefix: list
+    suffix: list
+    gap: np.ndarray | None
+    complete: bool
+
+    @property
+    def nodes(self) -> int:
+        """Exemplars joined to either end."""
+        return len(self.prefix) + len(self.suffix) - 2
+
+
+def exemplar_chain(start: np.ndarray, goal: np.ndarray, exemplars: np.ndarray, checker: CollisionChecker,
+                   resolution: float, deadline: float) -> ExemplarChain:
+    """Join the exemplars (K, 7) or (P, K, 7), in path order, to the start and to the goal.
+
+    Of P proposals the one with the most free rows is walked (the others share its row indices
+    for the gap): its free rows, forwards from the start while each segment is free, then
+    backwards from the goal down to the row after the prefix's last. Invalid rows are skipped:
+    they are centres for Algorithm 1, not states. Stops early (with what it has) at ``deadline``.
+    """
+    ex = np.asarray(exemplars, float)
+    ex = ex[None] if ex.ndim == 2 else ex
+    if ex.ndim != 3 or ex.shape[-1] != len(start):
+        raise ValueError(f"exemplars must be (K, {len(start)}) or (P, K, {len(start)}), got {np.shape(exemplars)}")
+    p, k, _ = ex.shape
+    free = checker.check(ex.reshape(-1, ex.shape[-1])).reshape(p, k)
+    best = int(np.argmax(free.sum(axis=1)))
+    rows = [int(i) for i in np.nonzero(free[best])[0]]
+    chain = ex[best]
+    prefix, a = [np.asarray(start, float)], -1
+    for i in rows:
+        if time.perf_counter() > deadline or not checker.motion_valid(prefix[-1], chain[i], resolution):
+            break
+        prefix.append(chain[i])
+        a = i
+    suffix, b = [np.asarray(goal, float)], k
+    for i in reversed(rows):
+        if i <= a or time.perf_counter() > deadline or not checker.motion_valid(suffix[-1], chain[i], resolution):
+            break
+        suffix.append(chain[i])
+        b = i
+    # The two ends may see each other past rows that are in collision (or the whole chain is free).
+    complete = time.perf_counter() <= deadline and checker.motion_valid(prefix[-1], suffix[-1], resolution)
+    gap = ex[:, a + 1 : b] if b - a > 1 else None
+    return ExemplarChain(prefix=prefix, suffix=suffix, gap=gap, complete=bool(complete))
+
+
 def _rrt_connect(start, goal, checker, sampler: ExemplarSampler, settings: PlanSettings, budget: float,
-                 resolution: float):
-    """RRT-Connect (Kuffner & LaValle 2000) drawing from Algorithm 1; returns (M, 7) or None."""
+                 resolution: float, seeds: tuple[list, list] | None = None):
+    """RRT-Connect (Kuffner & LaValle 2000) drawing from Algorithm 1; returns (M, 7) or None.
+
+    ``seeds``: (start tree's chain, goal tree's chain), each rooted at its end and already
+    motion-checked; the trees start as these chains instead of single roots.
+    """
     deadline = time.perf_counter() + budget
     dof = len(start)
     cap = 4096
     trees = []
-    for root in (start, goal):
-        nodes = np.empty((cap, dof))
-        nodes[0] = root
-        trees.append({"nodes": nodes, "parent": [-1], "n": 1})
+    for chain in seeds or ([start], [goal]):
+        nodes = np.empty((max(cap, 2 * len(chain)), dof))
+        nodes[: len(chain)] = chain
+        trees.append({"nodes": nodes, "parent": list(range(-1, len(chain) - 1)), "n": len(chain)})
     step = settings.range
     res = resolution
 

@@ -81,6 +81,12 @@ class SamplerStats:
     level_reached: int = 0
     fell_back: bool = False  # a level produced no valid sample: the model likely failed
     exhausted: bool = False  # all k levels used, uniform from then on
+    # Learned RRT-Connect: exemplars joined to the start / goal trees before searching, and whether
+    # that chain alone was a path (planner.exemplar_chain).
+    chain_nodes: int = 0
+    chain_complete: bool = False
+    # The generated exemplars (unique rows, radians), whichever the planner used them for.
+    exemplar_states: list | None = None
 
     def __post_init__(self) -> None:
         if not self.draws_per_level:
@@ -98,6 +104,9 @@ class SamplerStats:
             "goal_samples": self.goal,
             "level_reached": self.level_reached,
             "fell_back": self.fell_back,
+            "chain_nodes": self.chain_nodes,
+            "chain_complete": self.chain_complete,
+            "exemplar_states": self.exemplar_states,
         }
 
 

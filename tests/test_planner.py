@@ -133,8 +133,14 @@ def test_learned_planners_find_a_path_around_the_box(request, checker, judge, pl
     res = _plan(checker, planner, "learned", ex)
     _assert_good_path(res, judge)
     st = res.sampler
-    assert st.exemplars == 8 and st.learned > 0 and st.draws_per_level[0] > 0
-    assert st.learned + st.uniform + st.goal > 0
+    assert np.asarray(st.exemplar_states).shape == (8, 7)  # what the caller gave, for judging them
+    if planner == "rrtconnect":
+        # The chain joined free exemplars to both ends; Algorithm 1 samples around the gap's rows only.
+        assert st.chain_nodes > 0 and st.chain_nodes + st.exemplars <= 8
+        assert st.chain_complete or st.learned + st.uniform + st.goal > 0
+    else:
+        assert st.exemplars == 8 and st.learned > 0 and st.draws_per_level[0] > 0
+        assert st.learned + st.uniform + st.goal > 0
 
 
 # ----------------------------------------------------------------------------- error codes
@@ -301,7 +307,7 @@ def test_uniform_ompl_planners_draw_only_uniform_and_goal_samples(checker, goal_
     assert goal_regions[0].sample_calls == st.uniform + st.goal
 
 
-@pytest.mark.parametrize("planner", ["rrt", "rrtstar", "rrtconnect"])
+@pytest.mark.parametrize("planner", ["rrt", "rrtstar"])  # RRT-Connect: test_learned_rrtconnect_*
 def test_sample_mix_is_algorithm_1s(checker, sample_log, rrtstar_exemplars, planner):
     """Good exemplars: learned samples first (level by level), uniform only after the k levels, ~5% true goal."""
     m = 8
@@ -482,3 +488,82 @@ def test_motion_checks_leave_no_gap_wider_than_2cm(checker, monkeypatch):
             qa, qb = q0 + (q1 - q0) * (k / steps), q0 + (q1 - q0) * ((k + 1) / steps)
             gaps.append(max(np.linalg.norm(link_points(qb, b) - link_points(qa, b), axis=1).max() for b in range(7)))
     assert max(gaps) < MAX_GAP, f"largest move between checked states {max(gaps):.3f} m"
+
+
+# ----------------------------------------------------------------------------- learned RRT-Connect: the exemplar chain
+
+
+def test_exemplar_chain_stops_at_the_box_and_leaves_its_rows_as_the_gap(checker):
+    """Exemplars on the blocked straight line: the start side joins the rows before the box, the goal
+    side those after it, and the gap is exactly the rows in between (the ones in collision)."""
+    line = np.linspace(BLOCKED_START, BLOCKED_GOAL, 8)
+    free = checker.check(line)
+    assert free[0] and free[-1] and not free.all()
+    blocked = np.nonzero(~free)[0]
+    chain = planner_mod.exemplar_chain(BLOCKED_START, BLOCKED_GOAL, line, checker, 0.01, time.perf_counter() + 30)
+    assert not chain.complete
+    # start + rows 1.. up to the box; goal + rows back to the box (rows 0 and 7 are start and goal themselves)
+    np.testing.assert_array_equal(np.array(chain.prefix[1:]), line[: blocked[0]])
+    np.testing.assert_array_equal(np.array(chain.suffix[1:]), line[blocked[-1] + 1 :][::-1])
+    np.testing.assert_array_equal(chain.gap[0], line[blocked[0] : blocked[-1] + 1])
+    for part in (chain.prefix, chain.suffix):  # every link of both chains is free
+        assert all(checker.motion_valid(a, b, 0.003) for a, b in zip(part[:-1], part[1:]))
+
+
+def test_learned_rrtconnect_samples_only_around_the_gap(checker, judge, sample_log):
+    line = np.linspace(BLOCKED_START, BLOCKED_GOAL, 8)
+    gap = int((~checker.check(line)).sum())
+    res = _plan(checker, "rrtconnect", "learned", line)
+    _assert_good_path(res, judge)
+    st = res.sampler
+    assert st.exemplars == gap and st.chain_nodes == 8 - gap and not st.chain_complete
+    # the gap's rows are in the box: level 0 (sigma 0) yields nothing, so Algorithm 1 falls back
+    m = SamplerSettings().samples_per_level
+    assert st.fell_back and st.draws_per_level == [m] + [0] * (st.levels - 1) and st.learned == 0
+    assert SampleKind.LEARNED not in sample_log and len(sample_log) == st.uniform + st.goal
+
+
+@pytest.fixture(scope="module")
+def big_box():
+    """A 30 cm box on the straight line: uniform RRT-Connect needs tens of samples and wanders."""
+    c = CollisionChecker(robot(), blocked_scene((0.3, 0.3, 0.3)))
+    assert c.is_valid(BLOCKED_START) and c.is_valid(BLOCKED_GOAL)
+    assert not c.motion_valid(BLOCKED_START, BLOCKED_GOAL, 0.01)
+    return c
+
+
+@pytest.fixture(scope="module")
+def big_box_detour(big_box):
+    """The true detour: 16 states along an RRT* path of this problem (what a perfect generator outputs)."""
+    res = _plan(big_box, "rrtstar", "uniform", time_limit=4.0)
+    assert res.ok, res.status.name
+    return _resample(res.path, 16)
+
+
+def test_learned_rrtconnect_on_the_true_detour_checks_fewer_states_than_uniform(big_box, big_box_detour):
+    """Same seeds, same problem: the exemplar chain is the path, so learned RRT-Connect checks fewer states
+    (search + validation) and returns a shorter path than uniform RRT-Connect on every seed."""
+    judge = truth_checker(blocked_scene((0.3, 0.3, 0.3)))
+    for seed in range(3):
+        runs = {}
+        for sampler, ex in (("uniform", None), ("learned", big_box_detour)):
+            res = _plan(big_box, "rrtconnect", sampler, ex, seed=seed, simplify=False)
+            assert res.ok, (sampler, seed, res.status.name)
+            assert not truth_path_hits(judge, res.path)
+            runs[sampler] = res
+        u, g = runs["uniform"], runs["learned"]
+        print(f"seed {seed}: states uniform {u.collision['states']} learned {g.collision['states']}; "
+              f"length {u.path_length:.2f} vs {g.path_length:.2f}")
+        assert g.sampler.chain_complete and g.sampler.chain_nodes == 16
+        assert g.collision["states"] < u.collision["states"]
+        assert g.path_length < u.path_length
+
+
+def test_learned_rrtconnect_with_exemplars_far_off_still_solves(big_box, judge):
+    """Exemplars nowhere near any path (the arm folded up at the joint limits) must not stop RRT-Connect:
+    the chain joins none, Algorithm 1 falls back, the trees still meet."""
+    lim = robot().joint_limits
+    far = np.repeat(lim[:, 1][None] - 0.01, 6, axis=0)
+    res = _plan(big_box, "rrtconnect", "learned", far)
+    assert res.ok, res.status.name
+    assert not truth_path_hits(truth_checker(blocked_scene((0.3, 0.3, 0.3))), res.path)

@@ -11,6 +11,7 @@ from service.sampler import (
     SampleKind,
     SamplerError,
     SamplerSettings,
+    SamplerStats,
     unique_exemplars,
 )
 
@@ -289,3 +290,18 @@ def test_bad_exemplars_raise_sampler_error(ex):
 def test_exemplars_with_the_wrong_dof_raise_sampler_error():
     with pytest.raises(SamplerError):
         ExemplarSampler(np.zeros((4, 6)), LIMITS, CountingValidity(), SamplerSettings(), np.random.default_rng(0))
+
+
+def test_stats_reach_the_wire_with_the_chain_and_the_exemplars():
+    """Every key of SamplerStats.as_dict is a declared field of the wire's SamplerStats (the pipeline spreads
+    it there), and the exemplars come back as the caller's radians."""
+    from ganplan_client.models import SamplerStats as WireStats
+
+    st = SamplerStats(levels=3, exemplars=2, chain_nodes=5, chain_complete=True,
+                      exemplar_states=[[0.1] * 7, [-0.25] * 7])
+    d = st.as_dict()
+    assert set(d) <= set(WireStats.model_fields)
+    wire = WireStats.model_validate_json(WireStats(sampler="learned", **d).model_dump_json())
+    assert wire.chain_nodes == 5 and wire.chain_complete is True
+    assert wire.exemplar_states == [[0.1] * 7, [-0.25] * 7]
+    assert WireStats(sampler="uniform", **SamplerStats(levels=3).as_dict()).exemplar_states is None

@@ -275,6 +275,13 @@ class SamplerStats(_Open):
     learned_samples: int = 0
     uniform_samples: int = 0
     goal_samples: int = 0
+    # Learned RRT-Connect: exemplars joined to the start / goal trees before the search, and whether
+    # that chain alone was the path.
+    chain_nodes: int = 0
+    chain_complete: bool = False
+    # The generator's exemplars (unique rows, right-arm radians in the trajectory's joint order), so a
+    # caller can judge them; None for the uniform sampler.
+    exemplar_states: list[list[float]] | None = None
 
 
 class PlanResponse(_Response):
