@@ -2,7 +2,11 @@
 
 The HTTP workers and the CLI share this: ``Pipeline.load`` once per process
 (robot, ONNX generator with its card checked against the robot, warm-up), then
-``plan`` per request. Bad input raises typed errors where it enters
+per request either ``plan`` (an RGB-D frame: perception makes the obstacles, as
+``POST /v1/plan`` does) or ``plan_scene`` (known geometry, e.g. a problem file's
+primitives: collision checks use it as given; an RGB-D image, if any, only feeds
+the generator). Both run ``_plan``: the same state parsing, sampler, planner
+and PlanResult -> response conversion. Bad input raises typed errors where it enters
 (InvalidRobotState, JointLimitError, BadFrame, CameraError); the API turns them
 into problem+json. A start or goal in collision is an ordinary answer with the
 MoveIt error code, not an error.
@@ -26,6 +30,7 @@ from .perception import BadFrame, PerceptionSettings, carve_state, depth_to_metr
 from .planner import PlannerKind, PlanResult, PlanSettings, PlanningProblem, PlanStatus, SamplerKind, plan
 from .robot import ALL_JOINTS, ARM_JOINTS, InvalidRobotState, Robot, RobotState, load_robot
 from .sampler import SamplerSettings
+from .scene import Scene
 
 MODELS_DIR = Path(__file__).resolve().parent / "models"
 DEFAULT_MODEL = MODELS_DIR / "ganplan.onnx"
@@ -33,6 +38,10 @@ DEFAULT_MODEL = MODELS_DIR / "ganplan.onnx"
 
 class PlanningTimeTooLong(ValueError):
     """allowed_planning_time is above the service's cap."""
+
+
+class NoImageForLearned(ValueError):
+    """sampler "learned" on known geometry without an RGB-D image: the generator has nothing to look at."""
 
 
 @dataclass(frozen=True)
@@ -152,6 +161,21 @@ class Pipeline:
     # ------------------------------------------------------------------ request
     def plan(self, request: wire.PlanRequest, rgb: np.ndarray, depth: np.ndarray, *,
              request_id: str | None = None) -> wire.PlanResponse:
+        """An RGB-D frame (the HTTP route): rgb (H, W, 3) uint8, depth (H, W) uint16 mm or float32 m;
+        perception turns it into the obstacles, the generator looks at it."""
+        return self._plan(request, rgb, depth, None, request_id)
+
+    def plan_scene(self, request: wire.PlanRequest, scene: Scene, rgb: np.ndarray | None = None,
+                   depth: np.ndarray | None = None, *, request_id: str | None = None) -> wire.PlanResponse:
+        """Known geometry: collision checks against ``scene`` as given (no perception). rgb/depth, when
+        given, are an image of it for the generator only; sampler "learned" without them raises
+        NoImageForLearned."""
+        if request.sampler == "learned" and (rgb is None or depth is None):
+            raise NoImageForLearned("the learned sampler needs an RGB-D image of the scene for the generator")
+        return self._plan(request, rgb, depth, scene, request_id)
+
+    def _plan(self, request: wire.PlanRequest, rgb, depth, scene: Scene | None,
+              request_id: str | None) -> wire.PlanResponse:
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
         robot = self.robot
@@ -160,17 +184,23 @@ class Pipeline:
         if request.allowed_planning_time > self.config.max_planning_time:
             raise PlanningTimeTooLong(f"allowed_planning_time {request.allowed_planning_time} s is above the service's "
                              f"cap of {self.config.max_planning_time} s")
-        rgb = np.asarray(rgb)
-        h, w = np.asarray(depth).shape[:2]
-        camera = camera_for(request.camera, w, h, self.config.camera)
-        frame = make_frame(rgb, depth, camera)
+        frame = None
+        if rgb is not None:
+            rgb = np.asarray(rgb)
+            h, w = np.asarray(depth).shape[:2]
+            camera = camera_for(request.camera, w, h, self.config.camera)
+            frame = make_frame(rgb, depth, camera)
         rng = np.random.default_rng(request.seed)
 
-        t = time.perf_counter()
-        seen = perceive(frame.depth_m, frame.camera, robot, start, self.config.perception)
-        if self.config.carve_goal:
-            seen = carve_state(seen, robot, goal)
-        timings["perception"] = time.perf_counter() - t
+        if scene is None:
+            t = time.perf_counter()
+            seen = perceive(frame.depth_m, frame.camera, robot, start, self.config.perception)
+            if self.config.carve_goal:
+                seen = carve_state(seen, robot, goal)
+            timings["perception"] = time.perf_counter() - t
+            scene, scene_stats = seen.scene(), {"occupied_voxels": int(len(seen.occupancy))}
+        else:
+            scene_stats = {"obstacles": len(scene)}
         learned = request.sampler == "learned"
         exemplars = None
         if learned:
@@ -184,7 +214,7 @@ class Pipeline:
             exemplars = self.generator.exemplars(y0, self.config.proposals, rng)
             timings["inference"] = time.perf_counter() - t
         t = time.perf_counter()
-        checker = CollisionChecker(robot, seen.scene(), state=start_state)
+        checker = CollisionChecker(robot, scene, state=start_state)
         settings = PlanSettings(
             planner=PlannerKind(request.planner),
             sampler=SamplerKind(request.sampler),
@@ -198,9 +228,9 @@ class Pipeline:
         result = plan(PlanningProblem(start, goal, checker, exemplars), settings, rng)
         timings["planning"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t0
-        return self._response(result, exemplars, request_id, timings, seen)
+        return self._response(result, exemplars, request_id, timings, scene_stats)
 
-    def _response(self, result: PlanResult, exemplars, request_id, timings, seen) -> wire.PlanResponse:
+    def _response(self, result: PlanResult, exemplars, request_id, timings, scene_stats: dict) -> wire.PlanResponse:
         status = result.status
         trajectory = None
         if result.ok:
@@ -221,7 +251,7 @@ class Pipeline:
                 **s,
                 collision_checks=int(result.collision.get("states", 0)),
                 collision_time=float(result.collision.get("seconds", 0.0)),
-                occupied_voxels=int(len(seen.occupancy)),
+                **scene_stats,
                 message=result.message,
             )
         return wire.PlanResponse(
@@ -236,5 +266,5 @@ class Pipeline:
         )
 
 
-__all__ = ["Pipeline", "PipelineConfig", "PlanningTimeTooLong", "Frame", "camera_for", "make_frame", "PlanStatus", "CameraError",
+__all__ = ["Pipeline", "PipelineConfig", "PlanningTimeTooLong", "NoImageForLearned", "Frame", "camera_for", "make_frame", "PlanStatus", "CameraError",
            "NoCameraError", "CameraSizeMismatch"]

@@ -128,7 +128,7 @@ BAD = {
     "not an object": ("[1, 2]", "JSON object"),
     "missing goal": ({k: v for k, v in BASE.items() if k != "goal"}, "missing field 'goal'"),
     "missing scene and frame": ({"start": ZEROS, "goal": ZEROS}, "either 'scene'"),
-    "scene and frame": ({**BASE, "frame": "x.npz"}, "not both"),
+    "scene with a missing frame": ({**BASE, "frame": "x.npz"}, "frame.npz: cannot read x.npz"),
     "joint out of limits": ({**BASE, "goal": [5.0] + ZEROS[1:]}, "outside"),
     "six joints": ({**BASE, "start": ZEROS[:6]}, "7"),
     "NaN joint": ('{"scene": [], "start": [NaN, 0, 0, 0.5, 0, 0, 0], "goal": [0, 0, 0, 0.5, 0, 0, 0]}', "NaN"),
@@ -176,13 +176,47 @@ def test_plan_bad_options_are_one_line(argv, capsys):
     one_line_error(capsys.readouterr().err, "ganplan plan:")
 
 
-def test_plan_learned_scene_without_renderer_says_use_uniform(tmp_path, capsys, monkeypatch):
+def test_plan_learned_scene_without_a_frame_says_render_or_uniform(tmp_path, capsys):
     from service.cli_plan import main
 
-    monkeypatch.setitem(sys.modules, "trainer.render", None)  # import fails as if [train] were missing
     rc = main([str(_write(tmp_path, {**BASE, "sampler": "learned"}))])
     line = one_line_error(capsys.readouterr().err, "ganplan plan:")
-    assert rc == 2 and "--sampler uniform" in line
+    assert rc == 2 and "--sampler uniform" in line and "ganplan-train render-problem" in line
+
+
+def test_render_problem_then_plan_learned_against_the_scene(tmp_path, capsys):
+    """``ganplan-train render-problem`` writes a frame of the scene; ``ganplan plan`` of its problem.json
+    checks collisions against the primitives (stats.obstacles) and shows the generator the frame."""
+    from service.cli_plan import main
+    from trainer.cli import main as train_main
+
+    # a 10 cm box where the gripper passes halfway along the straight line from start to goal
+    scene = [{"type": "box", "size": [0.1, 0.1, 0.1], "pose": {"position": [0.766, -0.629, 0.332]}}]
+    src = _write(tmp_path, {"scene": scene, "start": ZEROS, "goal": [0.6] + ZEROS[1:], "planner": "rrtconnect",
+                            "sampler": "learned", "time": 2.0})
+    assert train_main(["render-problem", str(src), "--out", str(tmp_path / "r")]) == 0
+    capsys.readouterr()
+    with np.load(tmp_path / "r" / "frame.npz") as f:
+        assert f["rgb"].shape == (480, 640, 3) and f["depth"].dtype == np.float32
+        assert (f["depth"] > 0).mean() > 0.5  # the room, the robot and the box are in view
+    rc = main([str(tmp_path / "r" / "problem.json"), "--json"])
+    out = capsys.readouterr()
+    assert rc == 0, out.out[-2000:] + out.err[-2000:]
+    body = json.loads(out.out)
+    assert body["error_code"]["name"] == "SUCCESS"
+    assert body["stats"]["sampler"] == "learned" and body["stats"]["exemplars"] > 0
+    assert body["stats"]["obstacles"] == 1 and "occupied_voxels" not in body["stats"]
+    assert "inference" in body["timings"] and "perception" not in body["timings"]
+    assert len(body["trajectory"]["points"]) >= 3  # around the box, not the straight line
+    frame_only = json.loads((tmp_path / "r" / "frame_problem.json").read_text())
+    assert "scene" not in frame_only and frame_only["frame"] == "frame.npz"
+
+
+def test_render_problem_refuses_a_frame_file(tmp_path, capsys):
+    from trainer.cli import main as train_main
+
+    assert train_main(["render-problem", str(FRAME_FILE), "--out", str(tmp_path)]) == 2
+    assert "no 'scene' to render" in capsys.readouterr().err
 
 
 def test_plan_bad_input_through_the_entry_point(tmp_path):

@@ -15,12 +15,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 FORBIDDEN = ("trainer", "benchmarks")
-# Known exceptions, each with the issue that removes it. When one is fixed, delete its entry.
-KNOWN = {
-    # issue 14 ("One pipeline"): `ganplan plan` renders scene files with trainer.render / trainer.worlds;
-    # scene rendering moves to the trainer and the CLI becomes a shell over service.pipeline.
-    "service/cli_plan.py": "issue 14",
-}
 
 _IMPORT_ALL = r"""
 import importlib, importlib.abc, pkgutil, sys
@@ -72,17 +66,11 @@ def _imports(path: Path) -> list[tuple[int, str]]:
 
 
 def test_no_service_source_imports_trainer_or_benchmarks():
-    offenders, known_seen = [], set()
+    offenders = []
     for path in sorted((ROOT / "service").rglob("*.py")):
         rel = path.relative_to(ROOT).as_posix()
-        bad = [(line, mod) for line, mod in _imports(path) if mod.split(".")[0] in FORBIDDEN]
-        if bad and rel in KNOWN:
-            known_seen.add(rel)
-        elif bad:
-            offenders += [f"{rel}:{line} imports {mod}" for line, mod in bad]
+        offenders += [f"{rel}:{line} imports {mod}" for line, mod in _imports(path) if mod.split(".")[0] in FORBIDDEN]
     assert offenders == [], offenders
-    fixed = set(KNOWN) - known_seen
-    assert not fixed, f"{sorted(fixed)} no longer import trainer/benchmarks: remove them from KNOWN"
 
 
 def test_the_source_scan_sees_imports_inside_functions(tmp_path):

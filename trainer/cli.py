@@ -1,10 +1,11 @@
-"""``ganplan-train``: dataset, fit, export, curve, all.
+"""``ganplan-train``: dataset, fit, export, curve, all, render-problem.
 
     ganplan-train dataset --out data/ds100 --worlds 100 --pairs 50
     ganplan-train fit     --data data/ds100 --out runs/main --epochs 40
     ganplan-train export  --run runs/main --out service/models/ganplan.onnx
     ganplan-train curve   --data data/ds100 --out runs/curve     # validation metric vs dataset size
     ganplan-train all     --data data/ds100 --run runs/main
+    ganplan-train render-problem examples/problem_scene.json --out rendered   # then: ganplan plan rendered/problem.json
 
 Every step is resumable: dataset skips finished shards, fit resumes from the
 last checkpoint. Errors are one line on stderr with exit code 2.
@@ -216,6 +217,19 @@ def cmd_curve(args) -> int:
     return 0
 
 
+def cmd_render_problem(args) -> int:
+    from .render import RenderError
+    from .render_problem import render_problem
+
+    try:
+        files = render_problem(args.file, args.out, camera=args.camera, seed=args.seed, noise=not args.no_noise)
+    except RenderError as exc:
+        raise CliError(str(exc)) from None
+    print(f"wrote {files['frame']}, {files['problem']} (scene + frame: `ganplan plan {files['problem']}`) and "
+          f"{files['frame_problem']} (the frame only, as POST /v1/plan sees it)")
+    return 0
+
+
 def cmd_all(args) -> int:
     args.data_out = args.data
     cmd_dataset(args)
@@ -246,6 +260,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sizes", type=int, nargs="+", default=[250, 500, 1000, 2000, 4000], help="training-set sizes")
     _add_fit_args(p)
     p.set_defaults(func=cmd_curve, run="runs/curve", epochs=15)
+    p = sub.add_parser("render-problem", help="render a scene problem file's RGB-D frame for `ganplan plan` "
+                       "(learned sampler)",
+                       description="Render a scene problem file with the simulated RealSense (robot at the file's "
+                       "start state) and write OUT/frame.npz, OUT/problem.json (the scene plus the frame: "
+                       "`ganplan plan OUT/problem.json` checks collisions against the scene and shows the generator "
+                       "the frame) and OUT/frame_problem.json (the frame only, as POST /v1/plan sees it). Needs "
+                       "the [train] extra (embreex).")
+    p.add_argument("file", help="problem file (.json) with a 'scene' (docs/problem_format.md)")
+    p.add_argument("--out", required=True, help="folder for frame.npz, problem.json, frame_problem.json")
+    p.add_argument("--camera", metavar="FILE|JSON", help="camera to render with (default: the file's 'camera', "
+                   "else the training camera)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default: %(default)s)")
+    p.add_argument("--no-noise", action="store_true", help="exact depth and colour (no simulated sensor noise)")
+    p.set_defaults(func=cmd_render_problem)
     p = sub.add_parser("all", help="dataset, fit and export in one go")
     p.add_argument("--data", default="data/ds100", help="dataset folder (default: %(default)s)")
     _add_dataset_args(p, with_out=False)
