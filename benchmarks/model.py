@@ -51,7 +51,8 @@ def _body(argv: list[str]) -> int:
     from service.robot import load_robot
     from trainer.dataset import load_world, sample_state
     from trainer.render import MOUNTS
-    from trainer.wgan import load_shards, matrix_distance, split_by_world, subset
+    from trainer.shards import load_shards, split_by_world, subset
+    from trainer.validation import matrix_distance
 
     info = machine_info()
     robot = load_robot()

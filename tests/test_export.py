@@ -10,7 +10,8 @@ import torch
 from service import encoding
 from service.inference import Generator, ModelMismatch, read_card
 from trainer.export import MAX_FILE_BYTES, ExportError, build_card, export_onnx, parity
-from trainer.wgan import ExemplarGenerator, WGANConfig
+from trainer.models import ExemplarGenerator
+from trainer.wgan import WGANConfig
 
 JOINTS = ("right_s0", "right_s1", "right_e0", "right_e1", "right_w0", "right_w1", "right_w2")
 LIMITS = np.array(

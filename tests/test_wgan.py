@@ -1,4 +1,4 @@
-"""trainer.wgan: models, gradient penalty on interpolates, training steps, fit/resume, shard loading."""
+"""trainer.wgan (and trainer.models, trainer.shards): models, gradient penalty on interpolates, training steps, fit/resume, shard loading."""
 
 from __future__ import annotations
 
@@ -9,24 +9,18 @@ import pytest
 import torch  # the [train] extra, which `make test` always installs: without it this module fails
 
 from service import encoding
-from trainer import wgan
+from trainer import shards, wgan
+from trainer.models import Critic, ExemplarGenerator, count_parameters
+from trainer.shards import DatasetError, load_shards, split_by_world, synthetic_data, write_shards
 from trainer.wgan import (
-    Critic,
-    DatasetError,
-    ExemplarGenerator,
     ResumeMismatch,
     Trainer,
     WGANConfig,
-    count_parameters,
     diffuse_batch,
     fit,
     gradient_penalty,
     interpolate,
     load_generator,
-    load_shards,
-    split_by_world,
-    synthetic_data,
-    write_shards,
 )
 
 K = encoding.EXEMPLAR_ROWS
@@ -160,9 +154,9 @@ def test_shards_round_trip_and_split_by_world(tmp_path, data):
     write_shards(data, tmp_path / "ds", shard_size=20)
     assert len(list((tmp_path / "ds").glob("shard-*.npz"))) == 3
     back = load_shards(tmp_path / "ds")
-    for k in wgan.DATA_KEYS:
+    for k in shards.DATA_KEYS:
         np.testing.assert_array_equal(back[k], data[k])
-    assert wgan.dataset_digest(tmp_path / "ds").startswith("sha256:")
+    assert shards.dataset_digest(tmp_path / "ds").startswith("sha256:")
     train, val = split_by_world(back, val_fraction=0.25, seed=0)
     assert set(train["world"]).isdisjoint(val["world"])
     assert len(train["y0"]) + len(val["y0"]) == len(data["y0"]) and len(val["y0"]) > 0

@@ -88,7 +88,7 @@ def _checkers(data_dir: str, data: dict) -> tuple[dict, str]:
 
 
 def load_split(data_dir: str, val_fraction: float, seed: int, max_samples: int | None = None):
-    from trainer.wgan import load_shards, split_by_world, subset
+    from trainer.shards import load_shards, split_by_world, subset
 
     if not Path(data_dir, "manifest.json").exists() and not list(Path(data_dir).glob("shard-*.npz")):
         raise CliError(f"no dataset in {data_dir} (run `ganplan-train dataset --out {data_dir}` first)")
@@ -164,40 +164,11 @@ def cmd_export(args) -> int:
     return 0
 
 
-def plot_curve(rows: list[dict], path: Path) -> None:
-    """Validation metrics against training-set size (log x axis, plain tick labels)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import NullFormatter, NullLocator, ScalarFormatter
-
-    xs = [int(r["train_samples"]) for r in rows]
-    fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
-    for key, a, ref in (("val_collision_free", ax[0], "val_collision_free_uniform"), ("val_l2", ax[1], "val_l2_zero_step")):
-        a.plot(xs, [float(r[key]) for r in rows], "o-", label="trained")
-        if all(ref in r for r in rows):
-            a.plot(xs, [float(r[ref]) for r in rows], "--", color="grey",
-                   label="uniform random states" if "uniform" in ref else "untrained (straight line)")
-        a.set_xscale("log")
-        a.set_xticks(xs)
-        a.xaxis.set_major_formatter(ScalarFormatter())
-        a.xaxis.set_minor_locator(NullLocator())
-        a.xaxis.set_minor_formatter(NullFormatter())
-        a.set_xlabel("training samples")
-        a.set_ylabel(key)
-        a.grid(alpha=0.3)
-        a.legend(fontsize=8)
-    ax[0].set_title("held-out exemplars collision-free (higher is better)", fontsize=9)
-    ax[1].set_title("distance to ground-truth exemplars (lower is better)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
 def cmd_curve(args) -> int:
     """Validation metric against training-set size: does more data pay?"""
     import csv
+
+    from trainer.plots import plot_curve
 
     out = Path(args.run)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,4 +1,8 @@
-"""Validation hooks for ``trainer.wgan.fit``: are generated exemplars collision-free on held-out scenes?
+"""Validation of a generator during ``trainer.wgan.fit``: distance to the truth, and collision-free exemplars.
+
+``make_callable`` wraps a torch generator as the service calls its ONNX twin;
+``validation_metrics`` is the mean distance of its matrices to the
+ground-truth exemplars (and the straight line's, the baseline to beat).
 
 ``collision_validate_fn`` builds the ``validate_fn`` that ``fit`` calls once per
 epoch. It only needs, per validation world (or, with ``key="state_group"``,
@@ -11,11 +15,65 @@ epoch's number can be read against it.
 
 from __future__ import annotations
 
-from typing import Callable, Mapping, Protocol
+from typing import TYPE_CHECKING, Callable, Mapping, Protocol
 
 import numpy as np
 
 from service import encoding
+
+if TYPE_CHECKING:
+    import torch
+
+# generator_callable(y0 (B, 5, 32, 32), n, rng) -> (B, n, K, 7) matrices in [0, 1]
+GeneratorCallable = Callable[[np.ndarray, int, np.random.Generator], np.ndarray]
+
+
+def make_callable(generator: "torch.nn.Module", t: int, batch: int = 1024, clean_condition: bool = False) -> GeneratorCallable:
+    """Wrap a torch generator like the service does: (y0 (B,5,32,32), n, rng) -> (B, n, K, 7) in [0, 1]."""
+    import torch
+
+    b = float(encoding.beta_hat(t))
+
+    def call(y0: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+        y0 = np.asarray(y0, dtype=np.float32)
+        big = np.repeat(y0, n, axis=0)
+        eps = rng.standard_normal(big.shape, dtype=np.float32)
+        y_t = encoding.diffuse(big, b, eps, clean_condition=clean_condition)
+        was_training = generator.training
+        generator.eval()
+        with torch.no_grad():
+            out = torch.cat([generator(torch.from_numpy(y_t[i:i + batch])) for i in range(0, len(y_t), batch)])
+        generator.train(was_training)
+        out = np.clip(out.numpy(), 0.0, 1.0)
+        return out.reshape(y0.shape[0], n, *out.shape[1:])
+
+    return call
+
+
+def matrix_distance(generated: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Mean over the K rows of the L2 distance in scaled joint space.
+
+    generated: (..., n, K, 7); truth: (..., K, 7). Returns (..., n).
+    """
+    return np.linalg.norm(generated - truth[..., None, :, :], axis=-1).mean(axis=-1)
+
+
+def validation_metrics(gen_fn: GeneratorCallable, val_data: dict[str, np.ndarray], n: int,
+                       rng: np.random.Generator, max_samples: int | None = None) -> dict[str, float]:
+    """val_l2: mean matrix distance over samples and n proposals; val_best_of_n_l2: mean of the best proposal;
+    val_l2_straight_line: the exact start -> goal line's distance (no diffusion noise on start and goal)."""
+    y0, truth = val_data["y0"], val_data["exemplars"]
+    if max_samples is not None and len(y0) > max_samples:
+        idx = np.random.default_rng(0).choice(len(y0), max_samples, replace=False)
+        y0, truth = y0[idx], truth[idx]
+    dist = matrix_distance(gen_fn(y0, n, rng), truth)
+    # the exact straight line start -> goal (read from the clean condition cells): the baseline to beat
+    cond = np.asarray(y0)[:, 4].reshape(len(y0), -1)[:, : encoding.CONDITION_LENGTH]
+    s = np.linspace(0.0, 1.0, truth.shape[1])[None, :, None]
+    line = (1.0 - s) * cond[:, None, : encoding.N_JOINTS] + s * cond[:, None, encoding.N_JOINTS:]
+    return {"val_l2": float(dist.mean()), "val_best_of_n_l2": float(dist.min(axis=1).mean()),
+            "val_l2_straight_line": float(matrix_distance(line[:, None], truth).mean())}
+
 
 
 class StateChecker(Protocol):

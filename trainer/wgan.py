@@ -1,9 +1,8 @@
-"""Generator, critic and the WGAN-GP training loop (paper, Sec. Methodology / Experiments).
+"""The WGAN-GP training loop (paper, Sec. Methodology / Experiments): config, steps, checkpoints, ``fit``.
 
-The generator maps the forward-diffused RGB-D+ image y_t (N, 5, 32, 32) to an
-exemplar matrix (N, K, 7) in [0, 1]; the randomness of a proposal is the eps of
-the diffusion step, so the ONNX graph has the single input y_t. The critic is
-conditional: it scores (y0, matrix) pairs.
+The networks are in ``trainer.models``, the dataset shards in
+``trainer.shards``, the validation metrics in ``trainer.validation`` and the
+plots in ``trainer.plots``.
 
 Training (Gulrajani et al. 2017, the paper's settings): lambda = 10, n_critic
 = 5, batch 128, Adam(betas=(0.5, 0.9)), learning rate 4e-5 (:data:`PAPER_LR`)
@@ -23,19 +22,11 @@ two CPU cores (a few thousand critic steps instead of ~1e5), each switchable:
   over the 112 entries). Set 0 for the pure adversarial objective.
 - the generator's straight-line prior (``line_prior``, see
   :class:`ExemplarGenerator`).
-
-Dataset on disk (written by ``trainer/dataset.py``): a folder with
-``manifest.json`` and ``shard-00000.npz``... each holding ``y0`` (N, 5, 32, 32)
-float32, ``exemplars`` (N, K, 7) float32 in [0, 1], ``start``/``goal`` (N, 7)
-float64 rad, ``world`` (N,) int64, ``path_length`` (N,) float64.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import hashlib
-import json
 import math
 import os
 import re
@@ -50,272 +41,19 @@ from torch import nn
 
 from service import encoding
 
+from .models import Critic, ExemplarGenerator
+from .plots import plot_history, write_history_csv
+from .shards import DatasetError, check_data
+from .validation import GeneratorCallable, make_callable, validation_metrics
+
 PAPER_LR: Final = 4e-5
 DEFAULT_LR: Final = 1e-4
 DEFAULT_LR_CRITIC: Final = 4e-4
-DATA_KEYS: Final = ("y0", "exemplars", "start", "goal", "world", "path_length")
-# Loaded too when every shard has them (dataset format 2: the robot's full state and the frame's camera).
-OPTIONAL_KEYS: Final = ("left", "head_pan", "grippers", "state_group", "camera_kind", "camera_pose", "gt_connect")
 CHECKPOINT_RE: Final = re.compile(r"^checkpoint-(\d{4,})\.pt$")
-
-# generator_callable(y0 (B, 5, 32, 32), n, rng) -> (B, n, K, 7) matrices in [0, 1]
-GeneratorCallable = Callable[[np.ndarray, int, np.random.Generator], np.ndarray]
-
-
-class DatasetError(ValueError):
-    """A dataset folder or array dict does not follow the shard contract."""
 
 
 class ResumeMismatch(ValueError):
     """out_dir holds checkpoints of a run with a different configuration."""
-
-
-# --------------------------------------------------------------------------- data
-
-
-def read_manifest(folder: str | os.PathLike) -> dict[str, Any]:
-    """The dataset's ``manifest.json`` (seed, counts, digest, ...)."""
-    p = Path(folder) / "manifest.json"
-    if not p.is_file():
-        raise DatasetError(f"no manifest.json in {Path(folder).name}")
-    return json.loads(p.read_text())
-
-
-def check_data(data: dict[str, np.ndarray]) -> int:
-    """Validate an array dict against the shard contract; returns the sample count."""
-    missing = [k for k in DATA_KEYS if k not in data]
-    if missing:
-        raise DatasetError(f"dataset lacks arrays {missing}")
-    n = len(data["y0"])
-    shapes = {
-        "y0": (n, encoding.CHANNELS, encoding.IMAGE_SIZE, encoding.IMAGE_SIZE),
-        "start": (n, encoding.N_JOINTS),
-        "goal": (n, encoding.N_JOINTS),
-        "world": (n,),
-        "path_length": (n,),
-    }
-    for key, shape in shapes.items():
-        if data[key].shape != shape:
-            raise DatasetError(f"{key} has shape {data[key].shape}, expected {shape}")
-    ex = data["exemplars"]
-    if ex.ndim != 3 or ex.shape[0] != n or ex.shape[2] != encoding.N_JOINTS:
-        raise DatasetError(f"exemplars has shape {ex.shape}, expected ({n}, K, 7)")
-    return n
-
-
-def load_shards(folder: str | os.PathLike) -> dict[str, np.ndarray]:
-    """All ``shard-*.npz`` of a dataset folder, concatenated in shard order.
-
-    Returns {y0 (N,5,32,32) f32, exemplars (N,K,7) f32, start/goal (N,7) f64 rad,
-    world (N,) i64, path_length (N,) f64}, plus the OPTIONAL_KEYS every shard holds.
-    """
-    folder = Path(folder)
-    shards = sorted(folder.glob("shard-*.npz"))
-    if not shards:
-        raise DatasetError(f"no shard-*.npz in {folder.name}")
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in DATA_KEYS + OPTIONAL_KEYS}
-    for s in shards:
-        with np.load(s) as z:
-            for k in DATA_KEYS:
-                if k not in z:
-                    raise DatasetError(f"{s.name} lacks {k!r}")
-                parts[k].append(z[k])
-            for k in OPTIONAL_KEYS:
-                if k in z:
-                    parts[k].append(z[k])
-    dtypes = {"y0": np.float32, "exemplars": np.float32, "start": np.float64, "goal": np.float64,
-              "world": np.int64, "path_length": np.float64}
-    data = {k: np.concatenate(v).astype(dtypes.get(k, v[0].dtype), copy=False) for k, v in parts.items()
-            if len(v) == len(shards)}
-    check_data(data)
-    return data
-
-
-def dataset_digest(folder: str | os.PathLike) -> str:
-    """The manifest's digest if it has one, else sha256 over the shard files (sorted)."""
-    folder = Path(folder)
-    try:
-        d = read_manifest(folder).get("digest")
-        if d:
-            return str(d)
-    except DatasetError:
-        pass
-    h = hashlib.sha256()
-    for s in sorted(folder.glob("shard-*.npz")):
-        h.update(s.name.encode())
-        h.update(s.read_bytes())
-    return "sha256:" + h.hexdigest()
-
-
-def subset(data: dict[str, np.ndarray], index: np.ndarray) -> dict[str, np.ndarray]:
-    return {k: v[index] for k, v in data.items()}
-
-
-def split_by_world(
-    data: dict[str, np.ndarray], val_fraction: float = 0.1, seed: int = 0
-) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """Hold out whole workspaces: (train, val), no world appears in both.
-
-    At least one world goes to validation (and one stays for training).
-    """
-    check_data(data)
-    worlds = np.unique(data["world"])
-    if len(worlds) < 2:
-        raise DatasetError("need at least two worlds to hold some out")
-    rng = np.random.default_rng(seed)
-    n_val = int(np.clip(round(val_fraction * len(worlds)), 1, len(worlds) - 1))
-    val_worlds = rng.choice(worlds, size=n_val, replace=False)
-    is_val = np.isin(data["world"], val_worlds)
-    return subset(data, np.flatnonzero(~is_val)), subset(data, np.flatnonzero(is_val))
-
-
-def synthetic_data(n_worlds: int = 4, per_world: int = 8, k: int = encoding.EXEMPLAR_ROWS, seed: int = 0,
-                   joint_limits: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """A tiny learnable fake dataset in the shard format (for tests and smoke runs).
-
-    Each world is a random image with a 'blob' whose position bends the path;
-    the ground-truth matrix is the start->goal line plus that bend.
-    """
-    rng = np.random.default_rng(seed)
-    lim = np.tile([[-1.0, 1.0]], (encoding.N_JOINTS, 1)) if joint_limits is None else np.asarray(joint_limits)
-    n = n_worlds * per_world
-    y0 = np.empty((n, encoding.CHANNELS, encoding.IMAGE_SIZE, encoding.IMAGE_SIZE), np.float32)
-    ex = np.empty((n, k, encoding.N_JOINTS), np.float32)
-    start = np.empty((n, encoding.N_JOINTS))
-    goal = np.empty((n, encoding.N_JOINTS))
-    world = np.repeat(np.arange(n_worlds, dtype=np.int64), per_world)
-    s = np.linspace(0.0, 1.0, k)[:, None]
-    for w in range(n_worlds):
-        img = rng.uniform(0.2, 0.4, (4, encoding.IMAGE_SIZE, encoding.IMAGE_SIZE))
-        cx, cy = rng.integers(4, 28, 2)
-        img[:, cy - 3:cy + 3, cx - 3:cx + 3] = 0.9
-        bend = (np.array([cx, cy, cx, cy, cx, cy, cx]) / 32.0 - 0.5) * 0.4
-        for j in range(per_world):
-            i = w * per_world + j
-            u0, u1 = rng.uniform(0.2, 0.8, (2, encoding.N_JOINTS))
-            start[i] = encoding.unscale_joints(u0, lim)
-            goal[i] = encoding.unscale_joints(u1, lim)
-            y0[i, :4] = img
-            y0[i, 4] = encoding.condition_channel(start[i], goal[i], lim)
-            m = (1 - s) * u0 + s * u1 + np.sin(np.pi * s) * bend
-            ex[i] = np.clip(m, 0.0, 1.0)
-    path_length = np.linalg.norm(goal - start, axis=1)
-    return {"y0": y0, "exemplars": ex, "start": start, "goal": goal, "world": world, "path_length": path_length}
-
-
-def write_shards(data: dict[str, np.ndarray], folder: str | os.PathLike, shard_size: int = 1024,
-                 manifest: dict[str, Any] | None = None) -> Path:
-    """Write an array dict in the shard format (used for tests; trainer/dataset.py writes real ones)."""
-    n = check_data(data)
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    for i, lo in enumerate(range(0, n, shard_size)):
-        np.savez(folder / f"shard-{i:05d}.npz", **{k: v[lo:lo + shard_size] for k, v in data.items()})
-    (folder / "manifest.json").write_text(json.dumps({"count": n, **(manifest or {})}, indent=2))
-    return folder
-
-
-# --------------------------------------------------------------------------- models
-
-
-def _condition(y: torch.Tensor) -> torch.Tensor:
-    """The 14 condition cells of channel 4 (start then goal, scaled): (N, 14)."""
-    return y[:, 4].reshape(y.shape[0], -1)[:, : encoding.CONDITION_LENGTH]
-
-
-class _ImageEncoder(nn.Module):
-    """(N, 5, 32, 32) -> (N, out) with three stride-2 convolutions (32 -> 16 -> 8 -> 4)."""
-
-    def __init__(self, width: int, out: int) -> None:
-        super().__init__()
-        w = width
-        self.net = nn.Sequential(
-            nn.Conv2d(encoding.CHANNELS, w, 4, 2, 1), nn.LeakyReLU(0.2),
-            nn.Conv2d(w, 2 * w, 4, 2, 1), nn.LeakyReLU(0.2),
-            nn.Conv2d(2 * w, 4 * w, 4, 2, 1), nn.LeakyReLU(0.2),
-            nn.Conv2d(4 * w, 2 * w, 1), nn.LeakyReLU(0.2),
-            nn.Flatten(),
-            nn.Linear(2 * w * 16, out), nn.LeakyReLU(0.2),
-        )
-
-    def forward(self, y: torch.Tensor) -> torch.Tensor:
-        return self.net(y)
-
-
-class ExemplarGenerator(nn.Module):
-    """f_omega: y_t (N, 5, 32, 32) -> exemplar matrix (N, K, 7) in [0, 1] (sigmoid).
-
-    Convolutions read the image; the 14 condition cells of channel 4 also go
-    straight into an MLP (and a linear skip to the output logits), so the
-    start/goal need not be dug out of a convolution. Both come from y_t, so
-    the model's only input is y_t.
-
-    With ``line_prior`` (default) the output is a residual around the straight
-    joint-space line from start to goal read from those cells: row k is
-    sigmoid(logit((1 - s_k) start + s_k goal) + delta_k), s_k = k / (K - 1),
-    and the last layers start at zero, so an untrained generator proposes the
-    straight line (perturbed by the diffusion noise on the condition) and
-    training only has to learn the detours. This is not in the paper; it makes
-    training on two CPU cores practical.
-    """
-
-    def __init__(self, k: int = encoding.EXEMPLAR_ROWS, width: int = 32, hidden: int = 256,
-                 line_prior: bool = True) -> None:
-        super().__init__()
-        self.k = int(k)
-        self.line_prior = bool(line_prior)
-        self.hparams = {"k": int(k), "width": int(width), "hidden": int(hidden), "line_prior": self.line_prior}
-        out = self.k * encoding.N_JOINTS
-        self.image = _ImageEncoder(width, 192)
-        self.cond = nn.Sequential(nn.Linear(encoding.CONDITION_LENGTH, 128), nn.LeakyReLU(0.2),
-                                  nn.Linear(128, 128), nn.LeakyReLU(0.2))
-        self.head = nn.Sequential(nn.Linear(192 + 128, hidden), nn.LeakyReLU(0.2), nn.Linear(hidden, out))
-        self.skip = nn.Linear(encoding.CONDITION_LENGTH, out)
-        s = torch.linspace(0.0, 1.0, self.k).reshape(1, self.k, 1) if self.k > 1 else torch.zeros(1, 1, 1)
-        self.register_buffer("s", s, persistent=False)
-        if self.line_prior:
-            for layer in (self.head[-1], self.skip):
-                nn.init.zeros_(layer.weight)
-                nn.init.zeros_(layer.bias)
-
-    def forward(self, y_t: torch.Tensor) -> torch.Tensor:
-        c = _condition(y_t)
-        h = torch.cat([self.image(y_t), self.cond(c)], dim=1)
-        logits = (self.head(h) + self.skip(c)).reshape(-1, self.k, encoding.N_JOINTS)
-        if self.line_prior:
-            start = c[:, None, : encoding.N_JOINTS]
-            goal = c[:, None, encoding.N_JOINTS:]
-            line = ((1.0 - self.s) * start + self.s * goal).clamp(1e-3, 1.0 - 1e-3)
-            logits = logits + torch.log(line) - torch.log1p(-line)
-        return torch.sigmoid(logits)
-
-
-class Critic(nn.Module):
-    """Conditional critic D(y, x): image (N, 5, 32, 32) and matrix (N, K, 7) -> (N,) score.
-
-    No normalisation layers (the gradient penalty is per sample).
-    """
-
-    def __init__(self, k: int = encoding.EXEMPLAR_ROWS, width: int = 32, hidden: int = 256) -> None:
-        super().__init__()
-        self.k = int(k)
-        self.hparams = {"k": int(k), "width": int(width), "hidden": int(hidden)}
-        m = self.k * encoding.N_JOINTS
-        self.image = _ImageEncoder(width, 192)
-        self.cond = nn.Sequential(nn.Linear(encoding.CONDITION_LENGTH, 128), nn.LeakyReLU(0.2))
-        self.matrix = nn.Sequential(nn.Linear(m, hidden), nn.LeakyReLU(0.2), nn.Linear(hidden, hidden), nn.LeakyReLU(0.2))
-        self.head = nn.Sequential(nn.Linear(192 + 128 + hidden, hidden), nn.LeakyReLU(0.2), nn.Linear(hidden, 1))
-
-    def forward(self, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        h = torch.cat([self.image(y), self.cond(_condition(y)), self.matrix(x.reshape(x.shape[0], -1))], dim=1)
-        return self.head(h).squeeze(1)
-
-
-def count_parameters(model: nn.Module) -> int:
-    return sum(p.numel() for p in model.parameters())
-
-
-# --------------------------------------------------------------------------- WGAN-GP
 
 
 def interpolate(real: torch.Tensor, fake: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
@@ -500,57 +238,6 @@ class Trainer:
         self.step = int(s["step"])
 
 
-# --------------------------------------------------------------------------- validation
-
-
-def make_callable(generator: nn.Module, t: int, batch: int = 1024, clean_condition: bool = False) -> GeneratorCallable:
-    """Wrap a torch generator like the service does: (y0 (B,5,32,32), n, rng) -> (B, n, K, 7) in [0, 1]."""
-    b = float(encoding.beta_hat(t))
-
-    def call(y0: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-        y0 = np.asarray(y0, dtype=np.float32)
-        big = np.repeat(y0, n, axis=0)
-        eps = rng.standard_normal(big.shape, dtype=np.float32)
-        y_t = encoding.diffuse(big, b, eps, clean_condition=clean_condition)
-        was_training = generator.training
-        generator.eval()
-        with torch.no_grad():
-            out = torch.cat([generator(torch.from_numpy(y_t[i:i + batch])) for i in range(0, len(y_t), batch)])
-        generator.train(was_training)
-        out = np.clip(out.numpy(), 0.0, 1.0)
-        return out.reshape(y0.shape[0], n, *out.shape[1:])
-
-    return call
-
-
-def matrix_distance(generated: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    """Mean over the K rows of the L2 distance in scaled joint space.
-
-    generated: (..., n, K, 7); truth: (..., K, 7). Returns (..., n).
-    """
-    return np.linalg.norm(generated - truth[..., None, :, :], axis=-1).mean(axis=-1)
-
-
-def validation_metrics(gen_fn: GeneratorCallable, val_data: dict[str, np.ndarray], n: int,
-                       rng: np.random.Generator, max_samples: int | None = None) -> dict[str, float]:
-    """val_l2: mean matrix distance over samples and n proposals; val_best_of_n_l2: mean of the best proposal;
-    val_l2_straight_line: the exact start -> goal line's distance (no diffusion noise on start and goal)."""
-    y0, truth = val_data["y0"], val_data["exemplars"]
-    if max_samples is not None and len(y0) > max_samples:
-        idx = np.random.default_rng(0).choice(len(y0), max_samples, replace=False)
-        y0, truth = y0[idx], truth[idx]
-    dist = matrix_distance(gen_fn(y0, n, rng), truth)
-    # the exact straight line start -> goal (read from the clean condition cells): the baseline to beat
-    cond = np.asarray(y0)[:, 4].reshape(len(y0), -1)[:, : encoding.CONDITION_LENGTH]
-    s = np.linspace(0.0, 1.0, truth.shape[1])[None, :, None]
-    line = (1.0 - s) * cond[:, None, : encoding.N_JOINTS] + s * cond[:, None, encoding.N_JOINTS:]
-    return {"val_l2": float(dist.mean()), "val_best_of_n_l2": float(dist.min(axis=1).mean()),
-            "val_l2_straight_line": float(matrix_distance(line[:, None], truth).mean())}
-
-
-# --------------------------------------------------------------------------- fit
-
-
 @dataclass
 class FitResult:
     generator: ExemplarGenerator
@@ -584,43 +271,6 @@ def load_generator(path: str | os.PathLike) -> tuple[ExemplarGenerator, dict[str
     g = ExemplarGenerator(**ck["generator_hparams"])
     g.load_state_dict(ck["trainer"]["generator"])
     return g.eval(), ck
-
-
-def _write_csv(history: list[dict[str, float]], path: Path) -> None:
-    cols: list[str] = []
-    for row in history:
-        cols += [k for k in row if k not in cols]
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=cols)
-        w.writeheader()
-        w.writerows(history)
-
-
-def plot_history(history: list[dict[str, float]], path: str | os.PathLike) -> None:
-    """Loss and validation curves as a PNG (matplotlib Agg)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    ep = [r["epoch"] for r in history]
-    panels = [("critic_loss", "generator_loss"), ("wasserstein", "gradient_penalty"),
-              ("val_l2", "val_best_of_n_l2", "aux_l1")]
-    extra = [k for k in history[-1] if k.startswith("val_") and k not in panels[2]] if history else []
-    if extra:
-        panels.append(tuple(extra))
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4))
-    for ax, keys in zip(np.atleast_1d(axes), panels):
-        for k in keys:
-            ys = [r.get(k, math.nan) for r in history]
-            if any(isinstance(y, (int, float)) and math.isfinite(y) for y in ys):
-                ax.plot(ep, ys, marker=".", label=k)
-        ax.set_xlabel("epoch")
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def _validate(g: nn.Module, config: WGANConfig, val_data: dict[str, np.ndarray], validate_fn) -> dict[str, float]:
@@ -751,7 +401,7 @@ def fit(
             _atomic_save(state, out / "best.pt")
         for _, old_path in _checkpoints(out)[: -max(1, config.keep_checkpoints)]:
             old_path.unlink(missing_ok=True)
-        _write_csv(history, out / "losses.csv")
+        write_history_csv(history, out / "losses.csv")
         plot_history(history, out / "curves.png")
         if progress:
             tqdm.write(f"epoch {epoch}: " + ", ".join(f"{k}={v:.4g}" for k, v in row.items() if k != "epoch"))
