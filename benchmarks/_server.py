@@ -1,6 +1,6 @@
-"""A local ``ganplan serve`` for the reliability benchmarks (fuzz, load, faults), and process memory.
+"""A local ``ganplan serve`` for the reliability benchmarks (fuzz, load, faults) and the tests, and process memory.
 
-    with local_server(log_path, GANPLAN_WORKERS="2") as srv:   # srv.url, srv.pid, srv.proc
+    with local_server(log_path, GANPLAN_WORKERS="2") as srv:   # srv.url, srv.pid, srv.proc, srv.log()
         ...
     peak_rss_mib(srv.pid)         # the HTTP process's peak resident set (VmHWM), MiB
     worker_pids(srv.pid)          # its planning worker processes
@@ -40,11 +40,16 @@ class LocalServer:
     def pid(self) -> int:
         return self.proc.pid
 
-    def log(self) -> str:
+    def log(self, tail: int | None = None) -> str:
+        """The server's output so far (the last ``tail`` characters)."""
         try:
-            return self.log_path.read_text(errors="replace")
+            text = self.log_path.read_text(errors="replace")
         except OSError:
             return ""
+        return text if tail is None else text[-tail:]
+
+    def worker_pids(self) -> list[int]:
+        return worker_pids(self.pid)
 
     def log_records(self) -> list[dict]:
         out = []
@@ -67,9 +72,9 @@ def default_camera() -> str:
     return json.dumps(DEFAULT_CAMERA.to_dict())
 
 
-def start_server(log_path: Path, **env: str) -> LocalServer:
-    """Spawn ``python -m service.cli serve`` on a free loopback port (not waiting for readiness)."""
-    port = free_port()
+def start_server(log_path: Path, port: int | None = None, **env: str) -> LocalServer:
+    """Spawn ``python -m service.cli serve`` on ``port`` (default: a free loopback port), not waiting for readiness."""
+    port = port or free_port()
     path = os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     full = {**os.environ, "PYTHONPATH": path, "GANPLAN_HOST": "127.0.0.1", "GANPLAN_PORT": str(port),
             "GANPLAN_LOG_LEVEL": "info", "GANPLAN_CAMERA": default_camera(), **env}

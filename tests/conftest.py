@@ -20,18 +20,13 @@ import contextlib
 import io
 import json
 import os
-import signal
-import socket
-import subprocess
-import sys
-import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
+
+from benchmarks._server import LocalServer, ServerError, free_port, start_server, stop_server, wait_ready
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED_MODEL = ROOT / "service" / "models" / "ganplan.onnx"
@@ -93,92 +88,24 @@ def model_path(tmp_path_factory) -> Path:
 # ---------------------------------------------------------------------- server
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@dataclass
-class Server:
-    url: str
-    proc: subprocess.Popen
-    log_path: Path
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    def log(self, tail: int = 6000) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")[-tail:]
-        except OSError:
-            return ""
-
-    def worker_pids(self) -> list[int]:
-        """Planning worker processes (spawned children running multiprocessing's spawn_main)."""
-        pids = []
-        for entry in Path("/proc").iterdir():
-            if not entry.name.isdigit():
-                continue
-            try:
-                stat = (entry / "stat").read_text()
-                ppid = int(stat.rsplit(")", 1)[1].split()[1])
-                cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ")
-            except (OSError, ValueError, IndexError):
-                continue
-            if ppid == self.proc.pid and b"spawn_main" in cmd and b"resource_tracker" not in cmd:
-                pids.append(int(entry.name))
-        return sorted(pids)
+Server = LocalServer  # url, proc, pid, log(tail), worker_pids()
 
 
 @contextlib.contextmanager
 def run_server(model: Path, log_dir: Path, **env: str) -> Iterator[Server]:
-    """``python -m service.cli serve`` with GANPLAN_* ``env``; yields once /readyz answers 200."""
+    """``python -m service.cli serve`` with GANPLAN_* ``env`` (benchmarks._server, as the benchmarks start
+    theirs); yields once /readyz answers 200; fails the test with the server's log otherwise."""
     port = free_port()
-    log_path = log_dir / f"server-{port}.log"
-    full_env = {
-        **os.environ,
-        "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep),
-        "GANPLAN_HOST": "127.0.0.1",
-        "GANPLAN_PORT": str(port),
-        "GANPLAN_MODEL_PATH": str(model),
-        "GANPLAN_CAMERA": json.dumps(installed_camera()),
-        **env,
-    }
-    with open(log_path, "wb") as log:
-        proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], cwd=ROOT, env=full_env,
-                                stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    server = Server(f"http://127.0.0.1:{port}", proc, log_path)
+    env = {"GANPLAN_MODEL_PATH": str(model), "GANPLAN_CAMERA": json.dumps(installed_camera()), **env}
+    server = start_server(log_dir / f"server-{port}.log", port=port, **env)
     try:
-        deadline = time.monotonic() + READY_TIMEOUT
-        with httpx.Client(base_url=server.url, timeout=2) as http:
-            while True:
-                if proc.poll() is not None:
-                    pytest.fail(f"server exited with {proc.returncode}:\n{server.log()}")
-                if time.monotonic() > deadline:
-                    pytest.fail(f"server not ready after {READY_TIMEOUT:.0f} s:\n{server.log()}")
-                try:
-                    if http.get("/readyz").status_code == 200:
-                        break
-                except httpx.HTTPError:
-                    pass
-                time.sleep(0.25)
+        try:
+            wait_ready(server, READY_TIMEOUT)
+        except ServerError as exc:
+            pytest.fail(f"{str(exc).split(':')[0]}:\n{server.log(6000)}")
         yield server
     finally:
-        _stop(proc)
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    with contextlib.suppress(ProcessLookupError, PermissionError):
-        os.killpg(proc.pid, signal.SIGKILL)  # its own session: only what this server spawned
+        stop_server(server, timeout=30)
 
 
 @pytest.fixture(scope="session")
