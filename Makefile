@@ -17,9 +17,10 @@ $(SERVE_STAMP): pyproject.toml clients/python/pyproject.toml | $(VENV)/bin/pytho
 	$(PIP) install --quiet -e clients/python -e .
 	touch $(SERVE_STAMP)
 
-## Everything: the trainer (CPU-only torch) and the test tools too
+## Everything: the trainer (torch; pip's configuration picks the build, see the README) and the test tools too
 $(STAMP): pyproject.toml clients/python/pyproject.toml | $(VENV)/bin/python
 	$(PIP) install --quiet -e clients/python -e '.[train,dev]'
+	$(PY) -c "import torch; print('torch', torch.__version__, 'CUDA ' + torch.version.cuda if torch.version.cuda else 'CPU-only')"
 	touch $(STAMP) $(SERVE_STAMP)
 
 install: $(STAMP)
