@@ -7,6 +7,11 @@
     oracle       Algorithm 1 with ground-truth exemplars vs uniform RRT / RRT-Connect
     run          all of the above
 
+End to end over HTTP, judged by the independent truth (not part of ``run``; they start their own local servers):
+
+    e2e_safety   held-out hard problems: true success, claimed-but-colliding, false refusals
+    table1       the paper's Table I on held-out hard problems (success with CIs, time, length, exemplars, peer, oracle)
+
 Reliability (not part of ``run``; they start their own local servers):
 
     fuzz         schemathesis, every check, against the published OpenAPI (schema and deep passes)

@@ -5,6 +5,7 @@
     ganplan bench request     per-request overhead: decode, perception, encoding, inference, planning
     ganplan bench planner     plans/s and success at 0.1 s, share of planning time in collision checks
     ganplan bench oracle      Algorithm 1 with ground-truth exemplars vs uniform RRT / RRT-Connect
+    ganplan bench table1      the paper's Table I on held-out hard problems over HTTP, judged by the truth
     ganplan bench all         every benchmark in turn
 
 Each is ``python -m benchmarks.<name>``, and this command runs exactly that in a
@@ -23,7 +24,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-NAMES = ("collision", "perception", "request", "planner", "oracle")
+NAMES = ("collision", "perception", "request", "planner", "oracle", "table1")
 
 
 def _usage() -> str:

@@ -292,8 +292,11 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
         centres = chain.gap
     else:
         centres = generated
+    # The gap's rows were all checked by the chain (the free ones could not be joined, the others are in
+    # collision): sigma_0's exact copies of them would only spend a level and trigger the fallback.
+    first = 1 if chain is not None and settings.sampler_settings.levels > 1 else 0
     sampler = ExemplarSampler(
-        centres, robot.joint_limits, checker.is_valid, settings.sampler_settings, rng, goal=goal,
+        centres, robot.joint_limits, checker.is_valid, settings.sampler_settings, rng, goal=goal, first_level=first,
     )
     if generated is not None:
         # What the generator proposed (radians), so a caller can judge the exemplars themselves.

@@ -137,7 +137,12 @@ class ExemplarSampler:
         settings: SamplerSettings,
         rng: np.random.Generator,
         goal: np.ndarray | None = None,
+        first_level: int = 0,
     ):
+        """``first_level``: start the schedule at sigma_{first_level} (RRT-Connect's gap: its exemplars
+        were already checked by the chain, so sigma_0's exact copies of them add nothing)."""
+        if not 0 <= first_level < settings.levels:
+            raise SamplerError(f"first_level must be in [0, {settings.levels})")
         self.limits = np.asarray(joint_limits, float)
         self.ex = None if exemplars is None else unique_exemplars(exemplars)
         if self.ex is not None and self.ex.shape[1] != len(self.limits):
@@ -147,7 +152,7 @@ class ExemplarSampler:
         self.rng = rng
         self.goal = None if goal is None else np.asarray(goal, float)
         self.stats = SamplerStats(levels=settings.levels, exemplars=0 if self.ex is None else len(self.ex))
-        self._draws = 0  # h - 1
+        self._draws = first_level * settings.samples_per_level  # h - 1
         self._next = 0  # round-robin cursor
         self._uniform_only = self.ex is None
 

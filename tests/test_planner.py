@@ -248,6 +248,12 @@ def test_exemplars_inside_the_obstacle_fall_back_and_still_solve(checker, judge,
     res = _plan(checker, planner, "learned", ex)
     _assert_good_path(res, judge)
     st = res.sampler
+    if planner == "rrtconnect":
+        # every row is in the box: the chain joins none, its gap is all of them, sampled from sigma_1 on
+        assert st.chain_nodes == 0 and not st.chain_complete and st.exemplars == len(ex)
+        assert st.draws_per_level[0] == 0 and st.draws_per_level[1] > 0
+        assert st.learned + st.uniform > 0
+        return
     assert st.fell_back and not st.exhausted
     assert st.valid_per_level[0] == 0 and st.learned == 0
     assert st.draws_per_level == [m] + [0] * (st.levels - 1)
@@ -517,10 +523,13 @@ def test_learned_rrtconnect_samples_only_around_the_gap(checker, judge, sample_l
     _assert_good_path(res, judge)
     st = res.sampler
     assert st.exemplars == gap and st.chain_nodes == 8 - gap and not st.chain_complete
-    # the gap's rows are in the box: level 0 (sigma 0) yields nothing, so Algorithm 1 falls back
+    # the chain already checked the gap's rows: the schedule starts at sigma_1 around them, level by level
     m = SamplerSettings().samples_per_level
-    assert st.fell_back and st.draws_per_level == [m] + [0] * (st.levels - 1) and st.learned == 0
-    assert SampleKind.LEARNED not in sample_log and len(sample_log) == st.uniform + st.goal
+    d = st.draws_per_level
+    assert d[0] == 0 and d[1] > 0 and sum(d) > 0
+    assert all(x == m for x in d[1 : st.level_reached]) and all(x == 0 for x in d[st.level_reached + 1 :])
+    assert sample_log.count(SampleKind.LEARNED) == st.learned == sum(st.valid_per_level)
+    assert len(sample_log) == st.learned + st.uniform + st.goal
 
 
 @pytest.fixture(scope="module")

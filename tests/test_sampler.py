@@ -305,3 +305,16 @@ def test_stats_reach_the_wire_with_the_chain_and_the_exemplars():
     assert wire.chain_nodes == 5 and wire.chain_complete is True
     assert wire.exemplar_states == [[0.1] * 7, [-0.25] * 7]
     assert WireStats(sampler="uniform", **SamplerStats(levels=3).as_dict()).exemplar_states is None
+
+
+def test_first_level_starts_the_schedule_there():
+    """first_level=1: no sigma_0 draw; the first m draws are level 1, and a level-1 without a valid draw falls back."""
+    m = 4
+    s = ExemplarSampler(_exemplars(2), LIMITS, lambda q: False, SamplerSettings(samples_per_level=m, goal_bias=0.0),
+                        np.random.default_rng(0), first_level=1)
+    kinds = [s.sample()[1] for _ in range(3)]
+    assert s.stats.draws_per_level[0] == 0 and s.stats.draws_per_level[1] == m
+    assert s.stats.fell_back and kinds == [SampleKind.UNIFORM] * 3
+    with pytest.raises(SamplerError):
+        ExemplarSampler(_exemplars(2), LIMITS, lambda q: True, SamplerSettings(), np.random.default_rng(0),
+                        first_level=SamplerSettings().levels)
