@@ -43,7 +43,7 @@ import numpy as np
 
 from service.collision import CollisionChecker
 from service.robot import ARM_BODIES, LEFT_ARM_REST, LEFT_GRIPPER, LEFT_JOINTS, RIGHT_GRIPPER, Robot, RobotState, load_robot
-from service.scene import Box, Capsule, Cylinder, MeshObstacle, Scene, SceneError, Sphere
+from service.scene import Box, Capsule, Cylinder, MeshObstacle, Scene, SceneError, Sphere, bvh_model
 
 # The floor under Baxter's pedestal (base frame z, metres), shared with perception.
 # The vendored pedestal mesh is padded by ~3.4 cm, so its bottom is at -0.947.
@@ -231,12 +231,7 @@ def _fcl_object(ob, margin: float = 0.0) -> fcl.CollisionObject:
 @functools.lru_cache(maxsize=4)
 def _robot_rest_object(robot: Robot) -> fcl.CollisionObject:
     """The whole robot at its rest pose (fixed bodies + right arm at RIGHT_ARM_REST) as one FCL BVH."""
-    mesh = robot.meshes_at(np.asarray(RIGHT_ARM_REST))
-    bvh = fcl.BVHModel()
-    bvh.beginModel(len(mesh.vertices), len(mesh.faces))
-    bvh.addSubModel(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
-    bvh.endModel()
-    return fcl.CollisionObject(bvh, fcl.Transform())
+    return fcl.CollisionObject(bvh_model(robot.meshes_at(np.asarray(RIGHT_ARM_REST))), fcl.Transform())
 
 
 def touches_robot(obstacles, robot: Robot, margin: float = 0.03) -> bool:
