@@ -175,10 +175,11 @@ def _build_parser() -> argparse.ArgumentParser:
         "start and goal; see docs/problem_format.md) with the service's pipeline, as POST /v1/plan does, and print "
         "the result. Options override the file. Exit status: 0 SUCCESS, 1 no path (see the error code), 2 bad "
         "input, 3 internal error.",
-        epilog="A frame is perceived (its obstacles are what the depth image shows); a scene's primitives are "
-        "the obstacles as given. The learned sampler needs an image for the generator: for a scene file, "
-        "`ganplan-train render-problem FILE --out DIR` (the [train] extra) renders one and writes "
-        "DIR/problem.json (the scene plus the rendered frame); plan that file, or use --sampler uniform.",
+        epilog="A frame is perceived (its obstacles are what the depth image shows); a scene's primitives\n"
+        "are the obstacles as given. The learned sampler needs an image for the generator: for a\n"
+        "scene file, `ganplan-train render-problem FILE --out DIR` (the [train] extra) renders one\n"
+        "and writes DIR/problem.json (the scene plus the rendered frame); plan that file, or use\n"
+        "--sampler uniform.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("file", type=Path, help="problem file (.json); image paths in it are relative to it")

@@ -184,6 +184,37 @@ def test_plan_learned_scene_without_a_frame_says_render_or_uniform(tmp_path, cap
     assert rc == 2 and "--sampler uniform" in line and "ganplan-train render-problem" in line
 
 
+def test_pipeline_plan_scene_checks_the_given_scene_and_needs_an_image_for_learned(model_path):
+    """Pipeline.plan_scene: the scene's primitives are the obstacles (a goal inside a box is refused);
+    the learned sampler without an image is NoImageForLearned, not a plan on nothing."""
+    from ganplan_client import models as wire
+
+    from service.inference import Generator
+    from service.pipeline import NoImageForLearned, Pipeline
+    from service.robot import load_robot
+    from service.scene import Box, Scene
+
+    robot = load_robot()
+    gen = Generator(model_path, joint_names=robot.joint_names, joint_limits=robot.joint_limits)
+    pipe = Pipeline(robot=robot, generator=gen, card=gen.card)
+    goal = [0.6] + ZEROS[1:]
+    hand = robot.fk(np.array([goal]))[0, -1, :3, 3]
+    pose = np.eye(4)
+    pose[:3, 3] = hand
+    image = {"encoding": "png", "data": "AA=="}
+    request = wire.PlanRequest.model_validate({
+        "start_state": {"position": ZEROS}, "goal_state": {"position": goal}, "rgb": image,
+        "depth": {**image, "encoding": "npy_f32_m"}, "planner": "rrtconnect", "sampler": "uniform",
+        "allowed_planning_time": 1.0, "seed": 0})
+    blocked = pipe.plan_scene(request, Scene((Box(size=(0.2, 0.2, 0.2), pose=pose),)))
+    assert blocked.error_code.name == "GOAL_IN_COLLISION"
+    free = pipe.plan_scene(request, Scene(()))
+    assert free.error_code.name == "SUCCESS" and free.stats.model_extra["obstacles"] == 0
+    assert "perception" not in free.timings
+    with pytest.raises(NoImageForLearned):
+        pipe.plan_scene(request.model_copy(update={"sampler": "learned"}), Scene(()))
+
+
 def test_render_problem_then_plan_learned_against_the_scene(tmp_path, capsys):
     """``ganplan-train render-problem`` writes a frame of the scene; ``ganplan plan`` of its problem.json
     checks collisions against the primitives (stats.obstacles) and shows the generator the frame."""
