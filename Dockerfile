@@ -67,6 +67,7 @@ RUN (groupadd --system --gid 10001 ganplan && useradd --system --uid 10001 --gid
         && echo 'ganplan:x:10001:10001::/nonexistent:/usr/sbin/nologin' >> /etc/passwd)
 COPY --from=build /opt/ganplan /opt/ganplan
 COPY deploy/docker-entrypoint.sh /usr/local/bin/ganplan-entrypoint
+COPY deploy/probe.py /usr/local/bin/ganplan-probe
 ENV PATH=/opt/ganplan/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
@@ -78,7 +79,8 @@ ENV PATH=/opt/ganplan/bin:$PATH \
 USER 10001:10001
 WORKDIR /tmp
 EXPOSE 8000
+# Liveness: the process answers /healthz (deploy/probe.py; compose and k8s probe with it too).
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
-    CMD python3 -c "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/healthz' % os.environ.get('GANPLAN_PORT', '8000'), timeout=2)" || exit 1
+    CMD ["ganplan-probe", "/healthz"]
 ENTRYPOINT ["/usr/local/bin/ganplan-entrypoint"]
 CMD ["ganplan", "serve"]

@@ -24,7 +24,7 @@ services:
     volumes:
       - ./camera.json:/etc/ganplan/camera.json:ro
     ports:
-      - "127.0.0.1:8000:8000"                  # loopback only; the controller uses the compose network
+      - "127.0.0.1:${GANPLAN_HOST_PORT:-8000}:8000"   # loopback only; the controller uses the compose network
     read_only: true
     tmpfs:
       - /tmp
@@ -37,7 +37,7 @@ services:
     cpus: 2
     mem_limit: 2g
     healthcheck:                               # ready = model loaded and warmed
-      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=2)"]
+      test: ["CMD", "ganplan-probe", "/readyz"]
       interval: 5s
       timeout: 3s
       retries: 5
@@ -51,6 +51,9 @@ services:
   controller:
     image: ${GANPLAN_IMAGE:-ganplan:latest}     # the serving image ships ganplan_client too
     command: ["python3", "/deploy/controller.py"]
+    # docker compose starts it once the planner's healthcheck passes; podman-compose skips that
+    # condition on podman < 4.6 and podman runs no healthchecks without systemd, so the
+    # controller waits for /readyz itself as well.
     depends_on:
       planner:
         condition: service_healthy
@@ -59,11 +62,16 @@ services:
       GANPLAN_TOKEN: ${GANPLAN_TOKEN:-}
       GANPLAN_TIMEOUT: "10"
       GANPLAN_FRAME: /examples/sample_frame.npz
-      CONTROLLER_PERIOD: "2"
+      CONTROLLER_PERIOD: ${CONTROLLER_PERIOD:-2}
+      CONTROLLER_ITERATIONS: ${CONTROLLER_ITERATIONS:-0}   # 0 = forever; N = plan N times, exit 0 if all succeeded
+      CONTROLLER_EXECUTE_MAX: ${CONTROLLER_EXECUTE_MAX:-5}
+      CONTROLLER_PLANNING_TIME: ${CONTROLLER_PLANNING_TIME:-1}
+      CONTROLLER_READY_TIMEOUT: "300"          # it polls /readyz itself (see depends_on below)
     volumes:
       - ./controller.py:/deploy/controller.py:ro
       - ../examples:/examples:ro
     read_only: true
     healthcheck:
       disable: true
-    restart: unless-stopped
+    restart: on-failure                        # a bounded run (CONTROLLER_ITERATIONS) that succeeded stays done
+    stop_grace_period: 5s                      # it stops on SIGTERM between two steps

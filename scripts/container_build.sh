@@ -7,6 +7,8 @@
 #   scripts/container_build.sh run NAME PORT   # start it on 127.0.0.1:PORT, print the container id
 #   scripts/container_build.sh rm NAME         # remove that container (only that one)
 #   scripts/container_build.sh all             # base (if needed) + build + run + wait healthy
+#   scripts/container_build.sh compose ARGS... # podman-compose ARGS with this podman setup
+#   scripts/container_build.sh podman ARGS...  # podman ARGS with this podman setup (e.g. kube play)
 #
 # Environment:
 #   GANPLAN_CONTAINER_WORK  podman storage/config and the base rootfs (default /tmp/ganplan-container)
@@ -191,5 +193,10 @@ case "${1:-all}" in
     size) setup_podman; podman_ image inspect --format '{{.Size}}' "$IMAGE" ;;
     all) shift || true; cmd_all "$@" ;;
     podman) shift; setup_podman; podman_ "$@" ;;
-    *) die "usage: $0 base|build|run NAME PORT|rm NAME|wait PORT|size|all [PORT]" ;;
+    compose) shift; setup_podman
+        PODMAN_COMPOSE="${PODMAN_COMPOSE:-$(dirname "$HOST_PYTHON")/podman-compose}"
+        [[ -x "$PODMAN_COMPOSE" ]] || PODMAN_COMPOSE="$(command -v podman-compose)" \
+            || die "podman-compose is not installed (pip install -e '.[dev]')"
+        exec "$PODMAN_COMPOSE" "$@" ;;
+    *) die "usage: $0 base|build|run NAME PORT|rm NAME|wait PORT|size|all [PORT]|compose ARGS|podman ARGS" ;;
 esac

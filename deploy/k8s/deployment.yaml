@@ -57,7 +57,8 @@ spec:
             timeoutSeconds: 2
             failureThreshold: 2
           livenessProbe:                                # restart only a dead process
-            httpGet: { path: /healthz, port: http }
+            exec:                                       # as the image's HEALTHCHECK (deploy/probe.py): podman
+              command: [ganplan-probe, /healthz]        # kube play runs this, not an httpGet (curl, named port)
             periodSeconds: 10
             timeoutSeconds: 3
             failureThreshold: 3
