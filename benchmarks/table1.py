@@ -384,9 +384,52 @@ def _results(rows: list[dict], args, model: str, server: str, skipped: list[dict
     for cam in cams:
         sub = [r for r in rows if r["camera"] == cam]
         by_camera[cam] = [c.as_dict() for c in aggregate(sub, _configs(args), args.budgets)]
+    # Issue 12's must-show asks for a camera other than the training one.
+    other = [r for r in rows if r["camera"] != "training"]
+    other_cells = [c.as_dict() for c in aggregate(other, _configs(args), args.budgets)]
     return {"problems": len(problems), "problem_indices": problems, "requests": len(rows), "model": model,
             "server": server, "budgets": list(args.budgets), "configs": _configs(args),
-            "cells": [c.as_dict() for c in cells], "by_camera": by_camera, "skipped": skipped, "rows": rows}
+            "cells": [c.as_dict() for c in cells], "by_camera": by_camera,
+            "other_cameras": {"problems": len({r["problem"] for r in other}), "cells": other_cells},
+            "must_show": must_show(cells, other_cells), "skipped": skipped, "rows": rows}
+
+
+def must_show(cells: list[Cell], other_cells: list[dict]) -> dict:
+    """Issue 12's four checks, as measured (each with the figures it rests on)."""
+    by = {(c.config, c.budget): c for c in cells}
+    other = {(c["config"], c["budget"]): c for c in other_cells}
+    out: dict[str, Any] = {}
+    lo_budget = min(b for _, b in by)
+    learned, uniform = other.get(("rrt/learned", lo_budget)), other.get(("rrt/uniform", lo_budget))
+    if learned and uniform and learned["requests"]:
+        if uniform["true_success"]:
+            ratio = learned["success_rate"] / uniform["success_rate"]
+        else:  # 0 / 0 says nothing; k / 0 is above any factor
+            ratio = float("inf") if learned["true_success"] else float("nan")
+        out["rrt_learned_over_uniform_other_cameras"] = {
+            "budget": lo_budget, "learned": learned["true_success"], "uniform": uniform["true_success"],
+            "requests": learned["requests"], "ratio": ratio, "passed": bool(ratio >= 2.0)}
+    budgets = sorted({b for _, b in by})
+    per_budget = {}
+    for b in budgets:
+        peer = by.get(("peer/uniform", b))
+        mine = [by[(k, b)] for k in ("rrt/learned", "rrtconnect/learned") if (k, b) in by]
+        if peer is None or not mine:
+            continue
+        best = max(mine, key=lambda c: (c.true_success, -c.length_vs_peer if c.length_vs_peer == c.length_vs_peer
+                                        else 0.0))
+        per_budget[f"{b:g}"] = {"best": best.config, "best_success": best.true_success,
+                                "peer_success": peer.true_success, "length_vs_peer": best.length_vs_peer,
+                                "paired": best.paired,
+                                "passed": best.true_success >= peer.true_success and best.length_vs_peer <= 0.85}
+    out["best_learned_vs_peer"] = per_budget
+    gen = [c for c in cells if c.config.endswith("/learned")]
+    n, k = sum(c.exemplars for c in gen), sum(c.exemplars_free for c in gen)
+    out["exemplars_free_in_truth"] = {"rows": n, "free": k, "share": k / n if n else float("nan"),
+                                      "ci": wilson(k, n), "passed": bool(n) and k / n >= 0.9}
+    bad = sum(c.claimed_colliding for c in cells if c.config != "peer/uniform")
+    out["claimed_colliding_service"] = {"count": bad, "passed": bad == 0}
+    return out
 
 
 # ----------------------------------------------------------------------------- reporting
@@ -446,6 +489,32 @@ def _markdown(results: dict, args) -> str:
            "above; RRT-WGAN = RRT + learned):", "",
            md_table(["algorithm", "budget s", "paper success", "our true success", "paper time s", "our time s",
                      "paper length rad", "our length rad"], paper)]
+    ms = results["must_show"]
+    lines = []
+    r = ms.get("rrt_learned_over_uniform_other_cameras")
+    if r:
+        lines.append(f"- learned / uniform RRT true success at {r['budget']:g} s, cameras other than the training "
+                     f"one ({results['other_cameras']['problems']} problems): {r['learned']} / {r['uniform']} of "
+                     f"{r['requests']} = {r['ratio']:.2f}x (need >= 2x): {'yes' if r['passed'] else 'no'}")
+    for b, v in ms["best_learned_vs_peer"].items():
+        ratio = "-" if v["length_vs_peer"] != v["length_vs_peer"] else f"{v['length_vs_peer']:.2f}"
+        lines.append(f"- {b} s: best learned ({LABELS[v['best']]}) {v['best_success']} vs peer {v['peer_success']} "
+                     f"true successes, paired length {ratio}x over {v['paired']} problems (need >= and <= 0.85x): "
+                     f"{'yes' if v['passed'] else 'no'}")
+    e = ms["exemplars_free_in_truth"]
+    if e["rows"]:
+        lines.append(f"- generated exemplars free in truth: {100 * e['share']:.1f}% of {e['rows']} rows "
+                     f"[{100 * e['ci'][0]:.1f}, {100 * e['ci'][1]:.1f}] (need >= 90%): "
+                     f"{'yes' if e['passed'] else 'no'}")
+    c = ms["claimed_colliding_service"]
+    lines.append(f"- service answers claimed but colliding in truth: {c['count']} (need 0): "
+                 f"{'yes' if c['passed'] else 'no'}")
+    oc = {(x["config"], x["budget"]): x for x in results["other_cameras"]["cells"]}
+    cam_rows = [[LABELS[k], *[_pct_ci(oc[(k, b)]) if (k, b) in oc else "-" for b in results["budgets"]]]
+                for k in results["configs"]]
+    out += ["", "Issue 12's must-show, as measured (it asks for >= 200 problems):", "", *lines, "",
+            f"True success on cameras other than the training one ({results['other_cameras']['problems']} problems):",
+            "", md_table(["method", *[f"{b:g} s" for b in results["budgets"]]], cam_rows)]
     if results["skipped"]:
         out += ["", "Skipped (no such problem for this seed): "
                 + ", ".join(str(s["problem"]) for s in results["skipped"])]
@@ -509,9 +578,13 @@ def write_plot(results: dict, path: Path) -> Path:
     for name, marker in (("RRT", "s"), ("RRT-WGAN", "^")):
         ax1.plot([0.1, 0.2, 0.5], [float(PAPER[(name, b)][0].rstrip("%")) for b in (0.1, 0.2, 0.5)], marker=marker,
                  color="grey", alpha=0.6, linestyle="-.", label=f"paper: {name}")
+    from matplotlib.ticker import NullFormatter
+
     for ax in (ax1, ax2):
         ax.set_xscale("log")
+        ax.set_xlim(0.8 * min(results["budgets"]), 1.25 * max(results["budgets"]))
         ax.set_xticks(results["budgets"], [f"{b:g}" for b in results["budgets"]])
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("planning budget, s")
         ax.grid(alpha=0.3)
     ax1.set_ylabel("true success, % (95% Wilson CI)")

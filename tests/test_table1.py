@@ -115,3 +115,30 @@ def test_quick_table1_end_to_end(tmp_path):
     assert "RRT-WGAN" in md and "63%" in md  # the paper's column beside ours
     png = (tmp_path / "table1-quick.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+
+
+def test_must_show_checks_and_their_edge_cases():
+    from benchmarks.table1 import must_show
+
+    ok, other = Outcome.TRUE_SUCCESS, Outcome.OTHER
+    rows = []
+    for p in range(4):  # peer solves all 4 with length 4; RRT + learned solves 3 with length 3 (0.75x)
+        rows.append(_row(p, "peer/uniform/0.1", ok, 4.0, 0.05))
+        rows.append(_row(p, "rrt/learned/0.1", ok if p < 3 else other, 3.0, 0.05, exemplars=10, exemplars_free=9,
+                         fell_back=False))
+        rows.append(_row(p, "rrt/uniform/0.1", ok if p == 0 else other, 5.0, 0.05))
+    configs = ["peer/uniform", "rrt/uniform", "rrt/learned"]
+    cells = aggregate(rows, configs, [0.1])
+    ms = must_show(cells, [c.as_dict() for c in cells])
+    r = ms["rrt_learned_over_uniform_other_cameras"]
+    assert (r["learned"], r["uniform"], r["ratio"], r["passed"]) == (3, 1, 3.0, True)
+    v = ms["best_learned_vs_peer"]["0.1"]
+    assert v["best"] == "rrt/learned" and v["length_vs_peer"] == pytest.approx(0.75)
+    assert not v["passed"]  # 3 < the peer's 4 successes, however short the paths
+    assert ms["exemplars_free_in_truth"]["share"] == pytest.approx(0.9) and ms["exemplars_free_in_truth"]["passed"]
+    assert ms["claimed_colliding_service"] == {"count": 0, "passed": True}
+    # nothing solved by either: no ratio, not a pass
+    none = [dict(r, outcome=other.value, code="TIMED_OUT") for r in rows]
+    cells = aggregate(none, configs, [0.1])
+    r = must_show(cells, [c.as_dict() for c in cells])["rrt_learned_over_uniform_other_cameras"]
+    assert math.isnan(r["ratio"]) and r["passed"] is False
