@@ -193,11 +193,11 @@ def judge(problem, checker, status: int, resp, resolution: float) -> dict:
 # ----------------------------------------------------------------------------- rows
 
 
-def checkpoint(name: str, args, rows: list[dict]) -> None:
+def checkpoint(name: str, args, rows: list[dict], model: str = "?") -> None:
     """The rows so far, after every problem (a long run that is stopped keeps them; --merge reads them)."""
     args.out.mkdir(parents=True, exist_ok=True)
     tmp = args.out / f"{name}.rows.json.tmp"
-    tmp.write_text(json.dumps({"results": {"rows": rows, "model": "?"}}, default=str))
+    tmp.write_text(json.dumps({"results": {"rows": rows, "model": model}}, default=str))
     tmp.replace(args.out / f"{name}.rows.json")
 
 

@@ -370,7 +370,7 @@ def _run(args, url: str) -> tuple[list[dict], list[dict], str]:
             if out["skipped"]:
                 skipped.append(out["skipped"])
             bar.update(_requests_per_problem(args))
-            checkpoint(NAME, args, rows)
+            checkpoint(NAME, args, rows, model)
     bar.close()
     return rows, skipped, model
 
