@@ -47,13 +47,13 @@ RUN venv-pip . \
  && find /opt/ganplan -name '__pycache__' -prune -exec rm -rf {} + \
  && /opt/ganplan/bin/python -m compileall -q /opt/ganplan/lib \
  && cd / && /opt/ganplan/bin/python -c "import service, ganplan_client.models; import importlib.util as u; assert u.find_spec('torch') is None"
-# Compile the numba collision kernels once, here (the entrypoint seeds the runtime cache
-# with them). Best effort: without it the workers compile at start-up.
+# Compile the numba kernels once, here, by loading the pipeline as a worker does (model,
+# collision, perception, self-filter and re-projection kernels); the entrypoint seeds the
+# runtime cache with them. Best effort: without it the workers compile at start-up.
 # (From /, so the installed package is imported, not the sources in /src.)
 WORKDIR /
-RUN NUMBA_CACHE_DIR=/opt/ganplan/numba-cache /opt/ganplan/bin/python -c "import numpy as np; \
-from service.robot import load_robot; from service.collision import CollisionChecker; \
-CollisionChecker(load_robot()).check(np.zeros((2, 7)))" \
+RUN NUMBA_CACHE_DIR=/opt/ganplan/numba-cache /opt/ganplan/bin/python -c "\
+from service.pipeline import Pipeline; Pipeline.load()" \
  || { echo "numba cache not pre-built; workers will compile at start-up"; rm -rf /opt/ganplan/numba-cache; }
 
 # ---------------------------------------------------------------- runtime
