@@ -28,11 +28,31 @@ import fcl
 import numpy as np
 import trimesh
 
+from ._pairs import chunk_runs, pack_triangle_grids, resolve_pairs
 from ._prepass import occupancy_table, pack_grids, pack_pair_tables, pack_tables, prepass
 from .robot import ARM_BODIES, ENVELOPE, WORLD_BODIES, Robot, RobotState
 from .scene import Scene, VoxelOccupancy, bvh_model
 
 SQRT3_2 = np.sqrt(3.0) / 2.0
+
+# Near-contact pairs the compiled triangle test (_pairs) decides faster than FCL on the meshes, measured
+# per pair on flagged states (benchmarks/RESULTS.md, "Collision speed"): the arm's smaller links against
+# the left arm's forearm, elbow, wrist and gripper, the pedestal, and the lower shoulder. The others
+# (anything against the big shoulder meshes, the left upper forearm/elbow, or with the dense finger
+# meshes querying) stay with FCL, which was 1.5-10x faster there. Both routes give the same verdict.
+COMPILED_PAIRS = frozenset(frozenset(p) for p in (
+    ("right_lower_forearm", "left_lower_forearm"), ("right_wrist", "pedestal"), ("right_lower_shoulder", "right_wrist"),
+    ("right_lower_forearm", "left_lower_elbow"), ("right_upper_forearm", "pedestal"),
+    ("right_lower_forearm", "left_wrist"), ("right_lower_shoulder", "right_upper_forearm"),
+    ("right_wrist", "left_lower_forearm"), ("r_gripper_l_finger", "left_lower_shoulder"),
+    ("right_wrist", "left_lower_elbow"), ("r_gripper_l_finger", "left_lower_elbow"),
+    ("right_upper_forearm", "left_lower_elbow"), ("right_upper_forearm", "left_upper_elbow"),
+    ("right_lower_forearm", "l_gripper_r_finger"), ("right_lower_forearm", "l_gripper_l_finger"),
+    ("right_upper_forearm", "l_gripper_r_finger"), ("right_lower_shoulder", "r_gripper_r_finger"),
+    ("r_gripper_r_finger", "left_lower_elbow"), ("right_lower_shoulder", "right_lower_forearm"),
+    ("right_lower_elbow", "left_upper_shoulder"), ("right_wrist", "l_gripper_r_finger"),
+    ("right_lower_elbow", "left_lower_forearm"),
+))
 
 
 class CollisionInputError(ValueError):
@@ -212,6 +232,10 @@ class RobotGeometry:
     triangles: dict = field(default_factory=dict, repr=False)  # arm mesh key -> sphere_triangles(...)
     packed_grids: tuple = ()  # pack_grids over ``grid_keys``
     grid_keys: tuple = ()
+    # _pairs.pack_triangle_grids over ``grid_keys`` then the 7 arm links (own frames): the exact pair test
+    triangle_grids: dict = field(default_factory=dict, repr=False)
+    # arm mesh key -> (runs of each child's triangles (U, 6), run offsets (C+1,)): _pairs.chunk_runs
+    triangle_runs: dict = field(default_factory=dict, repr=False)
 
 
 def sphere_triangles(mesh: trimesh.Trimesh, centres: np.ndarray, radii: np.ndarray
@@ -261,7 +285,16 @@ def robot_geometry(robot: Robot) -> RobotGeometry:
                      for k in spheres}
     else:
         triangles = {k: sphere_triangles(robot.body_meshes[k], sp[2], sp[3]) for k, sp in spheres.items()}
+    runs = {}
+    for k, (tri, off, idx) in triangles.items():
+        # each child's list in spatial runs (the scene test's order does not matter to its verdict)
+        idx, chunks, chunk_off = chunk_runs(tri, off, idx)
+        triangles[k] = (tri, off, idx)
+        runs[k] = (chunks, chunk_off)
+    tgrids = pack_triangle_grids([np.asarray(robot.body_meshes[k].triangles, float) for k in keys]
+                                 + [triangles[name][0] for name in ARM_BODIES[:7]])
     return RobotGeometry(
+        triangle_grids=tgrids, triangle_runs=runs,
         pair_tables=pair_tables, triangles=triangles,
         robot=robot,
         bvh={k: bvh_model(m) for k, m in robot.body_meshes.items()},
@@ -287,11 +320,14 @@ class CollisionChecker:
     ``state`` fixes everything but the right arm (left arm, head pan, grippers;
     default: RobotState.default()). Build once per scene and state; not
     thread-safe. fast=False turns the sphere pre-pass off (every state goes to
-    FCL): the reference the fast path is tested against.
+    FCL): the reference the fast path is tested against. The pre-pass's flagged self
+    and other-body pairs go to the compiled triangle test (``_pairs``) for the pairs in
+    ``compiled_pairs`` (default COMPILED_PAIRS, measured faster there; "all" or "none"
+    for comparisons), to FCL otherwise.
     """
 
     def __init__(self, robot: Robot, scene: Scene | None = None, *, state: RobotState | None = None,
-                 fast: bool = True, scene_pitch: float = 0.02):
+                 fast: bool = True, scene_pitch: float = 0.02, compiled_pairs: frozenset | str = COMPILED_PAIRS):
         self.robot = robot
         self.geometry = g = robot_geometry(robot)
         self.state = state if state is not None else RobotState.default()
@@ -308,19 +344,27 @@ class CollisionChecker:
         self._finger_offsets = robot.finger_offsets(st)
         centres, radii, frame, body, boff = [], [], [], [], [0]
         tris, toffs, tidxs, n_tri, n_ref = [], [np.zeros(1, np.int64)], [], 0, 0
+        runs, run_offs, n_run = [], [np.zeros(1, np.int64)], 0
         kid_c, kid_r, kid_off = [], [], [np.zeros(1, np.int64)]
         for b, (name, key) in enumerate(zip(ARM_BODIES, self._arm_keys)):
             c, r, cc, cr, coff = g.spheres[key]
             t, toff, tidx = g.triangles[key]  # per child sphere
+            chunks, chunk_off = g.triangle_runs[key]
             if b >= 7:  # finger spheres and triangles expressed in the wrist frame
                 off = self._finger_offsets[name]
                 c = c @ off[:3, :3].T + off[:3, 3]
                 cc = cc @ off[:3, :3].T + off[:3, 3]
                 t = t @ off[:3, :3].T + off[:3, 3]
+                chunks = np.concatenate([chunks[:, :3] @ off[:3, :3].T + off[:3, 3], chunks[:, 3:]], axis=1)
             kid_off.append(coff[1:] + kid_off[-1][-1])
             kid_c.append(cc)
             kid_r.append(cr)
             tris.append(t)
+            chunks = chunks.copy()
+            chunks[:, 4:] += n_ref  # positions in the concatenated tidx
+            runs.append(chunks)
+            run_offs.append(chunk_off[1:] + n_run)
+            n_run += len(chunks)
             tidxs.append(tidx + n_tri)
             toffs.append(toff[1:] + n_ref)
             n_tri += len(t)
@@ -381,7 +425,24 @@ class CollisionChecker:
             tab_data=td, tab_meta=tm, tab_geo=tg, ptab_data=pd, ptab_meta=pm, ptab_geo=pg,
             fixed_pairs=np.array([(i, grid_index[self._world_keys[nm]]) for i, nm in fixed_pairs], np.int64).reshape(-1, 2),
             self_pairs=np.array(self_pairs, np.int64).reshape(-1, 2),
+            runs=np.ascontiguousarray(np.concatenate(runs)),
+            run_off=np.concatenate(run_offs).astype(np.int64),
         )
+        # Exact compiled pair test (_pairs) for the routed pairs; the rest of the flagged pairs go to FCL.
+        tg = g.triangle_grids
+        self._pair_grids = tg
+        if isinstance(compiled_pairs, str) and compiled_pairs not in ("all", "none"):
+            raise ValueError(f"compiled_pairs: a set of body pairs, 'all' or 'none', not {compiled_pairs!r}")
+
+        def routed(a: str, b: str) -> bool:
+            return compiled_pairs == "all" if isinstance(compiled_pairs, str) else frozenset((a, b)) in compiled_pairs
+
+        self._fixed_exact = np.array([routed(ARM_BODIES[i], nm) for i, nm in fixed_pairs], np.bool_)
+        # a finger's mesh has no grid of its own: such a pair is queried from the finger (b > a always)
+        self._self_exact = np.array([a < 7 and routed(ARM_BODIES[a], ARM_BODIES[b]) for a, b in self_pairs], np.bool_)
+        self._link_grid = len(g.grid_keys) + np.arange(7, dtype=np.int64)
+        self._pair_scratch = (np.zeros(len(tg["tris"]), np.int64), np.zeros(1, np.int64))
+        self.pair_counts = np.zeros(4, np.int64)  # child lookups [0] and triangle pairs tested [3] (_pairs)
         # Conservative distance grids of the scene for the pre-pass.
         grids = []
         prim_meshes, analytic = [], []
@@ -430,8 +491,9 @@ class CollisionChecker:
 
     # ------------------------------------------------------------------ batch
     def _need(self, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Link poses (N, 7, 4, 4), (N, C) True where check c (``self._checks``) might find a contact, and
-        (N,) True where the pre-pass proved a scene contact itself (floor and voxels: exact triangle tests)."""
+        """Link poses (N, 7, 4, 4), (N, C) True where check c (``self._checks``) might find a contact and
+        still needs FCL, and (N,) True where the compiled path proved a contact itself (floor and voxels,
+        other bodies, self pairs: exact triangle tests)."""
         n = len(qs)
         need = np.empty((n, len(self._checks)), np.bool_)
         hit_scene = np.zeros(n, np.bool_)
@@ -445,6 +507,16 @@ class CollisionChecker:
             sd, sm, sg, spad, p["tab_data"], p["tab_meta"], p["tab_geo"], p["ptab_data"], p["ptab_meta"], p["ptab_geo"],
             p["fixed_pairs"], p["self_pairs"], self._floor_z, *self._occ, need, poses,
         )
+        if self.fast and (self._fixed_exact.any() or self._self_exact.any()):
+            tg = self._pair_grids
+            resolve_pairs(
+                poses, need, hit_scene, len(ARM_BODIES), p["fixed_pairs"], self._fixed_exact, p["self_pairs"],
+                self._self_exact, p["sc"], p["sr"], p["sl"], p["boff"], p["cc"], p["cr"], p["coff"], p["tris"],
+                p["tidx"], p["runs"], p["run_off"], p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"],
+                p["winv"], tg["tris"], tg["box"], tg["meta"], tg["geo"], tg["start"], tg["cells"], tg["emask"], tg["cmask"],
+                self._link_grid,
+                *self._pair_scratch, self.pair_counts,
+            )
         if not self.fast:
             need[:] = True
             hit_scene[:] = False

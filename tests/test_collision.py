@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import time
 
+import fcl
 import numpy as np
 import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
+from service._pairs import TOUCH
 from service.collision import CollisionChecker, CollisionInputError
 from service.scene import Box, Capsule, Cylinder, MeshObstacle, Scene, Sphere, VoxelOccupancy, translation
 
@@ -239,6 +241,76 @@ def test_fast_path_equals_exact_fcl_against_the_robot_itself():
     assert np.array_equal(vf, ve), f"{int((vf != ve).sum())} verdicts differ"
     assert 0.1 < ve.mean() < 0.95
     assert fast.stats.exact_states < 0.6 * len(qs)
+
+
+def _near_body_states(checker_none: CollisionChecker, rng, n: int, batch: int = 4000):
+    """States whose self or other-body pairs the pre-pass cannot clear (their spheres overlap), drawn
+    uniformly; (M, 7) with M >= n."""
+    nb = 9
+    out = []
+    while sum(map(len, out)) < n:
+        qs = robot().sample_uniform(rng, batch)
+        _, need, hit = checker_none._need(qs)
+        out.append(qs[need[:, nb:].any(axis=1) & ~hit])
+    return np.concatenate(out)[:n]
+
+
+def _min_pair_distance(exact: CollisionChecker, q: np.ndarray) -> float:
+    """FCL distance (m) between the meshes of the closest checked self or other-body pair at state q (7,)."""
+    poses = exact.robot.fk(q[None])[0]
+    best = np.inf
+    for kind, i, other in exact._checks:
+        if kind == 0:
+            continue
+        a = exact._set_body(i, poses)
+        b = exact._world_objects[other] if kind == 1 else exact._set_body(other, poses)
+        req = fcl.DistanceRequest()
+        best = min(best, fcl.distance(a, b, req, fcl.DistanceResult()))
+        if best <= 0.0:
+            return 0.0
+    return best
+
+
+@pytest.mark.parametrize("grip", ["closed", "open", "envelope"])
+def test_compiled_pair_test_equals_fcl_near_self_and_other_bodies(grip):
+    """Every self and other-body pair through the compiled triangle test (compiled_pairs="all"), left arm and
+    head at random poses, fingers closed / open / enveloped: on > 7,000 states per case whose pairs the
+    spheres cannot clear (with the three scenes above > 20,000 near-contact states in all), the verdict
+    equals FCL's on the meshes, state by state (never "free" where FCL finds contact; "collision" where FCL
+    finds a gap only when that gap is below TOUCH, 10 um), and FCL is never called for them."""
+    from service.robot import RobotState
+
+    rng = np.random.default_rng({"closed": 3, "open": 4, "envelope": 5}[grip])
+    opening = {"closed": 0.0, "open": 0.020833, "envelope": None}[grip]
+    lim = robot().joint_limits
+    checked, hairs, distances = 0, 0, []
+    for _ in range(3):  # three random robot states (left arm, head)
+        state = RobotState(arm=np.zeros(7), left=rng.uniform(lim[:, 0], lim[:, 1]), head_pan=rng.uniform(-1.0, 1.0),
+                           right_gripper=opening, left_gripper=rng.choice([None, 0.0, 0.02]))
+        compiled = CollisionChecker(robot(), state=state, compiled_pairs="all")
+        none = CollisionChecker(robot(), state=state, compiled_pairs="none")
+        exact = CollisionChecker(robot(), state=state, fast=False)
+        qs = _near_body_states(none, rng, 2400)
+        vc, ve = compiled.check(qs), exact.check(qs)
+        unsafe = np.nonzero(vc & ~ve)[0]
+        assert len(unsafe) == 0, f"{len(unsafe)} states called free that FCL finds in contact, e.g. {qs[unsafe[0]].tolist()} at {state}"
+        # the only other difference allowed: "collision" where FCL's meshes are less than TOUCH apart
+        gaps = [_min_pair_distance(exact, qs[k]) for k in np.nonzero(~vc & ve)[0]]
+        assert all(d < TOUCH for d in gaps), f"refused with the meshes {max(gaps)} m apart at {state}"
+        hairs += len(gaps)
+        # the compiled test decided them all (empty scene: nothing else could reach FCL)
+        assert compiled.stats.fcl_calls == 0
+        assert compiled.pair_counts[0] > len(qs)
+        assert 0.2 < ve.mean() < 0.9, ve.mean()
+        # near contact: the free ones' closest pair (FCL distance) is mostly within 2 cm
+        free = np.nonzero(ve)[0][:60]
+        distances += [_min_pair_distance(exact, qs[k]) for k in free]
+        checked += len(qs)
+    assert checked >= 7000
+    assert np.median(distances) < 0.02, np.median(distances)
+    assert hairs <= 0.001 * checked
+    print(f"\n{grip}: {checked} states, {hairs} refused by a hair (< {TOUCH * 1e6:.0f} um), closest free pair: "
+          f"median {1000 * np.median(distances):.1f} mm")
 
 
 # ----------------------------------------------------------------------------- motions and paths
