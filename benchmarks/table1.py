@@ -186,6 +186,25 @@ def aggregate(rows: list[dict], configs: Sequence[str], budgets: Sequence[float]
     return cells
 
 
+def paired(rows: list[dict], a: str, b: str, budget: float) -> dict:
+    """Config a vs b at one budget on the problems both were asked: true successes of both, only a, only b,
+    neither, and the mean length ratio a / b where both succeeded."""
+    ok = Outcome.TRUE_SUCCESS.value
+    ra = {r["problem"]: r for r in rows if r["config"] == f"{a}/{budget:g}"}
+    rb = {r["problem"]: r for r in rows if r["config"] == f"{b}/{budget:g}"}
+    common = sorted(set(ra) & set(rb))
+    sa = {p for p in common if ra[p]["outcome"] == ok}
+    sb = {p for p in common if rb[p]["outcome"] == ok}
+    ratios = [ra[p]["path_length"] / rb[p]["path_length"] for p in sa & sb if rb[p]["path_length"]]
+    return {"a": a, "b": b, "budget": float(budget), "problems": len(common), "both": len(sa & sb),
+            "only_a": len(sa - sb), "only_b": len(sb - sa), "neither": len(common) - len(sa | sb),
+            "length_ratio": sum(ratios) / len(ratios) if ratios else float("nan")}
+
+
+PAIRS = (("rrt/learned", "rrt/uniform"), ("rrtconnect/learned", "rrtconnect/uniform"),
+         ("rrtconnect/oracle", "rrtconnect/uniform"), ("rrt/oracle", "rrt/uniform"))
+
+
 # ----------------------------------------------------------------------------- one problem (a worker process)
 
 
@@ -391,7 +410,10 @@ def _results(rows: list[dict], args, model: str, server: str, skipped: list[dict
             "server": server, "budgets": list(args.budgets), "configs": _configs(args),
             "cells": [c.as_dict() for c in cells], "by_camera": by_camera,
             "other_cameras": {"problems": len({r["problem"] for r in other}), "cells": other_cells},
-            "must_show": must_show(cells, other_cells), "skipped": skipped, "rows": rows}
+            "must_show": must_show(cells, other_cells),
+            "paired": [paired(rows, a, b, budget) for a, b in PAIRS for budget in args.budgets
+                       if a in _configs(args) and b in _configs(args)],
+            "skipped": skipped, "rows": rows}
 
 
 def must_show(cells: list[Cell], other_cells: list[dict]) -> dict:
@@ -489,6 +511,12 @@ def _markdown(results: dict, args) -> str:
            "above; RRT-WGAN = RRT + learned):", "",
            md_table(["algorithm", "budget s", "paper success", "our true success", "paper time s", "our time s",
                      "paper length rad", "our length rad"], paper)]
+    pair_rows = [[LABELS[p["a"]], LABELS[p["b"]], f"{p['budget']:g}", p["problems"], p["both"], p["only_a"],
+                  p["only_b"], p["neither"], "-" if p["length_ratio"] != p["length_ratio"] else
+                  f"{p['length_ratio']:.2f}"] for p in results["paired"]]
+    out += ["", "Paired on the same problems (true successes; length ratio where both succeeded):", "",
+            md_table(["a", "b", "budget s", "problems", "both", "only a", "only b", "neither", "length a / b"],
+                     pair_rows)]
     ms = results["must_show"]
     lines = []
     r = ms.get("rrt_learned_over_uniform_other_cameras")

@@ -142,3 +142,17 @@ def test_must_show_checks_and_their_edge_cases():
     cells = aggregate(none, configs, [0.1])
     r = must_show(cells, [c.as_dict() for c in cells])["rrt_learned_over_uniform_other_cameras"]
     assert math.isnan(r["ratio"]) and r["passed"] is False
+
+
+def test_paired_counts_each_problem_once():
+    from benchmarks.table1 import paired
+
+    ok, other = Outcome.TRUE_SUCCESS, Outcome.OTHER
+    rows = [_row(0, "a/x/0.1", ok, 2.0), _row(0, "b/y/0.1", ok, 4.0),  # both, a half as long
+            _row(1, "a/x/0.1", ok, 1.0), _row(1, "b/y/0.1", other),
+            _row(2, "a/x/0.1", other), _row(2, "b/y/0.1", ok, 1.0),
+            _row(3, "a/x/0.1", other), _row(3, "b/y/0.1", other),
+            _row(4, "a/x/0.1", ok, 1.0)]  # b never asked about problem 4: not paired
+    p = paired(rows, "a/x", "b/y", 0.1)
+    assert (p["problems"], p["both"], p["only_a"], p["only_b"], p["neither"]) == (4, 1, 1, 1, 1)
+    assert p["length_ratio"] == pytest.approx(0.5)
