@@ -87,13 +87,14 @@ from numba import njit
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from . import selfmask
+from . import carve, frustum, selfmask
 from .camera import Camera
 from .robot import ARM_BODIES, FLOOR_Z, Robot, RobotState
 from .scene import Scene, VoxelOccupancy
 
 SELF_FILTERS = ("image", "radius")
 ROBOT_SHADOWS = ("extend", "all", "fixed", "off")
+OUT_OF_VIEW = ("occupied", "free")
 
 
 class BadFrame(ValueError):
@@ -141,6 +142,10 @@ class PerceptionSettings:
     # are floor, and the floor enters the scene as one slab instead of thousands of voxels.
     floor_z: float | None = FLOOR_Z
     floor_band: float = 0.04
+    # Space outside the camera's view (outside the image, nearer than min_range, beyond max_range):
+    # "occupied" (the default: unseen space, carved where the robot is; module doc rule 6b) or "free"
+    # (what a frame that does not show it literally says; a person just out of view is then not there).
+    out_of_view: str = "occupied"
 
     def __post_init__(self) -> None:
         if not (0.005 <= self.voxel_size <= 0.2):
@@ -151,6 +156,8 @@ class PerceptionSettings:
             raise ValueError("pixel_stride must be >= 1")
         if self.self_filter not in SELF_FILTERS:
             raise ValueError(f"self_filter must be one of {SELF_FILTERS}, got {self.self_filter!r}")
+        if self.out_of_view not in OUT_OF_VIEW:
+            raise ValueError(f"out_of_view must be one of {OUT_OF_VIEW}, got {self.out_of_view!r}")
         if self.robot_shadow not in ROBOT_SHADOWS:
             raise ValueError(f"robot_shadow must be one of {ROBOT_SHADOWS}, got {self.robot_shadow!r}")
         if not (0.0 <= self.image_filter_base <= 0.2):
@@ -208,10 +215,15 @@ def carve_state(result: PerceptionResult, robot: Robot, q, margin: float | None 
     if result.hidden is None or not result.hidden.any():
         return result
     vs = result.occupancy.voxel_size
-    m = vs * np.sqrt(3.0) / 2.0 if margin is None else float(margin)
     centres = result.occupancy.centers
     idx = np.nonzero(result.hidden)[0]
-    inside = _inside_volume([b for b in bodies if b.moving], centres[idx], m)
+    moving = [b for b in bodies if b.moving]
+    if margin is None:  # exact: the voxels whose cubes the arm's bodies meet (service.carve)
+        lo = centres.min(0) - vs / 2.0  # any origin on the voxels' own lattice
+        dims = np.floor((centres.max(0) - lo) / vs).astype(np.int64) + 1
+        inside = carve.release(moving, centres[idx], lo, vs, dims)
+    else:
+        inside = _inside_volume(moving, centres[idx], float(margin))
     drop = idx[inside]
     if len(drop) == 0:
         return result
@@ -529,16 +541,7 @@ def perceive(
         is_self = is_robot[pix] & keep
         n_self = int(is_self.sum())
         keep &= ~is_self
-        if settings.robot_shadow != "off":
-            obstacle_z = np.full(total, np.inf)
-            obstacle_z[pix[keep]] = z[keep]
-            start = _robot_shadow_starts(img, is_robot, own, zsurf, obstacle_z, rays, eye, camera, settings)
-            unit = start - eye
-            unit /= np.linalg.norm(unit, axis=1, keepdims=True)
-            robot_origin = np.zeros(tuple(dims), np.bool_)
-            _mark_segments(np.ascontiguousarray(start), np.ascontiguousarray(start + unit * settings.shadow_depth),
-                           lo, float(vs), dims, robot_origin)
-            stats["voxels_robot_shadow"] = int(robot_origin.sum())
+        kept_pix = pix[keep]
         pts, z = pts[keep], z[keep]
         idx = np.minimum(np.floor((pts - lo) / vs).astype(np.int64), dims - 1)
         key = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
@@ -550,11 +553,30 @@ def perceive(
 
     counts = np.bincount(key, minlength=int(np.prod(dims))).reshape(tuple(dims))
     surface = counts >= settings.min_points
+    if settings.self_filter == "image" and settings.robot_shadow != "off":
+        # Only readings that make an obstacle (their voxel passes min_points, like any surface) are continued
+        # behind the arm: a stray robot reading beside the silhouette must not cast a shadow along it.
+        evidence = surface.reshape(-1)[key]
+        obstacle_z = np.full(total, np.inf)
+        obstacle_z[kept_pix[evidence]] = z[evidence]
+        start = _robot_shadow_starts(img, is_robot, own, zsurf, obstacle_z, rays, eye, camera, settings)
+        unit = start - eye
+        unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+        robot_origin = np.zeros(tuple(dims), np.bool_)
+        _mark_segments(np.ascontiguousarray(start), np.ascontiguousarray(start + unit * settings.shadow_depth),
+                       lo, float(vs), dims, robot_origin)
+        stats["voxels_robot_shadow"] = int(robot_origin.sum())
     n_surface = int(surface.sum())
     if n_surface or (robot_origin is not None and robot_origin.any()):
         shadow = _shadow(surface, robot_origin, lo, vs, eye, settings)
     else:
         shadow = np.zeros_like(surface)
+    if settings.out_of_view == "occupied":
+        # Rule 6b: space the camera cannot see at all is unseen space too (module doc).
+        outside = frustum.outside_view(camera, settings.min_range, settings.max_range, lo, vs, dims)
+        unseen = frustum.supported(outside, surface | shadow)
+        stats["voxels_out_of_view"] = int(unseen.sum())
+        shadow = shadow | (unseen & ~surface)
     hidden = lo + (np.argwhere(shadow) + 0.5) * vs
     n_carved = 0
     if len(hidden):
@@ -562,7 +584,7 @@ def perceive(
         # there: carve those hidden voxels (space behind other objects or behind the robot). Seen
         # surface voxels stay: their points already passed the self-filter.
         if settings.self_filter == "image":
-            inside = _inside_volume(bodies, hidden, vs * np.sqrt(3.0) / 2.0)
+            inside = carve.release(bodies, hidden, lo, vs, dims)
         else:
             zc = (hidden - eye) @ camera.pose[:3, 2]
             margin = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(zc) + SAMPLE_ERR

@@ -55,7 +55,7 @@ def _plan(resp: httpx.Response) -> PlanResponse:
 
 def _wall_body(**fields) -> dict:
     rgb, _ = empty_frame()
-    return make_body(rgb, WALL_3M, allowed_planning_time=2.0, **fields)
+    return make_body(rgb, WALL_3M, **{"allowed_planning_time": 2.0, **fields})
 
 
 # ---------------------------------------------------------------- no camera installed
@@ -120,8 +120,11 @@ def test_installed_camera_from_file_is_used_and_shown(server_factory, tmp_path):
         assert card.installed_camera == away_camera()
         assert card.installed_camera_source == f"GANPLAN_CAMERA file {path}"
         assert card.camera != card.installed_camera  # the training camera is reported apart
-        # the same frame: the installed camera looks away from the robot, so the wall is far from it
-        assert _plan(http.post("/v1/plan", json=_wall_body())).error_code.name == "SUCCESS"
+        # the same frame, seen from the installed camera: it looks away from the robot, so the wall is far from
+        # the arm (start and goal are not refused), and it shows nothing of the arm's workspace, so no motion
+        # through it is known to be free (space out of view is unseen space): no path, not a wrong one
+        away = _plan(http.post("/v1/plan", json=_wall_body(allowed_planning_time=0.3)))
+        assert away.error_code.name in {"PLANNING_FAILED", "TIMED_OUT"}, away.error_code
         # a request's own camera still wins over the installed one
         own = _plan(http.post("/v1/plan", json=_wall_body(camera=installed_camera())))
         assert own.error_code.name in BLOCKED, own.error_code

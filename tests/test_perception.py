@@ -136,6 +136,20 @@ def _behind_robot(centres: np.ndarray, q, camera: Camera, depth: float) -> np.nd
     return out
 
 
+def _wholly_in_view(centres: np.ndarray, vs: float, camera: Camera, settings: PerceptionSettings) -> np.ndarray:
+    """(N,) True where all 8 corners of a voxel project into the image within the depth range (pinhole, here)."""
+    corners = centres[:, None, :] + (np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, 8).T * vs / 2)
+    inv = np.linalg.inv(camera.pose)
+    pc = corners @ inv[:3, :3].T + inv[:3, 3]
+    z = pc[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = camera.k[0, 0] * pc[..., 0] / z + camera.k[0, 2]
+        v = camera.k[1, 1] * pc[..., 1] / z + camera.k[1, 2]
+    ok = (z >= settings.min_range) & (z <= settings.max_range) & (u >= 0) & (u <= camera.width) & (v >= 0) \
+        & (v <= camera.height)
+    return ok.all(axis=1)
+
+
 @pytest.fixture(scope="module")
 def cube_frame():
     world = World(seed=0, obstacles=(CUBE,))
@@ -163,6 +177,7 @@ def test_box_occupancy_is_where_the_box_is_and_nowhere_else(cube_seen):
     d = CUBE.signed_distance(occ.centers)
     at_cube = d <= settings.tall_shadow_depth + VOXEL_DIAG
     behind = _behind_robot(occ.centers[~at_cube], FOLDED, DEFAULT_CAMERA, settings.shadow_depth + VOXEL_DIAG)
+    behind |= ~_wholly_in_view(occ.centers[~at_cube], occ.voxel_size, DEFAULT_CAMERA, settings)  # rule 6b
     assert behind.all(), occ.centers[~at_cube][~behind][:5]
     assert (~at_cube).sum() > 100  # the robot hides space too (rule 6), and it is there
     assert cube_seen.hidden[~at_cube].all()  # and none of it is "seen"
@@ -205,7 +220,7 @@ def test_state_touching_the_unseen_back_of_a_deep_box_is_in_collision(cube_frame
     assert not perceived.check(states).any()
     # the test has teeth: with surface-only occupancy many of these states look free
     surface_only = perceive(cube_frame, DEFAULT_CAMERA, r, FOLDED, PerceptionSettings(
-        shadow_depth=1e-6, tall_shadow_depth=1e-6, robot_shadow="off"))
+        shadow_depth=1e-6, tall_shadow_depth=1e-6, robot_shadow="off", out_of_view="free"))
     assert surface_only.voxels_shadow == 0
     assert CollisionChecker(r, surface_only.scene()).check(states).mean() > 0.3
 
@@ -291,7 +306,9 @@ def _beside_elbow(q: np.ndarray, joint: int, gap: float, size: float):
 
 def test_box_3cm_beside_the_elbow_survives_the_self_filter_and_blocks_the_motion_towards_it():
     """A 10 cm box 3 cm from the elbow, 3.2 m from the camera (where the radius filter's margin is 8.6 cm):
-    the image filter keeps it; moving the elbow 5 cm towards it is refused, 5 cm away is not."""
+    the image filter keeps it; moving the elbow 5 cm towards it is refused. Moving 5 cm away is free of the box
+    (robot_shadow "fixed"); by default it is refused too, because the elbow's back then sweeps into space the
+    arm itself hides next to the box, where the box may go on (rule 6)."""
     r = robot()
     q = REACHING
     box, dq = _beside_elbow(q, 1, 0.03, 0.10)  # right_s1: the elbow moves down, across the camera's view
@@ -307,7 +324,8 @@ def test_box_3cm_beside_the_elbow_survives_the_self_filter_and_blocks_the_motion
     perceived = CollisionChecker(r, seen.scene())
     assert perceived.is_valid(q)
     assert not perceived.motion_valid(q, toward, RES)
-    assert perceived.motion_valid(q, away, RES)
+    fixed = perceive(depth, DEFAULT_CAMERA, r, q, PerceptionSettings(robot_shadow="fixed"))
+    assert CollisionChecker(r, fixed.scene()).motion_valid(q, away, RES)
     # it is the box that blocks it (not the space the arm hides)
     box_only = perceive(depth, DEFAULT_CAMERA, r, q, PerceptionSettings(robot_shadow="off"))
     assert not CollisionChecker(r, box_only.scene()).motion_valid(q, toward, RES)
@@ -453,9 +471,11 @@ def test_the_arms_own_shadow_blocks_its_way_out(empty_world):
     q = HANGING
     depth = render_depth_only(empty_world, r, q, DEFAULT_CAMERA, np.random.default_rng(7), noise=True)
     scopes = ("extend", "all", "fixed", "off")
-    results = {s: perceive(depth, DEFAULT_CAMERA, r, q, PerceptionSettings(robot_shadow=s)) for s in scopes}
+    results = {s: perceive(depth, DEFAULT_CAMERA, r, q, PerceptionSettings(robot_shadow=s, out_of_view="free"))
+               for s in scopes}  # the arm's own shadow alone (space out of view is measured apart)
     n = {s: len(res.occupancy) for s, res in results.items()}
-    assert n["all"] > n["extend"] == n["fixed"] > n["off"] == 0  # nothing seen beside the arm to continue
+    assert n["all"] > n["extend"] >= n["fixed"] > n["off"] == 0
+    assert n["extend"] - n["fixed"] < 0.01 * n["fixed"]  # next to nothing seen beside the arm to continue
     dirs = np.random.default_rng(8).normal(size=(24, 7))
     dirs *= 0.15 / np.abs(dirs).max(axis=1, keepdims=True)
     empty = empty_checker()

@@ -1,0 +1,133 @@
+"""Which voxels the robot itself fills at one state: the exact carve of perception's hidden space.
+
+Space the camera could not see (behind an obstacle, behind the robot, outside the
+camera's view) is occupied for planning, except where the robot itself is at the
+state the frame was taken (or at the goal the caller asserts is free): nothing
+else can be there. A voxel is released only when its cube meets a body's closed
+solid, decided on the bodies' own collision meshes:
+
+* the cube meets a body's surface: every triangle is tested against the cubes its
+  bounding box spans (separating axes, the same test the collision pre-pass uses
+  for the scene, so a voxel this keeps never collides with the start state);
+* the cube lies inside a body: cells enclosed by the body's touched cells (a hole
+  fill per body, so a pocket between two bodies is never released).
+
+A voxel 1.5 cm from the arm (3 cm voxels) is thus kept, where the old sampled-surface
+test released everything within ~5.6 cm, including most of a box 1.8 cm behind
+the forearm. ``slack`` grows each cube a little so float round-off at an exact
+touch never leaves a kept voxel touching the start state.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+from numba import njit
+from scipy import ndimage
+
+from ._prepass import _tri_cube
+
+SLACK = 1e-4  # m: cube growth for the touch test (round-off only)
+
+
+@functools.lru_cache(maxsize=128)
+def _geometry(robot, key: str) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (V, 3), triangles (T, 3, 3)) float64 of body mesh ``key`` in its own frame."""
+    mesh = robot.body_meshes[key]
+    return np.asarray(mesh.vertices, np.float64), np.ascontiguousarray(mesh.triangles, np.float64)
+
+
+@njit(cache=True, nogil=True)
+def _touch(tris, pose, lo, vs, i0, out, slack):
+    """Mark in ``out`` (a sub-grid whose cell (0,0,0) is lattice cell ``i0``) every cell whose cube
+    (edge vs, lattice origin lo, grown by slack) meets one of ``tris`` (T, 3, 3) posed by ``pose`` (4, 4)."""
+    nx, ny, nz = out.shape
+    h = 0.5 * vs + slack
+    w = np.empty((3, 3))
+    lo_i = np.empty(3, np.int64)
+    hi_i = np.empty(3, np.int64)
+    for t in range(tris.shape[0]):
+        for a in range(3):
+            x, y, z = tris[t, a, 0], tris[t, a, 1], tris[t, a, 2]
+            for c in range(3):
+                w[a, c] = pose[c, 0] * x + pose[c, 1] * y + pose[c, 2] * z + pose[c, 3]
+        single = True
+        for c in range(3):
+            mn = min(w[0, c], w[1, c], w[2, c])
+            mx = max(w[0, c], w[1, c], w[2, c])
+            a0 = int(np.floor((mn - slack - lo[c]) / vs)) - i0[c]
+            a1 = int(np.floor((mx + slack - lo[c]) / vs)) - i0[c]
+            single = single and a0 == a1
+            lo_i[c] = max(a0, 0)
+            hi_i[c] = min(a1, out.shape[c] - 1)
+        if lo_i[0] > hi_i[0] or lo_i[1] > hi_i[1] or lo_i[2] > hi_i[2]:
+            continue
+        if single:
+            out[lo_i[0], lo_i[1], lo_i[2]] = True  # the whole triangle lies in that one (grown) cube
+            continue
+        for i in range(lo_i[0], hi_i[0] + 1):
+            cx = lo[0] + (i + i0[0] + 0.5) * vs
+            for j in range(lo_i[1], hi_i[1] + 1):
+                cy = lo[1] + (j + i0[1] + 0.5) * vs
+                for k in range(lo_i[2], hi_i[2] + 1):
+                    if out[i, j, k]:
+                        continue
+                    cz = lo[2] + (k + i0[2] + 0.5) * vs
+                    if _tri_cube(w[0, 0] - cx, w[0, 1] - cy, w[0, 2] - cz, w[1, 0] - cx, w[1, 1] - cy,
+                                 w[1, 2] - cz, w[2, 0] - cx, w[2, 1] - cy, w[2, 2] - cz, h):
+                        out[i, j, k] = True
+
+
+def body_cells(robot, key: str, pose: np.ndarray, lo: np.ndarray, vs: float, dims: np.ndarray,
+               slack: float = SLACK) -> tuple[np.ndarray, np.ndarray] | None:
+    """The lattice cells one body fills: (i0 (3,) int64, cells (a, b, c) bool), cells[i, j, k] for
+    lattice cell i0 + (i, j, k); None when the body lies outside the grid (lattice origin lo,
+    edge vs, dims cells). key: the body's collision mesh in the robot model; pose: (4, 4) body -> base."""
+    vertices, tris = _geometry(robot, key)
+    v = vertices @ pose[:3, :3].T + pose[:3, 3]
+    i0 = np.maximum(np.floor((v.min(0) - slack - lo) / vs).astype(np.int64) - 1, 0)
+    i1 = np.minimum(np.floor((v.max(0) + slack - lo) / vs).astype(np.int64) + 2, dims)
+    if np.any(i1 <= i0):
+        return None
+    cells = np.zeros(tuple(i1 - i0), np.bool_)
+    _touch(tris, np.ascontiguousarray(pose, np.float64), np.asarray(lo, np.float64),
+           float(vs), i0, cells, float(slack))
+    return i0, ndimage.binary_fill_holes(cells)
+
+
+def robot_cells(bodies, lo: np.ndarray, vs: float, dims: np.ndarray) -> np.ndarray:
+    """(nx, ny, nz) bool: the lattice cells any of ``bodies`` fills (each with .robot, .key, .pose and
+    .moving; a body that does not move with the planned arm is cached by its pose)."""
+    out = np.zeros(tuple(int(d) for d in dims), np.bool_)
+    lo = np.asarray(lo, np.float64)
+    for b in bodies:
+        pose = np.ascontiguousarray(b.pose, np.float64)
+        if b.moving:
+            got = body_cells(b.robot, b.key, pose, lo, vs, dims)
+        else:
+            got = _static_cells(b.robot, b.key, pose.tobytes(), lo.tobytes(), float(vs), tuple(int(d) for d in dims))
+        if got is None:
+            continue
+        i0, cells = got
+        sl = tuple(slice(int(a), int(a) + n) for a, n in zip(i0, cells.shape))
+        out[sl] |= cells
+    return out
+
+
+@functools.lru_cache(maxsize=256)
+def _static_cells(robot, key: str, pose_bytes: bytes, lo_bytes: bytes, vs: float, dims: tuple[int, ...]):
+    """body_cells for a body that stays put between requests (torso, pedestal, head, left arm), cached."""
+    got = body_cells(robot, key, np.frombuffer(pose_bytes).reshape(4, 4), np.frombuffer(lo_bytes), vs, np.array(dims))
+    if got is not None:
+        got[1].setflags(write=False)
+    return got
+
+
+def release(bodies, centres: np.ndarray, lo: np.ndarray, vs: float, dims: np.ndarray) -> np.ndarray:
+    """(N,) True for the voxels (centres (N, 3) on the lattice lo + (i + 0.5) vs) that a body fills."""
+    if len(centres) == 0 or not bodies:
+        return np.zeros(len(centres), np.bool_)
+    filled = robot_cells(bodies, lo, vs, dims)
+    idx = np.clip(np.floor((centres - lo) / vs).astype(np.int64), 0, np.asarray(dims) - 1)
+    return filled[idx[:, 0], idx[:, 1], idx[:, 2]]

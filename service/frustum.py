@@ -1,0 +1,97 @@
+"""Which voxels of the workspace lattice one camera cannot see at all (outside its view).
+
+A depth frame says nothing about space outside the camera's frustum (outside the
+image, nearer than its minimum range or beyond its maximum): a person standing
+just out of view is not in the frame. Perception treats that space like any other
+unseen space (occupied, then carved where the robot itself is), so a mount that
+does not cover the arm's reach refuses motions into what it cannot see instead of
+planning through it. A voxel counts as seen only when its whole cube lies inside
+the frustum: all eight corners project into the image within range (the frustum
+and the cube are convex, so that is exact).
+
+Things rest on something: a person, a table or a box out of view stands on the
+floor or on something else out of view, or on something seen. So an out-of-view
+voxel is unseen space only when the column beneath it, down to the floor, meets
+no space the frame shows to be free before it meets an obstacle, hidden space or
+more out-of-view space (``supported``). Space out of view above a visibly empty
+floor (above the top of the image, say) is not assumed full; space above a person
+whose head leaves the image is. What this leaves out: something held out over
+seen free space from out of view (an arm stretched in from outside the image).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+from numba import njit
+
+from .camera import Camera
+
+
+@njit(cache=True, nogil=True)
+def _outside(k, pose, width, height, z_min, z_max, lo, vs, out):
+    """out[i, j, l] = some corner of cell (i, j, l) (edge vs, lattice origin lo) falls outside the frustum
+    of the camera (intrinsics k (3, 3), optical frame -> base pose (4, 4), image width x height)."""
+    nx, ny, nz = out.shape
+    r = pose[:3, :3]
+    t = pose[:3, 3]
+    for i in range(nx + 1):
+        for j in range(ny + 1):
+            for l in range(nz + 1):
+                px = lo[0] + i * vs - t[0]
+                py = lo[1] + j * vs - t[1]
+                pz = lo[2] + l * vs - t[2]
+                x = r[0, 0] * px + r[1, 0] * py + r[2, 0] * pz
+                y = r[0, 1] * px + r[1, 1] * py + r[2, 1] * pz
+                z = r[0, 2] * px + r[1, 2] * py + r[2, 2] * pz
+                bad = z < z_min or z > z_max
+                if not bad:
+                    u = k[0, 0] * x / z + k[0, 2]
+                    v = k[1, 1] * y / z + k[1, 2]
+                    bad = u < 0.0 or u > width or v < 0.0 or v > height
+                if bad:  # every cell with this corner
+                    for a in range(max(i - 1, 0), min(i, nx - 1) + 1):
+                        for b in range(max(j - 1, 0), min(j, ny - 1) + 1):
+                            for c in range(max(l - 1, 0), min(l, nz - 1) + 1):
+                                out[a, b, c] = True
+
+
+@functools.lru_cache(maxsize=16)
+def _cached(k_bytes: bytes, pose_bytes: bytes, width: int, height: int, z_min: float, z_max: float,
+            lo_bytes: bytes, vs: float, dims: tuple[int, int, int]) -> np.ndarray:
+    out = np.zeros(dims, np.bool_)
+    _outside(np.frombuffer(k_bytes).reshape(3, 3), np.frombuffer(pose_bytes).reshape(4, 4), float(width),
+             float(height), z_min, z_max, np.frombuffer(lo_bytes), vs, out)
+    out.setflags(write=False)
+    return out
+
+
+def outside_view(camera: Camera, z_min: float, z_max: float, lo: np.ndarray, vs: float,
+                 dims: np.ndarray) -> np.ndarray:
+    """(nx, ny, nz) bool, read-only, cached per camera: True for the lattice cells (origin lo, edge vs)
+    not wholly inside the camera's view between depths z_min and z_max (metres along the optical axis)."""
+    return _cached(np.ascontiguousarray(camera.k, np.float64).tobytes(),
+                   np.ascontiguousarray(camera.pose, np.float64).tobytes(), int(camera.width), int(camera.height),
+                   float(z_min), float(z_max), np.ascontiguousarray(lo, np.float64).tobytes(), float(vs),
+                   tuple(int(d) for d in dims))
+
+
+@njit(cache=True, nogil=True)
+def supported(outside, occupied):
+    """(nx, ny, nz) bool: the out-of-view cells (``outside``) that rest, through out-of-view or occupied
+    cells, on the floor (below cell 0) or on an occupied cell (``occupied``: seen or hidden), scanning
+    each column upwards; an in-view cell that is not occupied (seen free) breaks the support."""
+    nx, ny, nz = outside.shape
+    out = np.zeros(outside.shape, np.bool_)
+    for i in range(nx):
+        for j in range(ny):
+            held = True  # the floor
+            for k in range(nz):
+                if occupied[i, j, k]:
+                    held = True
+                elif outside[i, j, k]:
+                    out[i, j, k] = held
+                else:
+                    held = False
+    return out
