@@ -10,86 +10,32 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import signal
-import socket
-import subprocess
-import sys
-import time
 from pathlib import Path
 from typing import Any, Iterator
 
+from benchmarks import _server
 from benchmarks._common import UsageError
+from benchmarks._server import ServerError  # noqa: F401  (raised by local_server)
 
 ROOT = Path(__file__).resolve().parents[1]
 REFUSALS = ("START_STATE_IN_COLLISION", "GOAL_IN_COLLISION")
 ENDPOINT_TOL = 1e-3  # rad: a returned path must start at the start and end at the goal
 
 
-class ServerError(RuntimeError):
-    """The local server did not start or become ready."""
-
-
 # ----------------------------------------------------------------------------- server
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @contextlib.contextmanager
 def local_server(workers: int, model: str | None, log_path: Path, ready_timeout: float) -> Iterator[str]:
-    """``python -m service.cli serve`` on a free loopback port; yields its URL once /readyz is 200."""
-    import httpx
-
-    port = _free_port()
-    path = os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    env = {**os.environ, "PYTHONPATH": path,
-           "GANPLAN_HOST": "127.0.0.1", "GANPLAN_PORT": str(port), "GANPLAN_WORKERS": str(workers),
-           "GANPLAN_LOG_LEVEL": "warning"}
+    """``python -m service.cli serve`` (benchmarks._server) on a free loopback port; yields its URL once
+    /readyz is 200 (ServerError otherwise). No installed camera unless GANPLAN_CAMERA is set: every
+    request here carries its own."""
+    env = {"GANPLAN_WORKERS": str(workers), "GANPLAN_LOG_LEVEL": "warning",
+           "GANPLAN_CAMERA": os.environ.get("GANPLAN_CAMERA", "")}
     if model:
         env["GANPLAN_MODEL_PATH"] = model
-    log_path.parent.mkdir(parents=True, exist_ok=True)
-    with open(log_path, "wb") as log:
-        proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], cwd=ROOT, env=env, stdout=log,
-                                stderr=subprocess.STDOUT, start_new_session=True)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + ready_timeout
-        with httpx.Client(base_url=url, timeout=2) as http:
-            while True:
-                if proc.poll() is not None:
-                    raise ServerError(f"server exited with {proc.returncode}: {_tail(log_path)}")
-                if time.monotonic() > deadline:
-                    raise ServerError(f"server not ready after {ready_timeout:.0f} s: {_tail(log_path)}")
-                with contextlib.suppress(httpx.HTTPError):
-                    if http.get("/readyz").status_code == 200:
-                        break
-                time.sleep(0.5)
-        yield url
-    finally:
-        _stop(proc)
-
-
-def _tail(path: Path, n: int = 600) -> str:
-    try:
-        return " ".join(path.read_text(errors="replace")[-n:].split())
-    except OSError:
-        return ""
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    """SIGTERM the server, then SIGKILL what is left of its own session (only what it spawned)."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    with contextlib.suppress(ProcessLookupError, PermissionError):
-        os.killpg(proc.pid, signal.SIGKILL)
+    with _server.local_server(log_path, ready_timeout, **env) as server:
+        yield server.url
 
 
 # ----------------------------------------------------------------------------- requests
