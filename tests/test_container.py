@@ -73,7 +73,9 @@ def _ensure_podman() -> None:
     if os.environ.get("CI") == "true" and os.geteuid() == 0:
         subprocess.run(["apt-get", "update", "-qq"], check=True, timeout=600)
         subprocess.run(
-            ["apt-get", "install", "-y", "-qq", "podman", "buildah", "runc", "debootstrap"],
+            # netavark + aardvark-dns: compose's services find each other by name; iptables: published ports
+            ["apt-get", "install", "-y", "-qq", "podman", "buildah", "runc", "debootstrap", "netavark",
+             "aardvark-dns", "iptables"],
             check=True, timeout=1200, env={**os.environ, "DEBIAN_FRONTEND": "noninteractive"},
         )
         return
