@@ -10,10 +10,13 @@ State sets: ``uniform`` (uniform in the joint limits) and ``planner`` (the
 states RRT-Connect actually checks while planning in that scene: tree
 extensions and motion checks, so mostly near obstacles and the robot).
 
-For each: exact FCL states/s (``CollisionChecker(fast=False)``), fast path
-states/s in batches of 256 and one state per call (what OMPL's validity
-checker does), the fraction of states that still reach FCL, and how many
-verdicts differ between the two (must be 0). Motion checks: segments of
+For each: exact FCL states/s (``CollisionChecker(fast=False)``), the fast path
+with its flagged self and other-body pairs sent to FCL (``compiled_pairs="none"``,
+the previous design), the fast path as shipped in batches of 256 and one state
+per call (what OMPL's validity checker does), the fraction of states that still
+reach FCL, and how many verdicts differ from exact FCL (must be 0). Then, per
+self / other-body pair, what the compiled triangle test and FCL cost per
+flagged state (the measurement behind ``COMPILED_PAIRS``). Motion checks: segments of
 0.6 rad (the planners' range) from valid states at the planners' resolution.
 
     python -m benchmarks.collision [--quick] [--scenes world,perceived]
@@ -87,7 +90,7 @@ def _planner_states(robot, checker, rng, n_plans: int, budget: float, cap: int, 
     return qs
 
 
-def _measure(robot, fast, exact, qs, n_exact: int, n_single: int):
+def _measure(robot, fast, exact, qs, n_exact: int, n_single: int, fcl_pairs=None):
     import time
 
     import numpy as np
@@ -95,6 +98,7 @@ def _measure(robot, fast, exact, qs, n_exact: int, n_single: int):
     from service.cli_check import states_per_second
 
     fast_rate, fast_v, reached = states_per_second(fast, qs)
+    pairs_rate, pairs_v, pairs_reached = states_per_second(fcl_pairs, qs) if fcl_pairs is not None else (None, fast_v, None)
     t = time.perf_counter()
     for q in qs[:n_single]:
         fast.is_valid(q)
@@ -106,7 +110,78 @@ def _measure(robot, fast, exact, qs, n_exact: int, n_single: int):
         "exact_per_s": exact_rate, "fast_batch_per_s": fast_rate, "fast_single_per_s": single_rate,
         "reached_fcl_fraction": reached, "speedup_batch": fast_rate / exact_rate,
         "verdict_mismatches": int((exact_v != fast_v[: len(sub)]).sum()),
+        # the same fast path with every flagged self/other-body pair sent to FCL (the previous design)
+        "fcl_pairs_batch_per_s": pairs_rate, "fcl_pairs_reached_fcl_fraction": pairs_reached,
+        "fcl_pairs_mismatches_vs_fast": int((pairs_v != fast_v).sum()),
     }
+
+
+def _pair_costs(robot, rng, n_states: int, reps: int = 3):
+    """Per self / other-body pair, on uniform states whose pair the pre-pass flags (empty scene, two robot
+    states: the default and left arm at zero, head turned, grippers given): microseconds per flagged state
+    for the compiled triangle test (compiled_pairs="all") and for FCL on the meshes, best of ``reps``."""
+    import time
+
+    import numpy as np
+
+    from service.collision import COMPILED_PAIRS, CollisionChecker
+    from service.robot import ARM_BODIES, RobotState
+
+    states = [RobotState.default(), RobotState(arm=np.zeros(7), left=np.zeros(7), head_pan=0.6, right_gripper=0.01,
+                                               left_gripper=0.02)]
+    acc: dict = {}
+    for st in states:
+        c = CollisionChecker(robot, state=st, compiled_pairs="all")
+        f = CollisionChecker(robot, state=st, compiled_pairs="none")
+        qs = robot.sample_uniform(rng, n_states)
+        c.check(qs[:4])
+        nf = len(c._fixed_pairs)
+        fe, se = c._fixed_exact.copy(), c._self_exact.copy()
+        names = [(ARM_BODIES[i], n) for i, n in c._fixed_pairs] + [(ARM_BODIES[a], ARM_BODIES[b]) for a, b in c._self_pairs]
+        c._fixed_exact[:], c._self_exact[:] = False, False
+        _, need0, hit0 = c._need(qs)
+        for k, name in enumerate(names):
+            exact_ok = fe[k] if k < nf else se[k - nf]
+            sel = np.nonzero(need0[:, len(ARM_BODIES) + k] & ~hit0)[0]
+            if not exact_ok or len(sel) == 0:
+                continue
+            sub = np.ascontiguousarray(qs[sel])
+            kind, i, other = f._checks[len(ARM_BODIES) + k]
+            tc, tp, tf = [], [], []
+            for _ in range(reps):
+                c._fixed_exact[:], c._self_exact[:] = False, False
+                t = time.perf_counter()
+                poses, _, _ = c._need(sub)
+                tp.append(time.perf_counter() - t)
+                if k < nf:
+                    c._fixed_exact[k] = True
+                else:
+                    c._self_exact[k - nf] = True
+                t = time.perf_counter()
+                _, _, hit = c._need(sub)
+                tc.append(time.perf_counter() - t)
+                t = time.perf_counter()
+                hits = 0
+                for s_ in range(len(sub)):  # what check() does for a flagged pair
+                    f._set_body(i, poses[s_])
+                    if kind == 1:
+                        hits += f._collide_pair(f._links[i], f._world_objects[other])
+                    else:
+                        f._set_body(other, poses[s_])
+                        hits += f._collide_pair(f._links[i], f._links[other])
+                tf.append(time.perf_counter() - t)
+            a = acc.setdefault(name, [0, 0.0, 0.0, 0, 0])
+            a[0] += len(sub)
+            a[1] += max(min(tc) - min(tp), 0.0) * 1e6
+            a[2] += min(tf) * 1e6
+            a[3] += int(hit.sum())
+            a[4] += hits
+        c._fixed_exact[:], c._self_exact[:] = fe, se
+    out = []
+    for (x, y), (n, tc, tf, hc, hf) in sorted(acc.items(), key=lambda kv: -kv[1][2]):
+        out.append({"pair": [x, y], "flagged_states": n, "compiled_us": tc / n, "fcl_us": tf / n,
+                    "hits_compiled": hc, "hits_fcl": hf, "routed_compiled": frozenset((x, y)) in COMPILED_PAIRS})
+    return out
 
 
 def _body(argv: list[str]) -> int:
@@ -118,6 +193,7 @@ def _body(argv: list[str]) -> int:
                                                                   "(default 2000, quick 200)")
     p.add_argument("--motions", type=int, default=None, help="motion checks per scene (default 300, quick 30)")
     p.add_argument("--no-pin", action="store_true", help="do not bind the process to one CPU")
+    p.add_argument("--no-pairs", action="store_true", help="skip the per-pair cost table (compiled vs FCL)")
     args = p.parse_args(argv)
     scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
     bad = [s for s in scenes if s not in SCENES]
@@ -156,21 +232,24 @@ def _body(argv: list[str]) -> int:
         t = time.perf_counter()
         fast = CollisionChecker(robot, scene, fast=True)
         build = time.perf_counter() - t
+        fcl_pairs = CollisionChecker(robot, scene, fast=True, compiled_pairs="none")
         # The exact checker never uses the pre-pass grids: a coarse pitch saves building them.
         exact = CollisionChecker(robot, scene, fast=False, scene_pitch=0.2)
         warm = robot.sample_uniform(rng, 8)
         fast.check(warm)
         exact.check(warm)
+        fcl_pairs.check(warm)
         entry: dict = {"description": described, "fast_checker_build_s": build, "sets": {}}
         sets = {"uniform": robot.sample_uniform(rng, n_fast)}
         if name != "none":
             sets["planner"] = _planner_states(robot, fast, rng, 3 if args.quick else 12, 0.2 if args.quick else 0.5,
                                               n_fast, args)
         for set_name, qs in sets.items():
-            m = _measure(robot, fast, exact, qs, n_exact, min(len(qs), 500 if args.quick else 3000))
+            m = _measure(robot, fast, exact, qs, n_exact, min(len(qs), 500 if args.quick else 3000), fcl_pairs)
             entry["sets"][set_name] = m
             rows.append((name, set_name, m["states"], f"{100 * m['valid_fraction']:.0f}%", m["exact_per_s"],
-                         m["fast_batch_per_s"], m["fast_single_per_s"], f"{100 * m['reached_fcl_fraction']:.0f}%",
+                         m["fcl_pairs_batch_per_s"], f"{100 * m['fcl_pairs_reached_fcl_fraction']:.1f}%",
+                         m["fast_batch_per_s"], m["fast_single_per_s"], f"{100 * m['reached_fcl_fraction']:.1f}%",
                          f"{m['speedup_batch']:.1f}x", f"{m['verdict_mismatches']}/{m['exact_states']}"))
         pairs = motion_pairs(robot, fast, rng, n_motions)
         f_rate, f_ok = motions_per_second(fast, pairs, DEFAULT_MOTION_RESOLUTION)
@@ -187,10 +266,21 @@ def _body(argv: list[str]) -> int:
     for name, entry in results["scenes"].items():
         md.append(f"- `{name}`: {entry['description']} (fast checker built in {entry['fast_checker_build_s']:.2f} s)")
     md += ["", "State checks (states/s; exact on the first exact-states of each set):", "",
-           md_table(("scene", "states", "n", "valid", "exact FCL", "fast, batch 256", "fast, 1 per call",
-                     "reach FCL", "speed-up", "mismatches"), rows),
+           md_table(("scene", "states", "n", "valid", "exact FCL", "fast, FCL pairs", "reach FCL (FCL pairs)",
+                     "fast, batch 256", "fast, 1 per call", "reach FCL", "speed-up", "mismatches"), rows),
            "", f"Motion checks (0.6 rad segments from valid states, every {DEFAULT_MOTION_RESOLUTION} rad; motions/s):",
            "", md_table(("scene", "motions", "free", "exact FCL", "fast path"), motion_rows)]
+    if not args.no_pairs:
+        costs = _pair_costs(robot, rng, 2000 if args.quick else 8000)
+        results["pair_costs"] = costs
+        md += ["", "Self and other-body pairs the pre-pass flags (uniform states, empty scene, default state and "
+                   "left arm at zero / head 0.6 / grippers given): microseconds per flagged state, compiled "
+                   "triangle test vs FCL on the meshes (python-fcl call included), best of 3; `routed` = "
+                   "COMPILED_PAIRS sends the pair to the compiled test:", "",
+               md_table(("pair", "flagged", "compiled us", "FCL us", "hits (compiled/FCL)", "routed"),
+                        [(f"{c['pair'][0]} / {c['pair'][1]}", c["flagged_states"], f"{c['compiled_us']:.1f}",
+                          f"{c['fcl_us']:.1f}", f"{c['hits_compiled']}/{c['hits_fcl']}",
+                          "compiled" if c["routed_compiled"] else "FCL") for c in costs])]
     return finish("collision", args, info, results, "\n".join(md))
 
 

@@ -463,14 +463,14 @@ def _any_child_hits(ckid, ckey, nc, rel, qtris, tidx, chunks, coff_chunk, gtris,
 def resolve_pairs(poses, need, hit, nb, fixed_pairs, fixed_exact, self_pairs, self_exact,
                   sc, sr, sl, boff, cc, cr, coff, qtris, tidx, chunks, coff_chunk,
                   fixed_data, fixed_meta, fixed_geo, fixed_pad, winv,
-                  gtris, gbox, gmeta, ggeo, gstart, gcells, gemask, gcmask, link_grid, stamp, tick, counts):
+                  gtris, gbox, gmeta, ggeo, gstart, gcells, gemask, gcmask, fixed_grid, link_grid, stamp, tick, counts):
     """Decide the pre-pass's flagged body pairs exactly, in place.
 
     poses (N, 7, 4, 4) link poses; need (N, NB + F + P) from the pre-pass; hit (N,)
     set True where a pair touches. Fixed pair f = (arm body, world grid g) with
-    fixed_exact[f]: the body's spheres and children that the distance grid of g
-    cannot clear look up g's triangle grid (same index g), frame winv[g].
-    Self pair p = (a, b) with self_exact[p]: children of b that overlap a sphere of
+    fixed_exact[f]: the body's children that the distance grid of g cannot clear,
+    likeliest contact first, look up triangle grid fixed_grid[g], frame winv[g].
+    Self pair p = (a, b) with self_exact[p]: children of b that overlap a child of
     a look up a's triangle grid link_grid[a] (frame: inverse pose of link a).
     A pair decided here has its need entry cleared (free) or sets hit (contact).
     Sphere arrays as in ``_prepass.prepass``; qtris/tidx: the arm's triangles
@@ -510,7 +510,7 @@ def resolve_pairs(poses, need, hit, nb, fixed_pairs, fixed_exact, self_pairs, se
                         ckey[nc] = lb - cr[j]
                         nc += 1
                 if _any_child_hits(ckid, ckey, nc, rel, qtris, tidx, chunks, coff_chunk, gtris, gbox, gmeta, ggeo,
-                                   gstart, gcells, gemask, gcmask, g, stamp, tick, ptri, counts):
+                                   gstart, gcells, gemask, gcmask, fixed_grid[g], stamp, tick, ptri, counts):
                     hit[s] = True
                 else:
                     need[s, col] = False

@@ -35,23 +35,20 @@ from .scene import Scene, VoxelOccupancy, bvh_model
 
 SQRT3_2 = np.sqrt(3.0) / 2.0
 
-# Near-contact pairs the compiled triangle test (_pairs) decides faster than FCL on the meshes, measured
-# per pair on flagged states (benchmarks/RESULTS.md, "Collision speed"): the arm's smaller links against
-# the left arm's forearm, elbow, wrist and gripper, the pedestal, and the lower shoulder. The others
-# (anything against the big shoulder meshes, the left upper forearm/elbow, or with the dense finger
-# meshes querying) stay with FCL, which was 1.5-10x faster there. Both routes give the same verdict.
+# Near-contact pairs the compiled triangle test (_pairs) decides faster than FCL on the meshes: those where
+# two measurements on flagged uniform states (benchmarks/collision.py's pair table, RESULTS.md "Collision
+# speed") agreed it was faster: small arm links against the left arm's lower links and gripper, and the
+# lower shoulder. Elsewhere (the torso, head, the big shoulder meshes, the dense finger meshes as the
+# query side) FCL was as fast or up to 10x faster. right_wrist / pedestal was faster too (20 vs 45-57 us)
+# but is rare in planning and the pedestal's grid costs ~1.5 s per process to build. Both routes give
+# the same verdict.
 COMPILED_PAIRS = frozenset(frozenset(p) for p in (
-    ("right_lower_forearm", "left_lower_forearm"), ("right_wrist", "pedestal"), ("right_lower_shoulder", "right_wrist"),
-    ("right_lower_forearm", "left_lower_elbow"), ("right_upper_forearm", "pedestal"),
-    ("right_lower_forearm", "left_wrist"), ("right_lower_shoulder", "right_upper_forearm"),
-    ("right_wrist", "left_lower_forearm"), ("r_gripper_l_finger", "left_lower_shoulder"),
-    ("right_wrist", "left_lower_elbow"), ("r_gripper_l_finger", "left_lower_elbow"),
-    ("right_upper_forearm", "left_lower_elbow"), ("right_upper_forearm", "left_upper_elbow"),
-    ("right_lower_forearm", "l_gripper_r_finger"), ("right_lower_forearm", "l_gripper_l_finger"),
-    ("right_upper_forearm", "l_gripper_r_finger"), ("right_lower_shoulder", "r_gripper_r_finger"),
-    ("r_gripper_r_finger", "left_lower_elbow"), ("right_lower_shoulder", "right_lower_forearm"),
-    ("right_lower_elbow", "left_upper_shoulder"), ("right_wrist", "l_gripper_r_finger"),
-    ("right_lower_elbow", "left_lower_forearm"),
+    ("right_lower_forearm", "left_lower_forearm"), ("right_upper_forearm", "left_lower_elbow"), ("right_lower_forearm", "left_lower_elbow"),
+    ("right_upper_forearm", "left_upper_elbow"), ("right_lower_forearm", "left_wrist"),
+    ("right_wrist", "left_lower_forearm"), ("right_lower_shoulder", "right_lower_forearm"),
+    ("right_lower_shoulder", "right_wrist"), ("right_lower_elbow", "left_upper_shoulder"),
+    ("right_lower_elbow", "left_lower_forearm"), ("right_lower_forearm", "l_gripper_r_finger"),
+    ("right_wrist", "l_gripper_r_finger"),
 ))
 
 
@@ -232,8 +229,6 @@ class RobotGeometry:
     triangles: dict = field(default_factory=dict, repr=False)  # arm mesh key -> sphere_triangles(...)
     packed_grids: tuple = ()  # pack_grids over ``grid_keys``
     grid_keys: tuple = ()
-    # _pairs.pack_triangle_grids over ``grid_keys`` then the 7 arm links (own frames): the exact pair test
-    triangle_grids: dict = field(default_factory=dict, repr=False)
     # arm mesh key -> (runs of each child's triangles (U, 6), run offsets (C+1,)): _pairs.chunk_runs
     triangle_runs: dict = field(default_factory=dict, repr=False)
 
@@ -291,16 +286,21 @@ def robot_geometry(robot: Robot) -> RobotGeometry:
         idx, chunks, chunk_off = chunk_runs(tri, off, idx)
         triangles[k] = (tri, off, idx)
         runs[k] = (chunks, chunk_off)
-    tgrids = pack_triangle_grids([np.asarray(robot.body_meshes[k].triangles, float) for k in keys]
-                                 + [triangles[name][0] for name in ARM_BODIES[:7]])
     return RobotGeometry(
-        triangle_grids=tgrids, triangle_runs=runs,
+        triangle_runs=runs,
         pair_tables=pair_tables, triangles=triangles,
         robot=robot,
         bvh={k: bvh_model(m) for k, m in robot.body_meshes.items()},
         spheres=spheres, grids=grids, bounds=bounds, tables=tables,
         packed_grids=pack_grids([grids[k] for k in keys]), grid_keys=keys,
     )
+
+
+@functools.lru_cache(maxsize=8)
+def triangle_grids(robot: Robot, keys: tuple[str, ...]) -> dict:
+    """_pairs.pack_triangle_grids of the meshes ``keys`` (mesh keys, own frames), built on first use: only
+    the bodies some checker routes to the compiled pair test pay for it (all of Baxter's: ~3 s, ~100 MB)."""
+    return pack_triangle_grids([np.asarray(robot.body_meshes[k].triangles, float) for k in keys])
 
 
 @dataclass
@@ -429,8 +429,6 @@ class CollisionChecker:
             run_off=np.concatenate(run_offs).astype(np.int64),
         )
         # Exact compiled pair test (_pairs) for the routed pairs; the rest of the flagged pairs go to FCL.
-        tg = g.triangle_grids
-        self._pair_grids = tg
         if isinstance(compiled_pairs, str) and compiled_pairs not in ("all", "none"):
             raise ValueError(f"compiled_pairs: a set of body pairs, 'all' or 'none', not {compiled_pairs!r}")
 
@@ -440,8 +438,12 @@ class CollisionChecker:
         self._fixed_exact = np.array([routed(ARM_BODIES[i], nm) for i, nm in fixed_pairs], np.bool_)
         # a finger's mesh has no grid of its own: such a pair is queried from the finger (b > a always)
         self._self_exact = np.array([a < 7 and routed(ARM_BODIES[a], ARM_BODIES[b]) for a, b in self_pairs], np.bool_)
-        self._link_grid = len(g.grid_keys) + np.arange(7, dtype=np.int64)
-        self._pair_scratch = (np.zeros(len(tg["tris"]), np.int64), np.zeros(1, np.int64))
+        keys = sorted({self._world_keys[nm] for (i, nm), ok in zip(fixed_pairs, self._fixed_exact) if ok})
+        keys += [ARM_BODIES[a] for a in sorted({a for (a, _), ok in zip(self_pairs, self._self_exact) if ok})]
+        self._fixed_grid = np.array([keys.index(k) if k in keys else -1 for k in g.grid_keys], np.int64)
+        self._link_grid = np.array([keys.index(b) if b in keys else -1 for b in ARM_BODIES[:7]], np.int64)
+        self._pair_grids = tg = triangle_grids(robot, tuple(keys)) if keys else None
+        self._pair_scratch = (np.zeros(len(tg["tris"]) if keys else 1, np.int64), np.zeros(1, np.int64))
         self.pair_counts = np.zeros(4, np.int64)  # child lookups [0] and triangle pairs tested [3] (_pairs)
         # Conservative distance grids of the scene for the pre-pass.
         grids = []
@@ -514,7 +516,7 @@ class CollisionChecker:
                 self._self_exact, p["sc"], p["sr"], p["sl"], p["boff"], p["cc"], p["cr"], p["coff"], p["tris"],
                 p["tidx"], p["runs"], p["run_off"], p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"],
                 p["winv"], tg["tris"], tg["box"], tg["meta"], tg["geo"], tg["start"], tg["cells"], tg["emask"], tg["cmask"],
-                self._link_grid,
+                self._fixed_grid, self._link_grid,
                 *self._pair_scratch, self.pair_counts,
             )
         if not self.fast:
