@@ -594,8 +594,9 @@ def write_plot(results: dict, path: Path) -> Path:
             continue
         x = [c["budget"] * (1 + 0.03 * (j - len(configs) / 2)) for c in cs]  # spread the error bars apart
         y = [100 * c["success_rate"] for c in cs]
-        err = [[100 * (c["success_rate"] - c["success_ci"][0]) for c in cs],
-               [100 * (c["success_ci"][1] - c["success_rate"]) for c in cs]]
+        # max(0, ...): at k = 0 or k = n the bound equals the rate up to rounding
+        err = [[max(0.0, 100 * (c["success_rate"] - c["success_ci"][0])) for c in cs],
+               [max(0.0, 100 * (c["success_ci"][1] - c["success_rate"])) for c in cs]]
         style = "--" if config.endswith("/oracle") else ("-" if "learned" in config else ":")
         ax1.errorbar(x, y, yerr=err, marker="o", capsize=3, linestyle=style, label=LABELS[config])
         ok = [c for c in cs if c["length_mean"] == c["length_mean"]]

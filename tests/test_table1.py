@@ -156,3 +156,20 @@ def test_paired_counts_each_problem_once():
     p = paired(rows, "a/x", "b/y", 0.1)
     assert (p["problems"], p["both"], p["only_a"], p["only_b"], p["neither"]) == (4, 1, 1, 1, 1)
     assert p["length_ratio"] == pytest.approx(0.5)
+
+
+def test_plot_and_csv_take_all_or_nothing_rows(tmp_path):
+    """k = n and k = 0 put a Wilson bound on the rate itself (up to rounding): the plot must still draw."""
+    from benchmarks.table1 import write_csv, write_plot
+
+    ok = Outcome.TRUE_SUCCESS
+    rows = [_row(p, "rrt/learned/0.1", ok, 3.0, 0.05) for p in range(3)]
+    rows += [_row(p, "rrt/uniform/0.1", Outcome.OTHER, code="TIMED_OUT") for p in range(3)]
+    cells = aggregate(rows, ["rrt/learned", "rrt/uniform"], [0.1])
+    results = {"configs": ["rrt/learned", "rrt/uniform"], "budgets": [0.1], "problems": 3, "model": "test",
+               "cells": [c.as_dict() for c in cells]}
+    png = write_plot(results, tmp_path / "t.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    with open(write_csv(results, tmp_path / "t.csv")) as f:
+        table = list(csv.DictReader(f))
+    assert [t["true_success"] for t in table] == ["3", "0"] and float(table[0]["success_ci_hi"]) == 1.0
