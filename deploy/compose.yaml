@@ -1,6 +1,9 @@
 # GANPlan next to a robot controller.  From the repository root:
-#   docker compose -f deploy/compose.yaml up --build        (or: podman-compose ...)
-# The controller starts only once the planner reports ready (/readyz).
+#   docker compose -f deploy/compose.yaml up --build
+#   podman: scripts/container_build.sh build, then
+#   GANPLAN_IMAGE=localhost/ganplan:dev scripts/container_build.sh compose -f deploy/compose.yaml up -d
+# The controller polls the planner's /readyz before it plans (deploy/controller.py).
+# tests/test_container.py runs this file with podman-compose (deploy/README.md says what podman does with it).
 name: ganplan
 
 services:
@@ -66,7 +69,7 @@ services:
       CONTROLLER_ITERATIONS: ${CONTROLLER_ITERATIONS:-0}   # 0 = forever; N = plan N times, exit 0 if all succeeded
       CONTROLLER_EXECUTE_MAX: ${CONTROLLER_EXECUTE_MAX:-5}
       CONTROLLER_PLANNING_TIME: ${CONTROLLER_PLANNING_TIME:-1}
-      CONTROLLER_READY_TIMEOUT: "300"          # it polls /readyz itself (see depends_on below)
+      CONTROLLER_READY_TIMEOUT: "300"          # it polls /readyz itself (see depends_on above)
     volumes:
       - ./controller.py:/deploy/controller.py:ro
       - ../examples:/examples:ro
