@@ -193,6 +193,9 @@ class PerceptionResult:
 
     floor_z: float | None = None
     hidden: np.ndarray | None = None  # (N,) bool over occupancy.centers: voxels assumed, not seen
+    # (N,) bool: the hidden voxels with nothing seen near them (behind the static bodies, out of view); the
+    # others are hidden behind something seen. None: all hidden voxels are of the second kind.
+    assumed: np.ndarray | None = None
 
     def scene(self) -> Scene:
         return Scene((self.occupancy,), floor_z=self.floor_z)
@@ -218,10 +221,13 @@ def carve_state(result: PerceptionResult, robot: Robot, q, margin: float | None 
     centres = result.occupancy.centers
     idx = np.nonzero(result.hidden)[0]
     moving = [b for b in bodies if b.moving]
-    if margin is None:  # exact: the voxels whose cubes the arm's bodies meet (service.carve)
+    if margin is None:  # as at the start (rule 7): exact behind what is seen, the voxel's half-diagonal elsewhere
         lo = centres.min(0) - vs / 2.0  # any origin on the voxels' own lattice
         dims = np.floor((centres.max(0) - lo) / vs).astype(np.int64) + 1
-        inside = carve.release(moving, centres[idx], lo, vs, dims)
+        assumed = result.assumed[idx] if result.assumed is not None else np.zeros(len(idx), bool)
+        inside = np.zeros(len(idx), bool)
+        inside[~assumed] = carve.release(moving, centres[idx[~assumed]], lo, vs, dims)
+        inside[assumed] = _inside_volume(moving, centres[idx[assumed]], vs * np.sqrt(3.0) / 2.0)
     else:
         inside = _inside_volume(moving, centres[idx], float(margin))
     drop = idx[inside]
@@ -231,6 +237,7 @@ def carve_state(result: PerceptionResult, robot: Robot, q, margin: float | None 
     keep[drop] = False
     stats = dict(result.stats, voxels_goal_carved=int(len(drop)))
     return replace(result, occupancy=VoxelOccupancy(centres[keep], vs), hidden=result.hidden[keep], stats=stats,
+                   assumed=None if result.assumed is None else result.assumed[keep],
                    voxels_shadow=result.voxels_shadow - int(len(drop)))
 
 
@@ -553,60 +560,80 @@ def perceive(
 
     counts = np.bincount(key, minlength=int(np.prod(dims))).reshape(tuple(dims))
     surface = counts >= settings.min_points
+    robot_fixed = robot_seen = None  # space hidden by the robot: behind the static bodies; continued obstacles
     if settings.self_filter == "image" and settings.robot_shadow != "off":
         # Only readings that make an obstacle (their voxel passes min_points, like any surface) are continued
         # behind the arm: a stray robot reading beside the silhouette must not cast a shadow along it.
         evidence = surface.reshape(-1)[key]
         obstacle_z = np.full(total, np.inf)
         obstacle_z[kept_pix[evidence]] = z[evidence]
-        start = _robot_shadow_starts(img, is_robot, own, zsurf, obstacle_z, rays, eye, camera, settings)
-        unit = start - eye
-        unit /= np.linalg.norm(unit, axis=1, keepdims=True)
-        robot_origin = np.zeros(tuple(dims), np.bool_)
-        _mark_segments(np.ascontiguousarray(start), np.ascontiguousarray(start + unit * settings.shadow_depth),
-                       lo, float(vs), dims, robot_origin)
-        stats["voxels_robot_shadow"] = int(robot_origin.sum())
+        fixed_starts, seen_starts = _robot_shadow_starts(img, is_robot, own, zsurf, obstacle_z, rays, eye, camera,
+                                                         settings)
+        robot_fixed, robot_seen = (_segments_grid(st, eye, settings.shadow_depth, lo, vs, dims)
+                                   for st in (fixed_starts, seen_starts))
+        stats["voxels_robot_shadow"] = int((robot_fixed | robot_seen).sum())
     n_surface = int(surface.sum())
-    if n_surface or (robot_origin is not None and robot_origin.any()):
-        shadow = _shadow(surface, robot_origin, lo, vs, eye, settings)
+    # Hidden space comes in two kinds (module doc, rule 7): behind something seen (an obstacle's shadow, an
+    # obstacle continued behind the arm) and with nothing seen near it (behind the static bodies, out of view).
+    if n_surface or (robot_seen is not None and robot_seen.any()):
+        behind_seen = _shadow(surface, robot_seen, lo, vs, eye, settings)
     else:
-        shadow = np.zeros_like(surface)
+        behind_seen = np.zeros_like(surface)
+    unseen = robot_fixed.copy() if robot_fixed is not None else np.zeros_like(surface)
     if settings.out_of_view == "occupied":
         # Rule 6b: space the camera cannot see at all is unseen space too (module doc).
         outside = frustum.outside_view(camera, settings.min_range, settings.max_range, lo, vs, dims)
-        unseen = frustum.supported(outside, surface | shadow)
-        stats["voxels_out_of_view"] = int(unseen.sum())
-        shadow = shadow | (unseen & ~surface)
-    hidden = lo + (np.argwhere(shadow) + 0.5) * vs
+        held = frustum.supported(outside, surface | behind_seen | unseen)
+        stats["voxels_out_of_view"] = int(held.sum())
+        unseen |= held
+    unseen &= ~(surface | behind_seen)
+    hidden = lo + (np.argwhere(behind_seen) + 0.5) * vs
+    assumed = lo + (np.argwhere(unseen) + 0.5) * vs
     n_carved = 0
-    if len(hidden):
+    if len(hidden) or len(assumed):
         # The robot itself fills part of the hidden space at the start state, so no obstacle can be
-        # there: carve those hidden voxels (space behind other objects or behind the robot). Seen
-        # surface voxels stay: their points already passed the self-filter.
+        # there: carve those hidden voxels. Seen surface voxels stay: their points already passed the
+        # self-filter.
         if settings.self_filter == "image":
             inside = carve.release(bodies, hidden, lo, vs, dims)
+            inside_assumed = _inside_volume(bodies, assumed, vs * np.sqrt(3.0) / 2.0)
         else:
-            zc = (hidden - eye) @ camera.pose[:3, 2]
+            both = np.concatenate([hidden, assumed])
+            zc = (both - eye) @ camera.pose[:3, 2]
             margin = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(zc) + SAMPLE_ERR
-            inside = _distance_to_bodies(bodies, hidden, float(margin.max())) <= margin
-        n_carved = int(inside.sum())
-        hidden = hidden[~inside]
+            released = _distance_to_bodies(bodies, both, float(margin.max())) <= margin
+            inside, inside_assumed = released[:len(hidden)], released[len(hidden):]
+        n_carved = int(inside.sum() + inside_assumed.sum())
+        hidden, assumed = hidden[~inside], assumed[~inside_assumed]
     stats["voxels_carved"] = n_carved
     seen = lo + (np.argwhere(surface) + 0.5) * vs
-    centres = np.concatenate([seen, hidden])
+    centres = np.concatenate([seen, hidden, assumed])
     occ = VoxelOccupancy(centres, vs)
     return PerceptionResult(
-        hidden=np.concatenate([np.zeros(len(seen), bool), np.ones(len(hidden), bool)]),
+        hidden=np.concatenate([np.zeros(len(seen), bool), np.ones(len(hidden) + len(assumed), bool)]),
+        assumed=np.concatenate([np.zeros(len(seen) + len(hidden), bool), np.ones(len(assumed), bool)]),
         floor_z=settings.floor_z,
         occupancy=occ,
         points_total=total,
         points_valid=n_valid,
         points_self=n_self,
         voxels_surface=n_surface,
-        voxels_shadow=len(hidden),
+        voxels_shadow=len(hidden) + len(assumed),
         seconds=time.perf_counter() - t0,
         stats=stats,
     )
+
+
+def _segments_grid(starts: np.ndarray, eye: np.ndarray, length: float, lo: np.ndarray, vs: float,
+                   dims: np.ndarray) -> np.ndarray:
+    """(nx, ny, nz) bool: the voxels that segments from starts (N, 3) ``length`` away from the eye pass."""
+    out = np.zeros(tuple(dims), np.bool_)
+    if len(starts):
+        unit = starts - eye
+        unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+        _mark_segments(np.ascontiguousarray(starts), np.ascontiguousarray(starts + unit * length), lo, float(vs),
+                       dims, out)
+    return out
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -684,9 +711,9 @@ def _robot_shadow_starts(img, is_robot, own, zsurf, obstacle_z, rays, eye, camer
     continue behind it.
     """
     stride = settings.pixel_stride
-    if settings.robot_shadow == "all":
+    if settings.robot_shadow == "all":  # the paranoid rule: carved as tightly as space behind an obstacle
         o = np.flatnonzero(own | is_robot)
-        return rays[o] * zsurf[o, None].astype(np.float64) + eye
+        return np.zeros((0, 3)), rays[o] * zsurf[o, None].astype(np.float64) + eye
     zstatic = img.static_near
     if zstatic is None:
         zs = np.full(len(zsurf), np.inf, np.float32)
@@ -695,7 +722,8 @@ def _robot_shadow_starts(img, is_robot, own, zsurf, obstacle_z, rays, eye, camer
         zs = zstatic[np.ix_(np.arange(0, camera.height, stride) // sc,
                             np.arange(0, camera.width, stride) // sc)].reshape(-1)
     o = np.flatnonzero(np.isfinite(zs))
-    starts = [rays[o] * zs[o, None].astype(np.float64) + eye]
+    fixed = rays[o] * zs[o, None].astype(np.float64) + eye
+    starts = [np.zeros((0, 3))]
     if settings.robot_shadow == "extend":
         arm = own & (zsurf < zs)  # the planned arm is the nearest robot surface there
         if arm.any():
@@ -705,7 +733,7 @@ def _robot_shadow_starts(img, is_robot, own, zsurf, obstacle_z, rays, eye, camer
                 rows, cols), settings.robot_shadow_reach * camera.k[0, 0] / stride, behind.reshape(rows, cols))
             a = np.flatnonzero(np.isfinite(behind))
             starts.append(rays[a] * behind[a, None] + eye)
-    return np.concatenate(starts)
+    return fixed, np.concatenate(starts)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
