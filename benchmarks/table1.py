@@ -667,6 +667,9 @@ def _body(argv: list[str]) -> int:
         rows = [r for sh in shards for r in sh["results"]["rows"]]
         model = next((sh["results"].get("model") for sh in shards if sh["results"].get("model", "?") != "?"), "?")
         skipped = [s for sh in shards for s in sh["results"].get("skipped", [])]
+        args.merge = [f.name for f in args.merge]  # the report names its inputs, not this machine's paths
+        # The machine (and its load) the rows were measured on, not the one merging them.
+        info = next((sh["machine"] for sh in shards if "machine" in sh), info)
         return _finish(args, info, _results(rows, args, model, "a local server", skipped))
     if args.url:
         rows, skipped, model = _run(args, args.url.rstrip("/"))
