@@ -95,3 +95,52 @@ def supported(outside, occupied):
                 else:
                     held = False
     return out
+
+
+@njit(cache=True, nogil=True)
+def _behind_reading(depth, k, pose, stride, lo, vs, i, j, l, reach):
+    """Cell (i, j, l) is in view and part of its cube may lie behind the depth reading of its pixel (its
+    centre deeper than the reading minus ``reach``, the cube's half-diagonal): it is not seen free.
+    depth: (h, w) metres at the strided pixels (NaN: no reading, which says nothing is there)."""
+    px = lo[0] + (i + 0.5) * vs - pose[0, 3]
+    py = lo[1] + (j + 0.5) * vs - pose[1, 3]
+    pz = lo[2] + (l + 0.5) * vs - pose[2, 3]
+    z = pose[0, 2] * px + pose[1, 2] * py + pose[2, 2] * pz
+    if z <= 0.0:
+        return False
+    u = int((k[0, 0] * (pose[0, 0] * px + pose[1, 0] * py + pose[2, 0] * pz) / z + k[0, 2]) // stride)
+    v = int((k[1, 1] * (pose[0, 1] * px + pose[1, 1] * py + pose[2, 1] * pz) / z + k[1, 2]) // stride)
+    if u < 0 or v < 0 or u >= depth.shape[1] or v >= depth.shape[0]:
+        return False
+    d = depth[v, u]
+    return d == d and z + reach > d
+
+
+@njit(cache=True, nogil=True)
+def _fill_down(occupied, depth, k, pose, stride, lo, vs, reach, out):
+    """Mark in ``out`` the cells that are not seen free and lie under an occupied cell through such cells
+    only, scanning each column downwards (only the cells under something occupied are projected)."""
+    nx, ny, nz = occupied.shape
+    for i in range(nx):
+        for j in range(ny):
+            held = False
+            for l in range(nz - 1, -1, -1):
+                if occupied[i, j, l]:
+                    held = True
+                elif held and _behind_reading(depth, k, pose, stride, lo, vs, i, j, l, reach):
+                    out[i, j, l] = True
+                else:
+                    held = False
+
+
+def hidden_below(occupied: np.ndarray, depth_m: np.ndarray, camera: Camera, stride: int, lo: np.ndarray,
+                 vs: float) -> np.ndarray:
+    """(nx, ny, nz) bool: the space under something seen (``occupied``: seen or hidden cells) that the frame
+    does not show to be free, down to the floor or to space it shows free. Things stand on something: a
+    person seen from above hides her own body and legs far deeper than any fixed shadow depth, and so does
+    a table's top hide its legs. depth_m: (H, W) metres, the frame's depth (the strided pixels are used)."""
+    out = np.zeros(occupied.shape, np.bool_)
+    _fill_down(occupied, np.ascontiguousarray(depth_m[::stride, ::stride], np.float64),
+               np.ascontiguousarray(camera.k, np.float64), np.ascontiguousarray(camera.pose, np.float64),
+               float(stride), np.asarray(lo, np.float64), float(vs), float(vs) * np.sqrt(3.0) / 2.0, out)
+    return out

@@ -108,7 +108,7 @@ class PerceptionSettings:
     voxel_size: float = 0.03
     min_range: float = 0.2
     max_range: float = 5.5
-    pixel_stride: int = 2
+    pixel_stride: int = 1  # every pixel: at stride 2 a person's side seen at a grazing angle gave 1 reading a voxel, under min_points
     # workspace crop in the base frame: (min xyz, max xyz)
     # the crop must hold everything the arm can reach (collision.REACH_BOX): behind the robot too
     workspace: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-1.41, -1.7, -0.95), (1.9, 1.3, 1.5))
@@ -146,6 +146,9 @@ class PerceptionSettings:
     # "occupied" (the default: unseen space, carved where the robot is; module doc rule 6b) or "free"
     # (what a frame that does not show it literally says; a person just out of view is then not there).
     out_of_view: str = "occupied"
+    # Things stand on something: hidden space under a seen surface is occupied down to the floor or to space
+    # the frame shows free (rule 5b; a person seen from above hides her legs, far deeper than shadow_depth).
+    support: bool = True
 
     def __post_init__(self) -> None:
         if not (0.005 <= self.voxel_size <= 0.2):
@@ -579,6 +582,11 @@ def perceive(
         behind_seen = _shadow(surface, robot_seen, lo, vs, eye, settings)
     else:
         behind_seen = np.zeros_like(surface)
+    if settings.support and n_surface:
+        # Rule 5b: hidden space under what is seen is occupied down to the floor (module doc).
+        below = frustum.hidden_below(surface | behind_seen, depth_m, camera, stride, lo, vs) & ~surface
+        stats["voxels_below"] = int((below & ~behind_seen).sum())
+        behind_seen |= below
     unseen = robot_fixed.copy() if robot_fixed is not None else np.zeros_like(surface)
     if settings.out_of_view == "occupied":
         # Rule 6b: space the camera cannot see at all is unseen space too (module doc).
