@@ -58,14 +58,31 @@ Steps (numpy and two numba kernels, one frame):
      an empty workspace ~90% of 0.15 rad moves from the start are (measured in
      ``benchmarks/perception.py``, where "fixed" (the static bodies only)
      and "off" are measured too);
+5b. support (``support``): things stand on something, so hidden space under
+   a seen or hidden voxel is occupied down to the floor, or to the first voxel
+   the frame shows free (``service.frustum.hidden_below``): a person seen from
+   above hides her own body and legs far deeper than any shadow depth;
+6b. out of view (``out_of_view="occupied"``): space outside the camera's
+   frustum is unseen space too, where it rests on something (the floor, an
+   obstacle, hidden or more out-of-view space; ``service.frustum``): a person
+   just outside the image is not known to be absent. Space out of view above a
+   floor the frame shows free is not assumed full;
 7. carve: the robot itself fills part of the hidden space at the start state,
-   and nothing else can be there, so hidden voxels (never seen ones) inside
-   the volume the robot fills are released: a voxel is released when its cube
-   may reach a robot body (voxel centre within half a voxel diagonal plus the
-   surface-sampling and lookup errors of a body's surface, about 5.5 cm for 3
-   cm voxels) or lies inside a body. Seen surface voxels are never carved.
-   (The radius fallback keeps its own rule: hidden voxels within its 3-D noise
-   margin of the robot are released.)
+   and nothing else can be there, so hidden voxels inside the volume the robot
+   fills are released. Two kinds of hidden space, two rules:
+   * behind something seen (an obstacle's shadow, an obstacle continued behind
+     the arm, the space under a seen surface): exact (``service.carve``): only
+     voxels whose cubes meet a body's closed solid at the start state are
+     released, so a box 1.8 cm behind the forearm stays occupied (the old
+     rule released everything within ~5.6 cm of the arm, and with it most of
+     such a box);
+   * with nothing seen near it (behind the static bodies, out of view;
+     ``PerceptionResult.assumed``): voxels within half a voxel diagonal plus
+     the sampling and lookup errors (~5.6 cm) of a body are released, so the
+     arm is not walled in by space it hides itself.
+   ``carve_state`` applies the same two rules at the caller's goal. Seen
+   surface voxels are never carved. (The radius fallback keeps its own rule:
+   hidden voxels within its 3-D noise margin of the robot are released.)
 
 The cost of rule 6 (voxels it adds, states it refuses, its time) is measured by
 ``benchmarks/perception.py``. Robot bodies come from one helper,
