@@ -57,10 +57,12 @@ class SamplerKind(str, Enum):
     UNIFORM = "uniform"
 
 
-# Collision meshes are padded by >= 5 mm and a link point moves at most
-# ~2.1 m per radian of joint-space (L2) motion (see collision.max_link_speed and
-# the README): 0.01 rad keeps the worst-case gap between two checked states at
-# ~2 cm, the typical one (links near the shoulder) well under 1 cm.
+# A link point moves at most ~2.1 m per radian of joint-space (L2) motion (see
+# collision.max_link_speed and the README): 0.01 rad keeps the worst-case gap between
+# two motion-checked states at ~2 cm, the typical one (links near the shoulder) well
+# under 1 cm; the returned path is re-validated at 0.003 rad (worst case ~6 mm, typical
+# ~2 mm). The collision meshes are Baxter's own, unpadded (issue 9), so that residual
+# is not covered by a margin; the independent truth judges paths at 0.005 rad.
 DEFAULT_MOTION_RESOLUTION = 0.01
 DEFAULT_VALIDATION_RESOLUTION = 0.003
 
