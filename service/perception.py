@@ -601,7 +601,7 @@ def perceive(
         behind_seen = np.zeros_like(surface)
     if settings.support and n_surface:
         # Rule 5b: hidden space under what is seen is occupied down to the floor (module doc).
-        below = frustum.hidden_below(surface | behind_seen, depth_m, camera, stride, lo, vs) & ~surface
+        below = frustum.hidden_below(surface, depth_m, camera, stride, lo, vs) & ~surface
         stats["voxels_below"] = int((below & ~behind_seen).sum())
         behind_seen |= below
     unseen = robot_fixed.copy() if robot_fixed is not None else np.zeros_like(surface)
