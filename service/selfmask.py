@@ -53,11 +53,6 @@ from .camera import Camera
 NEAR = 0.05  # metres: triangles with a vertex nearer than this are skipped
 
 
-# How far behind the nearest robot surface in a rim pixel's window the robot's own edge can be (m): about a
-# link's radius (Baxter's links are <= 0.15 m across).
-RIM_DEPTH = 0.08
-
-
 @njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
 def _project(verts, vbody, cam_from_body, fx, fy, cx, cy, near, scr):
     """Vertices (V, 3) in body frames -> scr (V, 3): pixel x, pixel y, 1/z; 1/z = 0 where z < near."""
@@ -333,11 +328,7 @@ def _classify(znear, zfar, scale, radius, z, stride, rows, cols, base, sigmas, c
             zz = z[n]
             if zz == zz:  # not NaN: a reading
                 m = base + sigmas * coeff * zz * zz
-                # Beside the silhouette (the dilated rim) the robot can only be its own edge, near the nearest
-                # surface in the window: a reading far behind it is something beside the arm (a person between
-                # the arm and the torso), not the torso behind, which the window's far depth would admit.
-                top = zmax if own[n] else min(zmax, zmin + RIM_DEPTH)
-                robot[n] = (zz >= zmin - m) and (zz <= top + m)
+                robot[n] = (zz >= zmin - m) and (zz <= zmax + m)
 
 
 def _check_triangles(triangles: np.ndarray) -> np.ndarray:

@@ -220,7 +220,7 @@ def test_state_touching_the_unseen_back_of_a_deep_box_is_in_collision(cube_frame
     assert not perceived.check(states).any()
     # the test has teeth: with surface-only occupancy many of these states look free
     surface_only = perceive(cube_frame, DEFAULT_CAMERA, r, FOLDED, PerceptionSettings(
-        shadow_depth=1e-6, tall_shadow_depth=1e-6, robot_shadow="off", out_of_view="free"))
+        shadow_depth=1e-6, tall_shadow_depth=1e-6, robot_shadow="off", out_of_view="free", support=False))
     assert surface_only.voxels_shadow == 0
     assert CollisionChecker(r, surface_only.scene()).check(states).mean() > 0.3
 
