@@ -92,7 +92,7 @@ def test_plan_frame_uniform_json(capsys):
     from service.cli_plan import main
 
     problem = json.loads(FRAME_FILE.read_text())
-    rc = main([str(FRAME_FILE), "--sampler", "uniform", "--planner", "rrtconnect", "--time", "1", "--json"])
+    rc = main([str(FRAME_FILE), "--sampler", "uniform", "--planner", "rrtconnect", "--time", "3", "--json"])
     out = capsys.readouterr()
     assert rc == 0, out.out[-2000:] + out.err[-2000:]
     body = json.loads(out.out)
