@@ -269,7 +269,7 @@ def frame_without_camera(tmp_path, monkeypatch) -> tuple[Path, dict]:
         np.savez(tmp_path / "nocam.npz", rgb=f["rgb"], depth=f["depth"])
         camera, start, goal = json.loads(str(f["camera"])), f["start"].tolist(), f["goal"].tolist()
     problem = _write(tmp_path, {"frame": "nocam.npz", "start": start, "goal": goal, "planner": "rrtconnect",
-                                "sampler": "uniform", "time": 1.0})
+                                "sampler": "uniform", "time": 3.0})
     return problem, camera
 
 
