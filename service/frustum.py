@@ -135,7 +135,7 @@ def _fill_down(occupied, depth, k, pose, stride, lo, vs, reach, out):
 
 def hidden_below(occupied: np.ndarray, depth_m: np.ndarray, camera: Camera, stride: int, lo: np.ndarray,
                  vs: float) -> np.ndarray:
-    """(nx, ny, nz) bool: the space under something seen (``occupied``: seen or hidden cells) that the frame
+    """(nx, ny, nz) bool: the space under something seen (``occupied``: the cells to fill down from) that the frame
     does not show to be free, down to the floor or to space it shows free. Things stand on something: a
     person seen from above hides her own body and legs far deeper than any fixed shadow depth, and so does
     a table's top hide its legs. depth_m: (H, W) metres, the frame's depth (the strided pixels are used)."""

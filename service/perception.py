@@ -59,9 +59,11 @@ Steps (numpy and two numba kernels, one frame):
      ``benchmarks/perception.py``, where "fixed" (the static bodies only)
      and "off" are measured too);
 5b. support (``support``): things stand on something, so hidden space under
-   a seen or hidden voxel is occupied down to the floor, or to the first voxel
+   a seen surface voxel is occupied down to the floor, or to the first voxel
    the frame shows free (``service.frustum.hidden_below``): a person seen from
-   above hides her own body and legs far deeper than any shadow depth;
+   above hides her own body and legs far deeper than any shadow depth. It
+   fills down from seen surfaces only: from hidden space too, the arm's own
+   continued shadow walled it in;
 6b. out of view (``out_of_view="occupied"``): space outside the camera's
    frustum is unseen space too, where it rests on something (the floor, an
    obstacle, hidden or more out-of-view space; ``service.frustum``): a person
@@ -555,7 +557,6 @@ def perceive(
     vs = settings.voxel_size
     dims = np.ceil((hi - lo) / vs).astype(np.int64)
     stats: dict = {"self_filter": settings.self_filter}
-    robot_origin = None
     if settings.self_filter == "image":
         t = time.perf_counter()
         img = _render_bodies(robot, bodies, camera, settings)
