@@ -449,7 +449,9 @@ class ExemplarChain:
 
     prefix: start, then the exemplars joined to it one after the other by free segments;
     suffix: goal, then the exemplars joined to it walking the chain backwards;
-    gap: (P, G, 7) the exemplar rows of every proposal strictly between the two ends (None if G = 0);
+    gap: (P, G, 7) the exemplar rows of every proposal strictly between the two ends, or the rows either
+    side of the break when the ends are adjacent rows that do not see each other (None if complete
+    with G = 0);
     complete: the last state of the prefix reaches the last of the suffix by a free segment, so
     prefix + reversed suffix is a path.
     """
@@ -497,7 +499,14 @@ def exemplar_chain(start: np.ndarray, goal: np.ndarray, exemplars: np.ndarray, c
         b = i
     # The two ends may see each other past rows that are in collision (or the whole chain is free).
     complete = time.perf_counter() <= deadline and checker.motion_valid(prefix[-1], suffix[-1], resolution)
-    gap = ex[:, a + 1 : b] if b - a > 1 else None
+    if b - a > 1:
+        gap = ex[:, a + 1 : b]
+    elif not complete:
+        # The chain broke between two adjacent rows (the segment cuts a corner of the true path):
+        # sample around the rows either side of the break, not uniformly.
+        gap = ex[:, max(a, 0) : min(b, k - 1) + 1]
+    else:
+        gap = None
     return ExemplarChain(prefix=prefix, suffix=suffix, gap=gap, complete=bool(complete))
 
 

@@ -69,6 +69,23 @@ def _resample(path: np.ndarray, k: int) -> np.ndarray:
     return np.stack([np.interp(s, cum, path[:, j]) for j in range(path.shape[1])], axis=1)
 
 
+def _densify(path: np.ndarray, k: int) -> np.ndarray:
+    """k states on a path that keep all of its vertices (M <= k), so each chord lies on the path and is as
+    free as the path; evenly spaced arc-length resampling would cut its corners, and how much depends
+    on how refined an anytime RRT* path is (on the machine's load)."""
+    m = len(path)
+    assert m <= k, f"path has {m} vertices, more than {k}"
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    extra = np.zeros(m - 1, int)
+    for _ in range(k - m):  # each extra state goes to the segment whose pieces are longest
+        extra[int(np.argmax(seg / (extra + 1)))] += 1
+    rows = [path[0]]
+    for i in range(m - 1):
+        for t in np.linspace(0.0, 1.0, extra[i] + 2)[1:]:
+            rows.append((1 - t) * path[i] + t * path[i + 1])
+    return np.asarray(rows)
+
+
 @pytest.fixture(scope="module")
 def rrtstar_exemplars(checker):
     """Oracle exemplars: 8 states along an RRT* path of this very problem (seed 0)."""
@@ -135,8 +152,10 @@ def test_learned_planners_find_a_path_around_the_box(request, checker, judge, pl
     st = res.sampler
     assert np.asarray(st.exemplar_states).shape == (8, 7)  # what the caller gave, for judging them
     if planner == "rrtconnect":
-        # The chain joined free exemplars to both ends; Algorithm 1 samples around the gap's rows only.
-        assert st.chain_nodes > 0 and st.chain_nodes + st.exemplars <= 8
+        # The chain joined free exemplars to both ends; Algorithm 1 samples around the gap's rows only,
+        # or, where two adjacent joined rows do not see each other, around those two.
+        assert st.chain_nodes > 0
+        assert st.chain_nodes + st.exemplars <= 8 or (not st.chain_complete and st.exemplars <= 2)
         assert st.chain_complete or st.learned + st.uniform + st.goal > 0
     else:
         assert st.exemplars == 8 and st.learned > 0 and st.draws_per_level[0] > 0
@@ -516,6 +535,19 @@ def test_exemplar_chain_stops_at_the_box_and_leaves_its_rows_as_the_gap(checker)
         assert all(checker.motion_valid(a, b, 0.003) for a, b in zip(part[:-1], part[1:]))
 
 
+def test_exemplar_chain_broken_between_adjacent_free_rows_keeps_them_as_the_gap(checker):
+    """Two free rows on either side of the box and nothing between them: the chord crosses the box, both
+    ends join a row, and the gap is those two rows (Algorithm 1 samples around the break, not nowhere)."""
+    line = np.linspace(BLOCKED_START, BLOCKED_GOAL, 40)
+    free = checker.check(line)
+    blocked = np.nonzero(~free)[0]
+    rows = np.stack([line[blocked[0] - 1], line[blocked[-1] + 1]])
+    assert checker.check(rows).all() and not checker.motion_valid(rows[0], rows[1], 0.01)
+    chain = planner_mod.exemplar_chain(BLOCKED_START, BLOCKED_GOAL, rows, checker, 0.01, time.perf_counter() + 30)
+    assert not chain.complete and chain.nodes == 2
+    np.testing.assert_array_equal(chain.gap[0], rows)
+
+
 def test_learned_rrtconnect_samples_only_around_the_gap(checker, judge, sample_log):
     line = np.linspace(BLOCKED_START, BLOCKED_GOAL, 8)
     gap = int((~checker.check(line)).sum())
@@ -546,7 +578,7 @@ def big_box_detour(big_box):
     """The true detour: 16 states along an RRT* path of this problem (what a perfect generator outputs)."""
     res = _plan(big_box, "rrtstar", "uniform", time_limit=4.0)
     assert res.ok, res.status.name
-    return _resample(res.path, 16)
+    return _densify(res.path, 16)
 
 
 def test_learned_rrtconnect_on_the_true_detour_checks_fewer_states_than_uniform(big_box, big_box_detour):
