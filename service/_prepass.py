@@ -67,9 +67,38 @@ def _box_has_voxels(occ_sum, occ_lo, occ_v, x, y, z, r):
     return _voxel_box(occ_sum, occ_lo, occ_v, x, y, z, r)[6] > 0
 
 
+# A voxel's value in the occupancy grid: 0 empty, FULL_CELL the whole cube, otherwise a bit mask of which of
+# its 3 x 3 x 3 sub-cells (edge voxel_size / 3) are occupied, bit (a * 3 + b) * 3 + c for sub-cell (a, b, c)
+# along x, y, z (perception trims the part of a seen surface voxel the camera saw to be free).
+FULL_CELL = (1 << 27) - 1
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _sphere_hits_cell(cell, bx, by, bz, v, x, y, z, r2):
+    """Exact sphere (squared radius r2) vs an occupied voxel whose cube starts at (bx, by, bz), edge v."""
+    if cell == FULL_CELL:
+        dx = max(bx - x, 0.0, x - (bx + v))
+        dy = max(by - y, 0.0, y - (by + v))
+        dz = max(bz - z, 0.0, z - (bz + v))
+        return dx * dx + dy * dy + dz * dz <= r2
+    s = v / 3.0
+    for a in range(3):
+        dx = max(bx + a * s - x, 0.0, x - (bx + (a + 1) * s))
+        for b in range(3):
+            dy = max(by + b * s - y, 0.0, y - (by + (b + 1) * s))
+            for c in range(3):
+                if (cell >> ((a * 3 + b) * 3 + c)) & 1 == 0:
+                    continue
+                dz = max(bz + c * s - z, 0.0, z - (bz + (c + 1) * s))
+                if dx * dx + dy * dy + dz * dz <= r2:
+                    return True
+    return False
+
+
 @njit(cache=True, fastmath=False, nogil=True)
 def _sphere_hits_voxels(occ_sum, occ_grid, occ_lo, occ_v, x, y, z, r):
-    """True when a sphere intersects an occupied voxel (summed-volume count, then exact sphere-vs-cube)."""
+    """True when a sphere intersects an occupied voxel (summed-volume count, then exact sphere-vs-cube, or
+    vs the occupied sub-cells of a trimmed voxel)."""
     i0, i1, j0, j1, k0, k1, cnt = _voxel_box(occ_sum, occ_lo, occ_v, x, y, z, r)
     if cnt == 0:
         return False
@@ -83,10 +112,13 @@ def _sphere_hits_voxels(occ_sum, occ_grid, occ_lo, occ_v, x, y, z, r):
             if dx * dx + dy * dy > r2:
                 continue
             for kk in range(k0, k1):
-                if occ_grid[ii, jj, kk] == 0:
+                cell = occ_grid[ii, jj, kk]
+                if cell == 0:
                     continue
                 dz = max(occ_lo[2] + kk * occ_v - z, 0.0, z - (occ_lo[2] + (kk + 1) * occ_v))
-                if dx * dx + dy * dy + dz * dz <= r2:
+                if dx * dx + dy * dy + dz * dz <= r2 and _sphere_hits_cell(
+                        cell, occ_lo[0] + ii * occ_v, occ_lo[1] + jj * occ_v, occ_lo[2] + kk * occ_v, occ_v,
+                        x, y, z, r2):
                     return True
     return False
 
@@ -168,12 +200,34 @@ def _triangles_hit(p, tris, tidx, t0, t1, floor_z, occ_grid, occ_lo, occ_v):
             for jj in range(j0, j1 + 1):
                 cy = occ_lo[1] + (jj + 0.5) * occ_v
                 for kk in range(k0, k1 + 1):
-                    if occ_grid[ii, jj, kk] == 0:
+                    cell = occ_grid[ii, jj, kk]
+                    if cell == 0:
                         continue
                     cz = occ_lo[2] + (kk + 0.5) * occ_v
-                    if _tri_cube(w[0, 0] - cx, w[0, 1] - cy, w[0, 2] - cz, w[1, 0] - cx, w[1, 1] - cy, w[1, 2] - cz,
-                                 w[2, 0] - cx, w[2, 1] - cy, w[2, 2] - cz, hv):
+                    if not _tri_cube(w[0, 0] - cx, w[0, 1] - cy, w[0, 2] - cz, w[1, 0] - cx, w[1, 1] - cy,
+                                     w[1, 2] - cz, w[2, 0] - cx, w[2, 1] - cy, w[2, 2] - cz, hv):
+                        continue
+                    if cell == FULL_CELL or _tri_subcells(w, cell, cx, cy, cz, occ_v):
                         return True
+    return False
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _tri_subcells(w, cell, cx, cy, cz, v):
+    """True when the triangle w (3, 3) touches one of the occupied sub-cells of the voxel centred at c."""
+    s = v / 3.0
+    hs = 0.5 * s
+    for a in range(3):
+        sx = cx + (a - 1) * s
+        for b in range(3):
+            sy = cy + (b - 1) * s
+            for c in range(3):
+                if (cell >> ((a * 3 + b) * 3 + c)) & 1 == 0:
+                    continue
+                sz = cz + (c - 1) * s
+                if _tri_cube(w[0, 0] - sx, w[0, 1] - sy, w[0, 2] - sz, w[1, 0] - sx, w[1, 1] - sy, w[1, 2] - sz,
+                             w[2, 0] - sx, w[2, 1] - sy, w[2, 2] - sz, hs):
+                    return True
     return False
 
 
@@ -393,12 +447,14 @@ def prepass(
             col += 1
 
 
-def occupancy_table(centers: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Voxel occupancy as (S (nx+1, ny+1, nz+1) int32 summed-volume table, grid (nx, ny, nz) uint8, lo (3,)).
+def occupancy_table(centers: np.ndarray, voxel_size: float,
+                    cells: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Voxel occupancy as (S (nx+1, ny+1, nz+1) int32 summed-volume table, grid (nx, ny, nz) uint32, lo (3,)).
 
     Cell (i, j, k) spans lo + [i, i+1) * voxel_size...; S[i, j, k] counts the
     occupied cells with indices < (i, j, k), so any box of cells is counted
-    with 8 lookups.
+    with 8 lookups. The grid holds FULL_CELL, or for a trimmed voxel the mask of its
+    occupied sub-cells (``cells`` (N,) per centre; None: all full).
     """
     c = np.asarray(centers, float).reshape(-1, 3)
     lo = c.min(0) - voxel_size / 2.0
@@ -408,7 +464,9 @@ def occupancy_table(centers: np.ndarray, voxel_size: float) -> tuple[np.ndarray,
     occ[tuple(idx.T)] = 1
     s = np.zeros(tuple(shape + 1), np.int32)
     s[1:, 1:, 1:] = occ.cumsum(0).cumsum(1).cumsum(2)
-    return s, occ.astype(np.uint8), lo
+    grid = np.zeros(shape, np.uint32)
+    grid[tuple(idx.T)] = FULL_CELL if cells is None else np.asarray(cells, np.uint32)
+    return s, grid, lo
 
 
 def pack_grids(grids) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -448,11 +448,11 @@ class CollisionChecker:
         # Conservative distance grids of the scene for the pre-pass.
         grids = []
         prim_meshes, analytic = [], []
-        self._occ = (np.zeros((1, 1, 1), np.int32), np.zeros((1, 1, 1), np.uint8), np.zeros(3), 0.0)
+        self._occ = (np.zeros((1, 1, 1), np.int32), np.zeros((1, 1, 1), np.uint32), np.zeros(3), 0.0)
         voxels = [ob for ob in self.scene.obstacles if isinstance(ob, VoxelOccupancy) and len(ob)]
         if len(voxels) == 1:
             # exact sphere-box vs voxel test, no distance transform to build
-            table, grid, lo = occupancy_table(voxels[0].centers, voxels[0].voxel_size)
+            table, grid, lo = occupancy_table(voxels[0].centers, voxels[0].voxel_size, voxels[0].cells)
             self._occ = (table, grid, lo, float(voxels[0].voxel_size))
         for ob in self.scene.obstacles:
             if isinstance(ob, VoxelOccupancy):

@@ -106,10 +106,11 @@ from numba import njit
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from . import carve, frustum, selfmask
+from . import carve, frustum, selfmask, trim
 from .camera import Camera
 from .robot import ARM_BODIES, FLOOR_Z, Robot, RobotState
 from .scene import Scene, VoxelOccupancy
+from .trim import TrimSettings
 
 SELF_FILTERS = ("image", "radius")
 ROBOT_SHADOWS = ("extend", "all", "fixed", "off")
@@ -168,6 +169,8 @@ class PerceptionSettings:
     # Things stand on something: hidden space under a seen surface is occupied down to the floor or to space
     # the frame shows free (rule 5b; a person seen from above hides her legs, far deeper than shadow_depth).
     support: bool = True
+    # Rule 8: a seen surface voxel in full view keeps only the sub-cells at or behind its fitted surface.
+    trim: TrimSettings = field(default_factory=TrimSettings)
 
     def __post_init__(self) -> None:
         if not (0.005 <= self.voxel_size <= 0.2):
@@ -258,7 +261,9 @@ def carve_state(result: PerceptionResult, robot: Robot, q, margin: float | None 
     keep = np.ones(len(centres), bool)
     keep[drop] = False
     stats = dict(result.stats, voxels_goal_carved=int(len(drop)))
-    return replace(result, occupancy=VoxelOccupancy(centres[keep], vs), hidden=result.hidden[keep], stats=stats,
+    cells = result.occupancy.cells
+    occupancy = VoxelOccupancy(centres[keep], vs, cells=None if cells is None else cells[keep])
+    return replace(result, occupancy=occupancy, hidden=result.hidden[keep], stats=stats,
                    assumed=None if result.assumed is None else result.assumed[keep],
                    voxels_shadow=result.voxels_shadow - int(len(drop)))
 
@@ -600,6 +605,7 @@ def perceive(
         behind_seen = _shadow(surface, robot_seen, lo, vs, eye, settings)
     else:
         behind_seen = np.zeros_like(surface)
+    behind_seen &= ~surface
     if settings.support and n_surface:
         # Rule 5b: hidden space under what is seen is occupied down to the floor (module doc).
         below = frustum.hidden_below(surface, depth_m, camera, stride, lo, vs) & ~surface
@@ -632,9 +638,24 @@ def perceive(
         n_carved = int(inside.sum() + inside_assumed.sum())
         hidden, assumed = hidden[~inside], assumed[~inside_assumed]
     stats["voxels_carved"] = n_carved
-    seen = lo + (np.argwhere(surface) + 0.5) * vs
+    seen_idx = np.argwhere(surface)
+    seen = lo + (seen_idx + 0.5) * vs
+    cells = None
+    if settings.trim.enabled and settings.self_filter == "image" and len(seen):
+        # Rule 8: a seen voxel that nothing hides keeps only what is at or behind its surface.
+        arm_px = None
+        if stride == 1:
+            zs = img.static_near
+            zs = np.full(len(zsurf), np.inf, np.float32) if zs is None else zs[np.ix_(
+                np.arange(camera.height) // settings.image_filter_scale,
+                np.arange(camera.width) // settings.image_filter_scale)].reshape(-1)
+            arm_px = (is_robot & (zsurf < zs)).reshape(camera.height, camera.width)
+        cells = _trim(seen_idx, seen, pts, key, dims, depth_m, camera, settings, arm_px)
+        stats["voxels_trimmed"] = int((cells != trim.FULL_CELL).sum())
     centres = np.concatenate([seen, hidden, assumed])
-    occ = VoxelOccupancy(centres, vs)
+    if cells is not None:
+        cells = np.concatenate([cells, np.full(len(hidden) + len(assumed), trim.FULL_CELL, np.uint32)])
+    occ = VoxelOccupancy(centres, vs, cells=cells)
     return PerceptionResult(
         hidden=np.concatenate([np.zeros(len(seen), bool), np.ones(len(hidden) + len(assumed), bool)]),
         assumed=np.concatenate([np.zeros(len(seen) + len(hidden), bool), np.ones(len(assumed), bool)]),
@@ -754,8 +775,13 @@ def _robot_shadow_starts(img, is_robot, own, zsurf, obstacle_z, rays, eye, camer
         arm = own & (zsurf < zs)  # the planned arm is the nearest robot surface there
         if arm.any():
             rows, cols = -(-camera.height // stride), -(-camera.width // stride)
+            sc = settings.image_filter_scale
+            zfar = img.far[np.ix_(np.arange(0, camera.height, stride) // sc,
+                                  np.arange(0, camera.width, stride) // sc)].reshape(-1)
+            # The arm's back there: the farthest robot surface, or a static body's front behind the arm.
+            back = np.maximum(np.minimum(zfar, zs), zsurf)
             behind = np.full(len(zsurf), np.inf)
-            _nearest_behind(obstacle_z.reshape(rows, cols), np.where(arm, zsurf, np.inf).astype(np.float64).reshape(
+            _nearest_behind(obstacle_z.reshape(rows, cols), np.where(arm, back, np.inf).astype(np.float64).reshape(
                 rows, cols), settings.robot_shadow_reach * camera.k[0, 0] / stride, behind.reshape(rows, cols))
             a = np.flatnonzero(np.isfinite(behind))
             starts.append(rays[a] * behind[a, None] + eye)
@@ -764,8 +790,10 @@ def _robot_shadow_starts(img, is_robot, own, zsurf, obstacle_z, rays, eye, camer
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _nearest_behind(obstacle_z, arm_z, reach_px_m, out):
-    """For each pixel with a finite arm depth: the nearest obstacle depth farther than the arm within a window
-    of reach_px_m / arm depth pixels (robot_shadow_reach at the arm's depth) -> out (inf = none)."""
+    """For each pixel with a finite arm depth (the arm's back there): the nearest obstacle depth farther than
+    the arm's back within a window of reach_px_m / arm depth pixels (robot_shadow_reach at the arm's depth)
+    -> out (inf = none). A reading nearer than the back would, continued to this pixel at its depth, lie
+    inside the arm, where nothing can be: it is beside the arm, not behind it."""
     rows, cols = arm_z.shape
     for i in range(rows):
         for j in range(cols):
@@ -774,12 +802,39 @@ def _nearest_behind(obstacle_z, arm_z, reach_px_m, out):
                 continue
             r = int(np.ceil(reach_px_m / za))
             best = np.inf
+            local = za
             for ii in range(max(i - r, 0), min(i + r + 1, rows)):
                 for jj in range(max(j - r, 0), min(j + r + 1, cols)):
                     zo = obstacle_z[ii, jj]
                     if za < zo < best:
                         best = zo
-            out[i, j] = best
+                    zb = arm_z[ii, jj]
+                    if zb != np.inf and zb > local:
+                        local = zb
+            # behind the whole local cross-section of the arm, so that it can move sideways within it
+            out[i, j] = max(best, local) if best != np.inf else np.inf
+
+
+def _trim(seen_idx: np.ndarray, seen: np.ndarray, pts: np.ndarray, key: np.ndarray, dims: np.ndarray,
+          depth_m: np.ndarray, camera: Camera, settings: PerceptionSettings, arm_px: np.ndarray | None) -> np.ndarray:
+    """Sub-cell masks (S,) of the seen voxels (``seen_idx`` (S, 3) lattice indices, centres ``seen``):
+    trimmed where nothing hides any part of the voxel (rule 8, ``service.trim``), FULL_CELL elsewhere.
+    pts (M, 3) base frame, key (M,) their voxels; depth_m the frame's full-resolution depth."""
+    cells = np.full(len(seen_idx), trim.FULL_CELL, np.uint32)
+    flat = (seen_idx[:, 0] * dims[1] + seen_idx[:, 1]) * dims[2] + seen_idx[:, 2]
+    cand = np.nonzero(trim.seen_whole(seen, settings.voxel_size, depth_m, camera.k, camera.pose, settings.min_range,
+                                      settings.max_range, settings.depth_noise_coeff, settings.trim, arm_px))[0]
+    if len(cand) == 0:
+        return cells
+    order = np.argsort(flat)
+    pos = np.minimum(np.searchsorted(flat[order], key), len(flat) - 1)
+    hit = flat[order][pos] == key  # readings in seen voxels (the others fell under min_points)
+    rot, eye = camera.pose[:3, :3], camera.pose[:3, 3]
+    cam = (pts[hit] - eye) @ rot
+    lo = np.asarray(settings.workspace[0], float)
+    cells[cand] = trim.trim_cells(cam, order[pos[hit]], seen_idx, cand, camera.pose, float(camera.k[0, 0]), lo,
+                                  settings.voxel_size, settings.depth_noise_coeff, settings.trim)
+    return cells
 
 
 def _radius_filter(bodies, pts, z, key, lo, dims, camera, settings) -> tuple[np.ndarray, int]:
@@ -812,7 +867,8 @@ def _radius_filter(bodies, pts, z, key, lo, dims, camera, settings) -> tuple[np.
 def _shadow(surface: np.ndarray, robot_hidden: np.ndarray | None, lo: np.ndarray, vs: float, eye: np.ndarray,
             settings: PerceptionSettings) -> np.ndarray:
     """Voxels behind each surface voxel (seen from ``eye``) up to its cluster's shadow depth, joined with
-    ``robot_hidden`` (a grid of the voxels hidden by the robot itself, or None), gaps closed."""
+    ``robot_hidden`` (a grid of the voxels hidden by the robot itself, or None), gaps closed; surface voxels
+    that lie in such a shadow are included (they are partly hidden)."""
     out = robot_hidden.copy() if robot_hidden is not None else np.zeros_like(surface)
     dims = np.asarray(surface.shape)
     occ_idx = np.argwhere(surface)
@@ -844,7 +900,7 @@ def _shadow(surface: np.ndarray, robot_hidden: np.ndarray | None, lo: np.ndarray
     count = (p[2:, 1:-1, 1:-1] + p[:-2, 1:-1, 1:-1] + p[1:-1, 2:, 1:-1] + p[1:-1, :-2, 1:-1]
              + p[1:-1, 1:-1, 2:] + p[1:-1, 1:-1, :-2])
     out[b0[0] : b1[0], b0[1] : b1[1], b0[2] : b1[2]] |= (count >= 4) & ~sub
-    return out & ~surface
+    return out
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

@@ -14,6 +14,8 @@ import fcl
 import numpy as np
 import trimesh
 
+from ._prepass import FULL_CELL
+
 
 class SceneError(ValueError):
     """An obstacle is malformed (non-positive size, NaN pose, empty mesh...)."""
@@ -191,12 +193,19 @@ class MeshObstacle:
 
 @dataclass(frozen=True)
 class VoxelOccupancy:
-    """Occupied voxel centres (N, 3) in the base frame, cubes of edge ``voxel_size`` metres."""
+    """Occupied voxel centres (N, 3) in the base frame, cubes of edge ``voxel_size`` metres.
+
+    ``cells`` (N,) uint32, optional: which of each voxel's 3 x 3 x 3 sub-cells (edge voxel_size / 3) are
+    occupied, bit (a * 3 + b) * 3 + c for sub-cell (a, b, c) along x, y, z; FULL_CELL (all 27 bits, the
+    default) is the whole cube. Perception trims seen surface voxels this way (the part in front of the
+    surface, which the camera saw to be free).
+    """
 
     centers: np.ndarray = field(repr=False)
     voxel_size: float
     name: str = "occupancy"
     color: tuple[int, int, int] = (200, 60, 60)
+    cells: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         c = np.asarray(self.centers, np.float64).reshape(-1, 3)
@@ -204,14 +213,38 @@ class VoxelOccupancy:
             raise SceneError("voxel centres must be finite")
         _positive("voxel size", self.voxel_size)
         object.__setattr__(self, "centers", c)
+        if self.cells is not None:
+            cells = np.asarray(self.cells)
+            if cells.shape != (len(c),) or np.any(cells <= 0) or np.any(cells > FULL_CELL):
+                raise SceneError("cells must be (N,) non-empty sub-cell masks of at most 27 bits")
+            cells = cells.astype(np.uint32)
+            object.__setattr__(self, "cells", None if np.all(cells == FULL_CELL) else cells)
 
     def __len__(self) -> int:
         return len(self.centers)
 
+    def sub_boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """The occupied sub-cells of the trimmed voxels as boxes: (centres (B, 3), sizes (B, 3))."""
+        if self.cells is None:
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        part = np.nonzero(self.cells != FULL_CELL)[0]
+        bits = (self.cells[part, None] >> np.arange(27, dtype=np.uint32)) & 1
+        which, bit = np.nonzero(bits)
+        abc = np.stack([bit // 9, (bit // 3) % 3, bit % 3], axis=1)
+        s = self.voxel_size / 3.0
+        centres = self.centers[part[which]] + (abc - 1) * s
+        return centres, np.full((len(centres), 3), s)
+
     def column_boxes(self) -> tuple[np.ndarray, np.ndarray]:
-        """The voxels as boxes merging vertical runs: (centres (B, 3), sizes (B, 3)); same union of space."""
+        """The voxels as boxes merging vertical runs of whole voxels, and a box per occupied sub-cell of a
+        trimmed voxel: (centres (B, 3), sizes (B, 3)); same union of space."""
         if len(self.centers) == 0:
             return np.zeros((0, 3)), np.zeros((0, 3))
+        if self.cells is not None:
+            whole = self.cells == FULL_CELL
+            cw, sw = VoxelOccupancy(self.centers[whole], self.voxel_size).column_boxes()
+            cp, sp = self.sub_boxes()
+            return np.concatenate([cw, cp]), np.concatenate([sw, sp])
         v = self.voxel_size
         lo = self.centers.min(0)
         idx = np.rint((self.centers - lo) / v).astype(np.int64)
@@ -231,6 +264,12 @@ class VoxelOccupancy:
     def mesh(self) -> trimesh.Trimesh:
         if len(self.centers) == 0:
             return trimesh.Trimesh()
+        if self.cells is not None:
+            centres, sizes = self.column_boxes()
+            box = trimesh.creation.box(extents=[1.0, 1.0, 1.0])
+            verts = (box.vertices[None] * sizes[:, None] + centres[:, None]).reshape(-1, 3)
+            faces = (box.faces[None] + (np.arange(len(centres)) * len(box.vertices))[:, None, None]).reshape(-1, 3)
+            return trimesh.Trimesh(verts, faces, process=False)
         box = trimesh.creation.box(extents=[self.voxel_size] * 3)
         n = len(self.centers)
         verts = (box.vertices[None] + self.centers[:, None]).reshape(-1, 3)

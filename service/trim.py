@@ -1,0 +1,189 @@
+"""Trim a seen surface voxel to the part at or behind its surface: the part in front was seen to be free.
+
+A 3 cm voxel with a reading in it makes the whole cube an obstacle, up to 3 cm in front of the surface
+that was measured (the lattice does not follow the surface). A gripper 1-3 cm above a table, or an elbow
+2 cm from a person, then touches a voxel and the start or goal is refused although it is free. Here each
+seen surface voxel whose space was seen from the camera (not hidden behind anything, not partly out of
+view: the caller decides) gets a plane fitted to its readings (depth against normalised image
+coordinates, least squares), and only those of its 3 x 3 x 3 sub-cells that lie wholly in front of the
+plane by more than ``pad`` are released:
+
+    pad = base + sigmas * rms / sqrt(n) * extrapolation
+
+(rms: the fit's residual; rms / sqrt(n) its standard error, times a factor for the plane's use beyond the
+readings' centroid). The readings' own noise (sigma(z) = coeff z^2, ~0.9 cm at 2 m) averages out over the
+~10-100 readings of a voxel; a voxel is trimmed only when it is planar at that noise (rms <= rms_factor *
+sigma(z) + rms_slack) with at least ``min_points`` readings spread over a patch of the image, so edges,
+corners, thin things and noise the model does not expect keep the whole cube. What is released lies on
+camera rays in front of the measured surface: observed free space (as everywhere in perception, a pixel
+without a reading is not evidence of anything, and its voxel is kept whole if nothing was measured there).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from ._prepass import FULL_CELL
+
+_ABC = np.stack(np.meshgrid(np.arange(3), np.arange(3), np.arange(3), indexing="ij"), -1).reshape(27, 3)
+_CORNERS = np.stack(np.meshgrid(np.arange(4), np.arange(4), np.arange(4), indexing="ij"), -1).reshape(64, 3)
+# corner lattice index (i * 4 + j) * 4 + k of each sub-cell's 8 corners: (27, 8)
+_SUB_CORNERS = np.array([[((a + i) * 4 + (b + j)) * 4 + (c + k) for i in (0, 1) for j in (0, 1) for k in (0, 1)]
+                         for a, b, c in _ABC])
+
+
+@dataclass(frozen=True)
+class TrimSettings:
+    """When and how much a seen surface voxel is trimmed (metres)."""
+
+    enabled: bool = False  # measured, not yet the default: benchmarks/RESULTS.md "Trimming seen voxels"
+    base: float = 0.006  # calibration and the robot model's own error
+    sigmas: float = 3.0
+    extrapolation: float = 1.3  # the plane is used within the middle third of the patch it was fitted to
+    min_points: int = 20
+    rms_factor: float = 1.25
+    rms_slack: float = 0.001
+    min_spread_px: float = 2.0  # readings must cover a patch of at least this many pixels each way
+    # A voxel is trimmed only if every pixel it projects onto has a reading no nearer than its front corner
+    # less occluder_sigmas * sigma(z) + occluder_base: nothing (robot, obstacle, a hole) hides part of it.
+    occluder_sigmas: float = 3.0
+    occluder_base: float = 0.005
+
+
+def seen_whole(centres: np.ndarray, voxel_size: float, depth_m: np.ndarray, k: np.ndarray, pose: np.ndarray,
+               min_range: float, max_range: float, noise_coeff: float, settings: TrimSettings = TrimSettings(),
+               arm: np.ndarray | None = None) -> np.ndarray:
+    """(K,) bool: voxels (centres (K, 3), base frame) wholly in view whose every pixel has a reading at or
+    behind the voxel's nearest corner (within noise): nothing in front of them hides any part of them, and
+    no pixel of them lacks a reading. depth_m: (H, W) metres (NaN or 0: none). ``arm`` (H, W) bool, optional:
+    pixels where the planned arm hides what is behind it; they do not count as hiding (what is seen around
+    the arm continues behind it, as perception's rule 6 assumes; the carve takes the arm's own volume)."""
+    out = np.zeros(len(centres), np.bool_)
+    if len(centres):
+        skip = np.zeros((1, 1), np.bool_) if arm is None else np.ascontiguousarray(arm, np.bool_)
+        _seen_whole(np.ascontiguousarray(centres, np.float64), float(voxel_size),
+                    np.ascontiguousarray(depth_m, np.float32), np.ascontiguousarray(k, np.float64),
+                    np.ascontiguousarray(pose, np.float64), float(min_range), float(max_range), float(noise_coeff),
+                    float(settings.occluder_sigmas), float(settings.occluder_base), skip, arm is not None, out)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _seen_whole(centres, vs, depth, k, pose, z_min, z_max, coeff, sigmas, base, skip, use_skip, out):
+    h, w = depth.shape
+    for i in range(centres.shape[0]):
+        u0, v0, u1, v1 = np.inf, np.inf, -np.inf, -np.inf
+        znear, zfar = np.inf, -np.inf
+        for c in range(8):
+            p0 = centres[i, 0] + (((c >> 2) & 1) - 0.5) * vs - pose[0, 3]
+            p1 = centres[i, 1] + (((c >> 1) & 1) - 0.5) * vs - pose[1, 3]
+            p2 = centres[i, 2] + ((c & 1) - 0.5) * vs - pose[2, 3]
+            x = pose[0, 0] * p0 + pose[1, 0] * p1 + pose[2, 0] * p2
+            y = pose[0, 1] * p0 + pose[1, 1] * p1 + pose[2, 1] * p2
+            z = pose[0, 2] * p0 + pose[1, 2] * p1 + pose[2, 2] * p2
+            if z <= 1e-6:
+                znear = -1.0
+                break
+            u = k[0, 0] * x / z + k[0, 2]
+            v = k[1, 1] * y / z + k[1, 2]
+            u0, u1, v0, v1 = min(u0, u), max(u1, u), min(v0, v), max(v1, v)
+            znear, zfar = min(znear, z), max(zfar, z)
+        if znear < z_min or zfar > z_max:
+            continue
+        # pixel centres (j + 0.5, i + 0.5) inside the projected box; the box must lie within the image
+        j0, j1 = int(np.floor(u0 - 0.5)), int(np.ceil(u1 - 0.5))
+        r0, r1 = int(np.floor(v0 - 0.5)), int(np.ceil(v1 - 0.5))
+        if j0 < 0 or r0 < 0 or j1 >= w or r1 >= h:
+            continue
+        limit = znear - sigmas * coeff * znear * znear - base
+        ok = True
+        for r in range(r0, r1 + 1):
+            for j in range(j0, j1 + 1):
+                if use_skip and skip[r, j]:
+                    continue
+                d = depth[r, j]
+                if not (d > limit):  # NaN (no reading) fails too
+                    ok = False
+                    break
+            if not ok:
+                break
+        out[i] = ok
+
+
+def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray, cand: np.ndarray,
+               camera_pose: np.ndarray, fx: float, lo: np.ndarray, voxel_size: float, noise_coeff: float,
+               settings: TrimSettings = TrimSettings()) -> np.ndarray:
+    """Sub-cell masks (K,) uint32 of K candidate voxels (FULL_CELL: kept whole).
+
+    points_cam: (M, 3) readings in the camera's optical frame (z = depth); voxel_of: (M,) index into
+    ``lattice`` (S, 3), the lattice indices of the seen voxels (origin lo, edge voxel_size); cand: (K,)
+    indices into ``lattice`` of the voxels to trim. A candidate's plane is fitted to the readings of its
+    3 x 3 x 3 neighbourhood of seen voxels (a voxel alone holds 2-20 readings at 3-4 m, where sigma(z) is
+    2-3 cm: too few to average the noise out). camera_pose: (4, 4) optical frame -> base frame; fx:
+    focal length in pixels (for the spread test).
+    """
+    k = len(cand)
+    cells = np.full(k, FULL_CELL, np.uint32)
+    if k == 0 or len(points_cam) == 0 or not settings.enabled:
+        return cells
+    s_count = len(lattice)
+    z = points_cam[:, 2]
+    x, y = points_cam[:, 0] / z, points_cam[:, 1] / z
+    # raw moments per seen voxel, about a common origin (the readings' mean) for precision
+    ox, oy, oz = x.mean(), y.mean(), z.mean()
+    x, y, z = x - ox, y - oy, z - oz
+    w = (np.ones_like(x), x, y, z, x * x, x * y, y * y, x * z, y * z, z * z)
+    per = np.stack([np.bincount(voxel_of, wi, minlength=s_count) for wi in w], axis=1)  # (S, 10)
+    dims = lattice.max(0) + 3
+    flat = ((lattice[:, 0] + 1) * dims[1] + lattice[:, 1] + 1) * dims[2] + lattice[:, 2] + 1
+    order = np.argsort(flat)
+    keys = flat[order]
+    off = ((_ABC[:, 0] - 1) * dims[1] + _ABC[:, 1] - 1) * dims[2] + _ABC[:, 2] - 1  # (27,)
+    want = flat[cand][:, None] + off[None]  # (K, 27)
+    pos = np.minimum(np.searchsorted(keys, want), len(keys) - 1)
+    found = keys[pos] == want
+    agg = np.where(found[..., None], per[order[pos]], 0.0).sum(axis=1)  # (K, 10)
+    n, sx, sy, sz, sxx, sxy, syy, sxz, syz, szz = agg.T
+    safe = np.maximum(n, 1.0)
+    mx, my, mz = sx / safe, sy / safe, sz / safe
+    cxx, cxy, cyy = sxx - sx * mx, sxy - sx * my, syy - sy * my
+    cxz, cyz, czz = sxz - sx * mz, syz - sy * mz, szz - sz * mz
+    det = cxx * cyy - cxy * cxy
+    # the readings must span a patch, not a line: both principal spreads of (xn, yn) above min_spread_px pixels
+    spread = (settings.min_spread_px / fx) ** 2
+    ok = (n >= settings.min_points) & (det > (spread * safe) ** 2)
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    b = (cyy * cxz - cxy * cyz) * inv
+    c = (cxx * cyz - cxy * cxz) * inv
+    rms = np.sqrt(np.maximum(czz - b * cxz - c * cyz, 0.0) / safe)
+    depth = mz + oz
+    sigma = noise_coeff * depth * depth
+    ok &= rms <= settings.rms_factor * sigma + settings.rms_slack
+    idx = np.nonzero(ok)[0]
+    if len(idx) == 0:
+        return cells
+    # what the noise model does not explain is taken as the surface's own departure from the plane
+    unexplained = np.sqrt(np.maximum(rms[idx] ** 2 - sigma[idx] ** 2, 0.0))
+    pad = (settings.base + settings.sigmas * rms[idx] / np.sqrt(n[idx]) * settings.extrapolation
+           + settings.sigmas * unexplained)
+    centres = lo + (lattice[cand[idx]] + 0.5) * voxel_size
+    mx, my, mz = mx[idx] + ox, my[idx] + oy, mz[idx] + oz
+    b, c = b[idx], c[idx]
+    # the 4 x 4 x 4 corners of the 27 sub-cells, in the camera frame
+    s = voxel_size / 3.0
+    corners = centres[:, None, :] - 1.5 * s + _CORNERS[None] * s  # (J, 64, 3) base frame
+    rot, eye = camera_pose[:3, :3], camera_pose[:3, 3]
+    cam = (corners - eye) @ rot  # base -> optical frame (rows times R = R^T applied)
+    cz = cam[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        plane = mz[:, None] + b[:, None] * (cam[..., 0] / cz - mx[:, None]) + c[:, None] * (cam[..., 1] / cz - my[:, None])
+    front = (cz > 0) & (cz < plane - pad[:, None])  # (J, 64): the corner lies in front of the surface by pad
+    free = front[:, _SUB_CORNERS].all(axis=2)  # (J, 27): the whole sub-cell does
+    bits = np.uint32(1) << np.arange(27, dtype=np.uint32)
+    mask = np.where(free, np.uint32(0), bits[None]).sum(axis=1, dtype=np.uint64).astype(np.uint32)
+    # a voxel whose every sub-cell is in front of its own readings cannot happen; keep it whole if it does
+    cells[idx] = np.where(mask == 0, FULL_CELL, mask)
+    return cells
