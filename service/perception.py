@@ -45,12 +45,21 @@ Steps (numpy and two numba kernels, one frame):
      where the planned arm is in front of them);
    * behind the planned (right) arm, "extend" (the default) assumes what is
      seen beside it continues behind it: at each pixel where the arm is the
-     nearest robot surface, the nearest obstacle reading farther than the arm
-     there, within ``robot_shadow_reach`` (at the arm's depth) of that pixel,
-     is taken as a surface behind the arm at that depth, with its shadow. A
+     nearest robot surface, the nearest obstacle reading farther than the
+     arm's *back* there, within ``robot_shadow_reach`` (at the arm's depth)
+     of that pixel, is taken as a surface behind the arm, with its shadow. A
      person or box partly hidden by the arm is thus occupied where the arm
      hides it. An object hidden *entirely* behind the arm, with nothing of it
-     in view nearby, is not seen (the limit of this rule);
+     in view nearby, is not seen (the limit of this rule). The arm's back is
+     its farthest rendered surface there, capped at ``arm_thickness`` behind
+     its front (the far surface may be another link) and at a static body's
+     front. A reading nearer than the back would, continued at its depth,
+     lie inside the arm, where nothing can be: it is beside the arm, not
+     behind it, and is not continued. The continued surface also lies no
+     nearer than the deepest back within ``robot_shadow_slab`` of the pixel,
+     so the arm can move sideways a little: continuing a person
+     who stands beside the arm at its depth walled the arm in (2-37% of
+     0.1 rad moves from the start were free; measured in RESULTS.md);
    * ``robot_shadow="all"`` applies the plain rule behind the arm too (from
      its nearest surface at every silhouette pixel): that also covers objects
      hidden entirely behind it, but the arm then hides its own way out: every
@@ -83,7 +92,13 @@ Steps (numpy and two numba kernels, one frame):
      the sampling and lookup errors (~5.6 cm) of a body are released, so the
      arm is not walled in by space it hides itself.
    ``carve_state`` applies the same two rules at the caller's goal. Seen
-   surface voxels are never carved. (The radius fallback keeps its own rule:
+   surface voxels are never carved.
+8. trim (``trim``; ``service.trim``): a seen surface voxel
+   keeps only the 1 cm sub-cells at or behind a plane fitted to the readings
+   of its 3 x 3 x 3 neighbourhood (planar at the expected noise, or kept
+   whole), and only sub-cells that every camera ray through them was seen
+   to pass are released. A gripper 2 cm above a seen table then no longer
+   touches the table's voxels. (The radius fallback keeps its own rule:
    hidden voxels within its 3-D noise margin of the robot are released.)
 
 The cost of rule 6 (voxels it adds, states it refuses, its time) is measured by
@@ -155,6 +170,8 @@ class PerceptionSettings:
     # the bodies that stay put only), "off".
     robot_shadow: str = "extend"
     robot_shadow_reach: float = 0.15
+    arm_thickness: float = 0.15  # the most a ray can travel through one arm link (the arm's back, rule 6)
+    robot_shadow_slab: float = 0.03  # an obstacle continued behind the arm lies behind its back within this
     shadow_depth: float = 0.32
     tall_cluster_height: float = 1.0
     tall_shadow_depth: float = 0.42
@@ -193,6 +210,10 @@ class PerceptionSettings:
             raise ValueError("image_filter_scale must be an integer within [1, 8]")
         if not (0.0 < self.robot_shadow_reach <= 1.0):
             raise ValueError("robot_shadow_reach must be within (0, 1] m")
+        if not (0.0 <= self.robot_shadow_slab <= self.robot_shadow_reach):
+            raise ValueError("robot_shadow_slab must be within [0, robot_shadow_reach] m")
+        if not (0.0 < self.arm_thickness <= 1.0):
+            raise ValueError("arm_thickness must be within (0, 1] m")
         if not (0.0 <= self.image_filter_mesh_cell <= 0.02):
             raise ValueError("image_filter_mesh_cell must be within [0, 0.02] m")
 
@@ -778,22 +799,26 @@ def _robot_shadow_starts(img, is_robot, own, zsurf, obstacle_z, rays, eye, camer
             sc = settings.image_filter_scale
             zfar = img.far[np.ix_(np.arange(0, camera.height, stride) // sc,
                                   np.arange(0, camera.width, stride) // sc)].reshape(-1)
-            # The arm's back there: the farthest robot surface, or a static body's front behind the arm.
-            back = np.maximum(np.minimum(zfar, zs), zsurf)
+            # The arm's back there: the farthest robot surface, but no deeper than a static body's front behind
+            # the arm, nor than one link's thickness behind its front (the far surface may be another link
+            # deeper along the ray, with free space between them).
+            back = np.maximum(np.minimum(np.minimum(zfar, zs), zsurf + settings.arm_thickness), zsurf)
             behind = np.full(len(zsurf), np.inf)
             _nearest_behind(obstacle_z.reshape(rows, cols), np.where(arm, back, np.inf).astype(np.float64).reshape(
-                rows, cols), settings.robot_shadow_reach * camera.k[0, 0] / stride, behind.reshape(rows, cols))
+                rows, cols), settings.robot_shadow_reach * camera.k[0, 0] / stride,
+                settings.robot_shadow_slab * camera.k[0, 0] / stride, behind.reshape(rows, cols))
             a = np.flatnonzero(np.isfinite(behind))
             starts.append(rays[a] * behind[a, None] + eye)
     return fixed, np.concatenate(starts)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _nearest_behind(obstacle_z, arm_z, reach_px_m, out):
+def _nearest_behind(obstacle_z, arm_z, reach_px_m, slab_px_m, out):
     """For each pixel with a finite arm depth (the arm's back there): the nearest obstacle depth farther than
-    the arm's back within a window of reach_px_m / arm depth pixels (robot_shadow_reach at the arm's depth)
-    -> out (inf = none). A reading nearer than the back would, continued to this pixel at its depth, lie
-    inside the arm, where nothing can be: it is beside the arm, not behind it."""
+    the arm's back within a window of reach_px_m / arm depth pixels (robot_shadow_reach at the arm's depth),
+    and no nearer than the deepest arm back within slab_px_m / arm depth pixels -> out (inf = none). A
+    reading nearer than the back would, continued to this pixel at its depth, lie inside the arm, where
+    nothing can be: it is beside the arm, not behind it."""
     rows, cols = arm_z.shape
     for i in range(rows):
         for j in range(cols):
@@ -801,6 +826,7 @@ def _nearest_behind(obstacle_z, arm_z, reach_px_m, out):
             if za == np.inf:
                 continue
             r = int(np.ceil(reach_px_m / za))
+            rs = int(np.ceil(slab_px_m / za))
             best = np.inf
             local = za
             for ii in range(max(i - r, 0), min(i + r + 1, rows)):
@@ -808,32 +834,30 @@ def _nearest_behind(obstacle_z, arm_z, reach_px_m, out):
                     zo = obstacle_z[ii, jj]
                     if za < zo < best:
                         best = zo
-                    zb = arm_z[ii, jj]
-                    if zb != np.inf and zb > local:
-                        local = zb
-            # behind the whole local cross-section of the arm, so that it can move sideways within it
+                    if abs(ii - i) <= rs and abs(jj - j) <= rs:
+                        zb = arm_z[ii, jj]
+                        if zb != np.inf and zb > local:
+                            local = zb
+            # behind the arm's local cross-section (its deepest back within the slab window), so that it can
+            # move sideways by about its own radius
             out[i, j] = max(best, local) if best != np.inf else np.inf
 
 
 def _trim(seen_idx: np.ndarray, seen: np.ndarray, pts: np.ndarray, key: np.ndarray, dims: np.ndarray,
           depth_m: np.ndarray, camera: Camera, settings: PerceptionSettings, arm_px: np.ndarray | None) -> np.ndarray:
-    """Sub-cell masks (S,) of the seen voxels (``seen_idx`` (S, 3) lattice indices, centres ``seen``):
-    trimmed where nothing hides any part of the voxel (rule 8, ``service.trim``), FULL_CELL elsewhere.
-    pts (M, 3) base frame, key (M,) their voxels; depth_m the frame's full-resolution depth."""
-    cells = np.full(len(seen_idx), trim.FULL_CELL, np.uint32)
+    """Sub-cell masks (S,) of the seen voxels (``seen_idx`` (S, 3) lattice indices, centres ``seen``; rule 8,
+    ``service.trim``). pts (M, 3) base frame, key (M,) their voxels; depth_m the frame's full-resolution depth;
+    arm_px (H, W) where the planned arm hides what is behind it (None: nowhere counts so)."""
     flat = (seen_idx[:, 0] * dims[1] + seen_idx[:, 1]) * dims[2] + seen_idx[:, 2]
-    cand = np.nonzero(trim.seen_whole(seen, settings.voxel_size, depth_m, camera.k, camera.pose, settings.min_range,
-                                      settings.max_range, settings.depth_noise_coeff, settings.trim, arm_px))[0]
-    if len(cand) == 0:
-        return cells
     order = np.argsort(flat)
     pos = np.minimum(np.searchsorted(flat[order], key), len(flat) - 1)
     hit = flat[order][pos] == key  # readings in seen voxels (the others fell under min_points)
     rot, eye = camera.pose[:3, :3], camera.pose[:3, 3]
     cam = (pts[hit] - eye) @ rot
     lo = np.asarray(settings.workspace[0], float)
-    cells[cand] = trim.trim_cells(cam, order[pos[hit]], seen_idx, cand, camera.pose, float(camera.k[0, 0]), lo,
-                                  settings.voxel_size, settings.depth_noise_coeff, settings.trim)
+    cells = trim.trim_cells(cam, order[pos[hit]], seen_idx, np.arange(len(seen_idx)), camera.pose, camera.k, lo,
+                            settings.voxel_size, settings.depth_noise_coeff, depth_m,
+                            (settings.min_range, settings.max_range), settings.trim, arm_px)
     return cells
 
 

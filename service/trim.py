@@ -39,7 +39,7 @@ _SUB_CORNERS = np.array([[((a + i) * 4 + (b + j)) * 4 + (c + k) for i in (0, 1) 
 class TrimSettings:
     """When and how much a seen surface voxel is trimmed (metres)."""
 
-    enabled: bool = False  # measured, not yet the default: benchmarks/RESULTS.md "Trimming seen voxels"
+    enabled: bool = True
     base: float = 0.006  # calibration and the robot model's own error
     sigmas: float = 3.0
     extrapolation: float = 1.3  # the plane is used within the middle third of the patch it was fitted to
@@ -47,40 +47,41 @@ class TrimSettings:
     rms_factor: float = 1.25
     rms_slack: float = 0.001
     min_spread_px: float = 2.0  # readings must cover a patch of at least this many pixels each way
-    # A voxel is trimmed only if every pixel it projects onto has a reading no nearer than its front corner
+    # A sub-cell is released only if every pixel it projects onto has a reading no nearer than its far corner
     # less occluder_sigmas * sigma(z) + occluder_base: nothing (robot, obstacle, a hole) hides part of it.
     occluder_sigmas: float = 3.0
     occluder_base: float = 0.005
 
 
-def seen_whole(centres: np.ndarray, voxel_size: float, depth_m: np.ndarray, k: np.ndarray, pose: np.ndarray,
-               min_range: float, max_range: float, noise_coeff: float, settings: TrimSettings = TrimSettings(),
-               arm: np.ndarray | None = None) -> np.ndarray:
-    """(K,) bool: voxels (centres (K, 3), base frame) wholly in view whose every pixel has a reading at or
-    behind the voxel's nearest corner (within noise): nothing in front of them hides any part of them, and
-    no pixel of them lacks a reading. depth_m: (H, W) metres (NaN or 0: none). ``arm`` (H, W) bool, optional:
-    pixels where the planned arm hides what is behind it; they do not count as hiding (what is seen around
-    the arm continues behind it, as perception's rule 6 assumes; the carve takes the arm's own volume)."""
-    out = np.zeros(len(centres), np.bool_)
-    if len(centres):
+def observed_free(lows: np.ndarray, size: float, depth_m: np.ndarray, k: np.ndarray, pose: np.ndarray,
+                  min_range: float, max_range: float, noise_coeff: float, settings: TrimSettings = TrimSettings(),
+                  arm: np.ndarray | None = None) -> np.ndarray:
+    """(J,) bool: cubes (min corners ``lows`` (J, 3), base frame, edge ``size``) wholly in view that every camera
+    ray through them passes (within noise): each pixel they project onto has a reading no nearer than the cube's
+    far corner less occluder_sigmas * sigma(z) + occluder_base. Nothing hides them, nothing was measured in
+    them, and no pixel of them lacks a reading. depth_m: (H, W) metres (NaN or 0: none). ``arm`` (H, W) bool,
+    optional: pixels where the planned arm hides what is behind it; they do not count (what is seen around the
+    arm continues behind it, as perception's rule 6 assumes; the carve takes the arm's own volume)."""
+    out = np.zeros(len(lows), np.bool_)
+    if len(lows):
         skip = np.zeros((1, 1), np.bool_) if arm is None else np.ascontiguousarray(arm, np.bool_)
-        _seen_whole(np.ascontiguousarray(centres, np.float64), float(voxel_size),
-                    np.ascontiguousarray(depth_m, np.float32), np.ascontiguousarray(k, np.float64),
-                    np.ascontiguousarray(pose, np.float64), float(min_range), float(max_range), float(noise_coeff),
-                    float(settings.occluder_sigmas), float(settings.occluder_base), skip, arm is not None, out)
+        _observed_free(np.ascontiguousarray(lows, np.float64), float(size), np.ascontiguousarray(depth_m, np.float32),
+                       np.ascontiguousarray(k, np.float64), np.ascontiguousarray(pose, np.float64), float(min_range),
+                       float(max_range), float(noise_coeff), float(settings.occluder_sigmas),
+                       float(settings.occluder_base), skip, arm is not None, out)
     return out
 
 
 @njit(cache=True, nogil=True)
-def _seen_whole(centres, vs, depth, k, pose, z_min, z_max, coeff, sigmas, base, skip, use_skip, out):
+def _observed_free(lows, size, depth, k, pose, z_min, z_max, coeff, sigmas, base, skip, use_skip, out):
     h, w = depth.shape
-    for i in range(centres.shape[0]):
+    for i in range(lows.shape[0]):
         u0, v0, u1, v1 = np.inf, np.inf, -np.inf, -np.inf
         znear, zfar = np.inf, -np.inf
         for c in range(8):
-            p0 = centres[i, 0] + (((c >> 2) & 1) - 0.5) * vs - pose[0, 3]
-            p1 = centres[i, 1] + (((c >> 1) & 1) - 0.5) * vs - pose[1, 3]
-            p2 = centres[i, 2] + ((c & 1) - 0.5) * vs - pose[2, 3]
+            p0 = lows[i, 0] + ((c >> 2) & 1) * size - pose[0, 3]
+            p1 = lows[i, 1] + ((c >> 1) & 1) * size - pose[1, 3]
+            p2 = lows[i, 2] + (c & 1) * size - pose[2, 3]
             x = pose[0, 0] * p0 + pose[1, 0] * p1 + pose[2, 0] * p2
             y = pose[0, 1] * p0 + pose[1, 1] * p1 + pose[2, 1] * p2
             z = pose[0, 2] * p0 + pose[1, 2] * p1 + pose[2, 2] * p2
@@ -93,12 +94,12 @@ def _seen_whole(centres, vs, depth, k, pose, z_min, z_max, coeff, sigmas, base, 
             znear, zfar = min(znear, z), max(zfar, z)
         if znear < z_min or zfar > z_max:
             continue
-        # pixel centres (j + 0.5, i + 0.5) inside the projected box; the box must lie within the image
+        # pixel centres (j + 0.5, r + 0.5) inside the projected box; the box must lie within the image
         j0, j1 = int(np.floor(u0 - 0.5)), int(np.ceil(u1 - 0.5))
         r0, r1 = int(np.floor(v0 - 0.5)), int(np.ceil(v1 - 0.5))
         if j0 < 0 or r0 < 0 or j1 >= w or r1 >= h:
             continue
-        limit = znear - sigmas * coeff * znear * znear - base
+        limit = zfar - sigmas * coeff * zfar * zfar - base
         ok = True
         for r in range(r0, r1 + 1):
             for j in range(j0, j1 + 1):
@@ -114,17 +115,20 @@ def _seen_whole(centres, vs, depth, k, pose, z_min, z_max, coeff, sigmas, base, 
 
 
 def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray, cand: np.ndarray,
-               camera_pose: np.ndarray, fx: float, lo: np.ndarray, voxel_size: float, noise_coeff: float,
-               settings: TrimSettings = TrimSettings()) -> np.ndarray:
+               camera_pose: np.ndarray, k_matrix: np.ndarray, lo: np.ndarray, voxel_size: float, noise_coeff: float,
+               depth_m: np.ndarray, ranges: tuple[float, float], settings: TrimSettings = TrimSettings(),
+               arm: np.ndarray | None = None) -> np.ndarray:
     """Sub-cell masks (K,) uint32 of K candidate voxels (FULL_CELL: kept whole).
 
     points_cam: (M, 3) readings in the camera's optical frame (z = depth); voxel_of: (M,) index into
     ``lattice`` (S, 3), the lattice indices of the seen voxels (origin lo, edge voxel_size); cand: (K,)
     indices into ``lattice`` of the voxels to trim. A candidate's plane is fitted to the readings of its
     3 x 3 x 3 neighbourhood of seen voxels (a voxel alone holds 2-20 readings at 3-4 m, where sigma(z) is
-    2-3 cm: too few to average the noise out). camera_pose: (4, 4) optical frame -> base frame; fx:
-    focal length in pixels (for the spread test).
+    2-3 cm: too few to average the noise out). camera_pose: (4, 4) optical frame -> base frame; k_matrix:
+    the intrinsics. A sub-cell in front of the plane is released only if ``observed_free`` says every ray
+    through it passes it (depth_m, ranges: (min, max) range; arm: as there).
     """
+    fx = float(k_matrix[0, 0])
     k = len(cand)
     cells = np.full(k, FULL_CELL, np.uint32)
     if k == 0 or len(points_cam) == 0 or not settings.enabled:
@@ -182,6 +186,11 @@ def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray
         plane = mz[:, None] + b[:, None] * (cam[..., 0] / cz - mx[:, None]) + c[:, None] * (cam[..., 1] / cz - my[:, None])
     front = (cz > 0) & (cz < plane - pad[:, None])  # (J, 64): the corner lies in front of the surface by pad
     free = front[:, _SUB_CORNERS].all(axis=2)  # (J, 27): the whole sub-cell does
+    jj, aa = np.nonzero(free)
+    if len(jj):  # and the camera saw through it: nothing hides it, nothing was measured in it
+        lows = centres[jj] - 1.5 * s + _ABC[aa] * s
+        free[jj, aa] = observed_free(lows, s, depth_m, k_matrix, camera_pose, ranges[0], ranges[1], noise_coeff,
+                                     settings, arm)
     bits = np.uint32(1) << np.arange(27, dtype=np.uint32)
     mask = np.where(free, np.uint32(0), bits[None]).sum(axis=1, dtype=np.uint64).astype(np.uint32)
     # a voxel whose every sub-cell is in front of its own readings cannot happen; keep it whole if it does

@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 
 from service._pairs import TOUCH
 from service.collision import CollisionChecker, CollisionInputError
-from service.scene import Box, Capsule, Cylinder, MeshObstacle, Scene, Sphere, VoxelOccupancy, translation
+from service.scene import FULL_CELL, Box, Capsule, Cylinder, MeshObstacle, Scene, Sphere, VoxelOccupancy, translation
 
 from .engine_helpers import direct_robot_hits, empty_checker, free_states, link_points, robot, sphere_centres
 
@@ -196,6 +196,28 @@ def _voxel_scene(rng):
     return Scene((VoxelOccupancy(centres, v),)), dist
 
 
+def _trimmed_voxel_scene(rng):
+    """The voxel scene with a random half of its voxels trimmed to random sub-cell masks (perception's
+    rule 8 leaves such voxels): the compiled sub-cell tests must agree with FCL on the sub-cell boxes."""
+    scene, _ = _voxel_scene(rng)
+    occ = scene.obstacles[0]
+    cells = np.full(len(occ), FULL_CELL, np.uint32)
+    part = rng.random(len(occ)) < 0.5
+    bits = rng.random((int(part.sum()), 27)) < 0.4
+    bits[:, 13] = True  # never empty
+    cells[part] = (bits * (np.uint32(1) << np.arange(27, dtype=np.uint32))).sum(axis=1).astype(np.uint32)
+    trimmed = VoxelOccupancy(occ.centers, occ.voxel_size, cells=cells)
+    s = occ.voxel_size / 3
+    sub_centres = np.concatenate([trimmed.sub_boxes()[0]] + [occ.centers[cells == FULL_CELL] + (np.array(abc) - 1) * s
+                                                            for abc in np.ndindex(3, 3, 3)])
+    tree = cKDTree(sub_centres)
+
+    def dist(p):
+        return tree.query(p)[0] - s * np.sqrt(3) / 2
+
+    return Scene((trimmed,)), dist
+
+
 def _floor_scene(rng):
     anchor = free_states(rng, 1)[0]
     box = Box((0.2, 0.2, 0.2), translation(link_points(anchor, 6).mean(0)))
@@ -207,7 +229,8 @@ def _floor_scene(rng):
     return Scene((box,), floor_z=floor), dist
 
 
-@pytest.mark.parametrize("make", [_primitive_scene, _voxel_scene, _floor_scene], ids=["primitives", "voxels", "floor"])
+@pytest.mark.parametrize("make", [_primitive_scene, _voxel_scene, _trimmed_voxel_scene, _floor_scene],
+                         ids=["primitives", "voxels", "trimmed-voxels", "floor"])
 def test_fast_path_equals_exact_fcl_near_obstacles(make):
     rng = np.random.default_rng(99)
     scene, dist = make(rng)

@@ -1,0 +1,103 @@
+"""service.trim (perception's rule 8) on rendered, noisy frames: a seen table top keeps every part of the
+true table occupied while the space just above it, which the camera saw to be free, is released; occluded
+voxels and voxels with pixels that have no reading are never trimmed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service import trim
+from service.camera import look_at, realsense_d435
+from service.perception import PerceptionSettings, perceive
+from service.scene import FULL_CELL, Box, VoxelOccupancy, translation
+from trainer.render import render_depth_only
+from trainer.worlds import World
+
+from .engine_helpers import robot
+
+FOLDED = np.array([0.0, -1.2, 0.0, 2.5, 0.0, -1.0, 0.0])  # the arm up and back, clear of the table
+TABLE = Box((0.6, 0.5, 0.04), translation((0.85, -0.45, -0.22)))  # top face at z = -0.20
+TOP_Z = -0.20
+# 1.3 m from the table, looking down at it from 45 degrees
+CAMERA = realsense_d435(640, 480, look_at(np.array([1.75, -0.45, 0.7]), np.array([0.85, -0.45, -0.2])))
+ON = PerceptionSettings(trim=trim.TrimSettings(enabled=True))
+OFF = PerceptionSettings(trim=trim.TrimSettings(enabled=False))
+
+
+def occupied(occ: VoxelOccupancy, points: np.ndarray) -> np.ndarray:
+    """(N,) True where a point lies in an occupied voxel, or for a trimmed voxel in an occupied sub-cell."""
+    v = occ.voxel_size
+    lo = occ.centers.min(0) - v / 2
+    key = lambda idx: (idx[:, 0] * 100_000 + idx[:, 1]) * 100_000 + idx[:, 2]  # noqa: E731
+    vox = np.floor((occ.centers - lo) / v).astype(np.int64)
+    cells = occ.cells if occ.cells is not None else np.full(len(occ), FULL_CELL, np.uint32)
+    table = dict(zip(key(vox).tolist(), cells.tolist()))
+    f = (points - lo) / v
+    idx = np.floor(f).astype(np.int64)
+    sub = np.minimum(np.floor((f - idx) * 3).astype(np.int64), 2)
+    bit = (sub[:, 0] * 3 + sub[:, 1]) * 3 + sub[:, 2]
+    got = np.array([table.get(k, 0) for k in key(idx).tolist()], np.int64)
+    return ((got >> bit) & 1) == 1
+
+
+@pytest.fixture(scope="module")
+def frames():
+    world = World(seed=0, obstacles=(TABLE,))
+    return [render_depth_only(world, robot(), FOLDED, CAMERA, np.random.default_rng(s), noise=True) for s in range(3)]
+
+
+def _top_points(offset: float, inset: float = 0.06, n: int = 40) -> np.ndarray:
+    """A grid of points ``offset`` above the table top, ``inset`` inside its edges."""
+    c, (sx, sy, _) = TABLE.pose[:3, 3], TABLE.size
+    xs = np.linspace(c[0] - sx / 2 + inset, c[0] + sx / 2 - inset, n)
+    ys = np.linspace(c[1] - sy / 2 + inset, c[1] + sy / 2 - inset, n)
+    x, y = np.meshgrid(xs, ys)
+    return np.stack([x.ravel(), y.ravel(), np.full(x.size, TOP_Z + offset)], axis=1)
+
+
+def test_trimmed_table_top_keeps_the_table_and_releases_the_space_above_it(frames):
+    top = _top_points(-0.002)  # just under the true top face: inside the table
+    above = _top_points(0.022)  # 2.2 cm above it: free, and seen to be free
+    for depth in frames:
+        whole = perceive(depth, CAMERA, robot(), FOLDED, OFF).occupancy
+        cut = perceive(depth, CAMERA, robot(), FOLDED, ON).occupancy
+        assert cut.cells is not None and (cut.cells != FULL_CELL).sum() > 50
+        assert occupied(whole, top).all()
+        assert occupied(cut, top).all(), "trimming released part of the true table"
+        before, after = occupied(whole, above).mean(), occupied(cut, above).mean()
+        print(f"2.2 cm above the top: occupied {before:.2f} whole, {after:.2f} trimmed")
+        assert before > 0.3 and after < 0.5 * before
+
+
+def test_a_sub_cell_hidden_or_without_readings_is_not_observed_free():
+    """observed_free: every pixel of the cube must have a reading no nearer than its far side (within noise)."""
+    cam = realsense_d435(320, 240, look_at(np.array([1.5, 0.0, 0.0]), np.array([0.0, 0.0, 0.0])))
+    cube = np.array([[-0.005, -0.005, -0.005]])  # 1 cm, 1.5 m straight ahead
+    depth = np.full((240, 320), 1.52, np.float32)  # a wall 1.5 cm behind the cube
+    args = (0.01, cam.k, cam.pose, 0.2, 5.5, 0.0022)
+    assert trim.observed_free(cube, args[0], depth, *args[1:])[0]
+    hidden = depth.copy()
+    hidden[120, 160] = 1.2  # one nearer reading in front of the cube
+    assert not trim.observed_free(cube, args[0], hidden, *args[1:])[0]
+    near = depth.copy()
+    near[120, 160] = 1.46  # 3.5 cm in front of the cube: more than the noise allows
+    assert not trim.observed_free(cube, args[0], near, *args[1:])[0]
+    hole = depth.copy()
+    hole[120, 159] = np.nan
+    assert not trim.observed_free(cube, args[0], hole, *args[1:])[0]
+    arm = np.zeros(depth.shape, bool)
+    arm[120, 160] = True  # the same nearer reading where the planned arm is: what it hides continues behind
+    assert trim.observed_free(cube, args[0], hidden, *args[1:], arm=arm)[0]
+
+
+def test_noise_the_model_does_not_expect_keeps_voxels_whole(frames):
+    """Readings three times noisier than sigma(z) fail the planarity test: (almost) nothing is trimmed (within
+    a metre of the camera, where sigma(z) is below a millimetre, the fixed 1 mm of slack still lets a few pass)."""
+    rng = np.random.default_rng(7)
+    z = frames[0]
+    noisy = z + (rng.normal(0, 1, z.shape) * 3 * 0.0022 * z * z).astype(np.float32)
+    normal = (perceive(z, CAMERA, robot(), FOLDED, ON).occupancy.cells != FULL_CELL).sum()
+    cut = perceive(noisy, CAMERA, robot(), FOLDED, ON).occupancy
+    trimmed = 0 if cut.cells is None else (cut.cells != FULL_CELL).sum()
+    assert normal > 100 and trimmed <= 0.05 * normal, (normal, trimmed)
