@@ -10,6 +10,7 @@
 End to end over HTTP, judged by the independent truth (not part of ``run``; they start their own local servers):
 
     e2e_safety   held-out hard problems: true success, claimed-but-colliding, false refusals
+    perception_truth  perception alone on the same problems: missed states, refusals, moves from the start
     table1       the paper's Table I on held-out hard problems (success with CIs, time, length, exemplars, peer, oracle)
 
 Reliability (not part of ``run``; they start their own local servers):
