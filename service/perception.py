@@ -812,35 +812,60 @@ def _robot_shadow_starts(img, is_robot, own, zsurf, obstacle_z, rays, eye, camer
     return fixed, np.concatenate(starts)
 
 
+_BLOCK = 8  # pixels per side of the blocks _nearest_behind skips whole
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def _nearest_behind(obstacle_z, arm_z, reach_px_m, slab_px_m, out):
     """For each pixel with a finite arm depth (the arm's back there): the nearest obstacle depth farther than
     the arm's back within a window of reach_px_m / arm depth pixels (robot_shadow_reach at the arm's depth),
     and no nearer than the deepest arm back within slab_px_m / arm depth pixels -> out (inf = none). A
     reading nearer than the back would, continued to this pixel at its depth, lie inside the arm, where
-    nothing can be: it is beside the arm, not behind it."""
+    nothing can be: it is beside the arm, not behind it. Exact; blocks of pixels whose readings all lie at
+    or before the arm, or beyond the best found so far, are skipped whole (most of a window is empty)."""
     rows, cols = arm_z.shape
+    b = _BLOCK
+    brows, bcols = -(-rows // b), -(-cols // b)
+    bmin = np.full((brows, bcols), np.inf)
+    bmax = np.full((brows, bcols), -np.inf)
+    for i in range(rows):
+        for j in range(cols):
+            zo = obstacle_z[i, j]
+            if zo != np.inf:
+                bi, bj = i // b, j // b
+                bmin[bi, bj] = min(bmin[bi, bj], zo)
+                bmax[bi, bj] = max(bmax[bi, bj], zo)
     for i in range(rows):
         for j in range(cols):
             za = arm_z[i, j]
             if za == np.inf:
                 continue
             r = int(np.ceil(reach_px_m / za))
-            rs = int(np.ceil(slab_px_m / za))
+            i0, i1 = max(i - r, 0), min(i + r + 1, rows)
+            j0, j1 = max(j - r, 0), min(j + r + 1, cols)
             best = np.inf
-            local = za
-            for ii in range(max(i - r, 0), min(i + r + 1, rows)):
-                for jj in range(max(j - r, 0), min(j + r + 1, cols)):
-                    zo = obstacle_z[ii, jj]
-                    if za < zo < best:
-                        best = zo
-                    if abs(ii - i) <= rs and abs(jj - j) <= rs:
-                        zb = arm_z[ii, jj]
-                        if zb != np.inf and zb > local:
-                            local = zb
+            for bi in range(i0 // b, (i1 - 1) // b + 1):
+                for bj in range(j0 // b, (j1 - 1) // b + 1):
+                    if bmax[bi, bj] <= za or bmin[bi, bj] >= best:
+                        continue
+                    for ii in range(max(bi * b, i0), min(bi * b + b, i1)):
+                        for jj in range(max(bj * b, j0), min(bj * b + b, j1)):
+                            zo = obstacle_z[ii, jj]
+                            if za < zo < best:
+                                best = zo
+            if best == np.inf:
+                out[i, j] = np.inf
+                continue
             # behind the arm's local cross-section (its deepest back within the slab window), so that it can
-            # move sideways by about its own radius
-            out[i, j] = max(best, local) if best != np.inf else np.inf
+            # move sideways a little
+            rs = int(np.ceil(slab_px_m / za))
+            local = za
+            for ii in range(max(i - rs, 0), min(i + rs + 1, rows)):
+                for jj in range(max(j - rs, 0), min(j + rs + 1, cols)):
+                    zb = arm_z[ii, jj]
+                    if zb != np.inf and zb > local:
+                        local = zb
+            out[i, j] = max(best, local)
 
 
 def _trim(seen_idx: np.ndarray, seen: np.ndarray, pts: np.ndarray, key: np.ndarray, dims: np.ndarray,
