@@ -92,14 +92,14 @@ Steps (numpy and two numba kernels, one frame):
      the sampling and lookup errors (~5.6 cm) of a body are released, so the
      arm is not walled in by space it hides itself.
    ``carve_state`` applies the same two rules at the caller's goal. Seen
-   surface voxels are never carved.
-8. trim (``trim``; ``service.trim``): a seen surface voxel
+   surface voxels are never carved. (The radius fallback keeps its own rule:
+   hidden voxels within its 3-D noise margin of the robot are released.)
+8. trim (``trim``; ``service.trim``; image filter only): a seen surface voxel
    keeps only the 1 cm sub-cells at or behind a plane fitted to the readings
    of its 3 x 3 x 3 neighbourhood (planar at the expected noise, or kept
    whole), and only sub-cells that every camera ray through them was seen
    to pass are released. A gripper 2 cm above a seen table then no longer
-   touches the table's voxels. (The radius fallback keeps its own rule:
-   hidden voxels within its 3-D noise margin of the robot are released.)
+   touches the table's voxels.
 
 The cost of rule 6 (voxels it adds, states it refuses, its time) is measured by
 ``benchmarks/perception.py``. Robot bodies come from one helper,
