@@ -1,22 +1,25 @@
 """Trim a seen surface voxel to the part at or behind its surface: the part in front was seen to be free.
 
 A 3 cm voxel with a reading in it makes the whole cube an obstacle, up to 3 cm in front of the surface
-that was measured (the lattice does not follow the surface). A gripper 1-3 cm above a table, or an elbow
-2 cm from a person, then touches a voxel and the start or goal is refused although it is free. Here each
-seen surface voxel whose space was seen from the camera (not hidden behind anything, not partly out of
-view: the caller decides) gets a plane fitted to its readings (depth against normalised image
-coordinates, least squares), and only those of its 3 x 3 x 3 sub-cells that lie wholly in front of the
-plane by more than ``pad`` are released:
+that was measured (the lattice does not follow the surface). A gripper 1-3 cm above a table then touches
+a voxel and the start or goal is refused although it is free. Here each seen surface voxel gets a plane
+fitted to the readings of its 3 x 3 x 3 neighbourhood of seen voxels (depth against normalised image
+coordinates, least squares: one voxel holds only 2-20 readings at 3-4 m, where sigma(z) = coeff z^2 is
+2-3 cm), and a 1 cm sub-cell (of 27) is released only when
 
-    pad = base + sigmas * rms / sqrt(n) * extrapolation
+* it lies wholly in front of the plane by more than
+  ``pad = base + sigmas * (rms / sqrt(n) * extrapolation + unexplained)``, rms the fit's residual,
+  rms / sqrt(n) its standard error, ``unexplained`` the part of rms the noise model does not account
+  for (the surface's own departure from a plane);
+* the neighbourhood is planar at the expected noise (rms <= rms_factor * sigma(z) + rms_slack) with at
+  least ``min_points`` readings spread over a patch of the image, so edges, corners, thin things and
+  noise the model does not expect keep the whole cube;
+* every pixel it projects onto has a reading no nearer than its far side (within noise): every camera
+  ray through it was seen to pass it (``observed_free``). Nothing hides it (an obstacle, a static body,
+  a hole in the depth image); only the planned arm's own pixels are excepted, as perception's rule 6
+  continues what is seen around the arm behind it.
 
-(rms: the fit's residual; rms / sqrt(n) its standard error, times a factor for the plane's use beyond the
-readings' centroid). The readings' own noise (sigma(z) = coeff z^2, ~0.9 cm at 2 m) averages out over the
-~10-100 readings of a voxel; a voxel is trimmed only when it is planar at that noise (rms <= rms_factor *
-sigma(z) + rms_slack) with at least ``min_points`` readings spread over a patch of the image, so edges,
-corners, thin things and noise the model does not expect keep the whole cube. What is released lies on
-camera rays in front of the measured surface: observed free space (as everywhere in perception, a pixel
-without a reading is not evidence of anything, and its voxel is kept whole if nothing was measured there).
+What is released is observed free space in front of a measured surface.
 """
 
 from __future__ import annotations
