@@ -144,3 +144,21 @@ def hidden_below(occupied: np.ndarray, depth_m: np.ndarray, camera: Camera, stri
                np.ascontiguousarray(camera.k, np.float64), np.ascontiguousarray(camera.pose, np.float64),
                float(stride), np.asarray(lo, np.float64), float(vs), float(vs) * np.sqrt(3.0) / 2.0, out)
     return out
+
+
+def within(occupied: np.ndarray, reach: float, vs: float, block: int = 4) -> np.ndarray:
+    """(nx, ny, nz) bool: cells within ``reach`` metres of an ``occupied`` cell, or a little more (computed on
+    blocks of ``block`` cells, then rounded up by a block's diagonal: never less)."""
+    from scipy import ndimage
+
+    shape = np.asarray(occupied.shape)
+    nb = -(-shape // block)
+    pad = np.zeros(tuple(nb * block), np.bool_)
+    pad[: shape[0], : shape[1], : shape[2]] = occupied
+    coarse = pad.reshape(nb[0], block, nb[1], block, nb[2], block).any(axis=(1, 3, 5))
+    if not coarse.any():
+        return np.zeros(occupied.shape, np.bool_)
+    cell = block * vs
+    near = ndimage.distance_transform_edt(~coarse) * cell <= reach + cell * np.sqrt(3.0)
+    full = np.repeat(np.repeat(np.repeat(near, block, 0), block, 1), block, 2)
+    return full[: shape[0], : shape[1], : shape[2]]

@@ -77,7 +77,11 @@ Steps (numpy and two numba kernels, one frame):
    frustum is unseen space too, where it rests on something (the floor, an
    obstacle, hidden or more out-of-view space; ``service.frustum``): a person
    just outside the image is not known to be absent. Space out of view above a
-   floor the frame shows free is not assumed full;
+   floor the frame shows free is not assumed full, unless it lies within
+   ``out_of_view_reach`` (0.9 m, an arm's length and a shoulder) of a seen
+   obstacle: a person seen from above held her arms out beyond the image,
+   over floor seen free (problem 41 of the hard set: 6 Table I paths into
+   her arms with supported space alone);
 7. carve: the robot itself fills part of the hidden space at the start state,
    and nothing else can be there, so hidden voxels inside the volume the robot
    fills are released. Two kinds of hidden space, two rules:
@@ -183,6 +187,10 @@ class PerceptionSettings:
     # "occupied" (the default: unseen space, carved where the robot is; module doc rule 6b) or "free"
     # (what a frame that does not show it literally says; a person just out of view is then not there).
     out_of_view: str = "occupied"
+    # Out-of-view space within this of a seen obstacle is unseen space even where nothing holds it up (a person
+    # seen from above holds her arms out beyond the image; rule 6b): an arm's length (~0.75 m) plus the
+    # shoulder's offset from what is seen of the body. 0: only supported space.
+    out_of_view_reach: float = 0.9
     # Things stand on something: hidden space under a seen surface is occupied down to the floor or to space
     # the frame shows free (rule 5b; a person seen from above hides her legs, far deeper than shadow_depth).
     support: bool = True
@@ -210,6 +218,8 @@ class PerceptionSettings:
             raise ValueError("image_filter_scale must be an integer within [1, 8]")
         if not (0.0 < self.robot_shadow_reach <= 1.0):
             raise ValueError("robot_shadow_reach must be within (0, 1] m")
+        if not (0.0 <= self.out_of_view_reach <= 2.0):
+            raise ValueError("out_of_view_reach must be within [0, 2] m")
         if not (0.0 <= self.robot_shadow_slab <= self.robot_shadow_reach):
             raise ValueError("robot_shadow_slab must be within [0, robot_shadow_reach] m")
         if not (0.0 < self.arm_thickness <= 1.0):
@@ -637,6 +647,9 @@ def perceive(
         # Rule 6b: space the camera cannot see at all is unseen space too (module doc).
         outside = frustum.outside_view(camera, settings.min_range, settings.max_range, lo, vs, dims)
         held = frustum.supported(outside, surface | behind_seen | unseen)
+        if settings.out_of_view_reach > 0 and n_surface:
+            # ... and within reach of what is seen: a person's arm held out of view, over floor seen free
+            held |= outside & frustum.within(surface, settings.out_of_view_reach, vs)
         stats["voxels_out_of_view"] = int(held.sum())
         unseen |= held
     unseen &= ~(surface | behind_seen)

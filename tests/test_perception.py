@@ -199,11 +199,13 @@ def test_box_occupancy_collides_where_the_box_is_and_not_elsewhere(cube_frame, c
     assert len(touching) >= 40
     assert not perceived.check(touching).any()  # each state touching the box collides with its occupancy
     # states clear of the box by more than the shadow are free against the occupancy, once the space
-    # the robot hides (tested on its own below) is left out of it
+    # the robot hides and the out-of-view space within reach of the box (both tested on their own) are
+    # left out of it
     inflate = 2 * (PerceptionSettings().tall_shadow_depth + VOXEL_DIAG)
     grown = Scene((Box(tuple(np.add(CUBE.size, inflate)), CUBE.pose),), floor_z=FLOOR_Z)
     far = free_states(rng, 400, CollisionChecker(r, grown))
-    box_only = perceive(cube_frame, DEFAULT_CAMERA, r, FOLDED, PerceptionSettings(robot_shadow="off"))
+    box_only = perceive(cube_frame, DEFAULT_CAMERA, r, FOLDED,
+                        PerceptionSettings(robot_shadow="off", out_of_view_reach=0.0))
     assert CollisionChecker(r, box_only.scene()).check(far).all()
     assert perceived.check(far).mean() > 0.5
 
@@ -729,3 +731,19 @@ def test_carve_state_frees_only_hidden_voxels_the_arm_fills():
     assert out.hidden.sum() == len(far)
     with pytest.raises(InvalidRobotState):
         carve_state(res, r, np.full(7, np.nan))
+
+
+def test_within_reach_of_what_is_seen_is_never_less_than_the_reach():
+    """frustum.within (rule 6b's reach): every cell within the reach of an occupied cell is marked, and cells
+    far beyond it (more than reach + a block's diagonal) are not."""
+    from service import frustum
+
+    grid = np.zeros((60, 50, 40), bool)
+    grid[10, 10, 10] = True
+    near = frustum.within(grid, 0.6, 0.03)
+    idx = np.argwhere(np.ones(grid.shape, bool))
+    dist = np.linalg.norm((idx - [10, 10, 10]) * 0.03, axis=1)
+    flat = near.reshape(-1)
+    assert flat[dist <= 0.6].all()
+    assert not flat[dist > 0.6 + 2 * 0.12 * np.sqrt(3)].any()
+    assert not frustum.within(np.zeros_like(grid), 0.6, 0.03).any()
