@@ -78,10 +78,11 @@ Steps (numpy and two numba kernels, one frame):
    obstacle, hidden or more out-of-view space; ``service.frustum``): a person
    just outside the image is not known to be absent. Space out of view above a
    floor the frame shows free is not assumed full, unless it lies within
-   ``out_of_view_reach`` (0.9 m, an arm's length and a shoulder) of a seen
-   obstacle: a person seen from above held her arms out beyond the image,
-   over floor seen free (problem 41 of the hard set: 6 Table I paths into
-   her arms with supported space alone);
+   ``out_of_view_reach`` of a seen obstacle (off by default). That leaves a
+   known gap: a person seen from above held her arms out beyond the image,
+   over floor seen free (problem 41 of the hard set: 6 Table I paths went
+   into her arms). A reach of 0.9 m covers them, but on the same 67 hard
+   problems true success fell from 39% to 25%;
 7. carve: the robot itself fills part of the hidden space at the start state,
    and nothing else can be there, so hidden voxels inside the volume the robot
    fills are released. Two kinds of hidden space, two rules:
@@ -188,9 +189,9 @@ class PerceptionSettings:
     # (what a frame that does not show it literally says; a person just out of view is then not there).
     out_of_view: str = "occupied"
     # Out-of-view space within this of a seen obstacle is unseen space even where nothing holds it up (a person
-    # seen from above holds her arms out beyond the image; rule 6b): an arm's length (~0.75 m) plus the
-    # shoulder's offset from what is seen of the body. 0: only supported space.
-    out_of_view_reach: float = 0.9
+    # seen from above holds her arms out beyond the image; rule 6b). 0 (the default): only supported space;
+    # 0.9 m (an arm's length and a shoulder) covers problem 41's arms but cut true success from 39% to 25%.
+    out_of_view_reach: float = 0.0
     # Things stand on something: hidden space under a seen surface is occupied down to the floor or to space
     # the frame shows free (rule 5b; a person seen from above hides her legs, far deeper than shadow_depth).
     support: bool = True
