@@ -74,13 +74,9 @@ FULL_CELL = (1 << 27) - 1
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def _sphere_hits_cell(cell, bx, by, bz, v, x, y, z, r2):
-    """Exact sphere (squared radius r2) vs an occupied voxel whose cube starts at (bx, by, bz), edge v."""
-    if cell == FULL_CELL:
-        dx = max(bx - x, 0.0, x - (bx + v))
-        dy = max(by - y, 0.0, y - (by + v))
-        dz = max(bz - z, 0.0, z - (bz + v))
-        return dx * dx + dy * dy + dz * dz <= r2
+def _sphere_hits_subcells(cell, bx, by, bz, v, x, y, z, r2):
+    """Exact sphere (squared radius r2) vs the occupied sub-cells (mask ``cell``) of a voxel whose cube starts
+    at (bx, by, bz), edge v."""
     s = v / 3.0
     for a in range(3):
         dx = max(bx + a * s - x, 0.0, x - (bx + (a + 1) * s))
@@ -116,9 +112,9 @@ def _sphere_hits_voxels(occ_sum, occ_grid, occ_lo, occ_v, x, y, z, r):
                 if cell == 0:
                     continue
                 dz = max(occ_lo[2] + kk * occ_v - z, 0.0, z - (occ_lo[2] + (kk + 1) * occ_v))
-                if dx * dx + dy * dy + dz * dz <= r2 and _sphere_hits_cell(
+                if dx * dx + dy * dy + dz * dz <= r2 and (cell == FULL_CELL or _sphere_hits_subcells(
                         cell, occ_lo[0] + ii * occ_v, occ_lo[1] + jj * occ_v, occ_lo[2] + kk * occ_v, occ_v,
-                        x, y, z, r2):
+                        x, y, z, r2)):
                     return True
     return False
 

@@ -603,6 +603,8 @@ def perceive(
         stats["seconds_image_filter"] = time.perf_counter() - t
         stats["static_cache_hit"] = bool(img.static_cached)
         stats["pixels_silhouette"] = int(own.sum())
+        # the static bodies' nearest depth at each strided pixel (shadows behind them; where the arm is in front)
+        zstatic = _at_pixels(img.static_near, camera, stride, settings.image_filter_scale)
         is_self = is_robot[pix] & keep
         n_self = int(is_self.sum())
         keep &= ~is_self
@@ -625,8 +627,8 @@ def perceive(
         evidence = surface.reshape(-1)[key]
         obstacle_z = np.full(total, np.inf)
         obstacle_z[kept_pix[evidence]] = z[evidence]
-        fixed_starts, seen_starts = _robot_shadow_starts(img, is_robot, own, zsurf, obstacle_z, rays, eye, camera,
-                                                         settings)
+        fixed_starts, seen_starts = _robot_shadow_starts(img, is_robot, own, zsurf, zstatic, obstacle_z, rays, eye,
+                                                         camera, settings)
         robot_fixed, robot_seen = (_segments_grid(st, eye, settings.shadow_depth, lo, vs, dims)
                                    for st in (fixed_starts, seen_starts))
         stats["voxels_robot_shadow"] = int((robot_fixed | robot_seen).sum())
@@ -678,14 +680,8 @@ def perceive(
     cells = None
     if settings.trim.enabled and settings.self_filter == "image" and len(seen):
         # Rule 8: a seen voxel that nothing hides keeps only what is at or behind its surface.
-        arm_px = None
-        if stride == 1:
-            zs = img.static_near
-            zs = np.full(len(zsurf), np.inf, np.float32) if zs is None else zs[np.ix_(
-                np.arange(camera.height) // settings.image_filter_scale,
-                np.arange(camera.width) // settings.image_filter_scale)].reshape(-1)
-            arm_px = (is_robot & (zsurf < zs)).reshape(camera.height, camera.width)
-        cells = _trim(seen_idx, seen, pts, key, dims, depth_m, camera, settings, arm_px)
+        arm_px = (is_robot & (zsurf < zstatic)).reshape(camera.height, camera.width) if stride == 1 else None
+        cells = _trim(seen_idx, pts, key, dims, depth_m, camera, settings, arm_px)
         stats["voxels_trimmed"] = int((cells != trim.FULL_CELL).sum())
     centres = np.concatenate([seen, hidden, assumed])
     if cells is not None:
@@ -780,7 +776,15 @@ def _mark_segments(starts, ends, lo, vs, dims, out):
             tmax[a] += tdelta[a]
 
 
-def _robot_shadow_starts(img, is_robot, own, zsurf, obstacle_z, rays, eye, camera: Camera,
+def _at_pixels(rendered: np.ndarray | None, camera: Camera, stride: int, scale: int) -> np.ndarray:
+    """A rendered robot depth image (H/scale, W/scale), or None (inf everywhere), at the strided pixels: (N,)."""
+    rows, cols = np.arange(0, camera.height, stride) // scale, np.arange(0, camera.width, stride) // scale
+    if rendered is None:
+        return np.full(len(rows) * len(cols), np.inf, np.float32)
+    return rendered[np.ix_(rows, cols)].reshape(-1)
+
+
+def _robot_shadow_starts(img, is_robot, own, zsurf, zs, obstacle_z, rays, eye, camera: Camera,
                          settings: PerceptionSettings) -> np.ndarray:
     """Base-frame points (N, 3) where the space hidden by the robot begins, one per strided pixel ray
     (the shadow_depth behind each is hidden): see rule 6 of the module doc.
@@ -796,13 +800,6 @@ def _robot_shadow_starts(img, is_robot, own, zsurf, obstacle_z, rays, eye, camer
     if settings.robot_shadow == "all":  # the paranoid rule: carved as tightly as space behind an obstacle
         o = np.flatnonzero(own | is_robot)
         return np.zeros((0, 3)), rays[o] * zsurf[o, None].astype(np.float64) + eye
-    zstatic = img.static_near
-    if zstatic is None:
-        zs = np.full(len(zsurf), np.inf, np.float32)
-    else:
-        sc = settings.image_filter_scale
-        zs = zstatic[np.ix_(np.arange(0, camera.height, stride) // sc,
-                            np.arange(0, camera.width, stride) // sc)].reshape(-1)
     o = np.flatnonzero(np.isfinite(zs))
     fixed = rays[o] * zs[o, None].astype(np.float64) + eye
     starts = [np.zeros((0, 3))]
@@ -810,9 +807,7 @@ def _robot_shadow_starts(img, is_robot, own, zsurf, obstacle_z, rays, eye, camer
         arm = own & (zsurf < zs)  # the planned arm is the nearest robot surface there
         if arm.any():
             rows, cols = -(-camera.height // stride), -(-camera.width // stride)
-            sc = settings.image_filter_scale
-            zfar = img.far[np.ix_(np.arange(0, camera.height, stride) // sc,
-                                  np.arange(0, camera.width, stride) // sc)].reshape(-1)
+            zfar = _at_pixels(img.far, camera, stride, settings.image_filter_scale)
             # The arm's back there: the farthest robot surface, but no deeper than a static body's front behind
             # the arm, nor than one link's thickness behind its front (the far surface may be another link
             # deeper along the ray, with free space between them).
@@ -882,22 +877,20 @@ def _nearest_behind(obstacle_z, arm_z, reach_px_m, slab_px_m, out):
             out[i, j] = max(best, local)
 
 
-def _trim(seen_idx: np.ndarray, seen: np.ndarray, pts: np.ndarray, key: np.ndarray, dims: np.ndarray,
-          depth_m: np.ndarray, camera: Camera, settings: PerceptionSettings, arm_px: np.ndarray | None) -> np.ndarray:
-    """Sub-cell masks (S,) of the seen voxels (``seen_idx`` (S, 3) lattice indices, centres ``seen``; rule 8,
-    ``service.trim``). pts (M, 3) base frame, key (M,) their voxels; depth_m the frame's full-resolution depth;
-    arm_px (H, W) where the planned arm hides what is behind it (None: nowhere counts so)."""
-    flat = (seen_idx[:, 0] * dims[1] + seen_idx[:, 1]) * dims[2] + seen_idx[:, 2]
-    order = np.argsort(flat)
-    pos = np.minimum(np.searchsorted(flat[order], key), len(flat) - 1)
-    hit = flat[order][pos] == key  # readings in seen voxels (the others fell under min_points)
+def _trim(seen_idx: np.ndarray, pts: np.ndarray, key: np.ndarray, dims: np.ndarray, depth_m: np.ndarray,
+          camera: Camera, settings: PerceptionSettings, arm_px: np.ndarray | None) -> np.ndarray:
+    """Sub-cell masks (S,) of the seen voxels (``seen_idx`` (S, 3) lattice indices, as np.argwhere gives them:
+    sorted; rule 8, ``service.trim``). pts (M, 3) base frame, key (M,) their voxels; depth_m the frame's
+    full-resolution depth; arm_px (H, W) where the planned arm hides what is behind it (None: nowhere)."""
+    flat = (seen_idx[:, 0] * dims[1] + seen_idx[:, 1]) * dims[2] + seen_idx[:, 2]  # ascending (argwhere order)
+    pos = np.minimum(np.searchsorted(flat, key), len(flat) - 1)
+    hit = flat[pos] == key  # readings in seen voxels (the others fell under min_points)
     rot, eye = camera.pose[:3, :3], camera.pose[:3, 3]
     cam = (pts[hit] - eye) @ rot
     lo = np.asarray(settings.workspace[0], float)
-    cells = trim.trim_cells(cam, order[pos[hit]], seen_idx, np.arange(len(seen_idx)), camera.pose, camera.k, lo,
-                            settings.voxel_size, settings.depth_noise_coeff, depth_m,
-                            (settings.min_range, settings.max_range), settings.trim, arm_px)
-    return cells
+    return trim.trim_cells(cam, pos[hit], seen_idx, camera.pose, camera.k, lo, settings.voxel_size,
+                           settings.depth_noise_coeff, depth_m, (settings.min_range, settings.max_range),
+                           settings.trim, arm_px)
 
 
 def _radius_filter(bodies, pts, z, key, lo, dims, camera, settings) -> tuple[np.ndarray, int]:

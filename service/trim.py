@@ -117,42 +117,40 @@ def _observed_free(lows, size, depth, k, pose, z_min, z_max, coeff, sigmas, base
         out[i] = ok
 
 
-def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray, cand: np.ndarray,
-               camera_pose: np.ndarray, k_matrix: np.ndarray, lo: np.ndarray, voxel_size: float, noise_coeff: float,
-               depth_m: np.ndarray, ranges: tuple[float, float], settings: TrimSettings = TrimSettings(),
+def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray, camera_pose: np.ndarray,
+               k_matrix: np.ndarray, lo: np.ndarray, voxel_size: float, noise_coeff: float, depth_m: np.ndarray,
+               ranges: tuple[float, float], settings: TrimSettings = TrimSettings(),
                arm: np.ndarray | None = None) -> np.ndarray:
-    """Sub-cell masks (K,) uint32 of K candidate voxels (FULL_CELL: kept whole).
+    """Sub-cell masks (S,) uint32 of the S seen voxels (FULL_CELL: kept whole).
 
     points_cam: (M, 3) readings in the camera's optical frame (z = depth); voxel_of: (M,) index into
-    ``lattice`` (S, 3), the lattice indices of the seen voxels (origin lo, edge voxel_size); cand: (K,)
-    indices into ``lattice`` of the voxels to trim. A candidate's plane is fitted to the readings of its
-    3 x 3 x 3 neighbourhood of seen voxels (a voxel alone holds 2-20 readings at 3-4 m, where sigma(z) is
-    2-3 cm: too few to average the noise out). camera_pose: (4, 4) optical frame -> base frame; k_matrix:
+    ``lattice`` (S, 3), the lattice indices of the seen voxels (origin lo, edge voxel_size). A voxel's
+    plane is fitted to the readings of its 3 x 3 x 3 neighbourhood of seen voxels (a voxel alone holds 2-20
+    readings at 3-4 m, where sigma(z) is 2-3 cm: too few to average the noise out). camera_pose: (4, 4) optical frame -> base frame; k_matrix:
     the intrinsics. A sub-cell in front of the plane is released only if ``observed_free`` says every ray
     through it passes it (depth_m, ranges: (min, max) range; arm: as there).
     """
     fx = float(k_matrix[0, 0])
-    k = len(cand)
+    k = len(lattice)
     cells = np.full(k, FULL_CELL, np.uint32)
     if k == 0 or len(points_cam) == 0 or not settings.enabled:
         return cells
-    s_count = len(lattice)
     z = points_cam[:, 2]
     x, y = points_cam[:, 0] / z, points_cam[:, 1] / z
     # raw moments per seen voxel, about a common origin (the readings' mean) for precision
     ox, oy, oz = x.mean(), y.mean(), z.mean()
     x, y, z = x - ox, y - oy, z - oz
     w = (np.ones_like(x), x, y, z, x * x, x * y, y * y, x * z, y * z, z * z)
-    per = np.stack([np.bincount(voxel_of, wi, minlength=s_count) for wi in w], axis=1)  # (S, 10)
+    per = np.stack([np.bincount(voxel_of, wi, minlength=k) for wi in w], axis=1)  # (S, 10)
     dims = lattice.max(0) + 3
     flat = ((lattice[:, 0] + 1) * dims[1] + lattice[:, 1] + 1) * dims[2] + lattice[:, 2] + 1
     order = np.argsort(flat)
     keys = flat[order]
     off = ((_ABC[:, 0] - 1) * dims[1] + _ABC[:, 1] - 1) * dims[2] + _ABC[:, 2] - 1  # (27,)
-    want = flat[cand][:, None] + off[None]  # (K, 27)
+    want = flat[:, None] + off[None]  # (S, 27)
     pos = np.minimum(np.searchsorted(keys, want), len(keys) - 1)
     found = keys[pos] == want
-    agg = np.where(found[..., None], per[order[pos]], 0.0).sum(axis=1)  # (K, 10)
+    agg = np.where(found[..., None], per[order[pos]], 0.0).sum(axis=1)  # (S, 10)
     n, sx, sy, sz, sxx, sxy, syy, sxz, syz, szz = agg.T
     safe = np.maximum(n, 1.0)
     mx, my, mz = sx / safe, sy / safe, sz / safe
@@ -176,7 +174,7 @@ def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray
     unexplained = np.sqrt(np.maximum(rms[idx] ** 2 - sigma[idx] ** 2, 0.0))
     pad = (settings.base + settings.sigmas * rms[idx] / np.sqrt(n[idx]) * settings.extrapolation
            + settings.sigmas * unexplained)
-    centres = lo + (lattice[cand[idx]] + 0.5) * voxel_size
+    centres = lo + (lattice[idx] + 0.5) * voxel_size
     mx, my, mz = mx[idx] + ox, my[idx] + oy, mz[idx] + oz
     b, c = b[idx], c[idx]
     # the 4 x 4 x 4 corners of the 27 sub-cells, in the camera frame
