@@ -94,6 +94,17 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
+def positive_int(text: str) -> int:
+    """argparse type for counts: an integer >= 1 (0 would otherwise read as "not given" and run the default)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be >= 1")
+    return value
+
+
 def run_main(name: str, body, argv: Sequence[str] | None) -> int:
     """Run ``body(argv) -> int``: bad options are one line and exit 2, any other failure one line and exit 3."""
     try:

@@ -23,7 +23,8 @@ only), ``slab0`` (an obstacle continued behind the arm at the arm's back pixel b
 
 from __future__ import annotations
 
-from benchmarks._common import UsageError, finish, machine_info, md_table, parser, progress, run_main, stats
+from benchmarks._common import (UsageError, finish, machine_info, md_table, parser, positive_int, progress, run_main,
+                                stats)
 
 PRESETS = {
     "default": {},
@@ -90,15 +91,15 @@ def _samples(problem, robot, rng):
 
 def _body(argv: list[str]) -> int:
     p = parser("perception_truth", __doc__.split("\n\n")[0])
-    p.add_argument("--problems", type=int, default=None, help="hard problems (default 60, quick 6)")
+    p.add_argument("--problems", type=positive_int, default=None, help="hard problems (default 60, quick 6)")
     p.add_argument("--first", type=int, default=0, help="index of the first problem")
     p.add_argument("--variants", default="default,no-trim",
                    help=f"presets ({', '.join(PRESETS)}) separated by ',', or variants with fields "
                         "(name=key:value,key:value) separated by ';'")
     args = p.parse_args(argv)
     n = args.problems or (6 if args.quick else 60)
-    if n < 1 or args.first < 0:
-        raise UsageError("--problems must be >= 1 and --first >= 0")
+    if args.first < 0:
+        raise UsageError("--first must be >= 0")
     parts = args.variants.split(";") if ("=" in args.variants or ";" in args.variants) else args.variants.split(",")
     variants = dict(parse_variant(v.strip()) for v in parts if v.strip())
     if not variants:
