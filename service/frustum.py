@@ -15,8 +15,9 @@ voxel is unseen space only when the column beneath it, down to the floor, meets
 no space the frame shows to be free before it meets an obstacle, hidden space or
 more out-of-view space (``supported``). Space out of view above a visibly empty
 floor (above the top of the image, say) is not assumed full; space above a person
-whose head leaves the image is. What this leaves out: something held out over
-seen free space from out of view (an arm stretched in from outside the image).
+whose head leaves the image is. What support leaves out, something held out
+over seen free space from out of view (an arm stretched in from outside the
+image), perception's rule 6c covers where the image's edge cuts it (``within``).
 """
 
 from __future__ import annotations

@@ -77,12 +77,17 @@ Steps (numpy and two numba kernels, one frame):
    frustum is unseen space too, where it rests on something (the floor, an
    obstacle, hidden or more out-of-view space; ``service.frustum``): a person
    just outside the image is not known to be absent. Space out of view above a
-   floor the frame shows free is not assumed full, unless it lies within
-   ``out_of_view_reach`` of a seen obstacle (off by default). That leaves a
-   known gap: a person seen from above held her arms out beyond the image,
-   over floor seen free (problem 41 of the hard set: 6 Table I paths went
-   into her arms). A reach of 0.9 m covers them, but on the same 67 hard
-   problems true success fell from 39% to 25%;
+   floor the frame shows free is not assumed full (above the top of the
+   image, say), except:
+6c. cut by the border (``border_reach``): an obstacle the image's edge cuts
+   (a seen voxel holding a reading within ``border_px`` of the edge) goes on
+   out of view, so out-of-view space within ``border_reach`` (0.9 m: an arm's
+   length and a hand) of it is unseen space, held up or not. Problem 41 of
+   the hard set: a person seen from above held her arms out beyond the image
+   over floor seen free, and 6 Table I paths went into them. The same reach
+   around *every* seen obstacle covered them too but cut true success from
+   39% to 25% on 67 hard problems; around what the border cuts it costs
+   little (measured in RESULTS.md);
 7. carve: the robot itself fills part of the hidden space at the start state,
    and nothing else can be there, so hidden voxels inside the volume the robot
    fills are released. Two kinds of hidden space, two rules:
@@ -188,10 +193,11 @@ class PerceptionSettings:
     # "occupied" (the default: unseen space, carved where the robot is; module doc rule 6b) or "free"
     # (what a frame that does not show it literally says; a person just out of view is then not there).
     out_of_view: str = "occupied"
-    # Out-of-view space within this of a seen obstacle is unseen space even where nothing holds it up (a person
-    # seen from above holds her arms out beyond the image; rule 6b). 0 (the default): only supported space;
-    # 0.9 m (an arm's length and a shoulder) covers problem 41's arms but cut true success from 39% to 25%.
-    out_of_view_reach: float = 0.0
+    # Rule 6c: something the image border cuts continues out of view. Out-of-view space within
+    # border_reach of a seen obstacle voxel holding a reading within border_px pixels of the image's edge
+    # is unseen space, held up or not (an arm's length and a hand: a person's arm leaves the image).
+    border_reach: float = 0.9
+    border_px: int = 3
     # Things stand on something: hidden space under a seen surface is occupied down to the floor or to space
     # the frame shows free (rule 5b; a person seen from above hides her legs, far deeper than shadow_depth).
     support: bool = True
@@ -219,8 +225,10 @@ class PerceptionSettings:
             raise ValueError("image_filter_scale must be an integer within [1, 8]")
         if not (0.0 < self.robot_shadow_reach <= 1.0):
             raise ValueError("robot_shadow_reach must be within (0, 1] m")
-        if not (0.0 <= self.out_of_view_reach <= 2.0):
-            raise ValueError("out_of_view_reach must be within [0, 2] m")
+        if not (0.0 <= self.border_reach <= 2.0):
+            raise ValueError("border_reach must be within [0, 2] m")
+        if not (isinstance(self.border_px, (int, np.integer)) and 0 <= self.border_px <= 64):
+            raise ValueError("border_px must be an integer within [0, 64]")
         if not (0.0 <= self.robot_shadow_slab <= self.robot_shadow_reach):
             raise ValueError("robot_shadow_slab must be within [0, robot_shadow_reach] m")
         if not (0.0 < self.arm_thickness <= 1.0):
@@ -612,10 +620,13 @@ def perceive(
         pts, z = pts[keep], z[keep]
         idx = np.minimum(np.floor((pts - lo) / vs).astype(np.int64), dims - 1)
         key = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
+        border_key = key
     else:
+        kept_pix = pix[keep]
         pts, z = pts[keep], z[keep]
         idx = np.minimum(np.floor((pts - lo) / vs).astype(np.int64), dims - 1)
         key = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
+        border_key = key  # before the filter: a robot reading at the border only adds reach (conservative)
         key, n_self = _radius_filter(bodies, pts, z, key, lo, dims, camera, settings)
 
     counts = np.bincount(key, minlength=int(np.prod(dims))).reshape(tuple(dims))
@@ -650,9 +661,12 @@ def perceive(
         # Rule 6b: space the camera cannot see at all is unseen space too (module doc).
         outside = frustum.outside_view(camera, settings.min_range, settings.max_range, lo, vs, dims)
         held = frustum.supported(outside, surface | behind_seen | unseen)
-        if settings.out_of_view_reach > 0 and n_surface:
-            # ... and within reach of what is seen: a person's arm held out of view, over floor seen free
-            held |= outside & frustum.within(surface, settings.out_of_view_reach, vs)
+        if settings.border_reach > 0 and n_surface:
+            # Rule 6c: what the image's border cuts continues out of view (a person's arm leaving the image)
+            cut = _cut_by_border(kept_pix, border_key, surface, camera, stride, settings.border_px)
+            stats["voxels_cut_by_border"] = int(cut.sum())
+            if cut.any():
+                held |= outside & frustum.within(cut, settings.border_reach, vs)
         stats["voxels_out_of_view"] = int(held.sum())
         unseen |= held
     unseen &= ~(surface | behind_seen)
@@ -700,6 +714,22 @@ def perceive(
         seconds=time.perf_counter() - t0,
         stats=stats,
     )
+
+
+def _cut_by_border(kept_pix: np.ndarray, key: np.ndarray, surface: np.ndarray, camera: Camera, stride: int,
+                   border_px: int) -> np.ndarray:
+    """(nx, ny, nz) bool: the seen obstacle voxels (``surface``) holding a kept reading within ``border_px``
+    full-resolution pixels of the image's edge. kept_pix: (n,) indices of the kept readings in the strided
+    pixel grid; key: (n,) their voxels' flat indices."""
+    w = -(-camera.width // stride)
+    col = (kept_pix % w) * stride
+    row = (kept_pix // w) * stride
+    edge = ((col < border_px) | (row < border_px) | (col >= camera.width - border_px - stride + 1)
+            | (row >= camera.height - border_px - stride + 1))
+    cut = np.zeros(surface.size, np.bool_)
+    cut[key[edge]] = True
+    cut &= surface.reshape(-1)
+    return cut.reshape(surface.shape)
 
 
 def _segments_grid(starts: np.ndarray, eye: np.ndarray, length: float, lo: np.ndarray, vs: float,

@@ -205,7 +205,7 @@ def test_box_occupancy_collides_where_the_box_is_and_not_elsewhere(cube_frame, c
     grown = Scene((Box(tuple(np.add(CUBE.size, inflate)), CUBE.pose),), floor_z=FLOOR_Z)
     far = free_states(rng, 400, CollisionChecker(r, grown))
     box_only = perceive(cube_frame, DEFAULT_CAMERA, r, FOLDED,
-                        PerceptionSettings(robot_shadow="off", out_of_view_reach=0.0))
+                        PerceptionSettings(robot_shadow="off", border_reach=0.0))
     assert CollisionChecker(r, box_only.scene()).check(far).all()
     assert perceived.check(far).mean() > 0.5
 
@@ -731,6 +731,32 @@ def test_carve_state_frees_only_hidden_voxels_the_arm_fills():
     assert out.hidden.sum() == len(far)
     with pytest.raises(InvalidRobotState):
         carve_state(res, r, np.full(7, np.nan))
+
+
+def test_an_arm_the_image_border_cuts_is_continued_out_of_view_over_seen_free_floor():
+    """Rule 6c (problem 41 of the hard set): a camera looking down sees a person's arm leave the image sideways;
+    the floor under the part out of view is seen free (the frustum widens downwards), so nothing holds that part
+    up (rule 6b) and only the border rule keeps it. The bar stands for the arm: 0.8 m long, 8 cm thick, centred on
+    the image's edge at 2.1 m depth."""
+    from tests.test_trim import occupied
+
+    pose = look_at(np.array([0.9, -0.7, 2.4]), np.array([0.9, -0.7, 0.0]), up=np.array([1.0, 0.0, 0.0]))
+    camera = Camera(320, 240, np.array([[500.0, 0, 160], [0, 500.0, 120], [0, 0, 1]]), pose)
+    depth_m = 2.4 - 0.305
+    centre = np.array([0.9, -0.7, 0.305]) + pose[:3, 0] * depth_m * 160 / 500  # on the image's right edge
+    bar = Box((0.08, 0.8, 0.08), translation(centre))
+    frame = render_depth_only(World(seed=0, obstacles=(bar,)), robot(), FOLDED, camera)
+    lo, hi = (np.asarray(b) for b in PerceptionSettings().workspace)
+    points = np.random.default_rng(3).uniform(-0.5, 0.5, (4000, 3)) * bar.size + centre  # inside the bar
+    points = points[np.all((points > lo) & (points < hi), axis=1)]
+    pc = (points - pose[:3, 3]) @ pose[:3, :3]
+    out_of_view = 500 * pc[:, 0] / pc[:, 2] + 160 > 320
+    assert 500 < out_of_view.sum() < len(points) - 500
+    without = perceive(frame, camera, robot(), FOLDED, PerceptionSettings(border_reach=0.0))
+    assert (~occupied(without.occupancy, points[out_of_view])).mean() > 0.5  # the gap the rule closes
+    seen = perceive(frame, camera, robot(), FOLDED)
+    assert seen.stats["voxels_cut_by_border"] > 0
+    assert occupied(seen.occupancy, points).all()
 
 
 def test_within_reach_of_what_is_seen_is_never_less_than_the_reach():
