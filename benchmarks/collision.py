@@ -4,11 +4,14 @@ Scenes: ``none`` (the arm vs itself and the fixed bodies only), ``world`` (a
 person, a table and a box from ``trainer.worlds`` plus the floor: analytic
 primitives, the ground-truth case) and ``perceived`` (the occupancy that
 perception makes of ``examples/sample_frame.npz``: voxels plus the floor, the
-service's case).
+service's case) and ``hard`` (the service's occupancy of held-out hard problems of
+``benchmarks.hard_worlds``, unseen scenes and cameras, the robot at each problem's
+full state: one row per problem).
 
 State sets: ``uniform`` (uniform in the joint limits) and ``planner`` (the
 states RRT-Connect actually checks while planning in that scene: tree
-extensions and motion checks, so mostly near obstacles and the robot).
+extensions and motion checks, so mostly near obstacles and the robot; for
+``hard`` between the problem's own start and goal).
 
 For each: exact FCL states/s (``CollisionChecker(fast=False)``), the fast path
 with its flagged self and other-body pairs sent to FCL (``compiled_pairs="none"``,
@@ -24,9 +27,10 @@ flagged state (the measurement behind ``COMPILED_PAIRS``). Motion checks: segmen
 
 from __future__ import annotations
 
-from benchmarks._common import UsageError, finish, machine_info, md_table, parser, progress, run_main, single_core
+from benchmarks._common import (UsageError, finish, machine_info, md_table, parser, positive_int, progress, run_main,
+                                single_core)
 
-SCENES = ("none", "world", "perceived")
+SCENES = ("none", "world", "perceived", "hard")
 
 
 def _world_scene(robot, seed: int = 0):
@@ -61,29 +65,61 @@ def _perceived_scene(robot):
                          f"{seen.occupancy.voxel_size * 100:.0f} cm + floor"
 
 
-def _planner_states(robot, checker, rng, n_plans: int, budget: float, cap: int, args):
-    """States RRT-Connect (uniform) checks while planning between random valid states in this scene."""
+def _hard_scenes(robot, n: int, seed: int):
+    """(label, Scene, RobotState, start (7,), goal (7,), description) of the first ``n`` held-out hard problems:
+    the occupancy the service perceives from each frame (perceive, then carve at the goal, as the pipeline does)."""
+    import numpy as np
+
+    from benchmarks import truth
+    from benchmarks.hard_worlds import HardWorldError, hard_problem
+    from service.perception import carve_state, perceive
+
+    truth_robot = truth.TruthRobot.load()
+    out, index = [], 0
+    while len(out) < n and index < 10 * n + 10:
+        try:
+            p = hard_problem(seed, index, truth_robot)
+        except HardWorldError:
+            index += 1
+            continue
+        state = robot.parse_state(list(p.start), list(p.start.values()))
+        depth = np.where(p.frame.depth > 0, p.frame.depth, np.nan).astype(np.float32)
+        seen = carve_state(perceive(depth, p.camera, robot, state), robot, state.with_arm(p.goal_arm))
+        out.append((f"hard {index}", seen.scene(), state, p.start_arm, p.goal_arm,
+                    f"hard problem {index} (seed {seed}: {p.kind}, {p.camera_kind} camera): {len(seen.occupancy)} "
+                    f"voxels + floor"))
+        index += 1
+    return out
+
+
+def _planner_states(robot, checker, rng, n_plans: int, budget: float, cap: int, args, ends=None):
+    """States RRT-Connect (uniform) checks while planning between random valid states in this scene (or
+    ``n_plans`` times between the given ``ends`` (start, goal))."""
     import numpy as np
 
     from service.cli_check import motion_pairs
     from service.planner import PlannerKind, PlanningProblem, PlanSettings, SamplerKind, plan
 
     recorded: list = []
-    original = checker.check
+    original = checker._check  # every state check and motion check goes through it
 
-    def recording(qs):
-        recorded.append(np.array(qs, float).reshape(-1, robot.dof))
-        return original(qs)
+    def recording(qs, first_hit=False):
+        valid = original(qs, first_hit)
+        recorded.append(np.array(qs[: len(valid)], float).reshape(-1, robot.dof))  # the states it decided
+        return valid
 
-    ends = [q for q, _ in motion_pairs(robot, checker, rng, 2 * n_plans)]
-    checker.check = recording
+    if ends is None:
+        ends = [q for q, _ in motion_pairs(robot, checker, rng, 2 * n_plans)]
+    else:
+        ends = list(ends) * n_plans
+    checker._check = recording
     try:
         settings = PlanSettings(planner=PlannerKind.RRTCONNECT, sampler=SamplerKind.UNIFORM, time_limit=budget,
                                 simplify=True, time_parameterize=False)
         for i in progress(range(n_plans), args, "collecting planner states"):
             plan(PlanningProblem(ends[2 * i], ends[2 * i + 1], checker), settings, rng)
     finally:
-        del checker.check  # back to the class's method
+        del checker._check  # back to the class's method
     qs = np.concatenate(recorded) if recorded else np.zeros((0, robot.dof))
     if len(qs) > cap:
         qs = qs[rng.choice(len(qs), cap, replace=False)]
@@ -194,6 +230,8 @@ def _body(argv: list[str]) -> int:
     p.add_argument("--motions", type=int, default=None, help="motion checks per scene (default 300, quick 30)")
     p.add_argument("--no-pin", action="store_true", help="do not bind the process to one CPU")
     p.add_argument("--no-pairs", action="store_true", help="skip the per-pair cost table (compiled vs FCL)")
+    p.add_argument("--hard", type=positive_int, default=None, help="held-out hard problems for the `hard` scene "
+                                                                    "(default 6, quick 2)")
     args = p.parse_args(argv)
     scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
     bad = [s for s in scenes if s not in SCENES]
@@ -222,19 +260,27 @@ def _body(argv: list[str]) -> int:
     rng = np.random.default_rng(args.seed)
     results: dict = {"robot_triangles": int(sum(len(m.faces) for m in robot.link_meshes)), "scenes": {}}
     rows, motion_rows = [], []
-    for name in progress(scenes, args, "scenes"):
+    jobs = []  # (name, scene, robot state or None, planner ends or None, description)
+    for name in scenes:
         if name == "none":
-            scene, described = Scene(), "no obstacles: the arm vs itself and the fixed bodies"
+            jobs.append((name, Scene(), None, None, "no obstacles: the arm vs itself and the fixed bodies"))
         elif name == "world":
             scene, described = _world_scene(robot)
-        else:
+            jobs.append((name, scene, None, None, described))
+        elif name == "perceived":
             scene, described = _perceived_scene(robot)
+            jobs.append((name, scene, None, None, described))
+        else:
+            for label, scene, state, start, goal, described in _hard_scenes(
+                    robot, args.hard or (2 if args.quick else 6), args.seed):
+                jobs.append((label, scene, state, [start, goal], described))
+    for name, scene, state, ends, described in progress(jobs, args, "scenes"):
         t = time.perf_counter()
-        fast = CollisionChecker(robot, scene, fast=True)
+        fast = CollisionChecker(robot, scene, fast=True, state=state)
         build = time.perf_counter() - t
-        fcl_pairs = CollisionChecker(robot, scene, fast=True, compiled_pairs="none")
+        fcl_pairs = CollisionChecker(robot, scene, fast=True, compiled_pairs="none", state=state)
         # The exact checker never uses the pre-pass grids: a coarse pitch saves building them.
-        exact = CollisionChecker(robot, scene, fast=False, scene_pitch=0.2)
+        exact = CollisionChecker(robot, scene, fast=False, scene_pitch=0.2, state=state)
         warm = robot.sample_uniform(rng, 8)
         fast.check(warm)
         exact.check(warm)
@@ -243,7 +289,7 @@ def _body(argv: list[str]) -> int:
         sets = {"uniform": robot.sample_uniform(rng, n_fast)}
         if name != "none":
             sets["planner"] = _planner_states(robot, fast, rng, 3 if args.quick else 12, 0.2 if args.quick else 0.5,
-                                              n_fast, args)
+                                              n_fast, args, ends)
         for set_name, qs in sets.items():
             m = _measure(robot, fast, exact, qs, n_exact, min(len(qs), 500 if args.quick else 3000), fcl_pairs)
             entry["sets"][set_name] = m

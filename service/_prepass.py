@@ -230,7 +230,7 @@ def _tri_subcells(w, cell, cx, cy, cz, v):
 @njit(cache=True, fastmath=False, nogil=True)
 def prepass(
     qs, base, origins,
-    sc, sr, sl, sb, boff, bsc, bsr, cc, cr, coff, tris, toff, tidx, hit_scene,
+    sc, sr, sl, sb, boff, bsc, bsr, cc, cr, coff, tris, toff, tidx, runs, run_off, hit_scene,
     fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, wbound,
     scene_data, scene_meta, scene_geo, scene_pad,
     tab_data, tab_meta, tab_geo,
@@ -238,16 +238,19 @@ def prepass(
     fixed_pairs, self_pairs,
     floor_z,
     occ_sum, occ_grid, occ_lo, occ_v,
-    need, poses,
+    need, poses, stop_on_hit=False,
 ):
-    """Per state, which exact tests might find a contact.
+    """Per state, which exact tests might find a contact. Returns (done, hits, flagged): the number of states
+    done (all of them, or with ``stop_on_hit`` (a motion check: one contact decides) up to and including the
+    first scene contact), how many of them are in contact with the scene, and how many flag some exact test.
 
     qs (N, 7) rad; spheres sorted by body: sc (S, 3) centres in the frame of FK
     link sl[k], radii sr, body sb[k], body b owns spheres boff[b]:boff[b+1] and
     is inside the bounding sphere bsc[b] (same frame), bsr[b]. Sphere k's triangles
     are also covered by its children cc[coff[k]:coff[k+1]], radii cr. tris (T, 3, 3):
     the arm bodies' mesh triangles (same frames); child j's are tidx[toff[j]:toff[j+1]]
-    (every triangle that meets the child). With no scene grids (floor and one
+    (every triangle that meets the child), in runs runs[run_off[j]:run_off[j+1]] (centre, radius of a
+    sphere holding the run's triangles, first and end position in tidx). With no scene grids (floor and one
     voxel occupancy only) the scene is decided here exactly, triangle by voxel:
     hit_scene (N,) True = the state collides with the scene.
     World bodies g: distance grid in the body's frame, winv[g] (4, 4) base->body,
@@ -274,6 +277,8 @@ def prepass(
     for f in range(fixed_pairs.shape[0]):
         checked[fixed_pairs[f, 1], fixed_pairs[f, 0]] = True
     tf = np.empty((4, 4))
+    hits = 0
+    flagged = 0
     tmp = np.empty((4, 4))
     for s_i in range(n):
         # forward kinematics: tf = base * prod(origin_i * Rz(q_i))
@@ -320,7 +325,9 @@ def prepass(
                     v = cnt - 1
                 idx = idx * cnt + v
             tab_clear[g, L] = tab_data[off + idx] > 0.0
-        for B in range(nb):
+        for Bi in range(nb):
+            # distal bodies first (the hand and fingers meet obstacles most): a scene contact ends the state
+            B = nb - 1 - Bi
             # body level first: one bounding sphere decides for all of the body's spheres when it is clear
             L = sl[boff[B]]
             p = poses[s_i, L]
@@ -368,8 +375,19 @@ def prepass(
                             if jz - cr[j] > floor_z and not (occ_v > 0.0 and _sphere_hits_voxels(
                                     occ_sum, occ_grid, occ_lo, occ_v, jx, jy, jz, cr[j])):
                                 continue
-                            if _triangles_hit(p, tris, tidx, toff[j], toff[j + 1], floor_z, occ_grid, occ_lo, occ_v):
-                                hit_scene[s_i] = True
+                            # the child's runs: only those whose sphere meets the floor or a voxel test triangles
+                            for u in range(run_off[j], run_off[j + 1]):
+                                ux = p[0, 0] * runs[u, 0] + p[0, 1] * runs[u, 1] + p[0, 2] * runs[u, 2] + p[0, 3]
+                                uy = p[1, 0] * runs[u, 0] + p[1, 1] * runs[u, 1] + p[1, 2] * runs[u, 2] + p[1, 3]
+                                uz = p[2, 0] * runs[u, 0] + p[2, 1] * runs[u, 1] + p[2, 2] * runs[u, 2] + p[2, 3]
+                                if uz - runs[u, 3] > floor_z and not (occ_v > 0.0 and _sphere_hits_voxels(
+                                        occ_sum, occ_grid, occ_lo, occ_v, ux, uy, uz, runs[u, 3])):
+                                    continue
+                                if _triangles_hit(p, tris, tidx, int(runs[u, 4]), int(runs[u, 5]), floor_z, occ_grid,
+                                                  occ_lo, occ_v):
+                                    hit_scene[s_i] = True
+                                    break
+                            if hit_scene[s_i]:
                                 break
                     elif near:
                         need[s_i, B] = True
@@ -378,6 +396,8 @@ def prepass(
                             if _may_touch(scene_data, scene_meta, scene_geo, scene_pad, g, x, y, z, r):
                                 need[s_i, B] = True
                                 break
+                if hit_scene[s_i]:
+                    break
                 # the robot's other bodies, each in its own frame
                 for g in range(nfix):
                     if not near_body[g] or near_fixed[g, B]:
@@ -394,6 +414,13 @@ def prepass(
                     gz = m[2, 0] * x + m[2, 1] * y + m[2, 2] * z + m[2, 3]
                     if _may_touch(fixed_data, fixed_meta, fixed_geo, fixed_pad, g, gx, gy, gz, r):
                         near_fixed[g, B] = True
+            if hit_scene[s_i]:
+                break
+        if hit_scene[s_i]:
+            hits += 1
+            if stop_on_hit:
+                return s_i + 1, hits, flagged
+            continue  # in collision with the scene: the other tests cannot change the verdict
         col = nb
         for f in range(fixed_pairs.shape[0]):
             need[s_i, col] = near_fixed[fixed_pairs[f, 1], fixed_pairs[f, 0]]
@@ -441,6 +468,11 @@ def prepass(
                     break
             need[s_i, col] = hit
             col += 1
+        for c in range(need.shape[1]):
+            if need[s_i, c]:
+                flagged += 1
+                break
+    return n, hits, flagged
 
 
 def occupancy_table(centers: np.ndarray, voxel_size: float,

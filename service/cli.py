@@ -42,6 +42,9 @@ _SERVE_OPTIONS: list[tuple[str, str, type, str]] = [
                                                     "included (503 while queued, 504 while running)"),
     ("--body-timeout", "body_timeout", float, "seconds a request body may take to arrive after its headers "
                                               "(408 after; slow uploads never hold a planning slot)"),
+    ("--border-reach", "border_reach", float, "perception rule 6c, metres: out-of-view space this near an obstacle "
+                                              "the image's edge cuts is occupied (0: off, for a camera that sees "
+                                              "the arm's whole workspace)"),
     ("--log-level", "log_level", str, "critical | error | warning | info | debug"),
     ("--camera", "camera", str, "the installed (calibrated) camera: a JSON file or inline JSON with the wire's camera "
                                 "fields (width, height, k, pose); requests without `camera` use it, and without it "

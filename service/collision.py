@@ -470,6 +470,32 @@ class CollisionChecker:
         self._scene_grids = grids
         self._floor_z = -np.inf if self.scene.floor_z is None else float(self.scene.floor_z)
         self._scene_packed = pack_grids(grids)
+        self._pack_call_args()
+
+    def _pack_call_args(self) -> None:
+        """The compiled kernels' fixed arguments, packed once (a call's Python glue is part of its cost), and
+        scratch buffers for small batches."""
+        p = self._packed
+        sd, sm, sg, spad = self._scene_packed
+        self._prepass_args = (
+            (p["base"], p["origins"], p["sc"], p["sr"], p["sl"], p["sb"], p["boff"], p["bsc"], p["bsr"],
+             p["cc"], p["cr"], p["coff"], p["tris"], p["toff"], p["tidx"], p["runs"], p["run_off"]),
+            (p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"], p["winv"], p["wbound"],
+             sd, sm, sg, spad, p["tab_data"], p["tab_meta"], p["tab_geo"], p["ptab_data"], p["ptab_meta"], p["ptab_geo"],
+             p["fixed_pairs"], p["self_pairs"], self._floor_z, *self._occ),
+        )
+        self._resolve_args = None
+        if self.fast and (self._fixed_exact.any() or self._self_exact.any()):
+            tg = self._pair_grids
+            self._resolve_args = (
+                len(ARM_BODIES), p["fixed_pairs"], self._fixed_exact, p["self_pairs"],
+                self._self_exact, p["sc"], p["sr"], p["sl"], p["boff"], p["cc"], p["cr"], p["coff"], p["tris"],
+                p["tidx"], p["runs"], p["run_off"], p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"],
+                p["winv"], tg["tris"], tg["box"], tg["meta"], tg["geo"], tg["start"], tg["cells"], tg["emask"], tg["cmask"],
+                self._fixed_grid, self._link_grid, *self._pair_scratch, self.pair_counts)
+        m = 64
+        self._scratch = (np.empty((m, len(self._checks)), np.bool_), np.zeros(m, np.bool_),
+                         np.empty((m, self.robot.dof, 4, 4)))
 
     # ------------------------------------------------------------------ exact
     def _set_body(self, i: int, link_poses: np.ndarray) -> fcl.CollisionObject:
@@ -492,57 +518,78 @@ class CollisionChecker:
         return bool(data.result.is_collision)
 
     # ------------------------------------------------------------------ batch
-    def _need(self, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _need(self, qs: np.ndarray, stop_on_hit: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Link poses (N, 7, 4, 4), (N, C) True where check c (``self._checks``) might find a contact and
         still needs FCL, and (N,) True where the compiled path proved a contact itself (floor and voxels,
-        other bodies, self pairs: exact triangle tests)."""
+        other bodies, self pairs: exact triangle tests). With ``stop_on_hit`` the compiled pass ends at the
+        first state in contact with the scene and the arrays hold only the states up to it (N' <= N)."""
+        return self._flags(qs, stop_on_hit)[:3]
+
+    def _flags(self, qs: np.ndarray, stop_on_hit: bool = False, scratch: bool = False
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
+        """``_need`` and two counts: states in contact, states flagging some exact test (-1: not counted).
+        With ``scratch`` small batches use the checker's own buffers: valid until the next call."""
         n = len(qs)
-        need = np.empty((n, len(self._checks)), np.bool_)
-        hit_scene = np.zeros(n, np.bool_)
-        poses = np.empty((n, self.robot.dof, 4, 4))
-        p = self._packed
-        sd, sm, sg, spad = self._scene_packed
-        prepass(
-            qs, p["base"], p["origins"], p["sc"], p["sr"], p["sl"], p["sb"], p["boff"], p["bsc"], p["bsr"],
-            p["cc"], p["cr"], p["coff"], p["tris"], p["toff"], p["tidx"], hit_scene,
-            p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"], p["winv"], p["wbound"],
-            sd, sm, sg, spad, p["tab_data"], p["tab_meta"], p["tab_geo"], p["ptab_data"], p["ptab_meta"], p["ptab_geo"],
-            p["fixed_pairs"], p["self_pairs"], self._floor_z, *self._occ, need, poses,
-        )
-        if self.fast and (self._fixed_exact.any() or self._self_exact.any()):
-            tg = self._pair_grids
-            resolve_pairs(
-                poses, need, hit_scene, len(ARM_BODIES), p["fixed_pairs"], self._fixed_exact, p["self_pairs"],
-                self._self_exact, p["sc"], p["sr"], p["sl"], p["boff"], p["cc"], p["cr"], p["coff"], p["tris"],
-                p["tidx"], p["runs"], p["run_off"], p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"],
-                p["winv"], tg["tris"], tg["box"], tg["meta"], tg["geo"], tg["start"], tg["cells"], tg["emask"], tg["cmask"],
-                self._fixed_grid, self._link_grid,
-                *self._pair_scratch, self.pair_counts,
-            )
+        if scratch and n <= len(self._scratch[1]):  # small batches (motion checks, OMPL's single states)
+            need, hit_scene, poses = (a[:n] for a in self._scratch)
+        else:
+            need = np.empty((n, len(self._checks)), np.bool_)
+            hit_scene = np.zeros(n, np.bool_)
+            poses = np.empty((n, self.robot.dof, 4, 4))
+        head, tail = self._prepass_args
+        done, hits, flagged = prepass(qs, *head, hit_scene, *tail, need, poses, stop_on_hit)
+        if done < n:
+            poses, need, hit_scene = poses[:done], need[:done], hit_scene[:done]
+        if self._resolve_args is not None and flagged:  # most states flag no pair at all
+            resolve_pairs(poses, need, hit_scene, *self._resolve_args)
+            hits, flagged = -1, -1  # unknown again
         if not self.fast:
             need[:] = True
             hit_scene[:] = False
-        if not self._has_scene:
+            hits, flagged = 0, len(need)
+        if not self._has_scene and flagged:
             need[:, : len(ARM_BODIES)] = False
-        return poses, need, hit_scene
+            flagged = -1
+        return poses, need, hit_scene, hits, flagged
 
     def check(self, qs: np.ndarray) -> np.ndarray:
         """Validity of states. qs: (N, 7) radians -> (N,) bool, True = collision-free."""
-        t0 = time.perf_counter()
         qs = np.asarray(qs, dtype=np.float64)
         if qs.ndim == 1:
             qs = qs[None]
         if qs.ndim != 2 or qs.shape[1] != self.robot.dof:
             raise CollisionInputError(f"states must be (N, {self.robot.dof}), got {qs.shape}")
-        if not np.all(np.isfinite(qs)):
+        if not np.isfinite(qs).all():
             raise CollisionInputError("states contain NaN or inf")
-        n = len(qs)
-        poses, need, hit_scene = self._need(np.ascontiguousarray(qs))
+        return self._check(np.ascontiguousarray(qs))
+
+    def _all_free(self, qs: np.ndarray) -> bool:
+        """True when every state of (N, 7) (finite, contiguous) is free; stops at the first contact (the
+        compiled pass at the first scene contact, FCL at the first state in contact)."""
+        valid = self._check(qs, first_hit=True)
+        return len(valid) == len(qs) and bool(valid.all())
+
+    def _check(self, qs: np.ndarray, first_hit: bool = False) -> np.ndarray:
+        """check() on validated input; with ``first_hit`` only the states up to the first one found in
+        collision are decided (the result is that long; it ends with False unless all are free)."""
+        t0 = time.perf_counter()
+        poses, need, hit_scene, hits, flagged = self._flags(qs, stop_on_hit=first_hit, scratch=True)
+        n = len(hit_scene)
         valid = ~hit_scene
-        need[hit_scene] = False
+        any_hit = hits > 0 or (hits < 0 and hit_scene.any())
+        if first_hit and any_hit:
+            self.stats.states += n
+            self.stats.seconds += time.perf_counter() - t0
+            return valid[: int(np.argmax(hit_scene)) + 1]
+        todo = ()
+        if flagged:  # some state may still need FCL
+            rows = need.any(axis=1)
+            if any_hit:
+                rows &= valid
+            todo = np.flatnonzero(rows)
         checks = self._checks
         world = self._world_objects
-        for k in np.nonzero(need.any(axis=1))[0]:
+        for k in todo:
             self.stats.exact_states += 1
             placed = set()
             for c in np.nonzero(need[k])[0]:
@@ -562,6 +609,10 @@ class CollisionChecker:
                 if hit:
                     valid[k] = False
                     break
+            if first_hit and not valid[k]:
+                self.stats.states += k + 1
+                self.stats.seconds += time.perf_counter() - t0
+                return valid[: k + 1]
         self.stats.states += n
         self.stats.seconds += time.perf_counter() - t0
         return valid
@@ -596,14 +647,8 @@ class CollisionChecker:
         # Check in an order that finds collisions early: end first, then midpoints outward (van der Corput).
         ts = np.arange(1, steps + 1) / steps
         order = np.argsort(_van_der_corput(steps))
-        qs = q0 + ts[order, None] * (q1 - q0)
-        s, chunk = 0, 8
-        while s < len(qs):  # small first chunk for early exits, then larger ones to amortise overhead
-            if not self.check(qs[s : s + chunk]).all():
-                return False
-            s += chunk
-            chunk = min(chunk * 2, 64)
-        return True
+        qs = np.ascontiguousarray(q0 + ts[order, None] * (q1 - q0))
+        return self._all_free(qs)  # one compiled pass that stops at the first contact
 
     def path_valid(self, path: np.ndarray, resolution: float, deadline: float | None = None) -> bool | None:
         """Every state of a (M, 7) path and every segment at ``resolution`` rad (max-norm), in big batches.
@@ -628,7 +673,7 @@ class CollisionChecker:
         for s in range(0, len(qs), 64):  # small batches: the deadline is looked at every few ms
             if deadline is not None and time.perf_counter() > deadline:
                 return None
-            if not self.check(qs[s : s + 64]).all():
+            if not self._all_free(np.ascontiguousarray(qs[s : s + 64])):
                 return False
         return True
 

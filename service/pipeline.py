@@ -194,9 +194,11 @@ class Pipeline:
 
         if scene is None:
             t = time.perf_counter()
-            seen = perceive(frame.depth_m, frame.camera, robot, start, self.config.perception)
+            # the whole robot as the request gives it (left arm, head, grippers): its silhouette is what the
+            # self-filter removes and its volume what the carve releases
+            seen = perceive(frame.depth_m, frame.camera, robot, start_state, self.config.perception)
             if self.config.carve_goal:
-                seen = carve_state(seen, robot, goal)
+                seen = carve_state(seen, robot, goal_state)
             timings["perception"] = time.perf_counter() - t
             scene, scene_stats = seen.scene(), {"occupied_voxels": int(len(seen.occupancy))}
         else:

@@ -43,7 +43,9 @@ def test_settings_from_environment(monkeypatch, tmp_path):
     monkeypatch.setenv("GANPLAN_LOG_LEVEL", "DEBUG")
     monkeypatch.setenv("GANPLAN_MODEL_PATH", str(tmp_path / "m.onnx"))
     monkeypatch.setenv("GANPLAN_MAX_PLANNING_TIME", "3")
+    monkeypatch.setenv("GANPLAN_BORDER_REACH", "0")
     s = Settings()
+    assert s.border_reach == 0.0
     assert s.workers == 2 and s.queue_size == 0 and s.capacity == 2
     assert s.token_value == "abc" and "abc" not in repr(s)
     assert s.log_level == "debug" and s.request_timeout == 8.0
@@ -53,11 +55,23 @@ def test_settings_from_environment(monkeypatch, tmp_path):
 
 
 @pytest.mark.parametrize("field, value", [("workers", 0), ("port", 70000), ("queue_size", -1),
-                                          ("max_planning_time", 0), ("log_level", "loud")])
+                                          ("max_planning_time", 0), ("log_level", "loud"),
+                                          ("border_reach", -0.1), ("border_reach", 3.0)])
 def test_settings_refuse_bad_values(field, value):
     with pytest.raises(ValidationError) as info:
         Settings(**{field: value})
     assert info.value.errors()[0]["loc"] == (field,)
+
+
+def test_border_reach_setting_reaches_the_planning_workers():
+    """GANPLAN_BORDER_REACH (perception rule 6c) is handed to every worker's perception settings."""
+    from service.api.metrics import Metrics
+    from service.api.pool import PlannerPool
+
+    s = Settings(workers=1, border_reach=0.25)
+    pool = PlannerPool(s, Metrics(), s.resolved_model_path())
+    assert pool.config.border_reach == 0.25
+    assert Settings(workers=1).border_reach == 0.9  # on by default
 
 
 def _camera() -> dict:

@@ -377,6 +377,29 @@ def test_motion_valid_finds_a_thin_obstacle_mid_segment(fast):
     assert checker.motion_valid(q1, q0 + ts[bad[-1] + 1] * (q1 - q0), 0.01)
 
 
+def test_motion_check_in_one_pass_equals_every_state_checked_by_fcl():
+    """motion_valid runs one compiled pass that stops at the first contact: on 300 segments near a voxel scene
+    (trimmed voxels, the floor and the robot itself in reach) its verdict equals exact FCL on every state of
+    the same discretisation."""
+    rng = np.random.default_rng(7)
+    scene, dist = _trimmed_voxel_scene(rng)
+    scene = Scene(scene.obstacles, floor_z=-0.4)
+    fast = CollisionChecker(robot(), scene)
+    exact = CollisionChecker(robot(), scene, fast=False)
+    starts = _near_states(rng, dist, n_near=300, n_random=0)
+    starts = starts[exact.check(starts)][:150]
+    ends = np.clip(starts + rng.normal(0.0, 0.3, starts.shape), *robot().joint_limits.T)
+    agree = verdicts = 0
+    for q0, q1 in zip(starts, ends):
+        steps = max(1, int(np.ceil(np.max(np.abs(q1 - q0)) / 0.01)))
+        truth = bool(exact.check(q0 + (np.arange(1, steps + 1) / steps)[:, None] * (q1 - q0)).all())
+        got = fast.motion_valid(q0, q1, 0.01)
+        agree += got == truth
+        verdicts += truth
+    assert agree == len(starts), f"{len(starts) - agree} of {len(starts)} motion verdicts differ"
+    assert 0.1 * len(starts) < verdicts < 0.9 * len(starts)  # both outcomes well represented
+
+
 def test_path_valid_batches_and_deadline():
     q0, q1, mid, scene = _thin_plate_problem()
     checker = CollisionChecker(robot(), scene)

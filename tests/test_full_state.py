@@ -162,6 +162,35 @@ def test_a_full_joint_states_request_plans_over_http(live_server, plan_body):
         assert card["default_joint_state"]["r_gripper_l_finger_joint"] is None
 
 
+def test_the_pipeline_perceives_the_robot_at_the_requests_full_start_state():
+    """The frame shows the left arm away from its default pose. Told the true left arm, the pipeline's
+    self-filter removes it (no seen obstacle is left of it); told nothing (the default pose, elsewhere), its
+    readings stay obstacles. A pipeline that perceived with the right arm alone would give both the same
+    occupancy."""
+    from ganplan_client import models as wire
+
+    from service.camera import DEFAULT_CAMERA
+    from service.pipeline import Pipeline
+    from trainer.render import render_depth_only
+    from trainer.worlds import World
+
+    from .conftest import START, make_body
+
+    r = robot()
+    left = np.array(LEFT_ARM_REST) + [0.6, 0.3, 0.0, -0.5, 0.0, 0.0, 0.0]
+    state = RobotState(arm=np.asarray(START, float), left=left, head_pan=0.1, right_gripper=0.01, left_gripper=0.02)
+    depth = render_depth_only(World(seed=0), r, state, DEFAULT_CAMERA, np.random.default_rng(2), noise=True)
+    depth_mm = np.round(np.nan_to_num(depth) * 1000).astype(np.uint16)
+    rgb = np.full(depth.shape + (3,), 90, np.uint8)
+    pipeline = Pipeline.load()
+    body = make_body(rgb, depth_mm, camera=DEFAULT_CAMERA.to_dict(), sampler="uniform", allowed_planning_time=0.2)
+    told = wire.PlanRequest(**dict(body, start_state=_full_state(START, left=left, head=0.1, r_grip=0.01,
+                                                                 l_grip=0.02)))
+    untold = wire.PlanRequest(**body)  # the right arm alone: the rest at the model's defaults
+    voxels = [pipeline.plan(req, rgb, depth_mm).stats.model_dump()["occupied_voxels"] for req in (told, untold)]
+    assert voxels[0] + 50 < voxels[1], voxels
+
+
 # ----------------------------------------------------------------------------- against the independent truth
 
 

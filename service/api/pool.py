@@ -84,6 +84,7 @@ class PlannerPool:
             max_image_pixels=settings.max_image_pixels,
             log_level=settings.log_level,
             camera=dict(settings.camera.camera) if settings.camera is not None else None,
+            border_reach=settings.border_reach,
         )
         self._ctx = multiprocessing.get_context("spawn")
         self._slots = [_Slot(i) for i in range(self.workers)]

@@ -72,6 +72,11 @@ class Settings(BaseSettings):
         description="the installed (calibrated) camera: a JSON file or inline JSON with the wire's camera fields "
         "(width, height, k, pose); used for requests without `camera` (unset: such requests are answered 422)",
     )
+    border_reach: Annotated[float, Field(ge=0, le=2)] = Field(
+        0.9, description="perception rule 6c: out-of-view space within this many metres of an obstacle the image's "
+        "edge cuts is occupied (a person's arm leaving the image); 0 turns the rule off, for a camera that sees "
+        "the whole workspace the arm moves in (where the arm leaves the view, the rule costs success)"
+    )
     log_level: LogLevel = Field("info", description="log level")
 
     @field_validator("queue_size", "model_path", "request_timeout", "token", mode="before")

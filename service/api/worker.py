@@ -33,6 +33,7 @@ class WorkerConfig:
     max_image_pixels: int = 1920 * 1200
     log_level: str = "info"
     camera: dict | None = None  # the installed camera (GANPLAN_CAMERA) as on the wire; None = none installed
+    border_reach: float = 0.9  # perception rule 6c (GANPLAN_BORDER_REACH)
 
 
 @dataclass(frozen=True)
@@ -74,6 +75,7 @@ def initialize(config: WorkerConfig) -> None:
     _state["config"] = config
     t0 = time.perf_counter()
     try:
+        from service.perception import PerceptionSettings
         from service.pipeline import Pipeline, PipelineConfig
 
         _state["pipeline"] = Pipeline.load(
@@ -82,6 +84,7 @@ def initialize(config: WorkerConfig) -> None:
                 ort_threads=config.ort_threads,
                 max_planning_time=config.max_planning_time,
                 camera=config.camera,
+                perception=PerceptionSettings(border_reach=config.border_reach),
             )
         )
     except BaseException as exc:  # reported by ping(); the parent decides what to do
