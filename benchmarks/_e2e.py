@@ -109,6 +109,9 @@ def judge(problem, checker, status: int, resp, resolution: float) -> dict:
         return row
     code = resp.error_code.name
     row.update(code=code, planning_time=resp.planning_time, path_length=resp.path_length)
+    stats = resp.stats.model_dump() if resp.stats is not None else {}
+    if stats.get("collision_checks") and stats.get("collision_time"):  # the in-service checking rate
+        row["states_per_s"] = float(stats["collision_checks"]) / float(stats["collision_time"])
     if code in REFUSALS:
         state = problem.start if code == REFUSALS[0] else problem.goal
         row["outcome"] = "false_refusal" if checker.state_free(state, whole_robot=True) else "true_refusal"

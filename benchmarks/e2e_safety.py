@@ -76,6 +76,8 @@ def _summary(rows: list[dict]) -> dict:
         "other_failures": dict(others),
         "planning_time": stats([r["planning_time"] for r in ok]),
         "path_length": stats([r["path_length"] for r in ok if r["path_length"] is not None]),
+        # collision checks per second of checking time, from each answer's stats (all answers that checked)
+        "states_per_s": stats([r["states_per_s"] for r in rows if r.get("states_per_s")]),
     }
 
 
@@ -89,7 +91,7 @@ def _pct(k: int, n: int) -> str:
 
 def _markdown(results: dict, args) -> str:
     head = ["planner", "sampler", "budget s", "true success", "claimed but colliding", "colliding links",
-            "false refusals", "other failures", "plan time p50 s"]
+            "false refusals", "other failures", "plan time p50 s", "checked states/s p50"]
     rows = []
     for key, s in results["by_config"].items():
         planner, sampler, budget = key.split("/")
@@ -97,7 +99,7 @@ def _markdown(results: dict, args) -> str:
                      ", ".join(f"{k} {v}" for k, v in sorted(s["colliding_links"].items())) or "-",
                      _pct(s["false_refusals"], s["requests"]),
                      ", ".join(f"{k} {v}" for k, v in sorted(s["other_failures"].items())) or "-",
-                     _num(s["planning_time"]["p50"])])
+                     _num(s["planning_time"]["p50"]), _num(s.get("states_per_s", {}).get("p50", float("nan")))])
     kinds = [[k, s["requests"], _pct(s["true_success"], s["requests"]), s["claimed_colliding"],
               _pct(s["false_refusals"], s["requests"])] for k, s in results["by_kind"].items()]
     cams = [[k, s["requests"], _pct(s["true_success"], s["requests"]), s["claimed_colliding"],

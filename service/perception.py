@@ -32,9 +32,14 @@ Steps (numpy and two numba kernels, one frame):
 4. voxels seen by fewer than ``min_points`` points are dropped (speckle);
 5. occlusion: one depth frame hides the back of every obstacle, so each
    occupied voxel is extended away from the camera by ``shadow_depth``; for
-   person-sized clusters (taller than ``tall_cluster_height``) by the longer
-   ``tall_shadow_depth`` (a body-shaped prior: a person is ~0.3 m deep and may
-   hold arms out behind what the camera sees);
+   person-sized clusters (taller than ``tall_cluster_height``, or whose top is
+   that high above the floor: things stand on something, and a person seen from
+   above shows only her head and shoulders) by the longer ``tall_shadow_depth``
+   (a body-shaped prior: 1.25 m, because a person's forearm was held 0.6-1.1 m
+   behind her own torso or head, along the camera ray, in problems 84, 158 and
+   236 of the hard set, and 0.42 m let three paths into it). Their shadow is
+   also cast along pixel rays (every second pixel each way): rays from voxel
+   centres fan out and leave holes a metre back;
 6. unknown space behind the robot (image filter, ``robot_shadow``): the robot
    hides what is behind it just as an obstacle does, and the same shadow rule
    applies there (``shadow_depth`` along the camera ray, every voxel the ray
@@ -184,7 +189,7 @@ class PerceptionSettings:
     robot_shadow_slab: float = 0.03  # an obstacle continued behind the arm lies behind its back within this
     shadow_depth: float = 0.32
     tall_cluster_height: float = 1.0
-    tall_shadow_depth: float = 0.42
+    tall_shadow_depth: float = 1.25
     # The floor is known (the robot stands on it): readings within floor_band of it
     # are floor, and the floor enters the scene as one slab instead of thousands of voxels.
     floor_z: float | None = FLOOR_Z
@@ -647,7 +652,11 @@ def perceive(
     # Hidden space comes in two kinds (module doc, rule 7): behind something seen (an obstacle's shadow, an
     # obstacle continued behind the arm) and with nothing seen near it (behind the static bodies, out of view).
     if n_surface or (robot_seen is not None and robot_seen.any()):
-        behind_seen = _shadow(surface, robot_seen, lo, vs, eye, settings)
+        # every second pixel each way casts a person-sized cluster's deep shadow (rays closer than a voxel;
+        # pts, border_key and kept_pix are the kept readings in both self-filter branches)
+        w_s = -(-camera.width // stride)
+        every = ((kept_pix % w_s) % 2 == 0) & ((kept_pix // w_s) % 2 == 0) if stride == 1 else np.ones(len(kept_pix), bool)
+        behind_seen = _shadow(surface, robot_seen, lo, vs, eye, settings, pts[every], border_key[every])
     else:
         behind_seen = np.zeros_like(surface)
     behind_seen &= ~surface
@@ -951,10 +960,17 @@ def _radius_filter(bodies, pts, z, key, lo, dims, camera, settings) -> tuple[np.
 
 
 def _shadow(surface: np.ndarray, robot_hidden: np.ndarray | None, lo: np.ndarray, vs: float, eye: np.ndarray,
-            settings: PerceptionSettings) -> np.ndarray:
+            settings: PerceptionSettings, rays_from: np.ndarray | None = None,
+            rays_key: np.ndarray | None = None) -> np.ndarray:
     """Voxels behind each surface voxel (seen from ``eye``) up to its cluster's shadow depth, joined with
     ``robot_hidden`` (a grid of the voxels hidden by the robot itself, or None), gaps closed; surface voxels
-    that lie in such a shadow are included (they are partly hidden)."""
+    that lie in such a shadow are included (they are partly hidden).
+
+    Rays from voxel centres fan out: a shadow a metre deep behind a head 2 m from the camera has holes
+    between them. So person-sized clusters also cast their shadow along pixel rays: from readings
+    ``rays_from`` (R, 3) (base frame; rays_key (R,): their voxels' flat indices), every voxel each ray passes
+    within the cluster's depth (the readings should be dense enough that rays lie closer than a voxel at
+    that depth: every second pixel each way)."""
     out = robot_hidden.copy() if robot_hidden is not None else np.zeros_like(surface)
     dims = np.asarray(surface.shape)
     occ_idx = np.argwhere(surface)
@@ -967,12 +983,29 @@ def _shadow(surface: np.ndarray, robot_hidden: np.ndarray | None, lo: np.ndarray
         zmin = ndimage.minimum(occ_idx[:, 2], lab, index=np.arange(1, n + 1))
         zmax = ndimage.maximum(occ_idx[:, 2], lab, index=np.arange(1, n + 1))
         height = (np.asarray(zmax) - np.asarray(zmin) + 1) * vs
+        if settings.floor_z is not None:
+            # things stand on something (rule 5b): a cluster whose top is that high above the floor is that
+            # tall, however little of it is seen (a person seen from above shows her head and shoulders)
+            height = np.maximum(height, lo[2] + (np.asarray(zmax) + 1) * vs - settings.floor_z)
         depth_of = np.where(height >= settings.tall_cluster_height, settings.tall_shadow_depth, settings.shadow_depth)
         shadow_len = depth_of[lab - 1].astype(np.float64)
         centres = lo + (occ_idx + 0.5) * vs
         ray = centres - eye
         ray /= np.linalg.norm(ray, axis=1, keepdims=True)
         _march(centres, ray, shadow_len, vs * 0.5, lo, float(vs), dims, out)
+        if rays_from is not None and len(rays_from) and settings.tall_shadow_depth > settings.shadow_depth:
+            vox = np.stack(np.unravel_index(rays_key, tuple(dims)), axis=1)
+            inside = np.all((vox >= b0) & (vox < b1), axis=1)
+            vox, start = vox[inside], rays_from[inside]
+            ray_lab = labels[tuple((vox - b0).T)]
+            tall = ray_lab > 0
+            tall[tall] = height[ray_lab[tall] - 1] >= settings.tall_cluster_height
+            if tall.any():
+                start = np.ascontiguousarray(start[tall])
+                unit = start - eye
+                unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+                _mark_segments(start, np.ascontiguousarray(start + unit * settings.tall_shadow_depth), lo, float(vs),
+                               dims, out)
     # Rays from voxel centres leave isolated gaps between them: close voxels that
     # have at least 4 of their 6 neighbours in the hidden volume.
     occ = out | surface

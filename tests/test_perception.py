@@ -175,17 +175,19 @@ def test_box_occupancy_is_where_the_box_is_and_nowhere_else(cube_seen):
     assert cube_seen.voxels_surface > 50 and cube_seen.voxels_shadow > 0
     settings = PerceptionSettings()
     d = CUBE.signed_distance(occ.centers)
+    # the cube's top is > 1 m above the floor, so it may be a person (rule 5: the deep shadow)
     at_cube = d <= settings.tall_shadow_depth + VOXEL_DIAG
-    behind = _behind_robot(occ.centers[~at_cube], FOLDED, DEFAULT_CAMERA, settings.shadow_depth + VOXEL_DIAG)
-    behind |= ~_wholly_in_view(occ.centers[~at_cube], occ.voxel_size, DEFAULT_CAMERA, settings)  # rule 6b
-    assert behind.all(), occ.centers[~at_cube][~behind][:5]
+    robot_or_out = _behind_robot(occ.centers, FOLDED, DEFAULT_CAMERA, settings.shadow_depth + VOXEL_DIAG)
+    robot_or_out |= ~_wholly_in_view(occ.centers, occ.voxel_size, DEFAULT_CAMERA, settings)  # rule 6b
+    assert robot_or_out[~at_cube].all(), occ.centers[~at_cube & ~robot_or_out][:5]
     assert (~at_cube).sum() > 100  # the robot hides space too (rule 6), and it is there
     assert cube_seen.hidden[~at_cube].all()  # and none of it is "seen"
     # nothing nearer the camera than the cube's own extent towards it (its support in that direction),
-    # except what the robot hides
+    # except what the robot hides or the camera cannot see
     u = DEFAULT_CAMERA.pose[:3, 3] - CUBE_CENTRE
     u /= np.linalg.norm(u)
-    assert np.all((occ.centers[at_cube] - CUBE_CENTRE) @ u <= 0.15 * np.abs(u).sum() + VOXEL_DIAG / 2)
+    own = at_cube & ~robot_or_out
+    assert np.all((occ.centers[own] - CUBE_CENTRE) @ u <= 0.15 * np.abs(u).sum() + VOXEL_DIAG / 2)
     # the visible faces are covered
     front = CUBE_CENTRE + np.stack([np.full(200, 0.15 - 0.005), *np.random.default_rng(0).uniform(-0.14, 0.14, (2, 200))], 1)
     assert _voxel_cover(occ, front).mean() > 0.97
@@ -200,14 +202,39 @@ def test_box_occupancy_collides_where_the_box_is_and_not_elsewhere(cube_frame, c
     assert not perceived.check(touching).any()  # each state touching the box collides with its occupancy
     # states clear of the box by more than the shadow are free against the occupancy, once the space
     # the robot hides and the out-of-view space within reach of the box (both tested on their own) are
-    # left out of it
-    inflate = 2 * (PerceptionSettings().tall_shadow_depth + VOXEL_DIAG)
+    # left out of it (and the person-deep shadow: the cube's top is > 1 m above the floor, so it may be a
+    # person; here it is held at 0.42 m, or no state in reach would be clear of it)
+    inflate = 2 * (0.42 + VOXEL_DIAG)
     grown = Scene((Box(tuple(np.add(CUBE.size, inflate)), CUBE.pose),), floor_z=FLOOR_Z)
     far = free_states(rng, 400, CollisionChecker(r, grown))
     box_only = perceive(cube_frame, DEFAULT_CAMERA, r, FOLDED,
-                        PerceptionSettings(robot_shadow="off", border_reach=0.0))
+                        PerceptionSettings(robot_shadow="off", border_reach=0.0, tall_shadow_depth=0.42))
     assert CollisionChecker(r, box_only.scene()).check(far).all()
     assert perceived.check(far).mean() > 0.5
+
+
+def test_a_forearm_held_a_metre_behind_a_persons_own_torso_is_occupied():
+    """Rule 5 for person-sized clusters: a forearm (0.3 m bar) held 0.9 m behind the torso (a 1.7 m box standing
+    on the floor, 2 m from the camera) is hidden by the torso itself. The deep shadow (1.25 m) covers it, cast
+    along pixel rays (rays from voxel centres fan out and leave holes a metre back); the previous 0.42 m did not."""
+    from tests.test_trim import occupied
+
+    eye = DEFAULT_CAMERA.pose[:3, 3]
+    view = DEFAULT_CAMERA.pose[:3, 2]
+    at = eye + 2.0 * view
+    torso = Box((0.3, 0.4, 1.7), translation([at[0], at[1], FLOOR_Z + 0.85]))
+    forearm = Box((0.08, 0.3, 0.08), translation(eye + 2.9 * view))
+    frame = render_depth_only(World(seed=0, obstacles=(torso, forearm)), robot(), FOLDED, DEFAULT_CAMERA,
+                              np.random.default_rng(4), noise=True)
+    alone = render_depth_only(World(seed=0, obstacles=(forearm,)), robot(), FOLDED, DEFAULT_CAMERA)
+    empty = render_depth_only(World(seed=0), robot(), FOLDED, DEFAULT_CAMERA)
+    on_it = np.abs(alone - empty) > 0.01  # the forearm's pixels
+    assert on_it.sum() > 50 and np.all(frame[on_it] < alone[on_it] - 0.5)  # the torso hides it all
+    points = np.random.default_rng(5).uniform(-0.5, 0.5, (2000, 3)) * forearm.size + forearm.pose[:3, 3]
+    seen = perceive(frame, DEFAULT_CAMERA, robot(), FOLDED)
+    assert occupied(seen.occupancy, points).all()
+    shallow = perceive(frame, DEFAULT_CAMERA, robot(), FOLDED, PerceptionSettings(tall_shadow_depth=0.42))
+    assert (~occupied(shallow.occupancy, points)).mean() > 0.5
 
 
 def test_state_touching_the_unseen_back_of_a_deep_box_is_in_collision(cube_frame, cube_seen):
@@ -752,9 +779,12 @@ def test_an_arm_the_image_border_cuts_is_continued_out_of_view_over_seen_free_fl
     pc = (points - pose[:3, 3]) @ pose[:3, :3]
     out_of_view = 500 * pc[:, 0] / pc[:, 2] + 160 > 320
     assert 500 < out_of_view.sum() < len(points) - 500
-    without = perceive(frame, camera, robot(), FOLDED, PerceptionSettings(border_reach=0.0))
+    # the bar's top is > 1 m above the floor: the person-deep shadow (rule 5) would hold the part out of view
+    # up too; at 0.42 m only rule 6c does
+    shallow = dict(tall_shadow_depth=0.42)
+    without = perceive(frame, camera, robot(), FOLDED, PerceptionSettings(border_reach=0.0, **shallow))
     assert (~occupied(without.occupancy, points[out_of_view])).mean() > 0.5  # the gap the rule closes
-    seen = perceive(frame, camera, robot(), FOLDED)
+    seen = perceive(frame, camera, robot(), FOLDED, PerceptionSettings(**shallow))
     assert seen.stats["voxels_cut_by_border"] > 0
     assert occupied(seen.occupancy, points).all()
 
