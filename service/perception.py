@@ -35,11 +35,14 @@ Steps (numpy and two numba kernels, one frame):
    person-sized clusters (taller than ``tall_cluster_height``, or whose top is
    that high above the floor: things stand on something, and a person seen from
    above shows only her head and shoulders) by the longer ``tall_shadow_depth``
-   (a body-shaped prior: 1.25 m, because a person's forearm was held 0.6-1.1 m
-   behind her own torso or head, along the camera ray, in problems 84, 158 and
-   236 of the hard set, and 0.42 m let three paths into it). Their shadow is
-   also cast along pixel rays (every second pixel each way): rays from voxel
-   centres fan out and leave holes a metre back;
+   (a body-shaped prior, 0.42 m: a person is ~0.3 m deep). Known gap: a
+   person's forearm held 0.6-1.1 m behind her own torso or head, along the
+   camera ray (problems 84, 158 and 236 of the hard set: 4 end-to-end paths
+   went into them). 1.25 m covers them but walls in the arm behind every
+   person (the sample frame's plan times out; -4 points of true success end to
+   end), so it is a setting, not the default. Their shadow is also cast along
+   pixel rays (every second pixel each way): rays from voxel centres fan out
+   and leave holes a metre back;
 6. unknown space behind the robot (image filter, ``robot_shadow``): the robot
    hides what is behind it just as an obstacle does, and the same shadow rule
    applies there (``shadow_depth`` along the camera ray, every voxel the ray
@@ -189,7 +192,10 @@ class PerceptionSettings:
     robot_shadow_slab: float = 0.03  # an obstacle continued behind the arm lies behind its back within this
     shadow_depth: float = 0.32
     tall_cluster_height: float = 1.0
-    tall_shadow_depth: float = 1.25
+    # 1.25 m covers a person's forearm held 0.6-1.1 m behind her own torso or head (hard problems 84, 158,
+    # 236) but walls in the arm behind any person: the sample frame's plan and 4 points of end-to-end true
+    # success; the default stays 0.42 m until a body model replaces the deep shadow (module doc, rule 5)
+    tall_shadow_depth: float = 0.42
     # The floor is known (the robot stands on it): readings within floor_band of it
     # are floor, and the floor enters the scene as one slab instead of thousands of voxels.
     floor_z: float | None = FLOOR_Z

@@ -215,8 +215,9 @@ def test_box_occupancy_collides_where_the_box_is_and_not_elsewhere(cube_frame, c
 
 def test_a_forearm_held_a_metre_behind_a_persons_own_torso_is_occupied():
     """Rule 5 for person-sized clusters: a forearm (0.3 m bar) held 0.9 m behind the torso (a 1.7 m box standing
-    on the floor, 2 m from the camera) is hidden by the torso itself. The deep shadow (1.25 m) covers it, cast
-    along pixel rays (rays from voxel centres fan out and leave holes a metre back); the previous 0.42 m did not."""
+    on the floor, 2 m from the camera) is hidden by the torso itself. A 1.25 m shadow covers it, cast along
+    pixel rays (rays from voxel centres fan out and leave holes a metre back); the default 0.42 m does not (the
+    known gap of rule 5)."""
     from tests.test_trim import occupied
 
     eye = DEFAULT_CAMERA.pose[:3, 3]
@@ -231,9 +232,9 @@ def test_a_forearm_held_a_metre_behind_a_persons_own_torso_is_occupied():
     on_it = np.abs(alone - empty) > 0.01  # the forearm's pixels
     assert on_it.sum() > 50 and np.all(frame[on_it] < alone[on_it] - 0.5)  # the torso hides it all
     points = np.random.default_rng(5).uniform(-0.5, 0.5, (2000, 3)) * forearm.size + forearm.pose[:3, 3]
-    seen = perceive(frame, DEFAULT_CAMERA, robot(), FOLDED)
+    seen = perceive(frame, DEFAULT_CAMERA, robot(), FOLDED, PerceptionSettings(tall_shadow_depth=1.25))
     assert occupied(seen.occupancy, points).all()
-    shallow = perceive(frame, DEFAULT_CAMERA, robot(), FOLDED, PerceptionSettings(tall_shadow_depth=0.42))
+    shallow = perceive(frame, DEFAULT_CAMERA, robot(), FOLDED)  # the default 0.42 m: the known gap
     assert (~occupied(shallow.occupancy, points)).mean() > 0.5
 
 
