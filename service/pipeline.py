@@ -150,6 +150,9 @@ class Pipeline:
         seen = perceive(depth, cam, self.robot, q, self.config.perception)
         checker = CollisionChecker(self.robot, seen.scene())
         checker.check(np.stack([q, q]))
+        # random states flag self and other-body pairs: the compiled pair test (resolve_pairs) runs only for
+        # flagged states, so without them its first compile (seconds) would fall into a request
+        checker.check(self.robot.sample_uniform(np.random.default_rng(0), 256))
         checker.motion_valid(q, q + 0.05, 0.01)
         reproject.warm_up()  # the encoding's re-projection kernels
 
