@@ -68,8 +68,6 @@ def _perceived_scene(robot):
 def _hard_scenes(robot, n: int, seed: int):
     """(label, Scene, RobotState, start (7,), goal (7,), description) of the first ``n`` held-out hard problems:
     the occupancy the service perceives from each frame (perceive, then carve at the goal, as the pipeline does)."""
-    import numpy as np
-
     from benchmarks import truth
     from benchmarks.hard_worlds import HardWorldError, hard_problem
     from service.perception import carve_state, perceive
@@ -83,8 +81,7 @@ def _hard_scenes(robot, n: int, seed: int):
             index += 1
             continue
         state = robot.parse_state(list(p.start), list(p.start.values()))
-        depth = np.where(p.frame.depth > 0, p.frame.depth, np.nan).astype(np.float32)
-        seen = carve_state(perceive(depth, p.camera, robot, state), robot, state.with_arm(p.goal_arm))
+        seen = carve_state(perceive(p.frame.depth, p.camera, robot, state), robot, state.with_arm(p.goal_arm))
         out.append((f"hard {index}", seen.scene(), state, p.start_arm, p.goal_arm,
                     f"hard problem {index} (seed {seed}: {p.kind}, {p.camera_kind} camera): {len(seen.occupancy)} "
                     f"voxels + floor"))

@@ -640,6 +640,7 @@ def perceive(
         border_key = key  # before the filter: a robot reading at the border only adds reach (conservative)
         key, n_self = _radius_filter(bodies, pts, z, key, lo, dims, camera, settings)
 
+    kept_row, kept_col = np.divmod(kept_pix, -(-camera.width // stride))  # in the strided pixel grid
     counts = np.bincount(key, minlength=int(np.prod(dims))).reshape(tuple(dims))
     surface = counts >= settings.min_points
     robot_fixed = robot_seen = None  # space hidden by the robot: behind the static bodies; continued obstacles
@@ -660,8 +661,7 @@ def perceive(
     if n_surface or (robot_seen is not None and robot_seen.any()):
         # every second pixel each way casts a person-sized cluster's deep shadow (rays closer than a voxel;
         # pts, border_key and kept_pix are the kept readings in both self-filter branches)
-        w_s = -(-camera.width // stride)
-        every = ((kept_pix % w_s) % 2 == 0) & ((kept_pix // w_s) % 2 == 0) if stride == 1 else np.ones(len(kept_pix), bool)
+        every = (kept_col % 2 == 0) & (kept_row % 2 == 0) if stride == 1 else np.ones(len(kept_pix), bool)
         behind_seen = _shadow(surface, robot_seen, lo, vs, eye, settings, pts[every], border_key[every])
     else:
         behind_seen = np.zeros_like(surface)
@@ -678,7 +678,8 @@ def perceive(
         held = frustum.supported(outside, surface | behind_seen | unseen)
         if settings.border_reach > 0 and n_surface:
             # Rule 6c: what the image's border cuts continues out of view (a person's arm leaving the image)
-            cut = _cut_by_border(kept_pix, border_key, surface, camera, stride, settings.border_px)
+            cut = _cut_by_border(kept_row * stride, kept_col * stride, border_key, surface, camera, stride,
+                                 settings.border_px)
             stats["voxels_cut_by_border"] = int(cut.sum())
             if cut.any():
                 held |= outside & frustum.within(cut, settings.border_reach, vs)
@@ -731,14 +732,11 @@ def perceive(
     )
 
 
-def _cut_by_border(kept_pix: np.ndarray, key: np.ndarray, surface: np.ndarray, camera: Camera, stride: int,
-                   border_px: int) -> np.ndarray:
+def _cut_by_border(row: np.ndarray, col: np.ndarray, key: np.ndarray, surface: np.ndarray, camera: Camera,
+                   stride: int, border_px: int) -> np.ndarray:
     """(nx, ny, nz) bool: the seen obstacle voxels (``surface``) holding a kept reading within ``border_px``
-    full-resolution pixels of the image's edge. kept_pix: (n,) indices of the kept readings in the strided
-    pixel grid; key: (n,) their voxels' flat indices."""
-    w = -(-camera.width // stride)
-    col = (kept_pix % w) * stride
-    row = (kept_pix // w) * stride
+    full-resolution pixels of the image's edge. row, col: (n,) full-resolution pixels of the kept readings
+    (sampled every ``stride``); key: (n,) their voxels' flat indices."""
     edge = ((col < border_px) | (row < border_px) | (col >= camera.width - border_px - stride + 1)
             | (row >= camera.height - border_px - stride + 1))
     cut = np.zeros(surface.size, np.bool_)
