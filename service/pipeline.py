@@ -36,6 +36,10 @@ MODELS_DIR = Path(__file__).resolve().parent / "models"
 DEFAULT_MODEL = MODELS_DIR / "ganplan.onnx"
 
 
+#: The least planning time a request cut to fit its hard cap still gets (seconds).
+_MIN_PLANNING_TIME = 0.01
+
+
 class PlanningTimeTooLong(ValueError):
     """allowed_planning_time is above the service's cap."""
 
@@ -163,10 +167,11 @@ class Pipeline:
 
     # ------------------------------------------------------------------ request
     def plan(self, request: wire.PlanRequest, rgb: np.ndarray, depth: np.ndarray, *,
-             request_id: str | None = None) -> wire.PlanResponse:
+             request_id: str | None = None, answer_by: float | None = None) -> wire.PlanResponse:
         """An RGB-D frame (the HTTP route): rgb (H, W, 3) uint8, depth (H, W) uint16 mm or float32 m;
-        perception turns it into the obstacles, the generator looks at it."""
-        return self._plan(request, rgb, depth, None, request_id)
+        perception turns it into the obstacles, the generator looks at it. ``answer_by`` (``time.monotonic()``):
+        planning gets at most what is left of it after perception and inference."""
+        return self._plan(request, rgb, depth, None, request_id, answer_by)
 
     def plan_scene(self, request: wire.PlanRequest, scene: Scene, rgb: np.ndarray | None = None,
                    depth: np.ndarray | None = None, *, request_id: str | None = None) -> wire.PlanResponse:
@@ -175,10 +180,10 @@ class Pipeline:
         NoImageForLearned."""
         if request.sampler == "learned" and (rgb is None or depth is None):
             raise NoImageForLearned("the learned sampler needs an RGB-D image of the scene for the generator")
-        return self._plan(request, rgb, depth, scene, request_id)
+        return self._plan(request, rgb, depth, scene, request_id, None)
 
     def _plan(self, request: wire.PlanRequest, rgb, depth, scene: Scene | None,
-              request_id: str | None) -> wire.PlanResponse:
+              request_id: str | None, answer_by: float | None) -> wire.PlanResponse:
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
         robot = self.robot
@@ -220,10 +225,13 @@ class Pipeline:
             timings["inference"] = time.perf_counter() - t
         t = time.perf_counter()
         checker = CollisionChecker(robot, scene, state=start_state)
+        time_limit = float(request.allowed_planning_time)
+        if answer_by is not None:  # a budget above what the request's hard cap leaves is cut to fit
+            time_limit = min(time_limit, max(answer_by - time.monotonic(), _MIN_PLANNING_TIME))
         settings = PlanSettings(
             planner=PlannerKind(request.planner),
             sampler=SamplerKind(request.sampler),
-            time_limit=float(request.allowed_planning_time),
+            time_limit=time_limit,
             simplify=request.simplify,
             time_parameterize=request.time_parameterization,
             velocity_scale=float(request.max_velocity_scaling_factor),

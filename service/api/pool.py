@@ -48,8 +48,10 @@ from .settings import Settings
 
 _log = get_logger("pool")
 _MAX_BACKOFF = 60.0
-#: Seconds kept back from a late job's planning budget for decoding, perception and inference.
+#: Seconds a job needs before planning (decoding, perception, inference): less than this left, it is refused.
 _PRE_PLANNING_MARGIN = 0.5
+#: Seconds kept back after planning for building, pickling and sending the answer.
+_ANSWER_MARGIN = 0.25
 _MIN_BUDGET = 0.05
 
 
@@ -282,16 +284,15 @@ class PlannerPool:
             self._update_gauges()
 
         left = deadline - loop.time() - _PRE_PLANNING_MARGIN
-        budget = float(job.request.allowed_planning_time)
-        if left < budget:  # started late: plan with the time that is left, answer before the hard cap
-            if left < _MIN_BUDGET:
-                self._release(slot)
-                self.metrics.rejected.labels("queue_timeout").inc()
-                raise ApiProblem("queue_timeout", f"no time left to plan within the {self.request_timeout:g} s "
-                                 "request limit after waiting for a worker",
-                                 headers={"Retry-After": str(self.retry_after())})
-            budget = left
-            job = dataclasses.replace(job, request=job.request.model_copy(update={"allowed_planning_time": left}))
+        if left < _MIN_BUDGET:  # started too late to plan at all
+            self._release(slot)
+            self.metrics.rejected.labels("queue_timeout").inc()
+            raise ApiProblem("queue_timeout", f"no time left to plan within the {self.request_timeout:g} s "
+                             "request limit after waiting for a worker",
+                             headers={"Retry-After": str(self.retry_after())})
+        # The worker plans with what is left of this after decoding and perception (it alone times those):
+        # a budget above the hard cap is cut to fit and answered, not killed at the cap.
+        job = dataclasses.replace(job, answer_by=time.monotonic() + (deadline - loop.time()) - _ANSWER_MARGIN)
 
         t0 = loop.time()
         try:

@@ -50,6 +50,9 @@ class PlanJob:
 
     request: the validated ``PlanRequest`` (its rgb/depth ``data`` may be empty
     placeholders); rgb/depth: raw file bytes or the base64 ``str`` from JSON.
+    answer_by: ``time.monotonic()`` (system-wide on Linux, so the same clock in the
+    worker) by which the answer must be ready; the worker cuts the planning budget to
+    what is left of it *after* decoding and perception, which only it can time.
     """
 
     request: Any
@@ -58,6 +61,7 @@ class PlanJob:
     depth: bytes | str
     depth_encoding: str
     request_id: str
+    answer_by: float | None = None
 
 
 _state: dict[str, Any] = {"pipeline": None, "error": None, "config": None, "load_seconds": 0.0}
@@ -163,7 +167,7 @@ def plan(job: PlanJob) -> Any:
             max_pixels=config.max_image_pixels,
         )
         decode = time.perf_counter() - t0
-        response = pipeline.plan(job.request, rgb, depth, request_id=job.request_id)
+        response = pipeline.plan(job.request, rgb, depth, request_id=job.request_id, answer_by=job.answer_by)
     except Exception as exc:
         failure = classify_exception(exc)
         if failure.code == "internal_error":
