@@ -14,9 +14,10 @@ plan times). Admitted requests wait FIFO for an idle worker.
 
 Hard cap (``request_timeout``, from admission, queueing included):
   * still waiting for a worker -> 503 ``queue_timeout`` (nothing ran; retry);
-  * a job that starts late gets the time that is left as its planning budget
-    (less a margin for decoding and perception), so it answers TIMED_OUT in time
-    rather than being killed; with no time left it does not start (503);
+  * a job carries the time by which its answer is due (``PlanJob.answer_by``); the
+    worker plans with what is left of it after decoding and perception, so a late
+    job or a budget above the cap answers in time rather than being killed; with
+    no time left it does not start (503);
   * running past the cap all the same -> the worker is killed and replaced, 504
     ``plan_timeout``.
 
@@ -293,6 +294,7 @@ class PlannerPool:
         # The worker plans with what is left of this after decoding and perception (it alone times those):
         # a budget above the hard cap is cut to fit and answered, not killed at the cap.
         job = dataclasses.replace(job, answer_by=time.monotonic() + (deadline - loop.time()) - _ANSWER_MARGIN)
+        budget = min(float(job.request.allowed_planning_time), deadline - loop.time() - _ANSWER_MARGIN)  # at most
 
         t0 = loop.time()
         try:
