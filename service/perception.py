@@ -710,9 +710,18 @@ def perceive(
     cells = None
     if settings.trim.enabled and settings.self_filter == "image" and len(seen):
         # Rule 8: a seen voxel that nothing hides keeps only what is at or behind its surface.
-        arm_px = (is_robot & (zsurf < zstatic)).reshape(camera.height, camera.width) if stride == 1 else None
+        # the arm's pixels: its readings, and its dropouts (no reading inside its dilated silhouette: a
+        # sensor loses the edges of what it sees, and a missing reading there is the arm's, not a hole)
+        arm_px = None
+        if stride == 1:
+            dropout = np.isnan(z_all) & np.isfinite(zsurf)
+            arm_px = ((is_robot | dropout) & (zsurf < zstatic)).reshape(camera.height, camera.width)
         cells = _trim(seen_idx, pts, key, dims, depth_m, camera, settings, arm_px)
         stats["voxels_trimmed"] = int((cells != trim.FULL_CELL).sum())
+        noise = cells == 0  # wholly in front of the surface: its noise (service.trim)
+        stats["voxels_surface_noise"] = int(noise.sum())
+        if noise.any():
+            seen, cells = seen[~noise], cells[~noise]
     centres = np.concatenate([seen, hidden, assumed])
     if cells is not None:
         cells = np.concatenate([cells, np.full(len(hidden) + len(assumed), trim.FULL_CELL, np.uint32)])

@@ -20,6 +20,17 @@ coordinates, least squares: one voxel holds only 2-20 readings at 3-4 m, where s
   continues what is seen around the arm behind it.
 
 What is released is observed free space in front of a measured surface.
+
+A voxel wholly in front of its neighbourhood's plane (every sub-cell released) holds nothing but readings
+that lie in front of the surface. It is dropped (mask 0) only when they are as few as the surface's own
+noise puts there: a count that a Poisson number of mean lam = N P(noise > g) reaches with probability at
+least ``stray_p``, N the pixels of one voxel face at its depth, g its nearest corner's depth in front of
+the plane (a thing
+standing on the surface is seen as densely as the surface: at 2.6 m a 4 cm box's top puts 18 readings
+into a voxel where the noise puts 1), and each within ``stray_sigmas`` sigma(z) of the plane: the noise (at 3 m sigma is
+2 cm, so a table's readings scatter into the voxel above it, where a gripper 2-4 cm above the table
+is), on a surface within ``stray_max_tilt_deg`` of horizontal (what things rest on; a person's curved side
+departs from its plane more than a table does). Otherwise it is kept whole: something may stand there.
 """
 
 from __future__ import annotations
@@ -28,6 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
+from scipy import special, stats
 
 from ._prepass import FULL_CELL
 
@@ -54,6 +66,12 @@ class TrimSettings:
     # less occluder_sigmas * sigma(z) + occluder_base: nothing (robot, obstacle, a hole) hides part of it.
     occluder_sigmas: float = 3.0
     occluder_base: float = 0.005
+    # A voxel wholly in front of the plane is dropped when it holds no more readings than the surface's noise
+    # would put there with probability stray_p (module doc), each within stray_sigmas * sigma(z) of the
+    # plane; otherwise it is kept whole (something as dense as the surface stands on it). stray_p 0: never.
+    stray_p: float = 0.01
+    stray_sigmas: float = 3.0
+    stray_max_tilt_deg: float = 30.0  # and only where the plane is this close to horizontal
 
 
 def observed_free(lows: np.ndarray, size: float, depth_m: np.ndarray, k: np.ndarray, pose: np.ndarray,
@@ -121,7 +139,8 @@ def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray
                k_matrix: np.ndarray, lo: np.ndarray, voxel_size: float, noise_coeff: float, depth_m: np.ndarray,
                ranges: tuple[float, float], settings: TrimSettings = TrimSettings(),
                arm: np.ndarray | None = None) -> np.ndarray:
-    """Sub-cell masks (S,) uint32 of the S seen voxels (FULL_CELL: kept whole).
+    """Sub-cell masks (S,) uint32 of the S seen voxels (FULL_CELL: kept whole; 0: dropped, the surface's
+    noise in front of it, see the module doc).
 
     points_cam: (M, 3) readings in the camera's optical frame (z = depth); voxel_of: (M,) index into
     ``lattice`` (S, 3), the lattice indices of the seen voxels (origin lo, edge voxel_size). A voxel's
@@ -194,6 +213,63 @@ def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray
                                      settings, arm)
     bits = np.uint32(1) << np.arange(27, dtype=np.uint32)
     mask = np.where(free, np.uint32(0), bits[None]).sum(axis=1, dtype=np.uint64).astype(np.uint32)
-    # a voxel whose every sub-cell is in front of its own readings cannot happen; keep it whole if it does
-    cells[idx] = np.where(mask == 0, FULL_CELL, mask)
+    whole = mask == 0  # every sub-cell in front of the plane: only readings in front of the surface are in it
+    if whole.any():
+        sel = np.nonzero(whole)[0]
+        gap = (plane[sel] - cz[sel]).min(axis=1)  # depth of the nearest corner in front of the plane
+        sigma_v = noise_coeff * mz[sel] ** 2
+        lam = (fx * voxel_size / mz[sel]) ** 2 * 0.5 * special.erfc(gap / (sigma_v * np.sqrt(2.0)))
+        stray = _surface_noise(idx[sel], voxel_of, x + ox, y + oy, z + oz, mx[sel], my[sel], mz[sel], b[sel], c[sel],
+                               lam, settings.stray_p, noise_coeff, settings.stray_sigmas)
+        # only above surfaces things rest on (tables, shelves): a person's curved side departs from its plane
+        stray &= _up(mx[sel], my[sel], mz[sel], b[sel], c[sel], rot) >= np.cos(np.radians(settings.stray_max_tilt_deg))
+        # a wholly-in-front voxel that is not noise is something standing on the surface: its neighbours may be
+        # its edges (a box top over four voxels puts few readings in some of them), so they are kept too
+        stray &= ~_next_to(lattice[idx[sel]], stray)
+        keep = np.nonzero(whole)[0][~stray]
+        mask[keep] = FULL_CELL
+    cells[idx] = mask
     return cells
+
+
+def _up(mx: np.ndarray, my: np.ndarray, mz: np.ndarray, b: np.ndarray, c: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """(V,) the base-frame z component of the unit normal of the planes depth = mz + b (x - mx) + c (y - my)
+    (x, y normalised image coordinates) at (mx, my); ``rot`` the optical frame's rotation in the base frame."""
+    ray = np.stack([mx, my, np.ones_like(mx)], axis=1)
+    du = b[:, None] * ray + mz[:, None] * np.array([1.0, 0.0, 0.0])  # d(point)/dx
+    dv = c[:, None] * ray + mz[:, None] * np.array([0.0, 1.0, 0.0])  # d(point)/dy
+    n = np.cross(du, dv) @ rot.T
+    return np.abs(n[:, 2]) / np.maximum(np.linalg.norm(n, axis=1), 1e-12)
+
+
+def _next_to(cells: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """(V,) bool: which of the lattice cells (V, 3) have a cell that is not ``noise`` among their 26 neighbours."""
+    out = np.zeros(len(cells), np.bool_)
+    if noise.all() or not noise.any():
+        return out
+    dims = cells.max(0) + 3
+    flat = lambda c: ((c[..., 0] + 1) * dims[1] + c[..., 1] + 1) * dims[2] + c[..., 2] + 1  # noqa: E731
+    others = np.sort(flat(cells[~noise]))
+    near = flat(cells[noise][:, None, :] + (_ABC - 1)[None])  # (K, 27)
+    pos = np.minimum(np.searchsorted(others, near), len(others) - 1)
+    out[np.nonzero(noise)[0]] = (others[pos] == near).any(axis=1)
+    return out
+
+
+def _surface_noise(voxels: np.ndarray, voxel_of: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray,
+                   mx: np.ndarray, my: np.ndarray, mz: np.ndarray, b: np.ndarray, c: np.ndarray,
+                   lam: np.ndarray, p_min: float, noise_coeff: float, sigmas: float) -> np.ndarray:
+    """(V,) bool: the readings of each of ``voxels`` (V,) are the surface's noise: as many as a Poisson count of
+    mean ``lam`` (V,) reaches with probability >= p_min, each within sigmas * sigma(z) of its plane
+    z = mz + b (x - mx) + c (y - my). x, y, z: (M,) the readings (normalised image coordinates, depth);
+    voxel_of (M,) their voxels. p_min 0: never."""
+    where = np.full(int(voxel_of.max()) + 1 if len(voxel_of) else 1, -1, np.int64)
+    where[voxels] = np.arange(len(voxels))
+    row = where[voxel_of]
+    mine = np.nonzero(row >= 0)[0]
+    r = row[mine]
+    count = np.bincount(r, minlength=len(voxels))
+    off = mz[r] + b[r] * (x[mine] - mx[r]) + c[r] * (y[mine] - my[r]) - z[mine]  # > 0: in front of the plane
+    far = off > sigmas * noise_coeff * z[mine] ** 2
+    likely = stats.poisson.sf(count - 1, lam) >= p_min  # P(N >= count)
+    return (p_min > 0) & (count > 0) & likely & (np.bincount(r, far, minlength=len(voxels)) == 0)

@@ -101,3 +101,72 @@ def test_noise_the_model_does_not_expect_keeps_voxels_whole(frames):
     cut = perceive(noisy, CAMERA, robot(), FOLDED, ON).occupancy
     trimmed = 0 if cut.cells is None else (cut.cells != FULL_CELL).sum()
     assert normal > 100 and trimmed <= 0.05 * normal, (normal, trimmed)
+
+
+# ------------------------------------------------------------------ the surface's noise in front of it
+
+STEEP = realsense_d435(640, 480, look_at(np.array([1.5, -0.45, 2.3]), np.array([0.85, -0.45, -0.2])))  # 2.6 m away
+RAISED_BY = 0.036  # metres above the table top: into the voxel above the top's (3.6 cm is within 3 sigma at 2.6 m)
+
+
+def _raise(depth: np.ndarray, camera, rows: slice, cols: slice, height: float) -> np.ndarray:
+    """A copy of ``depth`` whose pixels (rows, cols) read a point ``height`` above where they read now."""
+    out = depth.copy()
+    k_inv, rot = np.linalg.inv(camera.k), camera.pose[:3, :3]
+    for r in range(rows.start, rows.stop):
+        for c in range(cols.start, cols.stop):
+            up = (rot @ (k_inv @ np.array([c + 0.5, r + 0.5, 1.0])))[2]  # height gained per metre of depth
+            out[r, c] = depth[r, c] + height / up
+    return out
+
+
+def _voxel_kept(occ: VoxelOccupancy, settings: PerceptionSettings, point: np.ndarray) -> bool:
+    lo = np.asarray(settings.workspace[0])
+    key = np.floor((occ.centers - lo) / occ.voxel_size + 1e-9).astype(np.int64)
+    return bool((key == np.floor((point - lo) / occ.voxel_size).astype(np.int64)).all(axis=1).any())
+
+
+@pytest.fixture(scope="module")
+def steep_table():
+    world = World(seed=0, obstacles=(TABLE,))
+    return render_depth_only(world, robot(), FOLDED, STEEP, np.random.default_rng(0), noise=False)
+
+
+@pytest.mark.parametrize("patch, dropped", [((1, 2), True), ((6, 6), False)])
+def test_a_voxel_holding_only_the_tables_noise_is_dropped_and_a_thing_on_the_table_is_kept(steep_table, patch,
+                                                                                          dropped):
+    """Two readings 3.6 cm above a table 2.6 m away (sigma 1.5 cm) are the table's noise: the voxel above the
+    top that holds only them is dropped. A 6 x 6 pixel patch raised as much (a 4 cm box top over four voxels)
+    is something standing on the table: every voxel of it stays, and so does everything with the rule off."""
+    rows, cols = slice(240, 240 + patch[0]), slice(320, 320 + patch[1])
+    depth = _raise(steep_table, STEEP, rows, cols, RAISED_BY)
+    k_inv, rot, eye = np.linalg.inv(STEEP.k), STEEP.pose[:3, :3], STEEP.pose[:3, 3]
+    raised = np.array([rot @ (k_inv @ np.array([c + 0.5, r + 0.5, 1.0])) * depth[r, c] + eye
+                       for r in range(rows.start, rows.stop) for c in range(cols.start, cols.stop)])
+    assert np.allclose(raised[:, 2], TOP_Z + RAISED_BY, atol=1e-4)
+    on, off = PerceptionSettings(), PerceptionSettings(trim=trim.TrimSettings(stray_p=0.0))
+    seen_on = perceive(depth, STEEP, robot(), FOLDED, on)
+    seen_off = perceive(depth, STEEP, robot(), FOLDED, off)
+    assert all(_voxel_kept(seen_off.occupancy, off, p) for p in raised)
+    assert seen_off.stats["voxels_surface_noise"] == 0
+    kept = [_voxel_kept(seen_on.occupancy, on, p) for p in raised]
+    if dropped:
+        assert not any(kept) and seen_on.stats["voxels_surface_noise"] >= 1
+    else:
+        assert all(kept), "a voxel of the thing on the table was dropped as noise"
+    assert occupied(seen_on.occupancy, _top_points(-0.002)).all(), "the table itself lost a voxel"
+
+
+def test_noise_in_front_of_an_upright_surface_is_kept(steep_table):
+    """The same two readings in front of a surface tilted more than 30 degrees from horizontal (a person's side
+    is curved where a table is flat): kept."""
+    board = Box((0.04, 0.5, 0.6), translation((0.6, -0.45, 0.0)))  # upright, facing the camera at +x
+    cam = realsense_d435(640, 480, look_at(np.array([3.2, -0.45, 0.2]), np.array([0.6, -0.45, 0.0])))
+    depth = render_depth_only(World(seed=0, obstacles=(board,)), robot(), FOLDED, cam, np.random.default_rng(0),
+                              noise=False)
+    near = depth.copy()
+    near[240, 320:322] -= 0.04  # 4 cm nearer: into the voxel in front of the board's
+    k_inv, rot, eye = np.linalg.inv(cam.k), cam.pose[:3, :3], cam.pose[:3, 3]
+    point = rot @ (k_inv @ np.array([320.5, 240.5, 1.0])) * near[240, 320] + eye
+    assert _voxel_kept(perceive(near, cam, robot(), FOLDED, PerceptionSettings()).occupancy, PerceptionSettings(),
+                       point)
