@@ -192,10 +192,12 @@ class PerceptionSettings:
     robot_shadow_slab: float = 0.03  # an obstacle continued behind the arm lies behind its back within this
     shadow_depth: float = 0.32
     tall_cluster_height: float = 1.0
-    # 1.25 m covers a person's forearm held 0.6-1.1 m behind her own torso or head (hard problems 84, 158,
-    # 236) but walls in the arm behind any person: the sample frame's plan and 4 points of end-to-end true
-    # success; the default stays 0.42 m until a body model replaces the deep shadow (module doc, rule 5)
-    tall_shadow_depth: float = 0.42
+    # Behind a person-sized cluster: 1.25 m along each ray (a forearm held 0.6-1.1 m behind her own torso or
+    # head, hard problems 84, 158, 236), but only within tall_shadow_reach of what is seen of her (the body
+    # model: an arm reaches 0.75 m from a shoulder that lies up to 0.15 m inside the seen surface; the
+    # hidden forearms of those problems lie 0.50-0.63 m from her nearest reading). Module doc, rule 5.
+    tall_shadow_depth: float = 1.25
+    tall_shadow_reach: float = 0.9
     # The floor is known (the robot stands on it): readings within floor_band of it
     # are floor, and the floor enters the scene as one slab instead of thousands of voxels.
     floor_z: float | None = FLOOR_Z
@@ -246,6 +248,8 @@ class PerceptionSettings:
             raise ValueError("arm_thickness must be within (0, 1] m")
         if not (0.0 <= self.image_filter_mesh_cell <= 0.02):
             raise ValueError("image_filter_mesh_cell must be within [0, 0.02] m")
+        if not (0.0 <= self.tall_shadow_reach <= 3.0):
+            raise ValueError("tall_shadow_reach must be within [0, 3] m")
 
     @property
     def image_band_base(self) -> float:
@@ -972,6 +976,20 @@ def _radius_filter(bodies, pts, z, key, lo, dims, camera, settings) -> tuple[np.
     return key[~is_self], int(is_self.sum())
 
 
+def _within_reach(seen: np.ndarray, cells: np.ndarray, reach: float, vs: float) -> np.ndarray:
+    """(nx, ny, nz) bool: the ``cells`` whose centres lie within ``reach`` metres of a ``seen`` cell's centre
+    (an exact distance transform over the box that holds both)."""
+    both = np.argwhere(seen | cells)
+    out = np.zeros_like(cells)
+    if not len(both) or not seen.any():
+        return out
+    b0, b1 = both.min(0), both.max(0) + 1
+    box = tuple(slice(a, b) for a, b in zip(b0, b1))
+    near = ndimage.distance_transform_edt(~seen[box], sampling=vs) <= reach
+    out[box] = cells[box] & near
+    return out
+
+
 def _shadow(surface: np.ndarray, robot_hidden: np.ndarray | None, lo: np.ndarray, vs: float, eye: np.ndarray,
             settings: PerceptionSettings, rays_from: np.ndarray | None = None,
             rays_key: np.ndarray | None = None) -> np.ndarray:
@@ -1000,12 +1018,17 @@ def _shadow(surface: np.ndarray, robot_hidden: np.ndarray | None, lo: np.ndarray
             # things stand on something (rule 5b): a cluster whose top is that high above the floor is that
             # tall, however little of it is seen (a person seen from above shows her head and shoulders)
             height = np.maximum(height, lo[2] + (np.asarray(zmax) + 1) * vs - settings.floor_z)
-        depth_of = np.where(height >= settings.tall_cluster_height, settings.tall_shadow_depth, settings.shadow_depth)
+        is_tall = height >= settings.tall_cluster_height
+        depth_of = np.where(is_tall, settings.tall_shadow_depth, settings.shadow_depth)
         shadow_len = depth_of[lab - 1].astype(np.float64)
         centres = lo + (occ_idx + 0.5) * vs
         ray = centres - eye
         ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-        _march(centres, ray, shadow_len, vs * 0.5, lo, float(vs), dims, out)
+        tall_vox = is_tall[lab - 1]
+        # a person's deep shadow is marked apart, then cut to the body model's reach (below)
+        deep = np.zeros_like(surface) if tall_vox.any() else out
+        _march(centres[~tall_vox], ray[~tall_vox], shadow_len[~tall_vox], vs * 0.5, lo, float(vs), dims, out)
+        _march(centres[tall_vox], ray[tall_vox], shadow_len[tall_vox], vs * 0.5, lo, float(vs), dims, deep)
         if rays_from is not None and len(rays_from) and settings.tall_shadow_depth > settings.shadow_depth:
             vox = np.stack(np.unravel_index(rays_key, tuple(dims)), axis=1)
             inside = np.all((vox >= b0) & (vox < b1), axis=1)
@@ -1018,7 +1041,11 @@ def _shadow(surface: np.ndarray, robot_hidden: np.ndarray | None, lo: np.ndarray
                 unit = start - eye
                 unit /= np.linalg.norm(unit, axis=1, keepdims=True)
                 _mark_segments(start, np.ascontiguousarray(start + unit * settings.tall_shadow_depth), lo, float(vs),
-                               dims, out)
+                               dims, deep)
+        if deep is not out:  # the body model: a person's arms reach tall_shadow_reach from what is seen of her
+            person = np.zeros_like(surface)
+            person[tuple(occ_idx[tall_vox].T)] = True
+            out |= _within_reach(person, deep, settings.tall_shadow_reach + vs * np.sqrt(3.0) / 2.0, vs)
     # Rays from voxel centres leave isolated gaps between them: close voxels that
     # have at least 4 of their 6 neighbours in the hidden volume.
     occ = out | surface

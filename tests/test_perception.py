@@ -215,9 +215,10 @@ def test_box_occupancy_collides_where_the_box_is_and_not_elsewhere(cube_frame, c
 
 def test_a_forearm_held_a_metre_behind_a_persons_own_torso_is_occupied():
     """Rule 5 for person-sized clusters: a forearm (0.3 m bar) held 0.9 m behind the torso (a 1.7 m box standing
-    on the floor, 2 m from the camera) is hidden by the torso itself. A 1.25 m shadow covers it, cast along
-    pixel rays (rays from voxel centres fan out and leave holes a metre back); the default 0.42 m does not (the
-    known gap of rule 5)."""
+    on the floor, 2 m from the camera) is hidden by the torso itself. The default 1.25 m shadow, cast along
+    pixel rays (rays from voxel centres fan out and leave holes a metre back), covers it; the old 0.42 m
+    did not. The body model bounds it: space behind the torso farther than tall_shadow_reach (0.9 m) from
+    every reading of the person (1.2 m straight behind the torso's centre) stays free."""
     from tests.test_trim import occupied
 
     eye = DEFAULT_CAMERA.pose[:3, 3]
@@ -232,10 +233,14 @@ def test_a_forearm_held_a_metre_behind_a_persons_own_torso_is_occupied():
     on_it = np.abs(alone - empty) > 0.01  # the forearm's pixels
     assert on_it.sum() > 50 and np.all(frame[on_it] < alone[on_it] - 0.5)  # the torso hides it all
     points = np.random.default_rng(5).uniform(-0.5, 0.5, (2000, 3)) * forearm.size + forearm.pose[:3, 3]
-    seen = perceive(frame, DEFAULT_CAMERA, robot(), FOLDED, PerceptionSettings(tall_shadow_depth=1.25))
+    seen = perceive(frame, DEFAULT_CAMERA, robot(), FOLDED)
     assert occupied(seen.occupancy, points).all()
-    shallow = perceive(frame, DEFAULT_CAMERA, robot(), FOLDED)  # the default 0.42 m: the known gap
+    shallow = perceive(frame, DEFAULT_CAMERA, robot(), FOLDED, PerceptionSettings(tall_shadow_depth=0.42))
     assert (~occupied(shallow.occupancy, points)).mean() > 0.5
+    far = (eye + (2.0 - 0.15 + 1.2) * view)[None]  # 1.2 m behind the torso's front face, on its centre ray
+    assert not occupied(seen.occupancy, far).any(), "the deep shadow ignored the body model's reach"
+    unbounded = perceive(frame, DEFAULT_CAMERA, robot(), FOLDED, PerceptionSettings(tall_shadow_reach=3.0))
+    assert occupied(unbounded.occupancy, far).all()
 
 
 def test_state_touching_the_unseen_back_of_a_deep_box_is_in_collision(cube_frame, cube_seen):
