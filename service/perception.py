@@ -35,13 +35,14 @@ Steps (numpy and two numba kernels, one frame):
    person-sized clusters (taller than ``tall_cluster_height``, or whose top is
    that high above the floor: things stand on something, and a person seen from
    above shows only her head and shoulders) by the longer ``tall_shadow_depth``
-   (a body-shaped prior, 0.42 m: a person is ~0.3 m deep). Known gap: a
-   person's forearm held 0.6-1.1 m behind her own torso or head, along the
-   camera ray (problems 84, 158 and 236 of the hard set: 4 end-to-end paths
-   went into them). 1.25 m covers them but walls in the arm behind every
-   person (the sample frame's plan times out; -4 points of true success end to
-   end), so it is a setting, not the default. Their shadow is also cast along
-   pixel rays (every second pixel each way): rays from voxel centres fan out
+   (1.25 m) cut to a body model: only within ``tall_shadow_reach`` (0.9 m) of
+   the person's own readings, as far as an arm reaches from a shoulder that
+   lies up to 0.15 m inside what is seen of her. That covers a forearm held
+   0.6-1.1 m behind her own torso or head along the camera ray (hard problems
+   84, 158 and 236: 4 end-to-end paths went into such forearms under the old
+   0.42 m shadow; the forearms lie 0.50-0.63 m from her nearest reading), and
+   leaves free what lies farther from her than an arm reaches. Their shadow is
+   also cast along pixel rays (every second pixel each way): rays from voxel centres fan out
    and leave holes a metre back;
 6. unknown space behind the robot (image filter, ``robot_shadow``): the robot
    hides what is behind it just as an obstacle does, and the same shadow rule
@@ -116,8 +117,12 @@ Steps (numpy and two numba kernels, one frame):
    keeps only the 1 cm sub-cells at or behind a plane fitted to the readings
    of its 3 x 3 x 3 neighbourhood (planar at the expected noise, or kept
    whole), and only sub-cells that every camera ray through them was seen
-   to pass are released. A gripper 2 cm above a seen table then no longer
-   touches the table's voxels.
+   to pass are released (the planned arm's pixels, and its dropouts inside
+   its dilated silhouette, do not count). A gripper 2 cm above a seen table
+   then no longer touches the table's voxels. A voxel wholly in front of a
+   near-horizontal plane that holds no more readings than the surface's noise
+   puts there (a Poisson test) is dropped, unless next to one that holds more
+   (something standing on the table).
 
 The cost of rule 6 (voxels it adds, states it refuses, its time) is measured by
 ``benchmarks/perception.py``. Robot bodies come from one helper,
@@ -714,12 +719,7 @@ def perceive(
     cells = None
     if settings.trim.enabled and settings.self_filter == "image" and len(seen):
         # Rule 8: a seen voxel that nothing hides keeps only what is at or behind its surface.
-        # the arm's pixels: its readings, and its dropouts (no reading inside its dilated silhouette: a
-        # sensor loses the edges of what it sees, and a missing reading there is the arm's, not a hole)
-        arm_px = None
-        if stride == 1:
-            dropout = np.isnan(z_all) & np.isfinite(zsurf)
-            arm_px = ((is_robot | dropout) & (zsurf < zstatic)).reshape(camera.height, camera.width)
+        arm_px = _arm_pixels(is_robot, z_all, zsurf, zstatic).reshape(camera.height, camera.width) if stride == 1 else None
         cells = _trim(seen_idx, pts, key, dims, depth_m, camera, settings, arm_px)
         stats["voxels_trimmed"] = int((cells != trim.FULL_CELL).sum())
         noise = cells == 0  # wholly in front of the surface: its noise (service.trim)
@@ -931,6 +931,14 @@ def _nearest_behind(obstacle_z, arm_z, reach_px_m, slab_px_m, out):
                     if zb != np.inf and zb > local:
                         local = zb
             out[i, j] = max(best, local)
+
+
+def _arm_pixels(is_robot: np.ndarray, z: np.ndarray, zsurf: np.ndarray, zstatic: np.ndarray) -> np.ndarray:
+    """(P,) bool: pixels where the planned arm hides what is behind it: its readings (``is_robot``) and its
+    dropouts (``z`` NaN inside its dilated silhouette, where ``zsurf`` is finite: a sensor loses the edges of
+    what it sees, and a missing reading there is the arm's, not a hole), where it is nearer than the static
+    bodies (``zstatic``). All flat over the pixels."""
+    return (is_robot | (np.isnan(z) & np.isfinite(zsurf))) & (zsurf < zstatic)
 
 
 def _trim(seen_idx: np.ndarray, pts: np.ndarray, key: np.ndarray, dims: np.ndarray, depth_m: np.ndarray,

@@ -14,10 +14,11 @@ coordinates, least squares: one voxel holds only 2-20 readings at 3-4 m, where s
 * the neighbourhood is planar at the expected noise (rms <= rms_factor * sigma(z) + rms_slack) with at
   least ``min_points`` readings spread over a patch of the image, so edges, corners, thin things and
   noise the model does not expect keep the whole cube;
-* every pixel it projects onto has a reading no nearer than its far side (within noise): every camera
-  ray through it was seen to pass it (``observed_free``). Nothing hides it (an obstacle, a static body,
-  a hole in the depth image); only the planned arm's own pixels are excepted, as perception's rule 6
-  continues what is seen around the arm behind it.
+* no pixel it projects onto has a reading nearer than its far side (within noise), and at most
+  ``max_holes`` (20%) of them have none (a sensor's random dropouts): the camera rays through it were
+  seen to pass it (``observed_free``). Nothing hides it (an obstacle, a static body, a hole in the
+  depth image); only the planned arm's own pixels are excepted, as perception's rule 6 continues what
+  is seen around the arm behind it.
 
 What is released is observed free space in front of a measured surface.
 
@@ -66,6 +67,8 @@ class TrimSettings:
     # less occluder_sigmas * sigma(z) + occluder_base: nothing (robot, obstacle, a hole) hides part of it.
     occluder_sigmas: float = 3.0
     occluder_base: float = 0.005
+    # ... and at most this fraction of its pixels has no reading (random dropouts; 0: every pixel must read)
+    max_holes: float = 0.2
     # A voxel wholly in front of the plane is dropped when it holds no more readings than the surface's noise
     # would put there with probability stray_p (module doc), each within stray_sigmas * sigma(z) of the
     # plane; otherwise it is kept whole (something as dense as the surface stands on it). stray_p 0: never.
@@ -80,7 +83,7 @@ def observed_free(lows: np.ndarray, size: float, depth_m: np.ndarray, k: np.ndar
     """(J,) bool: cubes (min corners ``lows`` (J, 3), base frame, edge ``size``) wholly in view that every camera
     ray through them passes (within noise): each pixel they project onto has a reading no nearer than the cube's
     far corner less occluder_sigmas * sigma(z) + occluder_base. Nothing hides them, nothing was measured in
-    them, and no pixel of them lacks a reading. depth_m: (H, W) metres (NaN or 0: none). ``arm`` (H, W) bool,
+    them, and at most settings.max_holes of their pixels lack a reading. depth_m: (H, W) metres (NaN or 0: none). ``arm`` (H, W) bool,
     optional: pixels where the planned arm hides what is behind it; they do not count (what is seen around the
     arm continues behind it, as perception's rule 6 assumes; the carve takes the arm's own volume)."""
     out = np.zeros(len(lows), np.bool_)
@@ -89,12 +92,12 @@ def observed_free(lows: np.ndarray, size: float, depth_m: np.ndarray, k: np.ndar
         _observed_free(np.ascontiguousarray(lows, np.float64), float(size), np.ascontiguousarray(depth_m, np.float32),
                        np.ascontiguousarray(k, np.float64), np.ascontiguousarray(pose, np.float64), float(min_range),
                        float(max_range), float(noise_coeff), float(settings.occluder_sigmas),
-                       float(settings.occluder_base), skip, arm is not None, out)
+                       float(settings.occluder_base), float(settings.max_holes), skip, arm is not None, out)
     return out
 
 
 @njit(cache=True, nogil=True)
-def _observed_free(lows, size, depth, k, pose, z_min, z_max, coeff, sigmas, base, skip, use_skip, out):
+def _observed_free(lows, size, depth, k, pose, z_min, z_max, coeff, sigmas, base, max_holes, skip, use_skip, out):
     h, w = depth.shape
     for i in range(lows.shape[0]):
         u0, v0, u1, v1 = np.inf, np.inf, -np.inf, -np.inf
@@ -122,17 +125,24 @@ def _observed_free(lows, size, depth, k, pose, z_min, z_max, coeff, sigmas, base
             continue
         limit = zfar - sigmas * coeff * zfar * zfar - base
         ok = True
+        holes = 0
+        seen = 0
         for r in range(r0, r1 + 1):
             for j in range(j0, j1 + 1):
                 if use_skip and skip[r, j]:
                     continue
                 d = depth[r, j]
-                if not (d > limit):  # NaN (no reading) fails too
+                if np.isnan(d) or d <= 0.0:
+                    holes += 1
+                elif d > limit:
+                    seen += 1
+                else:  # a reading nearer than the cube: something is in front of it, or in it
                     ok = False
                     break
             if not ok:
                 break
-        out[i] = ok
+        # a few pixels without a reading (the sensor's random dropouts) do not hide a cube the others see through
+        out[i] = ok and holes <= max_holes * (holes + seen)
 
 
 def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray, camera_pose: np.ndarray,

@@ -71,7 +71,8 @@ def test_trimmed_table_top_keeps_the_table_and_releases_the_space_above_it(frame
 
 
 def test_a_sub_cell_hidden_or_without_readings_is_not_observed_free():
-    """observed_free: every pixel of the cube must have a reading no nearer than its far side (within noise)."""
+    """observed_free: no pixel of the cube may have a reading nearer than its far side (within noise), and at
+    most max_holes of them none."""
     cam = realsense_d435(320, 240, look_at(np.array([1.5, 0.0, 0.0]), np.array([0.0, 0.0, 0.0])))
     cube = np.array([[-0.005, -0.005, -0.005]])  # 1 cm, 1.5 m straight ahead
     depth = np.full((240, 320), 1.52, np.float32)  # a wall 1.5 cm behind the cube
@@ -84,8 +85,17 @@ def test_a_sub_cell_hidden_or_without_readings_is_not_observed_free():
     near[120, 160] = 1.46  # 3.5 cm in front of the cube: more than the noise allows
     assert not trim.observed_free(cube, args[0], near, *args[1:])[0]
     hole = depth.copy()
-    hole[120, 159] = np.nan
+    hole[118:123, 157:163] = np.nan  # none of the cube's pixels reads
     assert not trim.observed_free(cube, args[0], hole, *args[1:])[0]
+    hole = depth.copy()
+    hole[120, 159] = np.nan  # one pixel without a reading
+    big = np.array([[-0.015, -0.015, -0.015]])  # 3 cm: about 36 pixels
+    one_hole = trim.observed_free(big, 0.03, hole, *args[1:])[0]
+    strict = trim.observed_free(big, 0.03, hole, *args[1:], settings=trim.TrimSettings(max_holes=0.0))[0]
+    assert one_hole and not strict  # a random dropout among many readings does not hide it
+    holes = depth.copy()
+    holes[110:131, 150:171] = np.nan  # none of its pixels reads
+    assert not trim.observed_free(big, 0.03, holes, *args[1:])[0]
     arm = np.zeros(depth.shape, bool)
     arm[120, 160] = True  # the same nearer reading where the planned arm is: what it hides continues behind
     assert trim.observed_free(cube, args[0], hidden, *args[1:], arm=arm)[0]
@@ -170,3 +180,17 @@ def test_noise_in_front_of_an_upright_surface_is_kept(steep_table):
     point = rot @ (k_inv @ np.array([320.5, 240.5, 1.0])) * near[240, 320] + eye
     assert _voxel_kept(perceive(near, cam, robot(), FOLDED, PerceptionSettings()).occupancy, PerceptionSettings(),
                        point)
+
+
+def test_the_arms_dropouts_count_as_its_pixels():
+    """Perception's arm mask for the trim: the arm's readings and its dropouts (no reading inside its dilated
+    silhouette) where it is in front of the static bodies; a hole outside the silhouette or behind a static
+    body, or a reading that is not the arm's, is not the arm."""
+    from service.perception import _arm_pixels
+
+    inf, nan = np.inf, np.nan
+    is_robot = np.array([True, False, False, False, False, False])
+    z = np.array([2.0, nan, nan, 2.0, nan, 2.0])
+    zsurf = np.array([2.0, 2.0, inf, 2.0, 2.5, inf])
+    zstatic = np.array([inf, inf, inf, inf, 2.2, inf])
+    assert _arm_pixels(is_robot, z, zsurf, zstatic).tolist() == [True, True, False, False, False, False]
