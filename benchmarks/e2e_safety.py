@@ -94,6 +94,8 @@ def _markdown(results: dict, args) -> str:
             "false refusals", "other failures", "plan time p50 s", "checked states/s p50"]
     rows = []
     for key, s in results["by_config"].items():
+        if not s["requests"]:  # a configuration this run (or merge) did not ask for
+            continue
         planner, sampler, budget = key.split("/")
         rows.append([planner, sampler, budget, _pct(s["true_success"], s["requests"]), s["claimed_colliding"],
                      ", ".join(f"{k} {v}" for k, v in sorted(s["colliding_links"].items())) or "-",
