@@ -92,6 +92,11 @@ def render_sample(path: Path, seed: int, model: Path | None, tries: int = 40) ->
                 path, rgb=frame.rgb, depth=depth, start=np.asarray(start, float), goal=np.asarray(goal, float),
                 camera=np.array(json.dumps(frame.camera.to_dict())), world=np.array(json.dumps(world.to_dict())),
             )
+            problem = path.with_name("problem_frame.json")  # the problem file of the same frame (ganplan plan)
+            if problem.is_file():
+                spec = json.loads(problem.read_text())
+                spec["start"], spec["goal"] = ([round(float(x), 6) for x in q] for q in (start, goal))
+                problem.write_text(json.dumps(spec, indent=2) + "\n")
             print(f"wrote {path} (world seed {world.seed}, human-blocked straight line: "
                   f"{bool(report.blocked_by_world[i])}, {len(path_q)} waypoints)")
             return
