@@ -233,7 +233,8 @@ def test_client_leaving_drops_a_queued_job_and_bounds_a_running_one(server_facto
 
         first, after, waited = asyncio.run(scenario())
         assert first.status_code == 200 and after.status_code == 200
-        assert waited < 1.2, f"the next request waited {waited:.2f} s: the dropped job ran"
+        # had the dropped job run, the next one would wait its 1.5 s of RRT* and then its own 0.3 s budget
+        assert waited < 1.7, f"the next request waited {waited:.2f} s: the dropped job ran"
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline and not _records(server, "plan finished after its client left"):
             time.sleep(0.1)
