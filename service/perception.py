@@ -719,7 +719,9 @@ def perceive(
     cells = None
     if settings.trim.enabled and settings.self_filter == "image" and len(seen):
         # Rule 8: a seen voxel that nothing hides keeps only what is at or behind its surface.
-        arm_px = _arm_pixels(is_robot, z_all, zsurf, zstatic).reshape(camera.height, camera.width) if stride == 1 else None
+        arm_px = None
+        if stride == 1:
+            arm_px = _arm_pixels(is_robot, z_all, zsurf, zstatic).reshape(camera.height, camera.width)
         cells = _trim(seen_idx, pts, key, dims, depth_m, camera, settings, arm_px)
         stats["voxels_trimmed"] = int((cells != trim.FULL_CELL).sum())
         noise = cells == 0  # wholly in front of the surface: its noise (service.trim)
