@@ -177,7 +177,14 @@ def write_results(name: str, args: argparse.Namespace, info: dict, results: dict
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     stem = f"{name}-quick" if args.quick else name
-    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k not in ("out",)}
+    def _plain(v):  # file arguments by name only: no machine paths in a results file
+        if isinstance(v, Path):
+            return v.name
+        if isinstance(v, (list, tuple)):
+            return [_plain(x) for x in v]
+        return v
+
+    settings = {k: _plain(v) for k, v in vars(args).items() if k not in ("out",)}
     doc = {"benchmark": name, "quick": bool(args.quick), "machine": info, "settings": settings, "results": results}
     json_path = out / f"{stem}.json"
     json_path.write_text(json.dumps(doc, indent=2, default=_json_default) + "\n")
