@@ -1045,7 +1045,7 @@ def _shadow(surface: np.ndarray, robot_hidden: np.ndarray | None, lo: np.ndarray
             vox, start = vox[inside], rays_from[inside]
             ray_lab = labels[tuple((vox - b0).T)]
             tall = ray_lab > 0
-            tall[tall] = height[ray_lab[tall] - 1] >= settings.tall_cluster_height
+            tall[tall] = is_tall[ray_lab[tall] - 1]
             if tall.any():
                 start = np.ascontiguousarray(start[tall])
                 unit = start - eye

@@ -168,6 +168,7 @@ def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray
     x, y = points_cam[:, 0] / z, points_cam[:, 1] / z
     # raw moments per seen voxel, about a common origin (the readings' mean) for precision
     ox, oy, oz = x.mean(), y.mean(), z.mean()
+    raw = x, y, z  # as measured, for the noise test below
     x, y, z = x - ox, y - oy, z - oz
     w = (np.ones_like(x), x, y, z, x * x, x * y, y * y, x * z, y * z, z * z)
     per = np.stack([np.bincount(voxel_of, wi, minlength=k) for wi in w], axis=1)  # (S, 10)
@@ -229,15 +230,16 @@ def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray
         gap = (plane[sel] - cz[sel]).min(axis=1)  # depth of the nearest corner in front of the plane
         sigma_v = noise_coeff * mz[sel] ** 2
         lam = (fx * voxel_size / mz[sel]) ** 2 * 0.5 * special.erfc(gap / (sigma_v * np.sqrt(2.0)))
-        stray = _surface_noise(idx[sel], voxel_of, x + ox, y + oy, z + oz, mx[sel], my[sel], mz[sel], b[sel], c[sel],
+        stray = _surface_noise(idx[sel], voxel_of, *raw, mx[sel], my[sel], mz[sel], b[sel], c[sel],
                                lam, settings.stray_p, noise_coeff, settings.stray_sigmas)
         # only above surfaces things rest on (tables, shelves): a person's curved side departs from its plane
         stray &= _up(mx[sel], my[sel], mz[sel], b[sel], c[sel], rot) >= np.cos(np.radians(settings.stray_max_tilt_deg))
         # a wholly-in-front voxel that is not noise is something standing on the surface: its neighbours may be
         # its edges (a box top over four voxels puts few readings in some of them), so they are kept too
-        stray &= ~_next_to(lattice[idx[sel]], stray)
-        keep = np.nonzero(whole)[0][~stray]
-        mask[keep] = FULL_CELL
+        standing = np.zeros(k, np.bool_)
+        standing[idx[sel[~stray]]] = True
+        stray &= ~(found[idx[sel]] & standing[order[pos[idx[sel]]]]).any(axis=1)
+        mask[sel[~stray]] = FULL_CELL
     cells[idx] = mask
     return cells
 
@@ -250,20 +252,6 @@ def _up(mx: np.ndarray, my: np.ndarray, mz: np.ndarray, b: np.ndarray, c: np.nda
     dv = c[:, None] * ray + mz[:, None] * np.array([0.0, 1.0, 0.0])  # d(point)/dy
     n = np.cross(du, dv) @ rot.T
     return np.abs(n[:, 2]) / np.maximum(np.linalg.norm(n, axis=1), 1e-12)
-
-
-def _next_to(cells: np.ndarray, noise: np.ndarray) -> np.ndarray:
-    """(V,) bool: which of the lattice cells (V, 3) have a cell that is not ``noise`` among their 26 neighbours."""
-    out = np.zeros(len(cells), np.bool_)
-    if noise.all() or not noise.any():
-        return out
-    dims = cells.max(0) + 3
-    flat = lambda c: ((c[..., 0] + 1) * dims[1] + c[..., 1] + 1) * dims[2] + c[..., 2] + 1  # noqa: E731
-    others = np.sort(flat(cells[~noise]))
-    near = flat(cells[noise][:, None, :] + (_ABC - 1)[None])  # (K, 27)
-    pos = np.minimum(np.searchsorted(others, near), len(others) - 1)
-    out[np.nonzero(noise)[0]] = (others[pos] == near).any(axis=1)
-    return out
 
 
 def _surface_noise(voxels: np.ndarray, voxel_of: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray,
