@@ -227,6 +227,194 @@ def _tri_subcells(w, cell, cx, cy, cz, v):
     return False
 
 
+# Arm bodies' own distance grids (collision_assets.arm_distance_grid): uint8 lower bounds in units of 0.5 mm
+# (capped at 12.7 cm: only bounds of a few centimetres ever decide), one grid per arm body in its mesh's frame.
+ARM_GRID_UNIT = 0.0005
+SQRT3 = 1.7320508075688772
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _arm_lower(adata, ameta, ageo, b, x, y, z):
+    """Lower bound on the distance from (x, y, z) (body b's mesh frame) to body b's mesh surface."""
+    h = ageo[b, 3]
+    i = int(np.floor((x - ageo[b, 0]) / h + 0.5))
+    j = int(np.floor((y - ageo[b, 1]) / h + 0.5))
+    k = int(np.floor((z - ageo[b, 2]) / h + 0.5))
+    nx = ameta[b, 1]
+    ny = ameta[b, 2]
+    nz = ameta[b, 3]
+    if i < 0 or j < 0 or k < 0 or i >= nx or j >= ny or k >= nz:
+        return ageo[b, 4]  # outside the grid: at least the grid's margin from the mesh's bounding box
+    return adata[ameta[b, 0] + (i * ny + j) * nz + k] * ARM_GRID_UNIT
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _child_hits_cubes(p, m, b, j, cc, cr, runs, run_off, tris, tidx, occ_sum, occ_grid, occ_lo, occ_v,
+                      adata, ameta, ageo, run_w):
+    """Exact: does body b (posed by p, link frame -> base) touch an occupied voxel or sub-cell that meets
+    its child sphere j? Decided from the voxel's side: a (sub-)cube whose centre's distance to the mesh
+    (body b's grid, lower bound) exceeds its half-diagonal cannot touch the mesh; only the remaining
+    sub-cubes are tested against the child's triangles. m (3, 4): base -> body b's grid frame.
+
+    Complete: a contact point lies in some child sphere k whose triangle list holds the touching triangle;
+    its sub-cube meets sphere k and is within its half-diagonal of the mesh, so child k's call finds it."""
+    x = p[0, 0] * cc[j, 0] + p[0, 1] * cc[j, 1] + p[0, 2] * cc[j, 2] + p[0, 3]
+    y = p[1, 0] * cc[j, 0] + p[1, 1] * cc[j, 1] + p[1, 2] * cc[j, 2] + p[1, 3]
+    z = p[2, 0] * cc[j, 0] + p[2, 1] * cc[j, 1] + p[2, 2] * cc[j, 2] + p[2, 3]
+    r = cr[j]
+    i0, i1, j0, j1, k0, k1, cnt = _voxel_box(occ_sum, occ_lo, occ_v, x, y, z, r)
+    if cnt == 0:
+        return False
+    r2 = r * r
+    s = occ_v / 3.0
+    hs = 0.5 * s
+    hd_v = 0.5 * occ_v * SQRT3
+    hd_s = hs * SQRT3
+    runs_posed = False
+    u0 = run_off[j]
+    nu = run_off[j + 1] - u0
+    for ii in range(i0, i1):
+        bx = occ_lo[0] + ii * occ_v
+        dx = max(bx - x, 0.0, x - (bx + occ_v))
+        if dx * dx > r2:
+            continue
+        for jj in range(j0, j1):
+            by = occ_lo[1] + jj * occ_v
+            dy = max(by - y, 0.0, y - (by + occ_v))
+            if dx * dx + dy * dy > r2:
+                continue
+            for kk in range(k0, k1):
+                cell = occ_grid[ii, jj, kk]
+                if cell == 0:
+                    continue
+                bz = occ_lo[2] + kk * occ_v
+                dz = max(bz - z, 0.0, z - (bz + occ_v))
+                if dx * dx + dy * dy + dz * dz > r2:
+                    continue
+                cx = bx + 0.5 * occ_v
+                cy = by + 0.5 * occ_v
+                cz = bz + 0.5 * occ_v
+                gx = m[0, 0] * cx + m[0, 1] * cy + m[0, 2] * cz + m[0, 3]
+                gy = m[1, 0] * cx + m[1, 1] * cy + m[1, 2] * cz + m[1, 3]
+                gz = m[2, 0] * cx + m[2, 1] * cy + m[2, 2] * cz + m[2, 3]
+                if _arm_lower(adata, ameta, ageo, b, gx, gy, gz) > hd_v:
+                    continue  # the whole voxel is clear of the mesh
+                for a in range(3):
+                    ox = (a - 1) * s
+                    ddx = max(bx + a * s - x, 0.0, x - (bx + (a + 1) * s))
+                    for bb in range(3):
+                        oy = (bb - 1) * s
+                        ddy = max(by + bb * s - y, 0.0, y - (by + (bb + 1) * s))
+                        for c in range(3):
+                            if (cell >> ((a * 3 + bb) * 3 + c)) & 1 == 0:
+                                continue
+                            ddz = max(bz + c * s - z, 0.0, z - (bz + (c + 1) * s))
+                            if ddx * ddx + ddy * ddy + ddz * ddz > r2:
+                                continue  # another child sphere holds any contact in this sub-cell
+                            oz = (c - 1) * s
+                            sx = cx + ox
+                            sy = cy + oy
+                            sz = cz + oz
+                            lb = _arm_lower(adata, ameta, ageo, b,
+                                            gx + m[0, 0] * ox + m[0, 1] * oy + m[0, 2] * oz,
+                                            gy + m[1, 0] * ox + m[1, 1] * oy + m[1, 2] * oz,
+                                            gz + m[2, 0] * ox + m[2, 1] * oy + m[2, 2] * oz)
+                            if lb > hd_s:
+                                continue
+                            if not runs_posed:
+                                for u in range(nu):
+                                    ru = runs[u0 + u]
+                                    run_w[u, 0] = p[0, 0] * ru[0] + p[0, 1] * ru[1] + p[0, 2] * ru[2] + p[0, 3]
+                                    run_w[u, 1] = p[1, 0] * ru[0] + p[1, 1] * ru[1] + p[1, 2] * ru[2] + p[1, 3]
+                                    run_w[u, 2] = p[2, 0] * ru[0] + p[2, 1] * ru[1] + p[2, 2] * ru[2] + p[2, 3]
+                                runs_posed = True
+                            for u in range(nu):
+                                ru = runs[u0 + u]
+                                ex = max(abs(run_w[u, 0] - sx) - hs, 0.0)
+                                ey = max(abs(run_w[u, 1] - sy) - hs, 0.0)
+                                ez = max(abs(run_w[u, 2] - sz) - hs, 0.0)
+                                if ex * ex + ey * ey + ez * ez > ru[3] * ru[3]:
+                                    continue
+                                if _triangles_hit_cube(p, tris, tidx, int(ru[4]), int(ru[5]), sx, sy, sz, hs):
+                                    return True
+    return False
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _triangles_hit_cube(p, tris, tidx, t0, t1, cx, cy, cz, h):
+    """True when one of triangles tidx[t0:t1] (posed by p) meets the cube of centre c and half-size h."""
+    for ti in range(t0, t1):
+        t = tidx[ti]
+        v0x = p[0, 0] * tris[t, 0, 0] + p[0, 1] * tris[t, 0, 1] + p[0, 2] * tris[t, 0, 2] + p[0, 3] - cx
+        v0y = p[1, 0] * tris[t, 0, 0] + p[1, 1] * tris[t, 0, 1] + p[1, 2] * tris[t, 0, 2] + p[1, 3] - cy
+        v0z = p[2, 0] * tris[t, 0, 0] + p[2, 1] * tris[t, 0, 1] + p[2, 2] * tris[t, 0, 2] + p[2, 3] - cz
+        v1x = p[0, 0] * tris[t, 1, 0] + p[0, 1] * tris[t, 1, 1] + p[0, 2] * tris[t, 1, 2] + p[0, 3] - cx
+        v1y = p[1, 0] * tris[t, 1, 0] + p[1, 1] * tris[t, 1, 1] + p[1, 2] * tris[t, 1, 2] + p[1, 3] - cy
+        v1z = p[2, 0] * tris[t, 1, 0] + p[2, 1] * tris[t, 1, 1] + p[2, 2] * tris[t, 1, 2] + p[2, 3] - cz
+        v2x = p[0, 0] * tris[t, 2, 0] + p[0, 1] * tris[t, 2, 1] + p[0, 2] * tris[t, 2, 2] + p[0, 3] - cx
+        v2y = p[1, 0] * tris[t, 2, 0] + p[1, 1] * tris[t, 2, 1] + p[1, 2] * tris[t, 2, 2] + p[1, 3] - cy
+        v2z = p[2, 0] * tris[t, 2, 0] + p[2, 1] * tris[t, 2, 1] + p[2, 2] * tris[t, 2, 2] + p[2, 3] - cz
+        if _tri_cube(v0x, v0y, v0z, v1x, v1y, v1z, v2x, v2y, v2z, h):
+            return True
+    return False
+
+
+PROBES = 4  # mesh vertices per child sphere tried before its exact test
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _probes_hit(p, probes, a, b, floor_z, occ_grid, occ_lo, occ_v):
+    """True when one of the mesh vertices probes[a:b] (link frame, posed by p) lies on or below the floor or
+    inside an occupied voxel (sub-cell): proof of a contact (the vertex's triangles meet that cube), found
+    without a triangle test. False proves nothing."""
+    nx = occ_grid.shape[0]
+    ny = occ_grid.shape[1]
+    nz = occ_grid.shape[2]
+    for t in range(a, b):
+        x = p[0, 0] * probes[t, 0] + p[0, 1] * probes[t, 1] + p[0, 2] * probes[t, 2] + p[0, 3]
+        y = p[1, 0] * probes[t, 0] + p[1, 1] * probes[t, 1] + p[1, 2] * probes[t, 2] + p[1, 3]
+        z = p[2, 0] * probes[t, 0] + p[2, 1] * probes[t, 1] + p[2, 2] * probes[t, 2] + p[2, 3]
+        if z <= floor_z:
+            return True
+        fx = (x - occ_lo[0]) / occ_v
+        fy = (y - occ_lo[1]) / occ_v
+        fz = (z - occ_lo[2]) / occ_v
+        i = int(np.floor(fx))
+        j = int(np.floor(fy))
+        k = int(np.floor(fz))
+        if i < 0 or j < 0 or k < 0 or i >= nx or j >= ny or k >= nz:
+            continue
+        cell = occ_grid[i, j, k]
+        if cell == 0:
+            continue
+        if cell == FULL_CELL:
+            return True
+        # the sub-cell holding the point (a point on a sub-cell boundary is in either: both are closed cubes)
+        sa = min(int(np.floor((fx - i) * 3.0)), 2)
+        sb = min(int(np.floor((fy - j) * 3.0)), 2)
+        sc = min(int(np.floor((fz - k) * 3.0)), 2)
+        if (cell >> ((sa * 3 + sb) * 3 + sc)) & 1:
+            return True
+    return False
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _grid_frame(p, g, out):
+    """out (3, 4) = (g @ inverse(p))[:3]: base frame -> a body's grid frame, p a rigid link pose (4, 4) and
+    g (4, 4) link frame -> grid frame."""
+    # inverse(p) = [R^T, -R^T t]
+    for a in range(3):
+        for b in range(3):
+            acc = 0.0
+            for c in range(3):
+                acc += g[a, c] * p[b, c]
+            out[a, b] = acc
+        acc = g[a, 3]
+        for b in range(3):
+            acc -= out[a, b] * p[b, 3]
+        out[a, 3] = acc
+
+
 @njit(cache=True, fastmath=False, nogil=True)
 def prepass(
     qs, base, origins,
@@ -238,6 +426,7 @@ def prepass(
     fixed_pairs, self_pairs,
     floor_z,
     occ_sum, occ_grid, occ_lo, occ_v,
+    adata, ameta, ageo, gframe, probes,
     need, poses, stop_on_hit=False,
 ):
     """Per state, which exact tests might find a contact. Returns (done, hits, flagged): the number of states
@@ -280,6 +469,12 @@ def prepass(
     hits = 0
     flagged = 0
     tmp = np.empty((4, 4))
+    cubes = ameta.shape[0] == nb  # every arm body has a distance grid: the voxel-side test
+    mB = np.empty((3, 4))
+    max_runs = 1
+    for j in range(run_off.shape[0] - 1):
+        max_runs = max(max_runs, run_off[j + 1] - run_off[j])
+    run_w = np.empty((max_runs, 3))
     for s_i in range(n):
         # forward kinematics: tf = base * prod(origin_i * Rz(q_i))
         for a in range(4):
@@ -338,6 +533,7 @@ def prepass(
             bcw[B, 1] = by
             bcw[B, 2] = bz
             R = bsr[B]
+            m_ready = False
             scene_clear = bz - R > floor_z
             if scene_clear and occ_v > 0.0:
                 scene_clear = not _box_has_voxels(occ_sum, occ_lo, occ_v, bx, by, bz, R)
@@ -365,13 +561,28 @@ def prepass(
                     near = z - r <= floor_z
                     if not near and occ_v > 0.0:
                         near = _sphere_hits_voxels(occ_sum, occ_grid, occ_lo, occ_v, x, y, z, r)
-                    if near and nscene == 0:
+                    if near and nscene == 0 and occ_v > 0.0 and _probes_hit(
+                            p, probes, coff[k] * PROBES, coff[k + 1] * PROBES, floor_z, occ_grid, occ_lo, occ_v):
+                        hit_scene[s_i] = True  # a point of the mesh inside an occupied cube: a contact
+                    elif near and nscene == 0:
                         # floor and voxels only: the sphere's children that meet a voxel test their own
                         # triangles exactly, no FCL
                         for j in range(coff[k], coff[k + 1]):
                             jx = p[0, 0] * cc[j, 0] + p[0, 1] * cc[j, 1] + p[0, 2] * cc[j, 2] + p[0, 3]
                             jy = p[1, 0] * cc[j, 0] + p[1, 1] * cc[j, 1] + p[1, 2] * cc[j, 2] + p[1, 3]
                             jz = p[2, 0] * cc[j, 0] + p[2, 1] * cc[j, 1] + p[2, 2] * cc[j, 2] + p[2, 3]
+                            if jz - cr[j] > floor_z and cubes:
+                                # voxels only: decided from the voxels' side with the body's own distance grid
+                                if occ_v <= 0.0:
+                                    continue
+                                if not m_ready:
+                                    _grid_frame(p, gframe[B], mB)
+                                    m_ready = True
+                                if _child_hits_cubes(p, mB, B, j, cc, cr, runs, run_off, tris, tidx, occ_sum,
+                                                     occ_grid, occ_lo, occ_v, adata, ameta, ageo, run_w):
+                                    hit_scene[s_i] = True
+                                    break
+                                continue
                             if jz - cr[j] > floor_z and not (occ_v > 0.0 and _sphere_hits_voxels(
                                     occ_sum, occ_grid, occ_lo, occ_v, jx, jy, jz, cr[j])):
                                 continue

@@ -148,6 +148,36 @@ def primitive_distance_grid(obstacles, h: float = 0.02, pad: float = GRID_PAD) -
     return GridCover(lo=lo, h=h, lower=lower, pad=pad)
 
 
+@dataclass(frozen=True, eq=False)
+class ArmGrid:
+    """Lower bounds on the distance to an arm body's mesh surface, in the mesh's frame (built by
+    ``collision_assets.arm_distance_grid``): ``lower`` (nx, ny, nz) uint8 in _prepass.ARM_GRID_UNIT at nodes
+    lo + h * index; a query rounding to no node is at least ``outside`` metres from the mesh."""
+
+    lo: np.ndarray
+    h: float
+    outside: float
+    lower: np.ndarray = field(repr=False)
+
+
+def load_arm_grids(path) -> dict[str, ArmGrid]:
+    data = np.load(path)
+    names = {k.rsplit(".", 1)[0] for k in data.files}
+    return {n: ArmGrid(lo=data[f"{n}.lo"], h=float(data[f"{n}.h"]), outside=float(data[f"{n}.outside"]),
+                       lower=np.ascontiguousarray(data[f"{n}.lower"], np.uint8)) for n in names}
+
+
+def pack_arm_grids(grids: list[ArmGrid]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per arm body (kernel order) -> (flat uint8 data, (B, 4) int64 offset/shape, (B, 5) lo/h/outside)."""
+    data, meta, geo, offset = [], [], [], 0
+    for g in grids:
+        data.append(g.lower.reshape(-1))
+        meta.append([offset, *g.lower.shape])
+        geo.append([*g.lo, g.h, g.outside])
+        offset += g.lower.size
+    return np.concatenate(data), np.asarray(meta, np.int64), np.asarray(geo, float)
+
+
 def load_grids(path) -> dict[str, GridCover]:
     data = np.load(path)
     names = {k.split(".")[0] for k in data.files}
@@ -296,6 +326,36 @@ def robot_geometry(robot: Robot) -> RobotGeometry:
     )
 
 
+@functools.lru_cache(maxsize=4)
+def arm_grids(robot: Robot) -> dict[str, ArmGrid] | None:
+    """The arm bodies' distance grids (``arm_distance.npz`` in the robot directory, written by
+    scripts/vendor_arm_grids.py), or None without that file: the kernel then tests triangles against every
+    voxel a child sphere meets (exact too, slower near obstacles)."""
+    path = robot.robot_dir / "arm_distance.npz"
+    return load_arm_grids(path) if path.exists() else None
+
+
+@functools.lru_cache(maxsize=64)
+def child_probes(robot: Robot, key: str) -> np.ndarray:
+    """(C * PROBES, 3): per child sphere of arm mesh ``key``, PROBES of the mesh vertices of its triangles,
+    spread out (farthest-point order from the one nearest the child's centre), in the mesh's frame. A probe
+    inside an occupied cube proves a contact before any triangle test (``_prepass._probes_hit``)."""
+    from ._prepass import PROBES
+
+    tri, off, idx = robot_geometry(robot).triangles[key]
+    centres = robot_geometry(robot).spheres[key][2]
+    out = np.empty((len(off) - 1, PROBES, 3))
+    for j in range(len(off) - 1):
+        v = tri[idx[off[j]:off[j + 1]]].reshape(-1, 3) if off[j + 1] > off[j] else tri[:1].reshape(-1, 3)
+        pick = [int(np.argmin(np.linalg.norm(v - centres[j], axis=1)))]
+        d = np.linalg.norm(v - v[pick[0]], axis=1)
+        while len(pick) < PROBES:
+            pick.append(int(np.argmax(d)))
+            d = np.minimum(d, np.linalg.norm(v - v[pick[-1]], axis=1))
+        out[j] = v[pick]
+    return out.reshape(-1, 3)
+
+
 @functools.lru_cache(maxsize=8)
 def triangle_grids(robot: Robot, keys: tuple[str, ...]) -> dict:
     """_pairs.pack_triangle_grids of the meshes ``keys`` (mesh keys, own frames), built on first use: only
@@ -323,11 +383,15 @@ class CollisionChecker:
     FCL): the reference the fast path is tested against. The pre-pass's flagged self
     and other-body pairs go to the compiled triangle test (``_pairs``) for the pairs in
     ``compiled_pairs`` (default COMPILED_PAIRS, measured faster there; "all" or "none"
-    for comparisons), to FCL otherwise.
+    for comparisons), to FCL otherwise. ``voxel_side`` (default): a child sphere that meets voxels is
+    decided from the voxels' side (each occupied (sub-)cube against the body's own distance grid, only the
+    cubes within their half-diagonal of the mesh against its triangles); False: every triangle of the child
+    against the voxels (the earlier design, for comparisons). Both are exact.
     """
 
     def __init__(self, robot: Robot, scene: Scene | None = None, *, state: RobotState | None = None,
-                 fast: bool = True, scene_pitch: float = 0.02, compiled_pairs: frozenset | str = COMPILED_PAIRS):
+                 fast: bool = True, scene_pitch: float = 0.02, compiled_pairs: frozenset | str = COMPILED_PAIRS,
+                 voxel_side: bool = True):
         self.robot = robot
         self.geometry = g = robot_geometry(robot)
         self.state = state if state is not None else RobotState.default()
@@ -346,16 +410,20 @@ class CollisionChecker:
         tris, toffs, tidxs, n_tri, n_ref = [], [np.zeros(1, np.int64)], [], 0, 0
         runs, run_offs, n_run = [], [np.zeros(1, np.int64)], 0
         kid_c, kid_r, kid_off = [], [], [np.zeros(1, np.int64)]
+        probes = []
         for b, (name, key) in enumerate(zip(ARM_BODIES, self._arm_keys)):
             c, r, cc, cr, coff = g.spheres[key]
             t, toff, tidx = g.triangles[key]  # per child sphere
             chunks, chunk_off = g.triangle_runs[key]
+            pr = child_probes(robot, key)
             if b >= 7:  # finger spheres and triangles expressed in the wrist frame
                 off = self._finger_offsets[name]
+                pr = pr @ off[:3, :3].T + off[:3, 3]
                 c = c @ off[:3, :3].T + off[:3, 3]
                 cc = cc @ off[:3, :3].T + off[:3, 3]
                 t = t @ off[:3, :3].T + off[:3, 3]
                 chunks = np.concatenate([chunks[:, :3] @ off[:3, :3].T + off[:3, 3], chunks[:, 3:]], axis=1)
+            probes.append(pr)
             kid_off.append(coff[1:] + kid_off[-1][-1])
             kid_c.append(cc)
             kid_r.append(cr)
@@ -426,6 +494,7 @@ class CollisionChecker:
             fixed_pairs=np.array([(i, grid_index[self._world_keys[nm]]) for i, nm in fixed_pairs], np.int64).reshape(-1, 2),
             self_pairs=np.array(self_pairs, np.int64).reshape(-1, 2),
             runs=np.ascontiguousarray(np.concatenate(runs)),
+            probes=np.ascontiguousarray(np.concatenate(probes)),
             run_off=np.concatenate(run_offs).astype(np.int64),
         )
         # Exact compiled pair test (_pairs) for the routed pairs; the rest of the flagged pairs go to FCL.
@@ -443,6 +512,15 @@ class CollisionChecker:
         self._fixed_grid = np.array([keys.index(k) if k in keys else -1 for k in g.grid_keys], np.int64)
         self._link_grid = np.array([keys.index(b) if b in keys else -1 for b in ARM_BODIES[:7]], np.int64)
         self._pair_grids = tg = triangle_grids(robot, tuple(keys)) if keys else None
+        # The arm bodies' own distance grids for the voxel-side scene test (none: the triangle-side test).
+        grids_of = arm_grids(robot) if voxel_side else None
+        if grids_of is not None and all(k in grids_of for k in self._arm_keys):
+            ad, am, ag = pack_arm_grids([grids_of[k] for k in self._arm_keys])
+            gframe = np.stack([np.eye(4) if b < 7 else np.linalg.inv(self._finger_offsets[name])
+                               for b, name in enumerate(ARM_BODIES)])
+        else:
+            ad, am, ag, gframe = np.zeros(1, np.uint8), np.zeros((0, 4), np.int64), np.zeros((0, 5)), np.zeros((0, 4, 4))
+        self._arm_grid_args = (ad, am, ag, np.ascontiguousarray(gframe))
         self._pair_scratch = (np.zeros(len(tg["tris"]) if keys else 1, np.int64), np.zeros(1, np.int64))
         self.pair_counts = np.zeros(4, np.int64)  # child lookups [0] and triangle pairs tested [3] (_pairs)
         # Conservative distance grids of the scene for the pre-pass.
@@ -482,7 +560,7 @@ class CollisionChecker:
              p["cc"], p["cr"], p["coff"], p["tris"], p["toff"], p["tidx"], p["runs"], p["run_off"]),
             (p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"], p["winv"], p["wbound"],
              sd, sm, sg, spad, p["tab_data"], p["tab_meta"], p["tab_geo"], p["ptab_data"], p["ptab_meta"], p["ptab_geo"],
-             p["fixed_pairs"], p["self_pairs"], self._floor_z, *self._occ),
+             p["fixed_pairs"], p["self_pairs"], self._floor_z, *self._occ, *self._arm_grid_args, p["probes"]),
         )
         self._resolve_args = None
         if self.fast and (self._fixed_exact.any() or self._self_exact.any()):
@@ -645,9 +723,7 @@ class CollisionChecker:
         q0, q1 = self._segment_input(q0, q1, resolution)
         steps = max(1, int(np.ceil(np.max(np.abs(q1 - q0)) / resolution)))
         # Check in an order that finds collisions early: end first, then midpoints outward (van der Corput).
-        ts = np.arange(1, steps + 1) / steps
-        order = np.argsort(_van_der_corput(steps))
-        qs = np.ascontiguousarray(q0 + ts[order, None] * (q1 - q0))
+        qs = q0 + _bisection_order(steps)[:, None] * (q1 - q0)
         return self._all_free(qs)  # one compiled pass that stops at the first contact
 
     def path_valid(self, path: np.ndarray, resolution: float, deadline: float | None = None) -> bool | None:
@@ -676,6 +752,16 @@ class CollisionChecker:
             if not self._all_free(np.ascontiguousarray(qs[s : s + 64])):
                 return False
         return True
+
+
+@functools.lru_cache(maxsize=512)
+def _bisection_order(steps: int) -> np.ndarray:
+    """Fractions (steps,) of a segment in the order a motion check visits them: the end first, then
+    midpoints outward (cached: segments of the same length share it)."""
+    ts = np.arange(1, steps + 1) / steps
+    order = ts[np.argsort(_van_der_corput(steps))]
+    order.setflags(write=False)
+    return order
 
 
 def _van_der_corput(n: int) -> np.ndarray:

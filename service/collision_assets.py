@@ -2,7 +2,7 @@
 
 The runtime checker (service/collision.py) only loads what these write into the
 robot directory: two-level sphere covers of the arm's bodies and the triangles
-each sphere meets, conservative surface-distance grids of the fixed bodies,
+each sphere meets, conservative surface-distance grids of the fixed bodies and of the arm's own bodies,
 clearance tables of the proximal links against the torso and pedestal, pair
 tables of arm links one link apart, and the measured always-touching pairs.
 """
@@ -14,8 +14,10 @@ import numpy as np
 import trimesh
 from scipy.cluster.vq import kmeans2
 
+from ._prepass import ARM_GRID_UNIT
 from .collision import (
     _SPHERE_PARTS,
+    ArmGrid,
     GRID_PAD,
     SQRT3_2,
     ClearanceTable,
@@ -105,6 +107,41 @@ def surface_distance_grid(mesh: trimesh.Trimesh, h: float = 0.01, exact_band: fl
             _, exact[s:s + 200_000], _ = trimesh.proximity.closest_point(mesh, nodes[s:s + 200_000])
         lower[tuple(band.T)] = np.maximum(exact - h * SQRT3_2, 0.0)
     return GridCover(lo=lo, h=h, lower=lower.astype(np.float32))
+
+
+ARM_GRID_H = 0.002  # arm bodies' distance grids: 2 mm nodes, bound 4.6 mm below the true distance
+ARM_GRID_PAD = 0.04  # metres beyond the mesh's box (a 3 cm voxel's half-diagonal is 2.6 cm)
+
+
+def arm_distance_grid(mesh: trimesh.Trimesh, h: float = ARM_GRID_H, pad: float = ARM_GRID_PAD) -> ArmGrid:
+    """A moving arm body's conservative surface-distance grid in its mesh's frame, for the collision
+    kernel's voxel-side test (``_prepass._child_hits_cubes``): uint8 lower bounds in ARM_GRID_UNIT.
+
+    Same bound as ``surface_distance_grid`` (EDT of the rasterised subdivided surface less
+    h (sqrt(3) + 1/sqrt(3))), over the mesh's box grown by ``pad`` only: a query outside rounds to no node
+    and is at least pad - h/2 from the box, hence from the mesh.
+    """
+    from scipy import ndimage
+
+    v, _ = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=h, max_iter=40)
+    lo = np.asarray(mesh.bounds[0], float) - pad
+    shape = np.ceil((np.asarray(mesh.bounds[1], float) + pad - lo) / h).astype(int) + 1
+    occ = np.zeros(shape, bool)
+    occ[tuple(np.rint((v - lo) / h).astype(int).T)] = True
+    edt = ndimage.distance_transform_edt(~occ) * h
+    lower = np.maximum(edt - h * (np.sqrt(3.0) + 1.0 / np.sqrt(3.0)), 0.0)
+    units = np.clip(np.floor(lower / ARM_GRID_UNIT), 0, 255).astype(np.uint8)  # floored: stays a lower bound
+    return ArmGrid(lo=lo, h=h, outside=pad - 0.5 * h, lower=units)
+
+
+def save_arm_grids(path, grids: dict[str, ArmGrid]) -> None:
+    arrays = {}
+    for name, g in grids.items():
+        arrays[f"{name}.lo"] = g.lo
+        arrays[f"{name}.h"] = np.array(g.h)
+        arrays[f"{name}.outside"] = np.array(g.outside)
+        arrays[f"{name}.lower"] = g.lower
+    np.savez_compressed(path, **arrays)
 
 
 def save_grids(path, grids: dict[str, GridCover]) -> None:

@@ -299,6 +299,7 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
     first = 1 if chain is not None and settings.sampler_settings.levels > 1 else 0
     sampler = ExemplarSampler(
         centres, robot.joint_limits, checker.is_valid, settings.sampler_settings, rng, goal=goal, first_level=first,
+        check_many=checker.check,
     )
     if generated is not None:
         # What the generator proposed (radians), so a caller can judge the exemplars themselves.

@@ -52,6 +52,9 @@ class SamplerSettings:
     choice: ExemplarChoice = ExemplarChoice.ROUND_ROBIN
     goal_bias: float = 0.05
     uniform_tries: int = 20  # SampleFree(U): give up after this many invalid draws and return the last one
+    # SampleFree(U) with a batch checker: draws checked per call (the valid ones are handed out in order); one
+    # compiled call for 8 states costs little more than one for a single state.
+    uniform_batch: int = 8
 
     def __post_init__(self) -> None:
         s = np.asarray(self.sigmas, float)
@@ -59,6 +62,8 @@ class SamplerSettings:
             raise SamplerError("sigmas must start at 0 and strictly increase")
         if self.samples_per_level < 1:
             raise SamplerError("samples_per_level must be >= 1")
+        if self.uniform_tries < 1 or self.uniform_batch < 1:
+            raise SamplerError("uniform_tries and uniform_batch must be >= 1")
         if not (0.0 <= self.goal_bias < 1.0):
             raise SamplerError("goal_bias must be in [0, 1)")
 
@@ -138,9 +143,12 @@ class ExemplarSampler:
         rng: np.random.Generator,
         goal: np.ndarray | None = None,
         first_level: int = 0,
+        check_many: Callable[[np.ndarray], np.ndarray] | None = None,
     ):
         """``first_level``: start the schedule at sigma_{first_level} (RRT-Connect's gap: its exemplars
-        were already checked by the chain, so sigma_0's exact copies of them add nothing)."""
+        were already checked by the chain, so sigma_0's exact copies of them add nothing). ``check_many``
+        (``qs (N, dof) -> (N,) bool``, True = valid): SampleFree(U)'s test for a batch of uniform draws at
+        once (the same verdicts as ``is_valid``, fewer calls)."""
         if not 0 <= first_level < settings.levels:
             raise SamplerError(f"first_level must be in [0, {settings.levels})")
         self.limits = np.asarray(joint_limits, float)
@@ -148,6 +156,8 @@ class ExemplarSampler:
         if self.ex is not None and self.ex.shape[1] != len(self.limits):
             raise SamplerError(f"exemplars have {self.ex.shape[1]} columns but the robot has {len(self.limits)} joints")
         self.is_valid = is_valid
+        self.check_many = check_many
+        self._free: list[np.ndarray] = []  # checked valid uniform draws not yet handed out
         self.settings = settings
         self.rng = rng
         self.goal = None if goal is None else np.asarray(goal, float)
@@ -174,12 +184,30 @@ class ExemplarSampler:
     def _uniform(self) -> np.ndarray:
         """SampleFree(U(C)): up to ``uniform_tries`` draws; if none is valid the last one is returned
         (the planner's motion check rejects it), so a sample is always produced in bounded time."""
+        self.stats.uniform += 1
+        if self.check_many is not None:
+            return self._uniform_batched()
         for _ in range(self.settings.uniform_tries):
             q = self.rng.uniform(self.limits[:, 0], self.limits[:, 1])
             if self.is_valid(q):
                 break
-        self.stats.uniform += 1
         return q
+
+    def _uniform_batched(self) -> np.ndarray:
+        """_uniform with draws checked ``uniform_batch`` at a time (still at most ``uniform_tries`` draws
+        since the last valid one)."""
+        if self._free:
+            return self._free.pop(0)
+        tries = self.settings.uniform_tries
+        while tries > 0:
+            k = min(self.settings.uniform_batch, tries)
+            qs = self.rng.uniform(self.limits[:, 0], self.limits[:, 1], size=(k, len(self.limits)))
+            valid = np.asarray(self.check_many(qs), bool)
+            if valid.any():
+                self._free = list(qs[valid])
+                return self._free.pop(0)
+            tries -= k
+        return qs[-1]
 
     def sample(self) -> tuple[np.ndarray, SampleKind]:
         """One state for the planner and what it is."""

@@ -456,3 +456,59 @@ def test_path_valid_wrong_shape_raises_typed_error(empty):
         empty.path_valid(EXTENDED, 0.01)  # one state, not an (M, 7) path
     with pytest.raises(CollisionInputError):
         empty.path_valid(np.zeros((3, 6)), 0.01)
+
+
+# ----------------------------------------------------------------------------- the voxel-side scene test
+
+
+def test_arm_distance_grid_is_a_lower_bound_of_the_true_distance():
+    """The vendored grid of a finger (what the kernel looks up) never exceeds the true distance from a point to
+    the mesh, at random points within 5 cm of it; and it is not vacuous (it clears points 2 cm away)."""
+    from service._prepass import ARM_GRID_UNIT
+    from service.collision import arm_grids
+
+    rob = robot()
+    key = "r_gripper_l_finger"
+    grid = arm_grids(rob)[key]
+    mesh = rob.body_meshes[key]
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(mesh.bounds[0] - 0.05, mesh.bounds[1] + 0.05, (1500, 3))
+    _, true, _ = trimesh.proximity.closest_point(mesh, pts)
+    idx = np.floor((pts - grid.lo) / grid.h + 0.5).astype(int)
+    inside = np.all((idx >= 0) & (idx < np.array(grid.lower.shape)), axis=1)
+    bound = np.full(len(pts), grid.outside)
+    bound[inside] = grid.lower[tuple(idx[inside].T)] * ARM_GRID_UNIT
+    assert np.all(bound <= true + 1e-9), float((bound - true).max())
+    far = true > 0.02
+    assert far.sum() > 100 and np.mean(bound[far] > 0.01) > 0.9
+
+
+def test_probes_are_points_of_the_mesh():
+    """A probe inside an occupied cube proves a contact only if it lies on the body's mesh: every probe is one
+    of its triangles' vertices."""
+    from service.collision import child_probes, robot_geometry
+
+    rob = robot()
+    for key in ("right_wrist", "r_gripper_r_finger@envelope"):
+        probes = child_probes(rob, key)
+        verts = robot_geometry(rob).triangles[key][0].reshape(-1, 3)
+        d, _ = cKDTree(verts).query(probes)
+        assert d.max() < 1e-12
+        assert len(probes) == 4 * len(robot_geometry(rob).spheres[key][3])
+
+
+@pytest.mark.parametrize("make", [_voxel_scene, _trimmed_voxel_scene], ids=["voxels", "trimmed-voxels"])
+def test_voxel_side_and_triangle_side_scene_tests_agree_with_fcl(make):
+    """The default scene test (each voxel against the body's distance grid, probes first) and the earlier
+    one (every triangle of a child against the voxels) give FCL's verdict on 4,000 states within 2 cm of
+    contact; the voxel-side checker really has its grids (the feature is on)."""
+    rng = np.random.default_rng(7)
+    scene, dist = make(rng)
+    qs = _near_states(rng, dist, n_near=3000, n_random=1000)
+    voxel_side = CollisionChecker(robot(), scene)
+    triangle_side = CollisionChecker(robot(), scene, voxel_side=False)
+    assert voxel_side._arm_grid_args[1].shape[0] == 9 and triangle_side._arm_grid_args[1].shape[0] == 0
+    exact = CollisionChecker(robot(), scene, fast=False).check(qs)
+    np.testing.assert_array_equal(voxel_side.check(qs), exact)
+    np.testing.assert_array_equal(triangle_side.check(qs), exact)
+    assert 0.1 < exact.mean() < 0.9

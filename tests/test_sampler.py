@@ -318,3 +318,49 @@ def test_first_level_starts_the_schedule_there():
     with pytest.raises(SamplerError):
         ExemplarSampler(_exemplars(2), LIMITS, lambda q: True, SamplerSettings(), np.random.default_rng(0),
                         first_level=SamplerSettings().levels)
+
+
+# ----------------------------------------------------------------------------- batched SampleFree(U)
+
+
+def test_batched_uniform_hands_out_only_states_the_batch_checker_called_valid():
+    """With ``check_many`` the uniform draws are checked a batch at a time: every state handed out was in a
+    batch and was called valid there, each at most once, and a seed reproduces the stream."""
+    blocked = lambda q: q[0] > 0.0  # noqa: E731 - about half of C is blocked
+    batches: list[np.ndarray] = []
+
+    def check_many(qs):
+        batches.append(np.array(qs))
+        return np.array([not blocked(q) for q in qs])
+
+    def make(seed):
+        return ExemplarSampler(None, LIMITS, CountingValidity(blocked), SamplerSettings(goal_bias=0.0, uniform_batch=8),
+                               np.random.default_rng(seed), check_many=check_many)
+
+    s = make(4)
+    out = [s.sample()[0] for _ in range(200)]
+    assert all(not blocked(q) for q in out)
+    assert len(batches) < 200 / 2  # several valid states per call
+    seen = np.concatenate(batches)
+    for q in out:
+        assert np.any(np.all(seen == q, axis=1))
+    assert len(np.unique(np.round(out, 12), axis=0)) == len(out)
+    batches.clear()
+    again = make(4)
+    np.testing.assert_array_equal(np.array(out), np.array([again.sample()[0] for _ in range(200)]))
+
+
+def test_batched_uniform_gives_up_after_uniform_tries_draws():
+    calls = []
+
+    def check_many(qs):
+        calls.append(len(qs))
+        return np.zeros(len(qs), bool)
+
+    s = ExemplarSampler(None, LIMITS, CountingValidity(), SamplerSettings(goal_bias=0.0, uniform_tries=20, uniform_batch=8),
+                        np.random.default_rng(0), check_many=check_many)
+    q, kind = s.sample()
+    assert kind is SampleKind.UNIFORM and q.shape == (7,)
+    assert calls == [8, 8, 4]  # 20 draws, then the last one is returned for the planner to reject
+    with pytest.raises(SamplerError):
+        SamplerSettings(uniform_batch=0)
