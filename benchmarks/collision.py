@@ -123,7 +123,7 @@ def _planner_states(robot, checker, rng, n_plans: int, budget: float, cap: int, 
     return qs
 
 
-def _measure(robot, fast, exact, qs, n_exact: int, n_single: int, fcl_pairs=None):
+def _measure(robot, fast, exact, qs, n_exact: int, n_single: int, previous=None):
     import time
 
     import numpy as np
@@ -131,7 +131,7 @@ def _measure(robot, fast, exact, qs, n_exact: int, n_single: int, fcl_pairs=None
     from service.cli_check import states_per_second
 
     fast_rate, fast_v, reached = states_per_second(fast, qs)
-    pairs_rate, pairs_v, pairs_reached = states_per_second(fcl_pairs, qs) if fcl_pairs is not None else (None, fast_v, None)
+    prev_rate, prev_v, prev_reached = states_per_second(previous, qs) if previous is not None else (None, fast_v, None)
     t = time.perf_counter()
     for q in qs[:n_single]:
         fast.is_valid(q)
@@ -143,9 +143,10 @@ def _measure(robot, fast, exact, qs, n_exact: int, n_single: int, fcl_pairs=None
         "exact_per_s": exact_rate, "fast_batch_per_s": fast_rate, "fast_single_per_s": single_rate,
         "reached_fcl_fraction": reached, "speedup_batch": fast_rate / exact_rate,
         "verdict_mismatches": int((exact_v != fast_v[: len(sub)]).sum()),
-        # the same fast path with every flagged self/other-body pair sent to FCL (the previous design)
-        "fcl_pairs_batch_per_s": pairs_rate, "fcl_pairs_reached_fcl_fraction": pairs_reached,
-        "fcl_pairs_mismatches_vs_fast": int((pairs_v != fast_v).sum()),
+        # the same fast path with the scene decided from the triangles' side (voxel_side=False: the sixth
+        # round's design), on the same states
+        "previous_batch_per_s": prev_rate, "previous_reached_fcl_fraction": prev_reached,
+        "previous_mismatches_vs_fast": int((prev_v != fast_v).sum()),
     }
 
 
@@ -275,23 +276,23 @@ def _body(argv: list[str]) -> int:
         t = time.perf_counter()
         fast = CollisionChecker(robot, scene, fast=True, state=state)
         build = time.perf_counter() - t
-        fcl_pairs = CollisionChecker(robot, scene, fast=True, compiled_pairs="none", state=state)
+        previous = CollisionChecker(robot, scene, fast=True, voxel_side=False, state=state)
         # The exact checker never uses the pre-pass grids: a coarse pitch saves building them.
         exact = CollisionChecker(robot, scene, fast=False, scene_pitch=0.2, state=state)
         warm = robot.sample_uniform(rng, 8)
         fast.check(warm)
         exact.check(warm)
-        fcl_pairs.check(warm)
+        previous.check(warm)
         entry: dict = {"description": described, "fast_checker_build_s": build, "sets": {}}
         sets = {"uniform": robot.sample_uniform(rng, n_fast)}
         if name != "none":
             sets["planner"] = _planner_states(robot, fast, rng, 3 if args.quick else 12, 0.2 if args.quick else 0.5,
                                               n_fast, args, ends)
         for set_name, qs in sets.items():
-            m = _measure(robot, fast, exact, qs, n_exact, min(len(qs), 500 if args.quick else 3000), fcl_pairs)
+            m = _measure(robot, fast, exact, qs, n_exact, min(len(qs), 500 if args.quick else 3000), previous)
             entry["sets"][set_name] = m
             rows.append((name, set_name, m["states"], f"{100 * m['valid_fraction']:.0f}%", m["exact_per_s"],
-                         m["fcl_pairs_batch_per_s"], f"{100 * m['fcl_pairs_reached_fcl_fraction']:.1f}%",
+                         m["previous_batch_per_s"], f"{100 * m['previous_reached_fcl_fraction']:.1f}%",
                          m["fast_batch_per_s"], m["fast_single_per_s"], f"{100 * m['reached_fcl_fraction']:.1f}%",
                          f"{m['speedup_batch']:.1f}x", f"{m['verdict_mismatches']}/{m['exact_states']}"))
         pairs = motion_pairs(robot, fast, rng, n_motions)
@@ -309,7 +310,7 @@ def _body(argv: list[str]) -> int:
     for name, entry in results["scenes"].items():
         md.append(f"- `{name}`: {entry['description']} (fast checker built in {entry['fast_checker_build_s']:.2f} s)")
     md += ["", "State checks (states/s; exact on the first exact-states of each set):", "",
-           md_table(("scene", "states", "n", "valid", "exact FCL", "fast, FCL pairs", "reach FCL (FCL pairs)",
+           md_table(("scene", "states", "n", "valid", "exact FCL", "fast, triangle side", "reach FCL (triangle side)",
                      "fast, batch 256", "fast, 1 per call", "reach FCL", "speed-up", "mismatches"), rows),
            "", f"Motion checks (0.6 rad segments from valid states, every {DEFAULT_MOTION_RESOLUTION} rad; motions/s):",
            "", md_table(("scene", "motions", "free", "exact FCL", "fast path"), motion_rows)]
