@@ -100,8 +100,8 @@ def _planner_states(robot, checker, rng, n_plans: int, budget: float, cap: int, 
     recorded: list = []
     original = checker._check  # every state check and motion check goes through it
 
-    def recording(qs, first_hit=False):
-        valid = original(qs, first_hit)
+    def recording(qs, first_hit=False, prefix=False):
+        valid = original(qs, first_hit, prefix)
         recorded.append(np.array(qs[: len(valid)], float).reshape(-1, robot.dof))  # the states it decided
         return valid
 

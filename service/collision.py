@@ -647,18 +647,25 @@ class CollisionChecker:
         valid = self._check(qs, first_hit=True)
         return len(valid) == len(qs) and bool(valid.all())
 
-    def _check(self, qs: np.ndarray, first_hit: bool = False) -> np.ndarray:
+    def _check(self, qs: np.ndarray, first_hit: bool = False, prefix: bool = False) -> np.ndarray:
         """check() on validated input; with ``first_hit`` only the states up to the first one found in
-        collision are decided (the result is that long; it ends with False unless all are free)."""
+        collision are decided (the result is that long; it ends with False unless all are free): with
+        ``prefix`` that one is the first in order, without it (an all-free test) only some state in
+        collision, and True entries before it may be undecided."""
         t0 = time.perf_counter()
         poses, need, hit_scene, hits, flagged = self._flags(qs, stop_on_hit=first_hit, scratch=True)
         n = len(hit_scene)
         valid = ~hit_scene
         any_hit = hits > 0 or (hits < 0 and hit_scene.any())
         if first_hit and any_hit:
-            self.stats.states += n
-            self.stats.seconds += time.perf_counter() - t0
-            return valid[: int(np.argmax(hit_scene)) + 1]
+            k = int(np.argmax(hit_scene))
+            if not prefix or not flagged or not need[:k].any():
+                self.stats.states += n
+                self.stats.seconds += time.perf_counter() - t0
+                return valid[: k + 1]
+            # states before the first scene contact still need FCL (self / other-body pairs): decide them
+            n = k + 1
+            poses, need, valid = poses[:n], need[:n], valid[:n]
         todo = ()
         if flagged:  # some state may still need FCL
             rows = need.any(axis=1)
@@ -695,6 +702,15 @@ class CollisionChecker:
         self.stats.seconds += time.perf_counter() - t0
         return valid
 
+    def free_prefix(self, qs: np.ndarray) -> int:
+        """How many of the states qs (N, 7), taken in order, are free before the first one in collision (N when
+        all are): one compiled pass that stops at the first contact (a CONNECT's whole line in one call)."""
+        qs = np.asarray(qs, dtype=np.float64)
+        if qs.ndim != 2 or qs.shape[1] != self.robot.dof or not np.isfinite(qs).all():
+            raise CollisionInputError(f"states must be finite (N, {self.robot.dof}), got {qs.shape}")
+        valid = self._check(np.ascontiguousarray(qs), first_hit=True, prefix=True)
+        return len(qs) if len(valid) == len(qs) and valid.all() else len(valid) - 1
+
     def is_valid(self, q: np.ndarray) -> bool:
         """One state (7,) -> True if collision-free."""
         return bool(self.check(np.asarray(q, float)[None])[0])
@@ -723,7 +739,7 @@ class CollisionChecker:
         q0, q1 = self._segment_input(q0, q1, resolution)
         steps = max(1, int(np.ceil(np.max(np.abs(q1 - q0)) / resolution)))
         # Check in an order that finds collisions early: end first, then midpoints outward (van der Corput).
-        qs = q0 + _bisection_order(steps)[:, None] * (q1 - q0)
+        qs = q0 + bisection_order(steps)[:, None] * (q1 - q0)
         return self._all_free(qs)  # one compiled pass that stops at the first contact
 
     def path_valid(self, path: np.ndarray, resolution: float, deadline: float | None = None) -> bool | None:
@@ -755,7 +771,7 @@ class CollisionChecker:
 
 
 @functools.lru_cache(maxsize=512)
-def _bisection_order(steps: int) -> np.ndarray:
+def bisection_order(steps: int) -> np.ndarray:
     """Fractions (steps,) of a segment in the order a motion check visits them: the end first, then
     midpoints outward (cached: segments of the same length share it)."""
     ts = np.arange(1, steps + 1) / steps

@@ -35,7 +35,7 @@ from ompl import base as ob
 from ompl import geometric as og
 from ompl import util as ou
 
-from .collision import CollisionChecker
+from .collision import CollisionChecker, bisection_order
 from .robot import InvalidRobotState, JointLimitError
 from .sampler import ExemplarSampler, SamplerSettings, SamplerStats, unique_exemplars
 
@@ -551,6 +551,29 @@ def _rrt_connect(start, goal, checker, sampler: ExemplarSampler, settings: PlanS
             return add(tree, new, i), d <= step
         return None, False
 
+    def connect(tree, q):
+        """CONNECT: EXTEND towards q until q is reached or a step is blocked, with the whole line checked in
+        one compiled call (each step's states as its own motion check would take them, the steps in order from
+        the tree, stopping at the first contact). Returns (index of the last node added or None, reached)."""
+        i, d = nearest(tree, q)
+        near = tree["nodes"][i]
+        if d <= step:
+            return extend(tree, q)
+        ts = np.minimum(np.arange(1, int(np.ceil(d / step)) + 1) * (step / d), 1.0)
+        ts[-1] = 1.0
+        ends = near + ts[:, None] * (q - near)
+        starts = np.vstack([near[None], ends[:-1]])
+        counts = np.maximum(1, np.ceil(np.max(np.abs(ends - starts), axis=1) / res).astype(np.int64))
+        # each step in the order its own motion check would take (end first, then bisection), steps in order
+        qs = np.concatenate([a + (b - a) * bisection_order(int(n))[:, None] for a, b, n in zip(starts, ends, counts)])
+        free = checker.free_prefix(qs)
+        done = int(np.searchsorted(np.cumsum(counts), free, side="right"))  # steps whose every state is free
+        last = None
+        parent = i
+        for k in range(done):
+            parent = last = add(tree, ends[k], parent)
+        return last, done == len(ends)
+
     def trace(tree, i):
         out = []
         while i != -1:
@@ -566,11 +589,9 @@ def _rrt_connect(start, goal, checker, sampler: ExemplarSampler, settings: PlanS
             a, b = b, a
             continue
         target = trees[a]["nodes"][new_a]
-        while time.perf_counter() < deadline:
-            new_b, reached = extend(trees[b], target)
-            if new_b is None:
-                break
-            if reached:
+        if time.perf_counter() < deadline:
+            new_b, reached = connect(trees[b], target)
+            if new_b is not None and reached:
                 pa, pb = trace(trees[a], new_a), trace(trees[b], new_b)
                 if a == 0:
                     path = pa[::-1] + pb[1:]

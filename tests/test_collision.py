@@ -512,3 +512,27 @@ def test_voxel_side_and_triangle_side_scene_tests_agree_with_fcl(make):
     np.testing.assert_array_equal(voxel_side.check(qs), exact)
     np.testing.assert_array_equal(triangle_side.check(qs), exact)
     assert 0.1 < exact.mean() < 0.9
+
+
+def test_free_prefix_is_the_index_of_the_first_state_in_collision_in_order(forearm_box):
+    """free_prefix (a CONNECT's whole line in one call) counts the free states before the first one in
+    collision *in order*, also when that one is in self-collision (decided after the compiled pass) and a later
+    state hits the scene (which ends the compiled pass): sequences of free, self-colliding and
+    scene-colliding states, against check()'s per-state verdicts."""
+    scene = Scene((forearm_box,))
+    checker = CollisionChecker(robot(), scene)
+    rng = np.random.default_rng(5)
+    qs = robot().sample_uniform(rng, 3000)
+    scene_free = CollisionChecker(robot(), Scene()).check(qs)
+    valid = checker.check(qs)
+    self_hit = qs[~scene_free]  # in collision with the robot itself
+    scene_hit = qs[scene_free & ~valid]
+    free = qs[valid]
+    assert len(self_hit) > 50 and len(scene_hit) > 5 and len(free) > 50
+    for _ in range(300):
+        parts = [free[rng.integers(len(free), size=rng.integers(0, 4))],
+                 self_hit[rng.integers(len(self_hit), size=1)], scene_hit[rng.integers(len(scene_hit), size=1)]]
+        seq = np.concatenate([parts[0]] + ([parts[1], parts[2]] if rng.random() < 0.5 else [parts[2], parts[1]]))
+        ref = checker.check(seq)
+        assert checker.free_prefix(seq) == int(np.argmin(ref)), ref
+    assert checker.free_prefix(free[:7]) == 7
