@@ -62,6 +62,26 @@ def _voxel_box(occ_sum, occ_lo, occ_v, x, y, z, r):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
+def _inner_cells(occ_sum, occ_lo, occ_v, x, y, z, r):
+    """Occupied voxels wholly inside the cube inscribed in the sphere (half-size r / sqrt(3)), hence wholly
+    inside the sphere: one of them proves the sphere meets an occupied sub-cell (8 lookups)."""
+    a = r * 0.5773502691896258
+    nx = occ_sum.shape[0] - 1
+    ny = occ_sum.shape[1] - 1
+    nz = occ_sum.shape[2] - 1
+    i0 = max(int(np.ceil((x - a - occ_lo[0]) / occ_v)), 0)
+    j0 = max(int(np.ceil((y - a - occ_lo[1]) / occ_v)), 0)
+    k0 = max(int(np.ceil((z - a - occ_lo[2]) / occ_v)), 0)
+    i1 = min(int(np.floor((x + a - occ_lo[0]) / occ_v)), nx)
+    j1 = min(int(np.floor((y + a - occ_lo[1]) / occ_v)), ny)
+    k1 = min(int(np.floor((z + a - occ_lo[2]) / occ_v)), nz)
+    if not (i0 < i1 and j0 < j1 and k0 < k1):
+        return 0
+    return (occ_sum[i1, j1, k1] - occ_sum[i0, j1, k1] - occ_sum[i1, j0, k1] - occ_sum[i1, j1, k0]
+            + occ_sum[i0, j0, k1] + occ_sum[i0, j1, k0] + occ_sum[i1, j0, k0] - occ_sum[i0, j0, k0])
+
+
+@njit(cache=True, fastmath=False, nogil=True)
 def _box_has_voxels(occ_sum, occ_lo, occ_v, x, y, z, r):
     """True when some occupied voxel lies in the cube [x-r, x+r] x ... (summed-volume count)."""
     return _voxel_box(occ_sum, occ_lo, occ_v, x, y, z, r)[6] > 0
@@ -98,6 +118,8 @@ def _sphere_hits_voxels(occ_sum, occ_grid, occ_lo, occ_v, x, y, z, r):
     i0, i1, j0, j1, k0, k1, cnt = _voxel_box(occ_sum, occ_lo, occ_v, x, y, z, r)
     if cnt == 0:
         return False
+    if _inner_cells(occ_sum, occ_lo, occ_v, x, y, z, r) > 0:
+        return True  # an occupied voxel lies wholly inside the sphere
     r2 = r * r
     for ii in range(i0, i1):
         dx = max(occ_lo[0] + ii * occ_v - x, 0.0, x - (occ_lo[0] + (ii + 1) * occ_v))
