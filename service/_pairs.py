@@ -29,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._prepass import _lookup, _may_touch, _tri_cube
+from ._prepass import _lookup, _matmul, _may_touch, _rigid_inverse, _tri_cube
 
 TOUCH = 1e-5  # metres: gaps below this count as contact (conservative, well above float error)
 CELL = 0.0075  # metres: triangle grid cell (a query triangle's sphere meets 1-8 cells)
@@ -416,25 +416,6 @@ def child_hits_grid(rel, j, qtris, tidx, chunks, coff_chunk,
                             if tri_tri(ptri, gtris[w]):
                                 return True
     return False
-
-
-@njit(cache=True, nogil=True)
-def _rigid_inverse(p, out):
-    for a in range(3):
-        for b in range(3):
-            out[a, b] = p[b, a]
-        out[a, 3] = -(p[0, a] * p[0, 3] + p[1, a] * p[1, 3] + p[2, a] * p[2, 3])
-    out[3, 0], out[3, 1], out[3, 2], out[3, 3] = 0.0, 0.0, 0.0, 1.0
-
-
-@njit(cache=True, nogil=True)
-def _matmul(a, b, out):
-    for i in range(4):
-        for j in range(4):
-            acc = 0.0
-            for k in range(4):
-                acc += a[i, k] * b[k, j]
-            out[i, j] = acc
 
 
 @njit(cache=True, nogil=True)

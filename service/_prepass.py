@@ -42,43 +42,52 @@ def _may_touch(data, meta, geo, pad, g, x, y, z, r):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def _voxel_box(occ_sum, occ_lo, occ_v, x, y, z, r):
-    """Cell index ranges [i0, i1) x [j0, j1) x [k0, k1) of the cube [x-r, x+r] x ... and the number of
-    occupied voxels in it (summed-volume table: 8 lookups)."""
+def _cell_range(occ_sum, occ_lo, occ_v, x, y, z, r, inner):
+    """Cell index ranges [i0, i1) x [j0, j1) x [k0, k1), clipped to the grid, of the cells that meet the cube
+    [x-r, x+r] x ... (``inner``: of the cells wholly inside it)."""
     nx = occ_sum.shape[0] - 1
     ny = occ_sum.shape[1] - 1
     nz = occ_sum.shape[2] - 1
-    i0 = max(int(np.floor((x - r - occ_lo[0]) / occ_v)), 0)
-    j0 = max(int(np.floor((y - r - occ_lo[1]) / occ_v)), 0)
-    k0 = max(int(np.floor((z - r - occ_lo[2]) / occ_v)), 0)
-    i1 = min(int(np.floor((x + r - occ_lo[0]) / occ_v)) + 1, nx)
-    j1 = min(int(np.floor((y + r - occ_lo[1]) / occ_v)) + 1, ny)
-    k1 = min(int(np.floor((z + r - occ_lo[2]) / occ_v)) + 1, nz)
+    if inner:
+        i0 = int(np.ceil((x - r - occ_lo[0]) / occ_v))
+        j0 = int(np.ceil((y - r - occ_lo[1]) / occ_v))
+        k0 = int(np.ceil((z - r - occ_lo[2]) / occ_v))
+        i1 = int(np.floor((x + r - occ_lo[0]) / occ_v))
+        j1 = int(np.floor((y + r - occ_lo[1]) / occ_v))
+        k1 = int(np.floor((z + r - occ_lo[2]) / occ_v))
+    else:
+        i0 = int(np.floor((x - r - occ_lo[0]) / occ_v))
+        j0 = int(np.floor((y - r - occ_lo[1]) / occ_v))
+        k0 = int(np.floor((z - r - occ_lo[2]) / occ_v))
+        i1 = int(np.floor((x + r - occ_lo[0]) / occ_v)) + 1
+        j1 = int(np.floor((y + r - occ_lo[1]) / occ_v)) + 1
+        k1 = int(np.floor((z + r - occ_lo[2]) / occ_v)) + 1
+    return max(i0, 0), min(i1, nx), max(j0, 0), min(j1, ny), max(k0, 0), min(k1, nz)
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _voxel_box(occ_sum, occ_lo, occ_v, x, y, z, r):
+    """Cell index ranges [i0, i1) x [j0, j1) x [k0, k1) of the cube [x-r, x+r] x ... and the number of
+    occupied voxels in it (summed-volume table: 8 lookups)."""
+    i0, i1, j0, j1, k0, k1 = _cell_range(occ_sum, occ_lo, occ_v, x, y, z, r, False)
+    return i0, i1, j0, j1, k0, k1, _box_count(occ_sum, i0, i1, j0, j1, k0, k1)
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _box_count(occ_sum, i0, i1, j0, j1, k0, k1):
+    """Occupied voxels with indices in [i0, i1) x [j0, j1) x [k0, k1) (summed-volume table: 8 lookups)."""
     if not (i0 < i1 and j0 < j1 and k0 < k1):
-        return i0, i1, j0, j1, k0, k1, 0
-    cnt = (occ_sum[i1, j1, k1] - occ_sum[i0, j1, k1] - occ_sum[i1, j0, k1] - occ_sum[i1, j1, k0]
-           + occ_sum[i0, j0, k1] + occ_sum[i0, j1, k0] + occ_sum[i1, j0, k0] - occ_sum[i0, j0, k0])
-    return i0, i1, j0, j1, k0, k1, cnt
+        return 0
+    return (occ_sum[i1, j1, k1] - occ_sum[i0, j1, k1] - occ_sum[i1, j0, k1] - occ_sum[i1, j1, k0]
+            + occ_sum[i0, j0, k1] + occ_sum[i0, j1, k0] + occ_sum[i1, j0, k0] - occ_sum[i0, j0, k0])
 
 
 @njit(cache=True, fastmath=False, nogil=True)
 def _inner_cells(occ_sum, occ_lo, occ_v, x, y, z, r):
     """Occupied voxels wholly inside the cube inscribed in the sphere (half-size r / sqrt(3)), hence wholly
     inside the sphere: one of them proves the sphere meets an occupied sub-cell (8 lookups)."""
-    a = r * 0.5773502691896258
-    nx = occ_sum.shape[0] - 1
-    ny = occ_sum.shape[1] - 1
-    nz = occ_sum.shape[2] - 1
-    i0 = max(int(np.ceil((x - a - occ_lo[0]) / occ_v)), 0)
-    j0 = max(int(np.ceil((y - a - occ_lo[1]) / occ_v)), 0)
-    k0 = max(int(np.ceil((z - a - occ_lo[2]) / occ_v)), 0)
-    i1 = min(int(np.floor((x + a - occ_lo[0]) / occ_v)), nx)
-    j1 = min(int(np.floor((y + a - occ_lo[1]) / occ_v)), ny)
-    k1 = min(int(np.floor((z + a - occ_lo[2]) / occ_v)), nz)
-    if not (i0 < i1 and j0 < j1 and k0 < k1):
-        return 0
-    return (occ_sum[i1, j1, k1] - occ_sum[i0, j1, k1] - occ_sum[i1, j0, k1] - occ_sum[i1, j1, k0]
-            + occ_sum[i0, j0, k1] + occ_sum[i0, j1, k0] + occ_sum[i1, j0, k0] - occ_sum[i0, j0, k0])
+    i0, i1, j0, j1, k0, k1 = _cell_range(occ_sum, occ_lo, occ_v, x, y, z, r * 0.5773502691896258, True)
+    return _box_count(occ_sum, i0, i1, j0, j1, k0, k1)
 
 
 @njit(cache=True, fastmath=False, nogil=True)
@@ -276,7 +285,7 @@ def _child_hits_cubes(p, m, b, j, cc, cr, runs, run_off, tris, tidx, occ_sum, oc
     """Exact: does body b (posed by p, link frame -> base) touch an occupied voxel or sub-cell that meets
     its child sphere j? Decided from the voxel's side: a (sub-)cube whose centre's distance to the mesh
     (body b's grid, lower bound) exceeds its half-diagonal cannot touch the mesh; only the remaining
-    sub-cubes are tested against the child's triangles. m (3, 4): base -> body b's grid frame.
+    sub-cubes are tested against the child's triangles. m (4, 4): base -> body b's grid frame.
 
     Complete: a contact point lies in some child sphere k whose triangle list holds the touching triangle;
     its sub-cube meets sphere k and is within its half-diagonal of the mesh, so child k's call finds it."""
@@ -421,20 +430,30 @@ def _probes_hit(p, probes, a, b, floor_z, occ_grid, occ_lo, occ_v):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def _grid_frame(p, g, out):
-    """out (3, 4) = (g @ inverse(p))[:3]: base frame -> a body's grid frame, p a rigid link pose (4, 4) and
-    g (4, 4) link frame -> grid frame."""
-    # inverse(p) = [R^T, -R^T t]
+def _grid_frame(p, g, inv, out):
+    """out (4, 4) = g @ inverse(p): base frame -> a body's grid frame, p a rigid link pose (4, 4) and g (4, 4)
+    link frame -> grid frame; inv (4, 4) scratch."""
+    _rigid_inverse(p, inv)
+    _matmul(g, inv, out)
+
+
+@njit(cache=True, nogil=True)
+def _rigid_inverse(p, out):
     for a in range(3):
         for b in range(3):
+            out[a, b] = p[b, a]
+        out[a, 3] = -(p[0, a] * p[0, 3] + p[1, a] * p[1, 3] + p[2, a] * p[2, 3])
+    out[3, 0], out[3, 1], out[3, 2], out[3, 3] = 0.0, 0.0, 0.0, 1.0
+
+
+@njit(cache=True, nogil=True)
+def _matmul(a, b, out):
+    for i in range(4):
+        for j in range(4):
             acc = 0.0
-            for c in range(3):
-                acc += g[a, c] * p[b, c]
-            out[a, b] = acc
-        acc = g[a, 3]
-        for b in range(3):
-            acc -= out[a, b] * p[b, 3]
-        out[a, 3] = acc
+            for k in range(4):
+                acc += a[i, k] * b[k, j]
+            out[i, j] = acc
 
 
 @njit(cache=True, fastmath=False, nogil=True)
@@ -492,7 +511,8 @@ def prepass(
     flagged = 0
     tmp = np.empty((4, 4))
     cubes = ameta.shape[0] == nb  # every arm body has a distance grid: the voxel-side test
-    mB = np.empty((3, 4))
+    mB = np.empty((4, 4))
+    mB_inv = np.empty((4, 4))
     max_runs = 1
     for j in range(run_off.shape[0] - 1):
         max_runs = max(max_runs, run_off[j + 1] - run_off[j])
@@ -598,7 +618,7 @@ def prepass(
                                 if occ_v <= 0.0:
                                     continue
                                 if not m_ready:
-                                    _grid_frame(p, gframe[B], mB)
+                                    _grid_frame(p, gframe[B], mB_inv, mB)
                                     m_ready = True
                                 if _child_hits_cubes(p, mB, B, j, cc, cr, runs, run_off, tris, tidx, occ_sum,
                                                      occ_grid, occ_lo, occ_v, adata, ameta, ageo, run_w):
