@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import fcl
 import numpy as np
+from numba import njit
 import trimesh
 from scipy.cluster.vq import kmeans2
 
@@ -111,15 +112,18 @@ def surface_distance_grid(mesh: trimesh.Trimesh, h: float = 0.01, exact_band: fl
 
 ARM_GRID_H = 0.002  # arm bodies' distance grids: 2 mm nodes, bound 4.6 mm below the true distance
 ARM_GRID_PAD = 0.04  # metres beyond the mesh's box (a 3 cm voxel's half-diagonal is 2.6 cm)
+ARM_GRID_BAND = 0.015  # exact node distances this close to the surface (a sub-cell's tests are decided there)
 
 
-def arm_distance_grid(mesh: trimesh.Trimesh, h: float = ARM_GRID_H, pad: float = ARM_GRID_PAD) -> ArmGrid:
+def arm_distance_grid(mesh: trimesh.Trimesh, h: float = ARM_GRID_H, pad: float = ARM_GRID_PAD,
+                      exact_band: float = ARM_GRID_BAND) -> ArmGrid:
     """A moving arm body's conservative surface-distance grid in its mesh's frame, for the collision
     kernel's voxel-side test (``_prepass._child_hits_cubes``): uint8 lower bounds in ARM_GRID_UNIT.
 
     Same bound as ``surface_distance_grid`` (EDT of the rasterised subdivided surface less
-    h (sqrt(3) + 1/sqrt(3))), over the mesh's box grown by ``pad`` only: a query outside rounds to no node
-    and is at least pad - h/2 from the box, hence from the mesh.
+    h (sqrt(3) + 1/sqrt(3)); exact node distances less h sqrt(3)/2 within ``exact_band``), over the mesh's
+    box grown by ``pad`` only: a query outside rounds to no node and is at least pad - h/2 from the box,
+    hence from the mesh.
     """
     from scipy import ndimage
 
@@ -130,8 +134,117 @@ def arm_distance_grid(mesh: trimesh.Trimesh, h: float = ARM_GRID_H, pad: float =
     occ[tuple(np.rint((v - lo) / h).astype(int).T)] = True
     edt = ndimage.distance_transform_edt(~occ) * h
     lower = np.maximum(edt - h * (np.sqrt(3.0) + 1.0 / np.sqrt(3.0)), 0.0)
+    if exact_band > 0:
+        # Where the kernel's tests are decided (within a sub-cell's reach of the surface) the exact node
+        # distance, less the query's h*sqrt(3)/2: the bound tightens from 4.6 mm to 1.7 mm below the truth.
+        band = np.argwhere(edt < exact_band)
+        nodes = lo + band * h
+        # the true distance is at most the EDT plus a rounded vertex's offset: search that far
+        reach = edt[tuple(band.T)] + h * SQRT3_2 + 1e-6
+        exact = exact_distances(np.asarray(mesh.triangles, float), nodes, reach)
+        lower[tuple(band.T)] = np.maximum(exact - h * SQRT3_2, 0.0)
     units = np.clip(np.floor(lower / ARM_GRID_UNIT), 0, 255).astype(np.uint8)  # floored: stays a lower bound
     return ArmGrid(lo=lo, h=h, outside=pad - 0.5 * h, lower=units)
+
+
+def exact_distances(tris: np.ndarray, points: np.ndarray, reach: np.ndarray, cell: float = 0.005) -> np.ndarray:
+    """Exact distance (M,) from each point (M, 3) to the triangles (T, 3, 3), for points whose nearest
+    triangle is known to lie within ``reach`` (M,) metres: triangles are bucketed by their boxes on a grid
+    of ``cell`` and each point scans only the buckets within its reach."""
+    lo = tris.reshape(-1, 3).min(0) - cell
+    tlo = np.floor((tris.min(1) - lo) / cell).astype(np.int64)
+    thi = np.floor((tris.max(1) - lo) / cell).astype(np.int64)
+    dims = thi.max(0) + 2
+    keys, owners = [], []
+    for t in range(len(tris)):  # every bucket a triangle's box meets
+        ii, jj, kk = np.meshgrid(*[np.arange(tlo[t, a], thi[t, a] + 1) for a in range(3)], indexing="ij")
+        k = (ii.ravel() * dims[1] + jj.ravel()) * dims[2] + kk.ravel()
+        keys.append(k)
+        owners.append(np.full(len(k), t))
+    keys, owners = np.concatenate(keys), np.concatenate(owners)
+    order = np.argsort(keys, kind="stable")
+    start = np.searchsorted(keys[order], np.arange(int(np.prod(dims)) + 1))
+    return _exact_distances(tris, np.asarray(points, float), np.asarray(reach, float), lo, cell, dims,
+                            start, owners[order])
+
+
+@njit(cache=True)
+def _point_segment_d2(p, a, b):
+    ab = b - a
+    den = ab @ ab
+    t = 0.0 if den <= 0.0 else min(max((p - a) @ ab / den, 0.0), 1.0)
+    d = p - (a + t * ab)
+    return d @ d
+
+
+@njit(cache=True)
+def _point_triangle_d2(p, a, b, c):
+    """Squared distance from point p to triangle abc (Ericson, Real-Time Collision Detection, 5.1.5); a
+    degenerate triangle is its three edges."""
+    ab = b - a
+    ac = c - a
+    n = np.cross(ab, ac)
+    if n @ n <= 1e-24 * max((ab @ ab) * (ac @ ac), 1e-300):
+        return min(_point_segment_d2(p, a, b), _point_segment_d2(p, b, c), _point_segment_d2(p, c, a))
+    ap = p - a
+    d1 = ab @ ap
+    d2 = ac @ ap
+    if d1 <= 0.0 and d2 <= 0.0:
+        q = a
+    else:
+        bp = p - b
+        d3 = ab @ bp
+        d4 = ac @ bp
+        if d3 >= 0.0 and d4 <= d3:
+            q = b
+        else:
+            vc = d1 * d4 - d3 * d2
+            if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+                q = a + (d1 / (d1 - d3)) * ab
+            else:
+                cp = p - c
+                d5 = ab @ cp
+                d6 = ac @ cp
+                if d6 >= 0.0 and d5 <= d6:
+                    q = c
+                else:
+                    vb = d5 * d2 - d1 * d6
+                    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+                        q = a + (d2 / (d2 - d6)) * ac
+                    else:
+                        va = d3 * d6 - d5 * d4
+                        if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+                            q = b + ((d4 - d3) / ((d4 - d3) + (d5 - d6))) * (c - b)
+                        else:
+                            den = 1.0 / (va + vb + vc)
+                            q = a + ab * (vb * den) + ac * (vc * den)
+    d = p - q
+    return d @ d
+
+
+@njit(cache=True)
+def _exact_distances(tris, points, reach, lo, cell, dims, start, owners):
+    out = np.empty(len(points))
+    stamp = np.full(len(tris), -1, np.int64)
+    for m in range(len(points)):
+        p = points[m]
+        best = np.inf
+        lo_i = np.floor((p - reach[m] - lo) / cell).astype(np.int64)
+        hi_i = np.floor((p + reach[m] - lo) / cell).astype(np.int64)
+        for i in range(max(lo_i[0], 0), min(hi_i[0], dims[0] - 1) + 1):
+            for j in range(max(lo_i[1], 0), min(hi_i[1], dims[1] - 1) + 1):
+                for k in range(max(lo_i[2], 0), min(hi_i[2], dims[2] - 1) + 1):
+                    key = (i * dims[1] + j) * dims[2] + k
+                    for e in range(start[key], start[key + 1]):
+                        t = owners[e]
+                        if stamp[t] == m:
+                            continue
+                        stamp[t] = m
+                        d2 = _point_triangle_d2(p, tris[t, 0], tris[t, 1], tris[t, 2])
+                        if d2 < best:
+                            best = d2
+        out[m] = np.sqrt(best)
+    return out
 
 
 def save_arm_grids(path, grids: dict[str, ArmGrid]) -> None:
