@@ -3,9 +3,10 @@
     python scripts/vendor_arm_grids.py
 
 One grid per arm body and finger variant (the meshes of ``bodies.npz``, in their own frames), 2 mm nodes
-over the mesh's box grown by 4 cm, uint8 lower bounds in 0.5 mm (``collision_assets.arm_distance_grid``).
-The collision kernel tests an occupied voxel against a body with one lookup at the voxel's centre; only
-voxels within their half-diagonal of the mesh go on to triangle tests. About 40 s on one core.
+over the mesh's box grown by 4 cm, uint8 lower bounds in 0.5 mm (``collision_assets.arm_distance_grid``;
+exact node distances within 1.5 cm of the surface). The collision kernel tests an occupied voxel against a
+body with one lookup at the voxel's centre; only voxels within their half-diagonal of the mesh go on to
+triangle tests. About 4 minutes on one core.
 """
 
 from __future__ import annotations
