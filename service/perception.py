@@ -144,7 +144,7 @@ from numba import njit
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from . import carve, frustum, selfmask, trim
+from . import carve, edt, frustum, selfmask, trim
 from .camera import Camera
 from .robot import ARM_BODIES, FLOOR_Z, Robot, RobotState
 from .scene import Scene, VoxelOccupancy
@@ -354,6 +354,42 @@ def back_project(depth_m: np.ndarray, camera: Camera, stride: int = 1) -> tuple[
     ok = np.isfinite(z)
     z = z[ok].astype(np.float64)
     return rays[ok] * z[:, None] + camera.pose[:3, 3], z
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _readings(z_all, rays, eye, lo, hi, min_range, max_range, floor_z, floor_band, sigmas, noise_coeff):
+    """The finite readings of one frame in the base frame, in one pass: (pix (N,) their pixels' flat indices,
+    z (N,) their depths, pts (N, 3), keep (N,) within [min_range, max_range], inside the workspace box [lo, hi)
+    and above the floor's noise band (floor_z NaN: no floor), n_valid: how many are within range).
+    z_all: (P,) depths along the optical axis (NaN: none); rays: (P, 3) as ``_pixel_rays`` makes them."""
+    n = 0
+    for p in range(z_all.shape[0]):
+        if np.isfinite(z_all[p]):
+            n += 1
+    pix = np.empty(n, np.int64)
+    z = np.empty(n)
+    pts = np.empty((n, 3))
+    keep = np.empty(n, np.bool_)
+    n_valid = 0
+    i = 0
+    for p in range(z_all.shape[0]):
+        zp = z_all[p]
+        if not np.isfinite(zp):
+            continue
+        pix[i] = p
+        z[i] = zp
+        inside = True
+        for a in range(3):
+            v = rays[p, a] * zp + eye[a]
+            pts[i, a] = v
+            inside = inside and lo[a] <= v < hi[a]
+        ok = min_range <= zp <= max_range
+        n_valid += ok
+        if np.isfinite(floor_z):
+            inside = inside and pts[i, 2] > floor_z + (floor_band + sigmas * (noise_coeff * (zp * zp)))
+        keep[i] = ok and inside
+        i += 1
+    return pix, z, pts, keep, n_valid
 
 
 def _check_size(depth_m: np.ndarray, camera: Camera) -> None:
@@ -604,18 +640,11 @@ def perceive(
     z_grid = depth_m[::stride, ::stride]
     z_all = z_grid.reshape(-1).astype(np.float64)
     total = len(z_all)
-    pix = np.flatnonzero(np.isfinite(z_all))
-    z = z_all[pix]
-    pts = rays[pix] * z[:, None] + eye
-    rng_ok = (z >= settings.min_range) & (z <= settings.max_range)
     lo = np.asarray(settings.workspace[0], float)
     hi = np.asarray(settings.workspace[1], float)
-    in_ws = np.all((pts >= lo) & (pts < hi), axis=1)
-    keep = rng_ok & in_ws
-    if settings.floor_z is not None:
-        band = settings.floor_band + settings.self_filter_sigmas * settings.noise_sigma(z)
-        keep &= pts[:, 2] > settings.floor_z + band
-    n_valid = int(rng_ok.sum())
+    floor_z = np.nan if settings.floor_z is None else float(settings.floor_z)
+    pix, z, pts, keep, n_valid = _readings(z_all, rays, eye, lo, hi, settings.min_range, settings.max_range, floor_z,
+                                           settings.floor_band, settings.self_filter_sigmas, settings.depth_noise_coeff)
     if n_valid == 0:
         raise BadFrame("the depth image has no valid reading within range")
 
@@ -989,15 +1018,20 @@ def _radius_filter(bodies, pts, z, key, lo, dims, camera, settings) -> tuple[np.
 def _within_reach(seen: np.ndarray, cells: np.ndarray, reach: float, vs: float) -> np.ndarray:
     """(nx, ny, nz) bool: the ``cells`` whose centres lie within ``reach`` metres of a ``seen`` cell's centre
     (an exact distance transform over the box that holds both)."""
-    both = np.argwhere(seen | cells)
     out = np.zeros_like(cells)
-    if not len(both) or not seen.any():
+    box = _bounding_box(seen | cells)
+    if box is None or not seen.any():
         return out
-    b0, b1 = both.min(0), both.max(0) + 1
-    box = tuple(slice(a, b) for a, b in zip(b0, b1))
-    near = ndimage.distance_transform_edt(~seen[box], sampling=vs) <= reach
-    out[box] = cells[box] & near
+    out[box] = cells[box] & edt.within(seen[box], reach, vs)
     return out
+
+
+def _bounding_box(mask: np.ndarray) -> tuple[slice, slice, slice] | None:
+    """The smallest box (slices) holding every True cell of ``mask`` (nx, ny, nz); None when there is none."""
+    spans = [np.flatnonzero(np.any(mask, axis=tuple(j for j in range(3) if j != a))) for a in range(3)]
+    if any(len(x) == 0 for x in spans):
+        return None
+    return tuple(slice(int(x[0]), int(x[-1]) + 1) for x in spans)
 
 
 def _shadow(surface: np.ndarray, robot_hidden: np.ndarray | None, lo: np.ndarray, vs: float, eye: np.ndarray,
@@ -1059,16 +1093,14 @@ def _shadow(surface: np.ndarray, robot_hidden: np.ndarray | None, lo: np.ndarray
     # Rays from voxel centres leave isolated gaps between them: close voxels that
     # have at least 4 of their 6 neighbours in the hidden volume.
     occ = out | surface
-    box = [np.flatnonzero(np.any(occ, axis=tuple(j for j in range(3) if j != a))) for a in range(3)]
-    if any(len(x) == 0 for x in box):
+    box = _bounding_box(occ)
+    if box is None:
         return out & ~surface
-    b0 = np.array([x[0] for x in box])
-    b1 = np.array([x[-1] + 1 for x in box])
-    sub = occ[b0[0] : b1[0], b0[1] : b1[1], b0[2] : b1[2]]
+    sub = occ[box]
     p = np.pad(sub, 1).astype(np.uint8)
     count = (p[2:, 1:-1, 1:-1] + p[:-2, 1:-1, 1:-1] + p[1:-1, 2:, 1:-1] + p[1:-1, :-2, 1:-1]
              + p[1:-1, 1:-1, 2:] + p[1:-1, 1:-1, :-2])
-    out[b0[0] : b1[0], b0[1] : b1[1], b0[2] : b1[2]] |= (count >= 4) & ~sub
+    out[box] |= (count >= 4) & ~sub
     return out
 
 

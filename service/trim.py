@@ -180,7 +180,7 @@ def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray
     want = flat[:, None] + off[None]  # (S, 27)
     pos = np.minimum(np.searchsorted(keys, want), len(keys) - 1)
     found = keys[pos] == want
-    agg = np.where(found[..., None], per[order[pos]], 0.0).sum(axis=1)  # (S, 10)
+    agg = _neighbour_sums(per, order, pos, found)  # (S, 10)
     n, sx, sy, sz, sxx, sxy, syy, sxz, syz, szz = agg.T
     safe = np.maximum(n, 1.0)
     mx, my, mz = sx / safe, sy / safe, sz / safe
@@ -209,14 +209,9 @@ def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray
     b, c = b[idx], c[idx]
     # the 4 x 4 x 4 corners of the 27 sub-cells, in the camera frame
     s = voxel_size / 3.0
-    corners = centres[:, None, :] - 1.5 * s + _CORNERS[None] * s  # (J, 64, 3) base frame
     rot, eye = camera_pose[:3, :3], camera_pose[:3, 3]
-    cam = (corners - eye) @ rot  # base -> optical frame (rows times R = R^T applied)
-    cz = cam[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        plane = mz[:, None] + b[:, None] * (cam[..., 0] / cz - mx[:, None]) + c[:, None] * (cam[..., 1] / cz - my[:, None])
-    front = (cz > 0) & (cz < plane - pad[:, None])  # (J, 64): the corner lies in front of the surface by pad
-    free = front[:, _SUB_CORNERS].all(axis=2)  # (J, 27): the whole sub-cell does
+    free, gaps = _in_front(centres, s, np.ascontiguousarray(eye), np.ascontiguousarray(rot), mx, my, mz, b, c, pad,
+                           _CORNERS, _SUB_CORNERS)
     jj, aa = np.nonzero(free)
     if len(jj):  # and the camera saw through it: nothing hides it, nothing was measured in it
         lows = centres[jj] - 1.5 * s + _ABC[aa] * s
@@ -227,7 +222,7 @@ def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray
     whole = mask == 0  # every sub-cell in front of the plane: only readings in front of the surface are in it
     if whole.any():
         sel = np.nonzero(whole)[0]
-        gap = (plane[sel] - cz[sel]).min(axis=1)  # depth of the nearest corner in front of the plane
+        gap = gaps[sel]  # depth of the nearest corner in front of the plane
         sigma_v = noise_coeff * mz[sel] ** 2
         lam = (fx * voxel_size / mz[sel]) ** 2 * 0.5 * special.erfc(gap / (sigma_v * np.sqrt(2.0)))
         stray = _surface_noise(idx[sel], voxel_of, *raw, mx[sel], my[sel], mz[sel], b[sel], c[sel],
@@ -242,6 +237,53 @@ def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray
         mask[sel[~stray]] = FULL_CELL
     cells[idx] = mask
     return cells
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _in_front(centres, s, eye, rot, mx, my, mz, b, c, pad, corners, sub_corners):
+    """(free (J, 27) bool, gap (J,)): which of the 27 sub-cells (edge s) of the voxels centred at ``centres``
+    (J, 3) lie wholly in front of their voxel's plane depth = mz + b (x - mx) + c (y - my) (x, y normalised
+    image coordinates) by more than ``pad`` (J,) (all 8 corners do, in front of the camera too), and the depth
+    of each voxel's corner nearest the plane in front of it (min over its 64 corners of plane - depth).
+    eye, rot: the camera's position and rotation in the base frame; corners (64, 3), sub_corners (27, 8):
+    the module's corner lattice."""
+    nj = centres.shape[0]
+    free = np.empty((nj, 27), np.bool_)
+    gap = np.empty(nj)
+    front = np.empty(64, np.bool_)
+    for j in range(nj):
+        g = np.inf
+        for q in range(64):
+            d0 = centres[j, 0] - 1.5 * s + corners[q, 0] * s - eye[0]
+            d1 = centres[j, 1] - 1.5 * s + corners[q, 1] * s - eye[1]
+            d2 = centres[j, 2] - 1.5 * s + corners[q, 2] * s - eye[2]
+            cx = d0 * rot[0, 0] + d1 * rot[1, 0] + d2 * rot[2, 0]
+            cy = d0 * rot[0, 1] + d1 * rot[1, 1] + d2 * rot[2, 1]
+            cz = d0 * rot[0, 2] + d1 * rot[1, 2] + d2 * rot[2, 2]
+            plane = mz[j] + b[j] * (cx / cz - mx[j]) + c[j] * (cy / cz - my[j])
+            front[q] = cz > 0 and cz < plane - pad[j]
+            g = min(g, plane - cz)
+        gap[j] = g
+        for a in range(27):
+            ok = True
+            for m in range(8):
+                ok = ok and front[sub_corners[a, m]]
+            free[j, a] = ok
+    return free, gap
+
+
+@njit(cache=True, nogil=True)
+def _neighbour_sums(per, order, pos, found):
+    """(S, 10): per voxel, the sum of ``per`` (S, 10) over its found neighbours (``found`` (S, 27), at rows
+    ``order[pos]``), added in neighbour order."""
+    out = np.zeros(per.shape)
+    for i in range(pos.shape[0]):
+        for j in range(pos.shape[1]):
+            if found[i, j]:
+                r = order[pos[i, j]]
+                for m in range(per.shape[1]):
+                    out[i, m] += per[r, m]
+    return out
 
 
 def _up(mx: np.ndarray, my: np.ndarray, mz: np.ndarray, b: np.ndarray, c: np.ndarray, rot: np.ndarray) -> np.ndarray:
