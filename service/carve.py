@@ -33,9 +33,10 @@ SLACK = 1e-4  # m: cube growth for the touch test (round-off only)
 
 @functools.lru_cache(maxsize=128)
 def _geometry(robot, key: str) -> tuple[np.ndarray, np.ndarray]:
-    """(vertices (V, 3), triangles (T, 3, 3)) float64 of body mesh ``key`` in its own frame."""
+    """(hull vertices (V, 3), triangles (T, 3, 3)) float64 of body mesh ``key`` in its own frame; the convex
+    hull's vertices bound the mesh exactly in every frame (a tenth of its vertices: the box per pose is cheap)."""
     mesh = robot.body_meshes[key]
-    return np.asarray(mesh.vertices, np.float64), np.ascontiguousarray(mesh.triangles, np.float64)
+    return np.asarray(mesh.convex_hull.vertices, np.float64), np.ascontiguousarray(mesh.triangles, np.float64)
 
 
 @njit(cache=True, nogil=True)
@@ -84,25 +85,40 @@ def body_cells(robot, key: str, pose: np.ndarray, lo: np.ndarray, vs: float, dim
     """The lattice cells one body fills: (i0 (3,) int64, cells (a, b, c) bool), cells[i, j, k] for
     lattice cell i0 + (i, j, k); None when the body lies outside the grid (lattice origin lo,
     edge vs, dims cells). key: the body's collision mesh in the robot model; pose: (4, 4) body -> base."""
-    vertices, tris = _geometry(robot, key)
-    v = vertices @ pose[:3, :3].T + pose[:3, 3]
-    i0 = np.maximum(np.floor((v.min(0) - slack - lo) / vs).astype(np.int64) - 1, 0)
-    i1 = np.minimum(np.floor((v.max(0) + slack - lo) / vs).astype(np.int64) + 2, dims)
-    if np.any(i1 <= i0):
+    box = _body_box(robot, key, pose, lo, vs, dims, slack)
+    if box is None:
         return None
+    i0, i1 = box
+    tris = _geometry(robot, key)[1]
     cells = np.zeros(tuple(i1 - i0), np.bool_)
     _touch(tris, np.ascontiguousarray(pose, np.float64), np.asarray(lo, np.float64),
            float(vs), i0, cells, float(slack))
     return i0, ndimage.binary_fill_holes(cells)
 
 
-def robot_cells(bodies, lo: np.ndarray, vs: float, dims: np.ndarray) -> np.ndarray:
+def _body_box(robot, key: str, pose: np.ndarray, lo: np.ndarray, vs: float, dims: np.ndarray,
+              slack: float = SLACK) -> tuple[np.ndarray, np.ndarray] | None:
+    """(i0, i1) (3,) int64: the lattice cells [i0, i1) that body mesh ``key`` at ``pose`` can fill, with a cell
+    to spare each way (None when it lies outside the grid)."""
+    v = _geometry(robot, key)[0] @ pose[:3, :3].T + pose[:3, 3]
+    i0 = np.maximum(np.floor((v.min(0) - slack - lo) / vs).astype(np.int64) - 1, 0)
+    i1 = np.minimum(np.floor((v.max(0) + slack - lo) / vs).astype(np.int64) + 2, dims)
+    return None if np.any(i1 <= i0) else (i0, i1)
+
+
+def robot_cells(bodies, lo: np.ndarray, vs: float, dims: np.ndarray, wanted: np.ndarray | None = None) -> np.ndarray:
     """(nx, ny, nz) bool: the lattice cells any of ``bodies`` fills (each with .robot, .key, .pose and
-    .moving; a body that does not move with the planned arm is cached by its pose)."""
+    .moving; a body that does not move with the planned arm is cached by its pose). ``wanted`` (nx, ny, nz)
+    bool: only these cells are asked about; a moving body whose box holds none of them is skipped (its
+    cells are left False)."""
     out = np.zeros(tuple(int(d) for d in dims), np.bool_)
     lo = np.asarray(lo, np.float64)
     for b in bodies:
         pose = np.ascontiguousarray(b.pose, np.float64)
+        if b.moving and wanted is not None:
+            box = _body_box(b.robot, b.key, pose, lo, vs, dims)
+            if box is None or not wanted[tuple(slice(int(a), int(c)) for a, c in zip(*box))].any():
+                continue
         if b.moving:
             got = body_cells(b.robot, b.key, pose, lo, vs, dims)
         else:
@@ -128,6 +144,8 @@ def release(bodies, centres: np.ndarray, lo: np.ndarray, vs: float, dims: np.nda
     """(N,) True for the voxels (centres (N, 3) on the lattice lo + (i + 0.5) vs) that a body fills."""
     if len(centres) == 0 or not bodies:
         return np.zeros(len(centres), np.bool_)
-    filled = robot_cells(bodies, lo, vs, dims)
     idx = np.clip(np.floor((centres - lo) / vs).astype(np.int64), 0, np.asarray(dims) - 1)
+    wanted = np.zeros(tuple(int(d) for d in dims), np.bool_)
+    wanted[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    filled = robot_cells(bodies, lo, vs, dims, wanted)
     return filled[idx[:, 0], idx[:, 1], idx[:, 2]]

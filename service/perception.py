@@ -578,9 +578,34 @@ def _volume_pack(robot: Robot, keys: tuple[str, ...], margin: float):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _volume_lookup(pts, rot, trans, origins, meta, flat, cell, out):
-    """out[i] = some body's grid holds True at point i (moved into the body's frame: R^T (p - t))."""
+    """out[i] = some body's grid holds True at point i (moved into the body's frame: R^T (p - t)). A point
+    outside the base-frame box around a body's grid box is outside its grid: only the others are moved."""
+    nb = rot.shape[0]
+    box = np.empty((nb + 1, 2, 3))  # per body, then all of them: (min, max) in the base frame
+    box[nb, 0, :] = np.inf
+    box[nb, 1, :] = -np.inf
+    for b in range(nb):
+        box[b, 0, :] = np.inf
+        box[b, 1, :] = -np.inf
+        for corner in range(8):
+            c = np.empty(3)
+            for a in range(3):
+                c[a] = origins[b, a] + (meta[b, 1 + a] * cell if (corner >> a) & 1 else 0.0)
+            for a in range(3):
+                w = rot[b, a, 0] * c[0] + rot[b, a, 1] * c[1] + rot[b, a, 2] * c[2] + trans[b, a]
+                box[b, 0, a] = min(box[b, 0, a], w - 1e-9)
+                box[b, 1, a] = max(box[b, 1, a], w + 1e-9)
+        for a in range(3):
+            box[nb, 0, a] = min(box[nb, 0, a], box[b, 0, a])
+            box[nb, 1, a] = max(box[nb, 1, a], box[b, 1, a])
     for i in range(pts.shape[0]):
-        for b in range(rot.shape[0]):
+        if not (box[nb, 0, 0] <= pts[i, 0] <= box[nb, 1, 0] and box[nb, 0, 1] <= pts[i, 1] <= box[nb, 1, 1]
+                and box[nb, 0, 2] <= pts[i, 2] <= box[nb, 1, 2]):
+            continue
+        for b in range(nb):
+            if not (box[b, 0, 0] <= pts[i, 0] <= box[b, 1, 0] and box[b, 0, 1] <= pts[i, 1] <= box[b, 1, 1]
+                    and box[b, 0, 2] <= pts[i, 2] <= box[b, 1, 2]):
+                continue
             dx = pts[i, 0] - trans[b, 0]
             dy = pts[i, 1] - trans[b, 1]
             dz = pts[i, 2] - trans[b, 2]
@@ -661,7 +686,7 @@ def perceive(
         stats["static_cache_hit"] = bool(img.static_cached)
         stats["pixels_silhouette"] = int(own.sum())
         # the static bodies' nearest depth at each strided pixel (shadows behind them; where the arm is in front)
-        zstatic = _at_pixels(img.static_near, camera, stride, settings.image_filter_scale)
+        zstatic = _static_depth(img, camera, stride, settings.image_filter_scale)
         is_self = is_robot[pix] & keep
         n_self = int(is_self.sum())
         keep &= ~is_self
@@ -688,11 +713,10 @@ def perceive(
         evidence = surface.reshape(-1)[key]
         obstacle_z = np.full(total, np.inf)
         obstacle_z[kept_pix[evidence]] = z[evidence]
-        fixed_starts, seen_starts = _robot_shadow_starts(img, is_robot, own, zsurf, zstatic, obstacle_z, rays, eye,
-                                                         camera, settings)
-        robot_fixed, robot_seen = (_segments_grid(st, eye, settings.shadow_depth, lo, vs, dims)
-                                   for st in (fixed_starts, seen_starts))
-        stats["voxels_robot_shadow"] = int((robot_fixed | robot_seen).sum())
+        seen_starts = _robot_shadow_starts(img, is_robot, own, zsurf, zstatic, obstacle_z, rays, eye, camera, settings)
+        robot_seen = _segments_grid(seen_starts, eye, settings.shadow_depth, lo, vs, dims)
+        robot_fixed = _fixed_shadow(img, zstatic, rays, eye, settings, lo, vs, dims)
+        stats["voxels_robot_shadow"] = int((robot_seen if robot_fixed is None else robot_fixed | robot_seen).sum())
     n_surface = int(surface.sum())
     # Hidden space comes in two kinds (module doc, rule 7): behind something seen (an obstacle's shadow, an
     # obstacle continued behind the arm) and with nothing seen near it (behind the static bodies, out of view).
@@ -724,8 +748,8 @@ def perceive(
         stats["voxels_out_of_view"] = int(held.sum())
         unseen |= held
     unseen &= ~(surface | behind_seen)
-    hidden = lo + (np.argwhere(behind_seen) + 0.5) * vs
-    assumed = lo + (np.argwhere(unseen) + 0.5) * vs
+    hidden = lo + (_lattice(behind_seen) + 0.5) * vs
+    assumed = lo + (_lattice(unseen) + 0.5) * vs
     n_carved = 0
     if len(hidden) or len(assumed):
         # The robot itself fills part of the hidden space at the start state, so no obstacle can be
@@ -743,7 +767,7 @@ def perceive(
         n_carved = int(inside.sum() + inside_assumed.sum())
         hidden, assumed = hidden[~inside], assumed[~inside_assumed]
     stats["voxels_carved"] = n_carved
-    seen_idx = np.argwhere(surface)
+    seen_idx = _lattice(surface)
     seen = lo + (seen_idx + 0.5) * vs
     cells = None
     if settings.trim.enabled and settings.self_filter == "image" and len(seen):
@@ -871,24 +895,53 @@ def _at_pixels(rendered: np.ndarray | None, camera: Camera, stride: int, scale: 
     return rendered[np.ix_(rows, cols)].reshape(-1)
 
 
+def _static_depth(img, camera: Camera, stride: int, scale: int) -> np.ndarray:
+    """(N,) the static bodies' nearest rendered depth at the strided pixels (inf: none), kept with their
+    cached image."""
+    key = ("static_depth", stride, scale)
+    got = img.static_memo.get(key)
+    if got is None:
+        got = _at_pixels(img.static_near, camera, stride, scale)
+        got.setflags(write=False)
+        img.static_memo[key] = got
+    return got
+
+
+def _fixed_shadow(img, zs, rays, eye, settings: PerceptionSettings, lo: np.ndarray, vs: float,
+                  dims: np.ndarray) -> np.ndarray | None:
+    """(nx, ny, nz) bool: the space hidden behind the static bodies (rule 6: shadow_depth behind their own
+    rendered surface ``zs`` at every strided pixel where they are in view; None for robot_shadow "all",
+    which starts every shadow from the nearest robot surface instead). It depends on the camera and the
+    static bodies' poses only, so it is kept with their cached image (read-only)."""
+    if settings.robot_shadow == "all":
+        return None
+    key = ("fixed_shadow", settings.pixel_stride, settings.image_filter_scale, float(settings.shadow_depth),
+           np.asarray(lo, np.float64).tobytes(), float(vs), tuple(int(d) for d in dims))
+    got = img.static_memo.get(key)
+    if got is None:
+        o = np.flatnonzero(np.isfinite(zs))
+        got = _segments_grid(rays[o] * zs[o, None].astype(np.float64) + eye, eye, settings.shadow_depth, lo, vs, dims)
+        got.setflags(write=False)
+        img.static_memo[key] = got
+    return got
+
+
 def _robot_shadow_starts(img, is_robot, own, zsurf, zs, obstacle_z, rays, eye, camera: Camera,
                          settings: PerceptionSettings) -> np.ndarray:
-    """Base-frame points (N, 3) where the space hidden by the robot begins, one per strided pixel ray
-    (the shadow_depth behind each is hidden): see rule 6 of the module doc.
+    """Base-frame points (N, 3) where the space hidden by the robot's planned arm begins, one per strided pixel
+    ray (the shadow_depth behind each is hidden): see rule 6 of the module doc. (Behind the static bodies:
+    ``_fixed_shadow``.)
 
     "all": the nearest rendered robot surface at every pixel of the silhouette (and every rim pixel
-    dropped as robot). "fixed" and "extend": the static bodies' own rendered surface wherever they
-    are in view (whether or not the arm is in front). "extend" adds, at the pixels where the planned
+    dropped as robot). "extend" adds, at the pixels where the planned
     arm is the nearest robot surface, the nearest obstacle reading farther than the arm there within
     robot_shadow_reach (at the arm's depth): a surface seen beside and behind the arm is taken to
-    continue behind it.
+    continue behind it. "fixed": none.
     """
     stride = settings.pixel_stride
     if settings.robot_shadow == "all":  # the paranoid rule: carved as tightly as space behind an obstacle
         o = np.flatnonzero(own | is_robot)
-        return np.zeros((0, 3)), rays[o] * zsurf[o, None].astype(np.float64) + eye
-    o = np.flatnonzero(np.isfinite(zs))
-    fixed = rays[o] * zs[o, None].astype(np.float64) + eye
+        return rays[o] * zsurf[o, None].astype(np.float64) + eye
     starts = [np.zeros((0, 3))]
     if settings.robot_shadow == "extend":
         arm = own & (zsurf < zs)  # the planned arm is the nearest robot surface there
@@ -905,7 +958,7 @@ def _robot_shadow_starts(img, is_robot, own, zsurf, zs, obstacle_z, rays, eye, c
                 settings.robot_shadow_slab * camera.k[0, 0] / stride, behind.reshape(rows, cols))
             a = np.flatnonzero(np.isfinite(behind))
             starts.append(rays[a] * behind[a, None] + eye)
-    return fixed, np.concatenate(starts)
+    return np.concatenate(starts)
 
 
 _BLOCK = 8  # pixels per side of the blocks _nearest_behind skips whole
@@ -1026,6 +1079,16 @@ def _within_reach(seen: np.ndarray, cells: np.ndarray, reach: float, vs: float) 
     return out
 
 
+def _lattice(mask: np.ndarray) -> np.ndarray:
+    """(N, 3) int64: the indices of the True cells of ``mask`` (nx, ny, nz), in C order: np.argwhere's
+    result, three times faster on perception's grids."""
+    flat = np.flatnonzero(mask)
+    out = np.empty((len(flat), 3), np.int64)
+    rest, out[:, 2] = np.divmod(flat, mask.shape[2])
+    out[:, 0], out[:, 1] = np.divmod(rest, mask.shape[1])
+    return out
+
+
 def _bounding_box(mask: np.ndarray) -> tuple[slice, slice, slice] | None:
     """The smallest box (slices) holding every True cell of ``mask`` (nx, ny, nz); None when there is none."""
     spans = [np.flatnonzero(np.any(mask, axis=tuple(j for j in range(3) if j != a))) for a in range(3)]
@@ -1048,7 +1111,7 @@ def _shadow(surface: np.ndarray, robot_hidden: np.ndarray | None, lo: np.ndarray
     that depth: every second pixel each way)."""
     out = robot_hidden.copy() if robot_hidden is not None else np.zeros_like(surface)
     dims = np.asarray(surface.shape)
-    occ_idx = np.argwhere(surface)
+    occ_idx = _lattice(surface)
     if len(occ_idx):
         b0 = occ_idx.min(0)
         b1 = occ_idx.max(0) + 1

@@ -474,25 +474,26 @@ class RobotRaster:
         shape = _image(camera, scale)[0]
         under = None
         hit = False
+        memo: dict = {}
         if self.static is not None:
             sp = np.ascontiguousarray(static_poses, np.float64)
             key = (camera.width, camera.height, camera.k.tobytes(), camera.pose.tobytes(), int(scale), float(near),
                    sp.tobytes())
             with self._lock:
-                under = self._cache.get(key)
+                under, memo = self._cache.get(key, (None, memo))
             hit = under is not None
             if under is None:
                 under = self.static.render_inverse(sp, camera, scale, near)
                 under.setflags(write=False)
                 with self._lock:
-                    self._cache[key] = under
+                    self._cache[key] = under, memo
                     while len(self._cache) > self._cache_size:
                         self._cache.pop(next(iter(self._cache)))
         if self.moving is not None:
             iz = self.moving.render_inverse(moving_poses, camera, scale, near, under)
         else:
             iz = _empty(shape) if under is None else under
-        return RobotImage(iz, under, hit)
+        return RobotImage(iz, under, hit, memo)
 
     def clear_cache(self) -> None:
         with self._lock:
@@ -501,12 +502,16 @@ class RobotRaster:
 
 class RobotImage:
     """A rendered robot: ``near``/``far`` depth (H', W') float32 of every body (inf = none),
-    ``static_near`` of the static bodies alone (None without any), ``static_cached``."""
+    ``static_near`` of the static bodies alone (None without any), ``static_cached``, and ``static_memo``:
+    a dict that lives as long as the static bodies' cached image (same camera, same static poses), where
+    callers keep what they derive from that image alone."""
 
-    def __init__(self, iz: np.ndarray, static_iz: np.ndarray | None, static_cached: bool):
+    def __init__(self, iz: np.ndarray, static_iz: np.ndarray | None, static_cached: bool,
+                 static_memo: dict | None = None):
         self.near, self.far = to_depth(iz)
         self._static_iz = static_iz
         self.static_cached = static_cached
+        self.static_memo = {} if static_memo is None else static_memo
 
     @property
     def static_near(self) -> np.ndarray | None:

@@ -1,0 +1,169 @@
+"""Perception's compiled kernels give exactly what the plain numpy / SciPy formulation of the same rule
+gives: the readings' back-projection and crop, the exact squared distance transform, the lattice of a
+grid, the trim's neighbour sums and corner tests, the body-volume lookup's pruning, the carve that skips
+bodies no hidden voxel is near, and the static bodies' shadow kept with their cached image.
+
+The references here are the formulations the kernels replaced (so a kernel that drops a reading, a
+neighbour or a corner fails), not the kernels themselves."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from service import carve, edt, trim
+from service.camera import DEFAULT_CAMERA, realsense_d435
+from service.perception import (PerceptionSettings, _inside_volume, _lattice, _pixel_rays, _readings, _robot_bodies,
+                                _volume_pack, clear_render_cache, perceive)
+from trainer.render import render_depth_only
+from trainer.worlds import World
+
+from .engine_helpers import robot
+
+SMALL = realsense_d435(320, 240, DEFAULT_CAMERA.pose)
+REACHING = np.array([0.0, -0.5, 0.0, 0.5, 0.0, 0.5, 0.0])
+
+
+@pytest.mark.parametrize("shape,density", [((40, 30, 20), 0.01), ((5, 1, 7), 0.2), ((60, 50, 40), 0.0005),
+                                           ((3, 3, 3), 1.0), ((1, 1, 9), 0.3), ((25, 25, 25), 0.0)])
+def test_squared_distance_is_scipys_exact_distance_squared(shape, density):
+    rng = np.random.default_rng(sum(shape))
+    seen = rng.random(shape) < density
+    got = edt.squared_distance(seen)
+    if not seen.any():
+        assert np.all(got >= 1e18)
+        return
+    ref = ndimage.distance_transform_edt(~seen) ** 2
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-9)
+    assert np.array_equal(got, np.rint(got))  # exact integers
+    np.testing.assert_array_equal(edt.within(seen, 0.1, 0.03), ndimage.distance_transform_edt(~seen, sampling=0.03) <= 0.1)
+
+
+@pytest.mark.parametrize("floor_z", [np.nan, -0.92])
+def test_readings_are_the_numpy_back_projection_and_crop(floor_z):
+    rng = np.random.default_rng(3)
+    cam = SMALL
+    z = rng.uniform(0.1, 6.0, cam.height * cam.width)
+    z[rng.random(len(z)) < 0.2] = np.nan
+    rays = _pixel_rays(cam.width, cam.height, cam.k.tobytes(), cam.pose.tobytes(), 1)
+    eye = cam.pose[:3, 3]
+    lo, hi = np.array([-1.41, -1.7, -0.95]), np.array([1.9, 1.3, 1.5])
+    pix, zz, pts, keep, n_valid = _readings(z, rays, eye, lo, hi, 0.2, 5.5, floor_z, 0.04, 2.5, 0.0022)
+    ref_pix = np.flatnonzero(np.isfinite(z))
+    ref_z = z[ref_pix]
+    ref_pts = rays[ref_pix] * ref_z[:, None] + eye
+    in_range = (ref_z >= 0.2) & (ref_z <= 5.5)
+    ref_keep = in_range & np.all((ref_pts >= lo) & (ref_pts < hi), axis=1)
+    if np.isfinite(floor_z):
+        ref_keep &= ref_pts[:, 2] > floor_z + (0.04 + 2.5 * 0.0022 * np.square(ref_z))
+    np.testing.assert_array_equal(pix, ref_pix)
+    np.testing.assert_array_equal(zz, ref_z)
+    np.testing.assert_array_equal(pts, ref_pts)
+    np.testing.assert_array_equal(keep, ref_keep)
+    assert n_valid == int(in_range.sum())
+    assert 0 < ref_keep.sum() < len(ref_keep)  # the crop and range both bite
+
+
+def test_lattice_is_argwhere():
+    rng = np.random.default_rng(4)
+    for shape in [(7, 5, 3), (1, 1, 1), (20, 1, 4)]:
+        g = rng.random(shape) < 0.3
+        np.testing.assert_array_equal(_lattice(g), np.argwhere(g))
+    assert _lattice(np.zeros((4, 4, 4), bool)).shape == (0, 3)
+
+
+def test_neighbour_sums_add_the_27_neighbourhood():
+    rng = np.random.default_rng(5)
+    s = 300
+    per = rng.normal(size=(s, 10))
+    order = rng.permutation(s)
+    pos = rng.integers(0, s, (s, 27))
+    found = rng.random((s, 27)) < 0.4
+    ref = np.where(found[..., None], per[order[pos]], 0.0).sum(axis=1)
+    np.testing.assert_allclose(trim._neighbour_sums(per, order, pos, found), ref, rtol=1e-12, atol=1e-12)
+
+
+def test_in_front_is_the_corner_plane_test():
+    rng = np.random.default_rng(6)
+    n = 400
+    pose = DEFAULT_CAMERA.pose
+    rot, eye = pose[:3, :3], pose[:3, 3]
+    centres = eye + rng.normal(size=(n, 3)) * 1.5
+    s = 0.01
+    mx, my = rng.normal(scale=0.2, size=n), rng.normal(scale=0.2, size=n)
+    mz = ((centres - eye) @ rot)[:, 2] + rng.normal(scale=0.03, size=n)
+    b, c, pad = rng.normal(scale=0.3, size=n), rng.normal(scale=0.3, size=n), rng.uniform(0, 0.02, n)
+    free, gap = trim._in_front(centres, s, eye.copy(), rot.copy(), mx, my, mz, b, c, pad, trim._CORNERS,
+                               trim._SUB_CORNERS)
+    corners = centres[:, None, :] - 1.5 * s + trim._CORNERS[None] * s
+    cam = (corners - eye) @ rot
+    cz = cam[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        plane = mz[:, None] + b[:, None] * (cam[..., 0] / cz - mx[:, None]) + c[:, None] * (cam[..., 1] / cz - my[:, None])
+    front = (cz > 0) & (cz < plane - pad[:, None])
+    ref = front[:, trim._SUB_CORNERS].all(axis=2)
+    np.testing.assert_array_equal(free, ref)
+    assert 0 < ref.sum() < ref.size
+    whole = ref.all(axis=1)
+    np.testing.assert_allclose(gap[whole], (plane - cz)[whole].min(axis=1), rtol=0, atol=1e-12)
+
+
+def _volume_reference(bodies, pts, margin):
+    """Every point moved into every body's frame, looked up in its grid: no pruning."""
+    from service.perception import VOLUME_CELL
+
+    flat, meta, origins = _volume_pack(bodies[0].robot, tuple(b.key for b in bodies), float(margin))
+    out = np.zeros(len(pts), bool)
+    for b, body in enumerate(bodies):
+        local = (pts - body.pose[:3, 3]) @ body.pose[:3, :3]
+        ijk = np.floor((local - origins[b]) / VOLUME_CELL).astype(np.int64)
+        ok = np.all((ijk >= 0) & (ijk < meta[b, 1:]), axis=1)
+        i = ijk[ok]
+        out[np.flatnonzero(ok)[flat[meta[b, 0] + (i[:, 0] * meta[b, 2] + i[:, 1]) * meta[b, 3] + i[:, 2]] > 0]] = True
+    return out
+
+
+def test_volume_lookup_with_box_pruning_is_the_plain_lookup():
+    r = robot()
+    _, bodies = _robot_bodies(r, REACHING)
+    rng = np.random.default_rng(7)
+    pts = np.concatenate([rng.uniform([-1.5, -1.7, -1.0], [1.9, 1.3, 1.5], (20000, 3)),
+                          np.concatenate([b.pose[:3, 3] for b in bodies]).reshape(-1, 3)
+                          + rng.normal(scale=0.08, size=(len(bodies), 3))])
+    got = _inside_volume(bodies, pts, 0.026)
+    ref = _volume_reference(bodies, pts, 0.026)
+    np.testing.assert_array_equal(got, ref)
+    assert 0 < ref.sum() < len(ref)
+
+
+def test_release_skipping_far_bodies_is_the_full_carve():
+    r = robot()
+    _, bodies = _robot_bodies(r, REACHING)
+    lo, vs = np.array([-1.41, -1.7, -0.95]), 0.03
+    dims = np.ceil((np.array([1.9, 1.3, 1.5]) - lo) / vs).astype(np.int64)
+    full = carve.robot_cells(bodies, lo, vs, dims)
+    idx = np.argwhere(full)
+    rng = np.random.default_rng(8)
+    # hidden voxels: some the robot fills (near the hand only), and many far from it
+    near_hand = idx[np.linalg.norm(lo + (idx + 0.5) * vs - bodies[-1].pose[:3, 3], axis=1) < 0.2]
+    far = rng.integers(0, dims, (3000, 3))
+    cells = np.concatenate([near_hand, far])
+    centres = lo + (cells + 0.5) * vs
+    got = carve.release(bodies, centres, lo, vs, dims)
+    np.testing.assert_array_equal(got, full[cells[:, 0], cells[:, 1], cells[:, 2]])
+    assert got[: len(near_hand)].any()
+
+
+def test_the_static_bodies_shadow_kept_with_their_image_is_the_shadow_drawn_afresh():
+    world = World(seed=3)
+    r = robot()
+    depth = render_depth_only(world, r, REACHING, SMALL)
+    settings = PerceptionSettings()
+    clear_render_cache()
+    fresh = perceive(depth, SMALL, r, REACHING, settings)
+    again = perceive(depth, SMALL, r, REACHING, settings)
+    assert not fresh.stats["static_cache_hit"] and again.stats["static_cache_hit"]
+    np.testing.assert_array_equal(fresh.occupancy.centers, again.occupancy.centers)
+    np.testing.assert_array_equal(fresh.hidden, again.hidden)
+    assert fresh.stats["voxels_robot_shadow"] == again.stats["voxels_robot_shadow"] > 0
