@@ -32,27 +32,34 @@ SLACK = 1e-4  # m: cube growth for the touch test (round-off only)
 
 
 @functools.lru_cache(maxsize=128)
-def _geometry(robot, key: str) -> tuple[np.ndarray, np.ndarray]:
-    """(hull vertices (V, 3), triangles (T, 3, 3)) float64 of body mesh ``key`` in its own frame; the convex
-    hull's vertices bound the mesh exactly in every frame (a tenth of its vertices: the box per pose is cheap)."""
+def _geometry(robot, key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(hull vertices (H, 3), vertices (V, 3) float64, faces (T, 3) int64) of body mesh ``key`` in its own
+    frame; the convex hull's vertices bound the mesh exactly in every frame (a tenth of its vertices: the
+    box per pose is cheap)."""
     mesh = robot.body_meshes[key]
-    return np.asarray(mesh.convex_hull.vertices, np.float64), np.ascontiguousarray(mesh.triangles, np.float64)
+    return (np.asarray(mesh.convex_hull.vertices, np.float64), np.ascontiguousarray(mesh.vertices, np.float64),
+            np.ascontiguousarray(mesh.faces, np.int64))
 
 
 @njit(cache=True, nogil=True)
-def _touch(tris, pose, lo, vs, i0, out, slack):
+def _touch(vertices, faces, pose, lo, vs, i0, out, slack):
     """Mark in ``out`` (a sub-grid whose cell (0,0,0) is lattice cell ``i0``) every cell whose cube
-    (edge vs, lattice origin lo, grown by slack) meets one of ``tris`` (T, 3, 3) posed by ``pose`` (4, 4)."""
+    (edge vs, lattice origin lo, grown by slack) meets one of the triangles ``faces`` (T, 3) of ``vertices``
+    (V, 3) posed by ``pose`` (4, 4) (each vertex is posed once: a vertex is shared by ~6 triangles)."""
     nx, ny, nz = out.shape
     h = 0.5 * vs + slack
+    posed = np.empty(vertices.shape)
+    for v in range(vertices.shape[0]):
+        x, y, z = vertices[v, 0], vertices[v, 1], vertices[v, 2]
+        for c in range(3):
+            posed[v, c] = pose[c, 0] * x + pose[c, 1] * y + pose[c, 2] * z + pose[c, 3]
     w = np.empty((3, 3))
     lo_i = np.empty(3, np.int64)
     hi_i = np.empty(3, np.int64)
-    for t in range(tris.shape[0]):
+    for t in range(faces.shape[0]):
         for a in range(3):
-            x, y, z = tris[t, a, 0], tris[t, a, 1], tris[t, a, 2]
             for c in range(3):
-                w[a, c] = pose[c, 0] * x + pose[c, 1] * y + pose[c, 2] * z + pose[c, 3]
+                w[a, c] = posed[faces[t, a], c]
         single = True
         for c in range(3):
             mn = min(w[0, c], w[1, c], w[2, c])
@@ -89,9 +96,9 @@ def body_cells(robot, key: str, pose: np.ndarray, lo: np.ndarray, vs: float, dim
     if box is None:
         return None
     i0, i1 = box
-    tris = _geometry(robot, key)[1]
+    _, vertices, faces = _geometry(robot, key)
     cells = np.zeros(tuple(i1 - i0), np.bool_)
-    _touch(tris, np.ascontiguousarray(pose, np.float64), np.asarray(lo, np.float64),
+    _touch(vertices, faces, np.ascontiguousarray(pose, np.float64), np.asarray(lo, np.float64),
            float(vs), i0, cells, float(slack))
     return i0, ndimage.binary_fill_holes(cells)
 

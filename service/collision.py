@@ -335,6 +335,19 @@ def arm_grids(robot: Robot) -> dict[str, ArmGrid] | None:
     return load_arm_grids(path) if path.exists() else None
 
 
+@functools.lru_cache(maxsize=16)
+def packed_arm_grids(robot: Robot, keys: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """``pack_arm_grids`` of the arm bodies ``keys`` (kernel order), read-only and kept (the same for every
+    checker at the same gripper opening); None when some body has no grid (or there are none)."""
+    grids_of = arm_grids(robot)
+    if grids_of is None or not all(k in grids_of for k in keys):
+        return None
+    packed = pack_arm_grids([grids_of[k] for k in keys])
+    for a in packed:
+        a.setflags(write=False)
+    return packed
+
+
 @functools.lru_cache(maxsize=64)
 def child_probes(robot: Robot, key: str) -> np.ndarray:
     """(C * PROBES, 3): per child sphere of arm mesh ``key``, PROBES of the mesh vertices of its triangles,
@@ -398,8 +411,12 @@ class CollisionChecker:
         self.scene = scene if scene is not None else Scene()
         self.fast = fast
         self.stats = CheckStats()
-        self._manager, self._scene_objs = self.scene.fcl_manager()
-        self._has_scene = len(self._scene_objs) > 0
+        # FCL's broadphase over the scene is built on first use: a scene of one voxel occupancy and the floor
+        # (every perceived scene) is decided by the compiled pass alone, and building a box per voxel column
+        # took longer than most plans (~130 ms for a perceived frame).
+        self._manager = self._scene_objs = None
+        self._has_scene = self.scene.floor_z is not None or any(
+            not (isinstance(ob, VoxelOccupancy) and len(ob) == 0) for ob in self.scene.obstacles)
         self._request = fcl.CollisionRequest()
         st = self.state
         # Arm bodies: the 7 links, then the fingers riding on the wrist at the state's opening.
@@ -513,9 +530,9 @@ class CollisionChecker:
         self._link_grid = np.array([keys.index(b) if b in keys else -1 for b in ARM_BODIES[:7]], np.int64)
         self._pair_grids = tg = triangle_grids(robot, tuple(keys)) if keys else None
         # The arm bodies' own distance grids for the voxel-side scene test (none: the triangle-side test).
-        grids_of = arm_grids(robot) if voxel_side else None
-        if grids_of is not None and all(k in grids_of for k in self._arm_keys):
-            ad, am, ag = pack_arm_grids([grids_of[k] for k in self._arm_keys])
+        packed = packed_arm_grids(robot, tuple(self._arm_keys)) if voxel_side else None
+        if packed is not None:
+            ad, am, ag = packed
             gframe = np.stack([np.eye(4) if b < 7 else np.linalg.inv(self._finger_offsets[name])
                                for b, name in enumerate(ARM_BODIES)])
         else:
@@ -590,6 +607,8 @@ class CollisionChecker:
     def _collide_scene(self, obj: fcl.CollisionObject) -> bool:
         if not self._has_scene:
             return False
+        if self._manager is None:
+            self._manager, self._scene_objs = self.scene.fcl_manager()
         self.stats.fcl_calls += 1
         data = fcl.CollisionData(request=self._request)
         self._manager.collide(obj, data, fcl.defaultCollisionCallback)

@@ -536,3 +536,41 @@ def test_free_prefix_is_the_index_of_the_first_state_in_collision_in_order(forea
         ref = checker.check(seq)
         assert checker.free_prefix(seq) == int(np.argmin(ref)), ref
     assert checker.free_prefix(free[:7]) == 7
+
+
+def test_occupancy_table_is_the_summed_volume_of_the_voxels():
+    from service._prepass import occupancy_table
+
+    rng = np.random.default_rng(11)
+    centres = rng.integers(0, 40, (3000, 3)) * 0.03 + 0.015 - 0.9
+    cells = rng.integers(0, 2**27, len(centres)).astype(np.uint32)
+    cells[:10] = 0  # an empty sub-cell mask still counts in the table (it only prunes)
+    table, grid, lo = occupancy_table(centres, 0.03, cells)
+    np.testing.assert_array_equal(lo, centres.min(0) - 0.015)
+    idx = np.floor((centres - lo) / 0.03 + 1e-6).astype(np.int64)
+    occ = np.zeros(idx.max(0) + 1, np.int64)
+    occ[tuple(idx.T)] = 1
+    ref = np.zeros(tuple(np.array(occ.shape) + 1), np.int64)
+    ref[1:, 1:, 1:] = occ.cumsum(0).cumsum(1).cumsum(2)
+    np.testing.assert_array_equal(table, ref)
+    expect = np.zeros(occ.shape, np.uint32)
+    expect[tuple(idx.T)] = cells
+    np.testing.assert_array_equal(grid, expect)
+
+
+def test_a_voxel_scene_is_decided_without_building_fcls_scene_and_agrees_with_fcl(forearm_box):
+    """A perceived scene (one voxel occupancy and the floor) never reaches FCL's scene broadphase: it is not
+    even built; the reference checker (every state to FCL) builds it and gives the same verdicts."""
+    r = robot()
+    pts = trimesh.creation.box((0.3, 0.3, 0.3)).sample(4000) + link_points(EXTENDED, 5).mean(0)
+    vs = 0.03
+    centres = np.unique(np.floor(pts / vs).astype(np.int64), axis=0) * vs + vs / 2
+    scene = Scene((VoxelOccupancy(centres, vs),), floor_z=-0.9)
+    fast = CollisionChecker(r, scene)
+    exact = CollisionChecker(r, scene, fast=False)
+    qs = np.concatenate([EXTENDED + np.random.default_rng(12).normal(scale=0.25, size=(300, 7)), FOLDED[None]])
+    qs = np.clip(qs, r.joint_limits[:, 0], r.joint_limits[:, 1])
+    got = fast.check(qs)
+    np.testing.assert_array_equal(got, exact.check(qs))
+    assert 0 < got.sum() < len(got)
+    assert fast._manager is None and exact._manager is not None
