@@ -48,24 +48,27 @@ def _touch(vertices, faces, pose, lo, vs, i0, out, slack):
     (V, 3) posed by ``pose`` (4, 4) (each vertex is posed once: a vertex is shared by ~6 triangles)."""
     nx, ny, nz = out.shape
     h = 0.5 * vs + slack
-    posed = np.empty(vertices.shape)
-    for v in range(vertices.shape[0]):
+    nv = vertices.shape[0]
+    posed = np.empty((nv, 3))
+    # each vertex's cell range along each axis (the floors of a triangle's box are its vertices' extremes)
+    vlo = np.empty((nv, 3), np.int64)
+    vhi = np.empty((nv, 3), np.int64)
+    for v in range(nv):
         x, y, z = vertices[v, 0], vertices[v, 1], vertices[v, 2]
         for c in range(3):
-            posed[v, c] = pose[c, 0] * x + pose[c, 1] * y + pose[c, 2] * z + pose[c, 3]
+            w_c = pose[c, 0] * x + pose[c, 1] * y + pose[c, 2] * z + pose[c, 3]
+            posed[v, c] = w_c
+            vlo[v, c] = int(np.floor((w_c - slack - lo[c]) / vs)) - i0[c]
+            vhi[v, c] = int(np.floor((w_c + slack - lo[c]) / vs)) - i0[c]
     w = np.empty((3, 3))
     lo_i = np.empty(3, np.int64)
     hi_i = np.empty(3, np.int64)
     for t in range(faces.shape[0]):
-        for a in range(3):
-            for c in range(3):
-                w[a, c] = posed[faces[t, a], c]
+        f0, f1, f2 = faces[t, 0], faces[t, 1], faces[t, 2]
         single = True
         for c in range(3):
-            mn = min(w[0, c], w[1, c], w[2, c])
-            mx = max(w[0, c], w[1, c], w[2, c])
-            a0 = int(np.floor((mn - slack - lo[c]) / vs)) - i0[c]
-            a1 = int(np.floor((mx + slack - lo[c]) / vs)) - i0[c]
+            a0 = min(vlo[f0, c], vlo[f1, c], vlo[f2, c])
+            a1 = max(vhi[f0, c], vhi[f1, c], vhi[f2, c])
             single = single and a0 == a1
             lo_i[c] = max(a0, 0)
             hi_i[c] = min(a1, out.shape[c] - 1)
@@ -74,6 +77,9 @@ def _touch(vertices, faces, pose, lo, vs, i0, out, slack):
         if single:
             out[lo_i[0], lo_i[1], lo_i[2]] = True  # the whole triangle lies in that one (grown) cube
             continue
+        for a in range(3):
+            for c in range(3):
+                w[a, c] = posed[faces[t, a], c]
         for i in range(lo_i[0], hi_i[0] + 1):
             cx = lo[0] + (i + i0[0] + 0.5) * vs
             for j in range(lo_i[1], hi_i[1] + 1):
