@@ -1,4 +1,4 @@
-"""Per-request overhead of the service, split by stage, without HTTP: parse, decode, perception, encoding, inference, planning.
+"""Per-request overhead of the service, split by stage, without HTTP: parse, decode, perception, encoding, inference, collision set-up, planning.
 
 Uses exactly what a planning worker runs: ``codec.decode_frame`` on the
 base64 images of a JSON body, then ``Pipeline.plan``. Frames are 640x480
@@ -17,7 +17,7 @@ from __future__ import annotations
 from benchmarks._common import (UsageError, finish, machine_info, md_table, parser, progress, run_main, single_core,
                                 stats)
 
-STAGES = ("parse", "decode", "perception", "encoding", "inference", "planning")
+STAGES = ("parse", "decode", "perception", "encoding", "inference", "collision_setup", "planning")
 
 
 def _body(argv: list[str]) -> int:

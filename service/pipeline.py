@@ -225,6 +225,7 @@ class Pipeline:
             timings["inference"] = time.perf_counter() - t
         t = time.perf_counter()
         checker = CollisionChecker(robot, scene, state=start_state)
+        timings["collision_setup"] = time.perf_counter() - t
         time_limit = float(request.allowed_planning_time)
         if answer_by is not None:  # a budget above what the request's hard cap leaves is cut to fit
             time_limit = min(time_limit, max(answer_by - time.monotonic(), _MIN_PLANNING_TIME))
@@ -238,6 +239,7 @@ class Pipeline:
             acceleration_scale=float(request.max_acceleration_scaling_factor),
             sampler_settings=self.config.sampler,
         )
+        t = time.perf_counter()
         result = plan(PlanningProblem(start, goal, checker, exemplars), settings, rng)
         timings["planning"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t0

@@ -32,7 +32,7 @@ from . import conftest
 ROOT = conftest.ROOT
 SAMPLE = ROOT / "examples" / "sample_frame.npz"
 START, GOAL = np.array(conftest.START), np.array(conftest.GOAL)
-TIMING_KEYS = {"decode", "perception", "encoding", "inference", "planning", "total"}
+TIMING_KEYS = {"decode", "perception", "encoding", "inference", "collision_setup", "planning", "total"}
 
 
 def empty_frame(h: int = 480, w: int = 640) -> tuple[np.ndarray, np.ndarray]:

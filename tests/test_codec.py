@@ -83,7 +83,9 @@ def test_sniffing_uploads():
 
 @pytest.mark.parametrize(
     "data, code",
-    [("!!!!", "bad_base64"), ("QUJ", "bad_base64"), ("", "bad_base64"), ("é", "bad_base64")],
+    [("!!!!", "bad_base64"), ("QUJ", "bad_base64"), ("", "bad_base64"), ("é", "bad_base64"),
+     ("QU\nJD", "bad_base64"), ("QUJD QUJD", "bad_base64"), ("=QUJD", "bad_base64"), ("QQ==QUJD", "bad_base64"),
+     ("QU=J", "bad_base64"), ("QUJD-_", "bad_base64")],
 )
 def test_bad_base64(data, code):
     with pytest.raises(CodecError) as info:
