@@ -150,16 +150,37 @@ def hidden_below(occupied: np.ndarray, depth_m: np.ndarray, camera: Camera, stri
 def within(occupied: np.ndarray, reach: float, vs: float, block: int = 4) -> np.ndarray:
     """(nx, ny, nz) bool: cells within ``reach`` metres of an ``occupied`` cell, or a little more (computed on
     blocks of ``block`` cells, then rounded up by a block's diagonal: never less)."""
-    from scipy import ndimage
+    from .edt import squared_distance
 
     shape = np.asarray(occupied.shape)
     nb = -(-shape // block)
-    pad = np.zeros(tuple(nb * block), np.bool_)
-    pad[: shape[0], : shape[1], : shape[2]] = occupied
-    coarse = pad.reshape(nb[0], block, nb[1], block, nb[2], block).any(axis=(1, 3, 5))
+    coarse = np.zeros(tuple(nb), np.bool_)
+    _blocks_any(np.ascontiguousarray(occupied, np.bool_), block, coarse)
     if not coarse.any():
         return np.zeros(occupied.shape, np.bool_)
     cell = block * vs
-    near = ndimage.distance_transform_edt(~coarse) * cell <= reach + cell * np.sqrt(3.0)
-    full = np.repeat(np.repeat(np.repeat(near, block, 0), block, 1), block, 2)
-    return full[: shape[0], : shape[1], : shape[2]]
+    near = np.sqrt(squared_distance(coarse)) * cell <= reach + cell * np.sqrt(3.0)
+    out = np.empty(occupied.shape, np.bool_)
+    _blocks_spread(near, block, out)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _blocks_any(fine, block, coarse):
+    """coarse[a, b, c] = some cell of block (a, b, c) (``block`` cells a side) of ``fine`` is True."""
+    nx, ny, nz = fine.shape
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                if fine[i, j, k]:
+                    coarse[i // block, j // block, k // block] = True
+
+
+@njit(cache=True, nogil=True)
+def _blocks_spread(coarse, block, fine):
+    """fine[i, j, k] = coarse[i // block, j // block, k // block]."""
+    nx, ny, nz = fine.shape
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                fine[i, j, k] = coarse[i // block, j // block, k // block]

@@ -172,15 +172,8 @@ def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray
     x, y, z = x - ox, y - oy, z - oz
     w = (np.ones_like(x), x, y, z, x * x, x * y, y * y, x * z, y * z, z * z)
     per = np.stack([np.bincount(voxel_of, wi, minlength=k) for wi in w], axis=1)  # (S, 10)
-    dims = lattice.max(0) + 3
-    flat = ((lattice[:, 0] + 1) * dims[1] + lattice[:, 1] + 1) * dims[2] + lattice[:, 2] + 1
-    order = np.argsort(flat)
-    keys = flat[order]
-    off = ((_ABC[:, 0] - 1) * dims[1] + _ABC[:, 1] - 1) * dims[2] + _ABC[:, 2] - 1  # (27,)
-    want = flat[:, None] + off[None]  # (S, 27)
-    pos = np.minimum(np.searchsorted(keys, want), len(keys) - 1)
-    found = keys[pos] == want
-    agg = _neighbour_sums(per, order, pos, found)  # (S, 10)
+    nb = _neighbours(np.ascontiguousarray(lattice, np.int64), _ABC)  # (S, 27): row of each neighbour, -1: none
+    agg = _neighbour_sums(per, nb)  # (S, 10)
     n, sx, sy, sz, sxx, sxy, syy, sxz, syz, szz = agg.T
     safe = np.maximum(n, 1.0)
     mx, my, mz = sx / safe, sy / safe, sz / safe
@@ -233,7 +226,8 @@ def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray
         # its edges (a box top over four voxels puts few readings in some of them), so they are kept too
         standing = np.zeros(k, np.bool_)
         standing[idx[sel[~stray]]] = True
-        stray &= ~(found[idx[sel]] & standing[order[pos[idx[sel]]]]).any(axis=1)
+        near = nb[idx[sel]]
+        stray &= ~((near >= 0) & standing[np.maximum(near, 0)]).any(axis=1)
         mask[sel[~stray]] = FULL_CELL
     cells[idx] = mask
     return cells
@@ -273,14 +267,38 @@ def _in_front(centres, s, eye, rot, mx, my, mz, b, c, pad, corners, sub_corners)
 
 
 @njit(cache=True, nogil=True)
-def _neighbour_sums(per, order, pos, found):
-    """(S, 10): per voxel, the sum of ``per`` (S, 10) over its found neighbours (``found`` (S, 27), at rows
-    ``order[pos]``), added in neighbour order."""
+def _neighbours(lattice, abc):
+    """(S, 27) int64: for each of the S distinct lattice cells (S, 3), the row in ``lattice`` of its neighbour
+    at offset abc[m] - 1 (abc (27, 3): the 3 x 3 x 3 block), -1 where that cell is not in the lattice."""
+    s = lattice.shape[0]
+    out = np.full((s, 27), -1, np.int64)
+    if s == 0:
+        return out
+    lo = lattice[0].copy()
+    hi = lattice[0].copy()
+    for i in range(s):
+        for a in range(3):
+            lo[a] = min(lo[a], lattice[i, a])
+            hi[a] = max(hi[a], lattice[i, a])
+    where = np.full((hi[0] - lo[0] + 3, hi[1] - lo[1] + 3, hi[2] - lo[2] + 3), -1, np.int64)
+    for i in range(s):
+        where[lattice[i, 0] - lo[0] + 1, lattice[i, 1] - lo[1] + 1, lattice[i, 2] - lo[2] + 1] = i
+    for i in range(s):
+        x, y, z = lattice[i, 0] - lo[0], lattice[i, 1] - lo[1], lattice[i, 2] - lo[2]
+        for m in range(27):
+            out[i, m] = where[x + abc[m, 0], y + abc[m, 1], z + abc[m, 2]]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _neighbour_sums(per, nb):
+    """(S, 10): per voxel, the sum of ``per`` (S, 10) over its neighbours (rows ``nb`` (S, 27), -1: none),
+    added in neighbour order."""
     out = np.zeros(per.shape)
-    for i in range(pos.shape[0]):
-        for j in range(pos.shape[1]):
-            if found[i, j]:
-                r = order[pos[i, j]]
+    for i in range(nb.shape[0]):
+        for j in range(nb.shape[1]):
+            r = nb[i, j]
+            if r >= 0:
                 for m in range(per.shape[1]):
                     out[i, m] += per[r, m]
     return out

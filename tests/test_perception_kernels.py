@@ -73,15 +73,27 @@ def test_lattice_is_argwhere():
     assert _lattice(np.zeros((4, 4, 4), bool)).shape == (0, 3)
 
 
-def test_neighbour_sums_add_the_27_neighbourhood():
+def test_neighbours_and_their_sums_are_the_sorted_search_over_the_27_neighbourhood():
     rng = np.random.default_rng(5)
-    s = 300
+    lattice = np.unique(rng.integers(0, 12, (600, 3)), axis=0) + np.array([40, 3, 70])
+    s = len(lattice)
+    # the formulation the kernels replaced: flat keys in a padded box, sorted, searched
+    dims = lattice.max(0) + 3
+    flat = ((lattice[:, 0] + 1) * dims[1] + lattice[:, 1] + 1) * dims[2] + lattice[:, 2] + 1
+    order = np.argsort(flat)
+    keys = flat[order]
+    abc = trim._ABC
+    off = ((abc[:, 0] - 1) * dims[1] + abc[:, 1] - 1) * dims[2] + abc[:, 2] - 1
+    want = flat[:, None] + off[None]
+    pos = np.minimum(np.searchsorted(keys, want), len(keys) - 1)
+    found = keys[pos] == want
+    nb = trim._neighbours(lattice, abc)
+    np.testing.assert_array_equal(nb >= 0, found)
+    np.testing.assert_array_equal(nb[found], order[pos][found])
+    assert found[:, 13].all() and (nb[:, 13] == np.arange(s)).all()  # the centre is the voxel itself
     per = rng.normal(size=(s, 10))
-    order = rng.permutation(s)
-    pos = rng.integers(0, s, (s, 27))
-    found = rng.random((s, 27)) < 0.4
     ref = np.where(found[..., None], per[order[pos]], 0.0).sum(axis=1)
-    np.testing.assert_allclose(trim._neighbour_sums(per, order, pos, found), ref, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(trim._neighbour_sums(per, nb), ref, rtol=1e-12, atol=1e-12)
 
 
 def test_in_front_is_the_corner_plane_test():
@@ -167,3 +179,30 @@ def test_the_static_bodies_shadow_kept_with_their_image_is_the_shadow_drawn_afre
     np.testing.assert_array_equal(fresh.occupancy.centers, again.occupancy.centers)
     np.testing.assert_array_equal(fresh.hidden, again.hidden)
     assert fresh.stats["voxels_robot_shadow"] == again.stats["voxels_robot_shadow"] > 0
+
+
+def _within_blocks_reference(occupied, reach, vs, block=4):
+    """frustum.within as first written: numpy block reduction, SciPy's EDT, np.repeat back up."""
+    shape = np.asarray(occupied.shape)
+    nb = -(-shape // block)
+    pad = np.zeros(tuple(nb * block), np.bool_)
+    pad[: shape[0], : shape[1], : shape[2]] = occupied
+    coarse = pad.reshape(nb[0], block, nb[1], block, nb[2], block).any(axis=(1, 3, 5))
+    if not coarse.any():
+        return np.zeros(occupied.shape, np.bool_)
+    cell = block * vs
+    near = ndimage.distance_transform_edt(~coarse) * cell <= reach + cell * np.sqrt(3.0)
+    full = np.repeat(np.repeat(np.repeat(near, block, 0), block, 1), block, 2)
+    return full[: shape[0], : shape[1], : shape[2]]
+
+
+@pytest.mark.parametrize("shape", [(111, 100, 82), (13, 7, 5), (4, 4, 4)])
+def test_border_reach_on_blocks_is_the_numpy_formulation(shape):
+    from service import frustum
+
+    rng = np.random.default_rng(shape[0])
+    for density in (0.0, 5e-5, 0.01):
+        seen = rng.random(shape) < density
+        for reach in (0.9, 0.1, 0.0):
+            np.testing.assert_array_equal(frustum.within(seen, reach, 0.03),
+                                          _within_blocks_reference(seen, reach, 0.03))
