@@ -73,21 +73,22 @@ def _squared_distance(seen, out):
                     r = float((last - k) * (last - k))
                     if r < out[i, j, k]:
                         out[i, j, k] = r
-    # along y, then x: lower envelopes of parabolas
-    for i in range(nx):
-        for k in range(nz):
-            for j in range(ny):
-                f[j] = out[i, j, k]
-            _envelope(f, ny, d, v, z)
-            for j in range(ny):
-                out[i, j, k] = d[j]
-    for j in range(ny):
-        for k in range(nz):
-            for i in range(nx):
-                f[i] = out[i, j, k]
-            _envelope(f, nx, d, v, z)
-            for i in range(nx):
-                out[i, j, k] = d[i]
+    # along y, then x: lower envelopes of parabolas (x as the middle axis of a transposed view)
+    _envelopes(out, f, d, v, z)
+    _envelopes(out.transpose(1, 0, 2), f, d, v, z)
+
+
+@njit(cache=True, nogil=True)
+def _envelopes(a, f, d, v, z):
+    """Every line a[i, :, k] replaced by its 1-D squared distance transform (f, d, v, z: scratch)."""
+    n0, n1, n2 = a.shape
+    for i in range(n0):
+        for k in range(n2):
+            for j in range(n1):
+                f[j] = a[i, j, k]
+            _envelope(f, n1, d, v, z)
+            for j in range(n1):
+                a[i, j, k] = d[j]
 
 
 def squared_distance(seen: np.ndarray) -> np.ndarray:

@@ -155,32 +155,25 @@ def within(occupied: np.ndarray, reach: float, vs: float, block: int = 4) -> np.
     shape = np.asarray(occupied.shape)
     nb = -(-shape // block)
     coarse = np.zeros(tuple(nb), np.bool_)
-    _blocks_any(np.ascontiguousarray(occupied, np.bool_), block, coarse)
+    _blocks(np.ascontiguousarray(occupied, np.bool_), block, coarse, False)
     if not coarse.any():
         return np.zeros(occupied.shape, np.bool_)
     cell = block * vs
     near = np.sqrt(squared_distance(coarse)) * cell <= reach + cell * np.sqrt(3.0)
     out = np.empty(occupied.shape, np.bool_)
-    _blocks_spread(near, block, out)
+    _blocks(out, block, near, True)
     return out
 
 
 @njit(cache=True, nogil=True)
-def _blocks_any(fine, block, coarse):
-    """coarse[a, b, c] = some cell of block (a, b, c) (``block`` cells a side) of ``fine`` is True."""
+def _blocks(fine, block, coarse, spread):
+    """spread False: coarse[a, b, c] = some cell of block (a, b, c) (``block`` cells a side) of ``fine`` is
+    True; spread True: fine[i, j, k] = coarse[i // block, j // block, k // block]."""
     nx, ny, nz = fine.shape
     for i in range(nx):
         for j in range(ny):
             for k in range(nz):
-                if fine[i, j, k]:
+                if spread:
+                    fine[i, j, k] = coarse[i // block, j // block, k // block]
+                elif fine[i, j, k]:
                     coarse[i // block, j // block, k // block] = True
-
-
-@njit(cache=True, nogil=True)
-def _blocks_spread(coarse, block, fine):
-    """fine[i, j, k] = coarse[i // block, j // block, k // block]."""
-    nx, ny, nz = fine.shape
-    for i in range(nx):
-        for j in range(ny):
-            for k in range(nz):
-                fine[i, j, k] = coarse[i // block, j // block, k // block]
