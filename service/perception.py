@@ -830,9 +830,13 @@ def _segments_grid(starts: np.ndarray, eye: np.ndarray, length: float, lo: np.nd
 def _mark_segments(starts, ends, lo, vs, dims, out):
     """Mark in ``out`` (nx, ny, nz) every voxel (edge vs, grid origin lo) that a segment starts[i] ->
     ends[i] passes through (3-D DDA, Amanatides & Woo); parts outside the grid are skipped."""
+    p = np.empty(3)
+    d = np.empty(3)
+    cell = np.empty(3, np.int64)
+    step = np.empty(3, np.int64)
+    tmax = np.empty(3)
+    tdelta = np.empty(3)
     for n in range(starts.shape[0]):
-        p = np.empty(3)
-        d = np.empty(3)
         for a in range(3):
             p[a] = (starts[n, a] - lo[a]) / vs
             d[a] = (ends[n, a] - lo[a]) / vs - p[a]
@@ -852,10 +856,6 @@ def _mark_segments(starts, ends, lo, vs, dims, out):
                 t1 = min(t1, tb)
         if t0 > t1:
             continue
-        cell = np.empty(3, np.int64)
-        step = np.empty(3, np.int64)
-        tmax = np.empty(3)
-        tdelta = np.empty(3)
         for a in range(3):
             x = p[a] + d[a] * t0
             c = int(np.floor(x))
@@ -873,19 +873,33 @@ def _mark_segments(starts, ends, lo, vs, dims, out):
                 step[a] = 0
                 tmax[a] = np.inf
                 tdelta[a] = np.inf
+        # the walk in scalars (registers): the axis whose next boundary is nearest steps, ties to the lowest axis
+        cx, cy, cz = cell[0], cell[1], cell[2]
+        mx, my, mz = tmax[0], tmax[1], tmax[2]
+        nx, ny, nz = dims[0], dims[1], dims[2]
         while True:
-            out[cell[0], cell[1], cell[2]] = True
-            a = 0
-            if tmax[1] < tmax[a]:
-                a = 1
-            if tmax[2] < tmax[a]:
-                a = 2
-            if tmax[a] > t1:
-                break
-            cell[a] += step[a]
-            if cell[a] < 0 or cell[a] >= dims[a]:
-                break
-            tmax[a] += tdelta[a]
+            out[cx, cy, cz] = True
+            if my < mx and my <= mz:  # axis 1 (axis 2 only when strictly nearer than axis 1)
+                if my > t1:
+                    break
+                cy += step[1]
+                if cy < 0 or cy >= ny:
+                    break
+                my += tdelta[1]
+            elif mz < mx and mz < my:
+                if mz > t1:
+                    break
+                cz += step[2]
+                if cz < 0 or cz >= nz:
+                    break
+                mz += tdelta[2]
+            else:
+                if mx > t1:
+                    break
+                cx += step[0]
+                if cx < 0 or cx >= nx:
+                    break
+                mx += tdelta[0]
 
 
 def _at_pixels(rendered: np.ndarray | None, camera: Camera, stride: int, scale: int) -> np.ndarray:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from numba import njit
 from scipy import ndimage
 
 from service import carve, edt, trim
@@ -206,3 +207,73 @@ def test_border_reach_on_blocks_is_the_numpy_formulation(shape):
         for reach in (0.9, 0.1, 0.0):
             np.testing.assert_array_equal(frustum.within(seen, reach, 0.03),
                                           _within_blocks_reference(seen, reach, 0.03))
+
+
+@njit(cache=False)
+def _segments_reference(starts, ends, lo, vs, dims, out):
+    """The 3-D DDA as first written (arrays per segment, the axis picked by index): the reference."""
+    for n in range(starts.shape[0]):
+        p = np.empty(3)
+        d = np.empty(3)
+        for a in range(3):
+            p[a] = (starts[n, a] - lo[a]) / vs
+            d[a] = (ends[n, a] - lo[a]) / vs - p[a]
+        t0, t1 = 0.0, 1.0
+        for a in range(3):
+            if d[a] == 0.0:
+                if p[a] < 0.0 or p[a] >= dims[a]:
+                    t1 = -1.0
+            else:
+                ta, tb = (0.0 - p[a]) / d[a], (dims[a] - p[a]) / d[a]
+                if ta > tb:
+                    ta, tb = tb, ta
+                t0, t1 = max(t0, ta), min(t1, tb)
+        if t0 > t1:
+            continue
+        cell = np.empty(3, np.int64)
+        step = np.empty(3, np.int64)
+        tmax = np.empty(3)
+        tdelta = np.empty(3)
+        for a in range(3):
+            x = p[a] + d[a] * t0
+            c = min(max(int(np.floor(x)), 0), dims[a] - 1)
+            cell[a] = c
+            if d[a] > 0.0:
+                step[a], tmax[a], tdelta[a] = 1, t0 + (c + 1 - x) / d[a], 1.0 / d[a]
+            elif d[a] < 0.0:
+                step[a], tmax[a], tdelta[a] = -1, t0 + (c - x) / d[a], -1.0 / d[a]
+            else:
+                step[a], tmax[a], tdelta[a] = 0, np.inf, np.inf
+        while True:
+            out[cell[0], cell[1], cell[2]] = True
+            a = 0
+            if tmax[1] < tmax[a]:
+                a = 1
+            if tmax[2] < tmax[a]:
+                a = 2
+            if tmax[a] > t1:
+                break
+            cell[a] += step[a]
+            if cell[a] < 0 or cell[a] >= dims[a]:
+                break
+            tmax[a] += tdelta[a]
+
+
+def test_segment_walk_marks_the_cells_of_the_plain_dda():
+    from service.perception import _mark_segments
+
+    rng = np.random.default_rng(9)
+    lo, dims = np.array([-1.41, -1.7, -0.95]), np.array([111, 100, 82])
+    for _ in range(5):
+        n = 3000
+        starts = rng.uniform(-2.5, 2.5, (n, 3))
+        ends = starts + rng.normal(size=(n, 3)) * rng.uniform(0.01, 2.0)
+        k = n // 4  # segments along a lattice plane, and end points on lattice nodes (ties between axes)
+        ends[:k, 1] = starts[:k, 1]
+        starts[k:2 * k] = lo + np.round((starts[k:2 * k] - lo) / 0.03) * 0.03
+        ends[k:2 * k] = lo + np.round((ends[k:2 * k] - lo) / 0.03) * 0.03
+        got, ref = np.zeros(tuple(dims), bool), np.zeros(tuple(dims), bool)
+        _mark_segments(starts, ends, lo, 0.03, dims, got)
+        _segments_reference(starts, ends, lo, 0.03, dims, ref)
+        np.testing.assert_array_equal(got, ref)
+        assert ref.any()
