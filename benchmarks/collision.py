@@ -166,9 +166,6 @@ def _pair_costs(robot, rng, n_states: int, reps: int = 3):
     acc: dict = {}
     for st in states:
         c = CollisionChecker(robot, state=st, compiled_pairs="all")
-        # this benchmark flips the pair routing of c in place: its own copies (the checker shares them read-only)
-        c._fixed_exact, c._self_exact = c._fixed_exact.copy(), c._self_exact.copy()
-        c._pack_call_args()
         f = CollisionChecker(robot, state=st, compiled_pairs="none")
         qs = robot.sample_uniform(rng, n_states)
         c.check(qs[:4])
