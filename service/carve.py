@@ -94,11 +94,14 @@ def _touch(vertices, faces, pose, lo, vs, i0, out, slack):
 
 
 def body_cells(robot, key: str, pose: np.ndarray, lo: np.ndarray, vs: float, dims: np.ndarray,
-               slack: float = SLACK) -> tuple[np.ndarray, np.ndarray] | None:
+               slack: float = SLACK, box: tuple[np.ndarray, np.ndarray] | None = None
+               ) -> tuple[np.ndarray, np.ndarray] | None:
     """The lattice cells one body fills: (i0 (3,) int64, cells (a, b, c) bool), cells[i, j, k] for
     lattice cell i0 + (i, j, k); None when the body lies outside the grid (lattice origin lo,
-    edge vs, dims cells). key: the body's collision mesh in the robot model; pose: (4, 4) body -> base."""
-    box = _body_box(robot, key, pose, lo, vs, dims, slack)
+    edge vs, dims cells). key: the body's collision mesh in the robot model; pose: (4, 4) body -> base;
+    box: its ``_body_box`` when the caller has it already."""
+    if box is None:
+        box = _body_box(robot, key, pose, lo, vs, dims, slack)
     if box is None:
         return None
     i0, i1 = box
@@ -128,12 +131,12 @@ def robot_cells(bodies, lo: np.ndarray, vs: float, dims: np.ndarray, wanted: np.
     lo = np.asarray(lo, np.float64)
     for b in bodies:
         pose = np.ascontiguousarray(b.pose, np.float64)
-        if b.moving and wanted is not None:
-            box = _body_box(b.robot, b.key, pose, lo, vs, dims)
-            if box is None or not wanted[tuple(slice(int(a), int(c)) for a, c in zip(*box))].any():
-                continue
         if b.moving:
-            got = body_cells(b.robot, b.key, pose, lo, vs, dims)
+            box = _body_box(b.robot, b.key, pose, lo, vs, dims)
+            if box is None or (wanted is not None
+                               and not wanted[tuple(slice(int(a), int(c)) for a, c in zip(*box))].any()):
+                continue
+            got = body_cells(b.robot, b.key, pose, lo, vs, dims, box=box)
         else:
             got = _static_cells(b.robot, b.key, pose.tobytes(), lo.tobytes(), float(vs), tuple(int(d) for d in dims))
         if got is None:

@@ -200,9 +200,9 @@ def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray
     centres = lo + (lattice[idx] + 0.5) * voxel_size
     mx, my, mz = mx[idx] + ox, my[idx] + oy, mz[idx] + oz
     b, c = b[idx], c[idx]
-    # the 4 x 4 x 4 corners of the 27 sub-cells, in the camera frame
     s = voxel_size / 3.0
     rot, eye = camera_pose[:3, :3], camera_pose[:3, 3]
+    # the 4 x 4 x 4 corners of the 27 sub-cells against each voxel's plane, in the camera frame
     free, gaps = _in_front(centres, s, np.ascontiguousarray(eye), np.ascontiguousarray(rot), mx, my, mz, b, c, pad,
                            _CORNERS, _SUB_CORNERS)
     jj, aa = np.nonzero(free)
