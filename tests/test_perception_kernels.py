@@ -155,17 +155,24 @@ def test_release_skipping_far_bodies_is_the_full_carve():
     _, bodies = _robot_bodies(r, REACHING)
     lo, vs = np.array([-1.41, -1.7, -0.95]), 0.03
     dims = np.ceil((np.array([1.9, 1.3, 1.5]) - lo) / vs).astype(np.int64)
-    full = carve.robot_cells(bodies, lo, vs, dims)
+    # the reference: every body's own cells, each body on its own (no skipping, no cache)
+    full = np.zeros(tuple(dims), bool)
+    for b in bodies:
+        got = carve.body_cells(r, b.key, b.pose, lo, vs, dims)
+        if got is not None:
+            i0, c = got
+            full[tuple(slice(int(a), int(a) + n) for a, n in zip(i0, c.shape))] |= c
     idx = np.argwhere(full)
     rng = np.random.default_rng(8)
-    # hidden voxels: some the robot fills (near the hand only), and many far from it
-    near_hand = idx[np.linalg.norm(lo + (idx + 0.5) * vs - bodies[-1].pose[:3, 3], axis=1) < 0.2]
+    # hidden voxels: some the planned arm's wrist fills, and many far from the robot
+    wrist = next(b for b in bodies if b.key == "right_wrist")
+    near_wrist = idx[np.linalg.norm(lo + (idx + 0.5) * vs - wrist.pose[:3, 3], axis=1) < 0.06]
     far = rng.integers(0, dims, (3000, 3))
-    cells = np.concatenate([near_hand, far])
+    cells = np.concatenate([near_wrist, far])
     centres = lo + (cells + 0.5) * vs
     got = carve.release(bodies, centres, lo, vs, dims)
     np.testing.assert_array_equal(got, full[cells[:, 0], cells[:, 1], cells[:, 2]])
-    assert got[: len(near_hand)].any()
+    assert len(near_wrist) and got[: len(near_wrist)].all()
 
 
 def test_the_static_bodies_shadow_kept_with_their_image_is_the_shadow_drawn_afresh():
