@@ -187,6 +187,16 @@ def test_the_static_bodies_shadow_kept_with_their_image_is_the_shadow_drawn_afre
     np.testing.assert_array_equal(fresh.occupancy.centers, again.occupancy.centers)
     np.testing.assert_array_equal(fresh.hidden, again.hidden)
     assert fresh.stats["voxels_robot_shadow"] == again.stats["voxels_robot_shadow"] > 0
+    # other settings on the same cached image get their own shadow, not the kept one
+    from dataclasses import replace
+
+    deeper = replace(settings, shadow_depth=0.6)
+    kept = perceive(depth, SMALL, r, REACHING, deeper)
+    clear_render_cache()
+    drawn = perceive(depth, SMALL, r, REACHING, deeper)
+    assert kept.stats["static_cache_hit"] and not drawn.stats["static_cache_hit"]
+    np.testing.assert_array_equal(kept.occupancy.centers, drawn.occupancy.centers)
+    assert kept.stats["voxels_robot_shadow"] == drawn.stats["voxels_robot_shadow"] > fresh.stats["voxels_robot_shadow"]
 
 
 def _within_blocks_reference(occupied, reach, vs, block=4):
