@@ -195,9 +195,11 @@ def _tri_cube(v0x, v0y, v0z, v1x, v1y, v1z, v2x, v2y, v2z, h):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def _triangles_hit(p, tris, tidx, t0, t1, floor_z, occ_grid, occ_lo, occ_v):
+def _triangles_hit(p, tris, tidx, t0, t1, floor_z, occ_grid, occ_lo, occ_v, d):
     """True when one of triangles tidx[t0:t1] (tris (T, 3, 3), frame posed by p) touches the floor
-    half-space or an occupied voxel: the exact verdict the body's mesh would get from FCL."""
+    half-space or an occupied voxel: the exact verdict the body's mesh would get from FCL. With a margin
+    d > 0: True whenever one comes within d of them (and sometimes up to d * sqrt(3)): the floor raised by
+    d, each cube grown by d on every side (it holds the cube's d-neighbourhood)."""
     nx = occ_grid.shape[0]
     ny = occ_grid.shape[1]
     nz = occ_grid.shape[2]
@@ -212,16 +214,16 @@ def _triangles_hit(p, tris, tidx, t0, t1, floor_z, occ_grid, occ_lo, occ_v):
             w[a, 0] = p[0, 0] * vx + p[0, 1] * vy + p[0, 2] * vz + p[0, 3]
             w[a, 1] = p[1, 0] * vx + p[1, 1] * vy + p[1, 2] * vz + p[1, 3]
             w[a, 2] = p[2, 0] * vx + p[2, 1] * vy + p[2, 2] * vz + p[2, 3]
-        if min(w[0, 2], w[1, 2], w[2, 2]) <= floor_z:
+        if min(w[0, 2], w[1, 2], w[2, 2]) <= floor_z + d:
             return True
         if occ_v <= 0.0:
             continue
-        i0 = max(int(np.floor((min(w[0, 0], w[1, 0], w[2, 0]) - occ_lo[0]) / occ_v)), 0)
-        i1 = min(int(np.floor((max(w[0, 0], w[1, 0], w[2, 0]) - occ_lo[0]) / occ_v)), nx - 1)
-        j0 = max(int(np.floor((min(w[0, 1], w[1, 1], w[2, 1]) - occ_lo[1]) / occ_v)), 0)
-        j1 = min(int(np.floor((max(w[0, 1], w[1, 1], w[2, 1]) - occ_lo[1]) / occ_v)), ny - 1)
-        k0 = max(int(np.floor((min(w[0, 2], w[1, 2], w[2, 2]) - occ_lo[2]) / occ_v)), 0)
-        k1 = min(int(np.floor((max(w[0, 2], w[1, 2], w[2, 2]) - occ_lo[2]) / occ_v)), nz - 1)
+        i0 = max(int(np.floor((min(w[0, 0], w[1, 0], w[2, 0]) - d - occ_lo[0]) / occ_v)), 0)
+        i1 = min(int(np.floor((max(w[0, 0], w[1, 0], w[2, 0]) + d - occ_lo[0]) / occ_v)), nx - 1)
+        j0 = max(int(np.floor((min(w[0, 1], w[1, 1], w[2, 1]) - d - occ_lo[1]) / occ_v)), 0)
+        j1 = min(int(np.floor((max(w[0, 1], w[1, 1], w[2, 1]) + d - occ_lo[1]) / occ_v)), ny - 1)
+        k0 = max(int(np.floor((min(w[0, 2], w[1, 2], w[2, 2]) - d - occ_lo[2]) / occ_v)), 0)
+        k1 = min(int(np.floor((max(w[0, 2], w[1, 2], w[2, 2]) + d - occ_lo[2]) / occ_v)), nz - 1)
         for ii in range(i0, i1 + 1):
             cx = occ_lo[0] + (ii + 0.5) * occ_v
             for jj in range(j0, j1 + 1):
@@ -232,18 +234,19 @@ def _triangles_hit(p, tris, tidx, t0, t1, floor_z, occ_grid, occ_lo, occ_v):
                         continue
                     cz = occ_lo[2] + (kk + 0.5) * occ_v
                     if not _tri_cube(w[0, 0] - cx, w[0, 1] - cy, w[0, 2] - cz, w[1, 0] - cx, w[1, 1] - cy,
-                                     w[1, 2] - cz, w[2, 0] - cx, w[2, 1] - cy, w[2, 2] - cz, hv):
+                                     w[1, 2] - cz, w[2, 0] - cx, w[2, 1] - cy, w[2, 2] - cz, hv + d):
                         continue
-                    if cell == FULL_CELL or _tri_subcells(w, cell, cx, cy, cz, occ_v):
+                    if cell == FULL_CELL or _tri_subcells(w, cell, cx, cy, cz, occ_v, d):
                         return True
     return False
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def _tri_subcells(w, cell, cx, cy, cz, v):
-    """True when the triangle w (3, 3) touches one of the occupied sub-cells of the voxel centred at c."""
+def _tri_subcells(w, cell, cx, cy, cz, v, d):
+    """True when the triangle w (3, 3) touches one of the occupied sub-cells of the voxel centred at c, each
+    grown by the margin d."""
     s = v / 3.0
-    hs = 0.5 * s
+    hs = 0.5 * s + d
     for a in range(3):
         sx = cx + (a - 1) * s
         for b in range(3):
@@ -281,26 +284,29 @@ def _arm_lower(adata, ameta, ageo, b, x, y, z):
 
 @njit(cache=True, fastmath=False, nogil=True)
 def _child_hits_cubes(p, m, b, j, cc, cr, runs, run_off, tris, tidx, occ_sum, occ_grid, occ_lo, occ_v,
-                      adata, ameta, ageo, run_w):
+                      adata, ameta, ageo, run_w, d):
     """Exact: does body b (posed by p, link frame -> base) touch an occupied voxel or sub-cell that meets
     its child sphere j? Decided from the voxel's side: a (sub-)cube whose centre's distance to the mesh
     (body b's grid, lower bound) exceeds its half-diagonal cannot touch the mesh; only the remaining
     sub-cubes are tested against the child's triangles. m (4, 4): base -> body b's grid frame.
 
     Complete: a contact point lies in some child sphere k whose triangle list holds the touching triangle;
-    its sub-cube meets sphere k and is within its half-diagonal of the mesh, so child k's call finds it."""
+    its sub-cube meets sphere k and is within its half-diagonal of the mesh, so child k's call finds it.
+    With a margin d > 0 every bound grows by d (the sphere, the half-diagonals, the cubes the triangles are
+    tested against), so a mesh point within d of an occupied sub-cube is found the same way."""
     x = p[0, 0] * cc[j, 0] + p[0, 1] * cc[j, 1] + p[0, 2] * cc[j, 2] + p[0, 3]
     y = p[1, 0] * cc[j, 0] + p[1, 1] * cc[j, 1] + p[1, 2] * cc[j, 2] + p[1, 3]
     z = p[2, 0] * cc[j, 0] + p[2, 1] * cc[j, 1] + p[2, 2] * cc[j, 2] + p[2, 3]
-    r = cr[j]
+    r = cr[j] + d
     i0, i1, j0, j1, k0, k1, cnt = _voxel_box(occ_sum, occ_lo, occ_v, x, y, z, r)
     if cnt == 0:
         return False
     r2 = r * r
     s = occ_v / 3.0
     hs = 0.5 * s
-    hd_v = 0.5 * occ_v * SQRT3
-    hd_s = hs * SQRT3
+    hd_v = 0.5 * occ_v * SQRT3 + d
+    hd_s = hs * SQRT3 + d
+    hs = hs + d  # the sub-cube the triangles meet, grown by the margin
     runs_posed = False
     u0 = run_off[j]
     nu = run_off[j + 1] - u0
@@ -467,7 +473,7 @@ def prepass(
     fixed_pairs, self_pairs,
     floor_z,
     occ_sum, occ_grid, occ_lo, occ_v,
-    adata, ameta, ageo, gframe, probes,
+    adata, ameta, ageo, gframe, probes, margin,
     need, poses, stop_on_hit=False,
 ):
     """Per state, which exact tests might find a contact. Returns (done, hits, flagged): the number of states
@@ -487,6 +493,9 @@ def prepass(
     wbound[g] = bounding sphere (x, y, z, R) in the base frame. need (N, NB + F + P):
     body vs scene, fixed_pairs (body, world body), self_pairs (body, body).
     poses (N, 7, 4, 4) receives the FK.
+    margin (N or 1, NB) metres: with a margin m_b > 0 every test of body b asks "within m_b of" rather than
+    "touching" (two arm bodies: within m_a + m_b), so a state passes only when each body clears everything
+    by its margin: the certified motion check (CollisionChecker.clear). Zeros: the plain verdict.
     """
     n = qs.shape[0]
     nl = origins.shape[0]
@@ -518,6 +527,7 @@ def prepass(
         max_runs = max(max_runs, run_off[j + 1] - run_off[j])
     run_w = np.empty((max_runs, 3))
     for s_i in range(n):
+        mrow = s_i if margin.shape[0] > 1 else 0
         # forward kinematics: tf = base * prod(origin_i * Rz(q_i))
         for a in range(4):
             for b in range(4):
@@ -553,15 +563,15 @@ def prepass(
             g = tab_meta[t, 1]
             off = tab_meta[t, 2]
             idx = 0
-            for d in range(L + 1):
-                cnt = tab_meta[t, 3 + d]
-                v = int(np.floor((qs[s_i, d] - tab_geo[t, d]) / tab_geo[t, 3 + d] + 0.5))
+            for jd in range(L + 1):
+                cnt = tab_meta[t, 3 + jd]
+                v = int(np.floor((qs[s_i, jd] - tab_geo[t, jd]) / tab_geo[t, 3 + jd] + 0.5))
                 if v < 0:
                     v = 0
                 if v >= cnt:
                     v = cnt - 1
                 idx = idx * cnt + v
-            tab_clear[g, L] = tab_data[off + idx] > 0.0
+            tab_clear[g, L] = tab_data[off + idx] > margin[mrow, L]
         for Bi in range(nb):
             # distal bodies first (the hand and fingers meet obstacles most): a scene contact ends the state
             B = nb - 1 - Bi
@@ -574,7 +584,8 @@ def prepass(
             bcw[B, 0] = bx
             bcw[B, 1] = by
             bcw[B, 2] = bz
-            R = bsr[B]
+            d = margin[mrow, B]
+            R = bsr[B] + d
             m_ready = False
             scene_clear = bz - R > floor_z
             if scene_clear and occ_v > 0.0:
@@ -597,7 +608,7 @@ def prepass(
                 wc[k, 0] = x
                 wc[k, 1] = y
                 wc[k, 2] = z
-                r = sr[k]
+                r = sr[k] + d
                 # scene: floor, voxels, grids
                 if not scene_clear and not need[s_i, B] and not hit_scene[s_i]:
                     near = z - r <= floor_z
@@ -613,7 +624,7 @@ def prepass(
                             jx = p[0, 0] * cc[j, 0] + p[0, 1] * cc[j, 1] + p[0, 2] * cc[j, 2] + p[0, 3]
                             jy = p[1, 0] * cc[j, 0] + p[1, 1] * cc[j, 1] + p[1, 2] * cc[j, 2] + p[1, 3]
                             jz = p[2, 0] * cc[j, 0] + p[2, 1] * cc[j, 1] + p[2, 2] * cc[j, 2] + p[2, 3]
-                            if jz - cr[j] > floor_z and cubes:
+                            if jz - cr[j] - d > floor_z and cubes:
                                 # voxels only: decided from the voxels' side with the body's own distance grid
                                 if occ_v <= 0.0:
                                     continue
@@ -621,23 +632,23 @@ def prepass(
                                     _grid_frame(p, gframe[B], mB_inv, mB)
                                     m_ready = True
                                 if _child_hits_cubes(p, mB, B, j, cc, cr, runs, run_off, tris, tidx, occ_sum,
-                                                     occ_grid, occ_lo, occ_v, adata, ameta, ageo, run_w):
+                                                     occ_grid, occ_lo, occ_v, adata, ameta, ageo, run_w, d):
                                     hit_scene[s_i] = True
                                     break
                                 continue
-                            if jz - cr[j] > floor_z and not (occ_v > 0.0 and _sphere_hits_voxels(
-                                    occ_sum, occ_grid, occ_lo, occ_v, jx, jy, jz, cr[j])):
+                            if jz - cr[j] - d > floor_z and not (occ_v > 0.0 and _sphere_hits_voxels(
+                                    occ_sum, occ_grid, occ_lo, occ_v, jx, jy, jz, cr[j] + d)):
                                 continue
                             # the child's runs: only those whose sphere meets the floor or a voxel test triangles
                             for u in range(run_off[j], run_off[j + 1]):
                                 ux = p[0, 0] * runs[u, 0] + p[0, 1] * runs[u, 1] + p[0, 2] * runs[u, 2] + p[0, 3]
                                 uy = p[1, 0] * runs[u, 0] + p[1, 1] * runs[u, 1] + p[1, 2] * runs[u, 2] + p[1, 3]
                                 uz = p[2, 0] * runs[u, 0] + p[2, 1] * runs[u, 1] + p[2, 2] * runs[u, 2] + p[2, 3]
-                                if uz - runs[u, 3] > floor_z and not (occ_v > 0.0 and _sphere_hits_voxels(
-                                        occ_sum, occ_grid, occ_lo, occ_v, ux, uy, uz, runs[u, 3])):
+                                if uz - runs[u, 3] - d > floor_z and not (occ_v > 0.0 and _sphere_hits_voxels(
+                                        occ_sum, occ_grid, occ_lo, occ_v, ux, uy, uz, runs[u, 3] + d)):
                                     continue
                                 if _triangles_hit(p, tris, tidx, int(runs[u, 4]), int(runs[u, 5]), floor_z, occ_grid,
-                                                  occ_lo, occ_v):
+                                                  occ_lo, occ_v, d):
                                     hit_scene[s_i] = True
                                     break
                             if hit_scene[s_i]:
@@ -685,7 +696,8 @@ def prepass(
             dx = bcw[a, 0] - bcw[b, 0]
             dy = bcw[a, 1] - bcw[b, 1]
             dz = bcw[a, 2] - bcw[b, 2]
-            rr = bsr[a] + bsr[b]
+            dab = margin[mrow, a] + margin[mrow, b]
+            rr = bsr[a] + bsr[b] + dab
             t = pair_tab[pidx]
             clear = dx * dx + dy * dy + dz * dz > rr * rr
             if not clear and t >= 0:
@@ -696,7 +708,7 @@ def prepass(
                 i2 = int(np.floor((qs[s_i, ptab_meta[t, 5]] - ptab_geo[t, 1]) / ptab_geo[t, 3] + 0.5))
                 i1 = min(max(i1, 0), c1 - 1)
                 i2 = min(max(i2, 0), c2 - 1)
-                clear = ptab_data[ptab_meta[t, 1] + i1 * c2 + i2] > 0.0
+                clear = ptab_data[ptab_meta[t, 1] + i1 * c2 + i2] > dab
             if clear:
                 need[s_i, col] = False
                 col += 1
@@ -706,14 +718,14 @@ def prepass(
                 dx = wc[k1, 0] - bcw[b, 0]
                 dy = wc[k1, 1] - bcw[b, 1]
                 dz = wc[k1, 2] - bcw[b, 2]
-                rr = sr[k1] + bsr[b]
+                rr = sr[k1] + bsr[b] + dab
                 if dx * dx + dy * dy + dz * dz > rr * rr:
                     continue
                 for k2 in range(boff[b], boff[b + 1]):
                     dx = wc[k1, 0] - wc[k2, 0]
                     dy = wc[k1, 1] - wc[k2, 1]
                     dz = wc[k1, 2] - wc[k2, 2]
-                    rr = sr[k1] + sr[k2]
+                    rr = sr[k1] + sr[k2] + dab
                     if dx * dx + dy * dy + dz * dz <= rr * rr:
                         hit = True
                         break

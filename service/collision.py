@@ -35,6 +35,11 @@ from .scene import Scene, VoxelOccupancy, bvh_model
 
 SQRT3_2 = np.sqrt(3.0) / 2.0
 
+# A path interval is certified once both of its ends clear everything by half its sweep (path_certified);
+# one that cannot be certified with margins down to 0.01 mm is refused: the body comes that close to
+# something (or touches it) there, closer than FCL's distances and the voxels can be trusted to resolve.
+CERTIFY_MIN_MARGIN = 1e-5
+
 # Near-contact pairs the compiled triangle test (_pairs) decides faster than FCL on the meshes: those where
 # two measurements on flagged uniform states (benchmarks/collision.py's pair table, RESULTS.md "Collision
 # speed") agreed it was faster: small arm links against the left arm's lower links and gripper, and the
@@ -538,6 +543,11 @@ class CollisionChecker:
         else:
             ad, am, ag, gframe = np.zeros(1, np.uint8), np.zeros((0, 4), np.int64), np.zeros((0, 5)), np.zeros((0, 4, 4))
         self._arm_grid_args = (ad, am, ag, np.ascontiguousarray(gframe))
+        self._no_margin = np.zeros((1, nb))
+        self._distances: dict[int, tuple[np.ndarray, float]] = {}  # check -> (state, FCL distance) last measured
+        self._sweep = sweep_radii(robot, [np.concatenate([g.triangles[k][0].reshape(-1, 3),
+                                                          np.asarray(robot.body_meshes[k].vertices)])
+                                          for k in self._arm_keys], self._finger_offsets)
         self._pair_scratch = (np.zeros(len(tg["tris"]) if keys else 1, np.int64), np.zeros(1, np.int64))
         self.pair_counts = np.zeros(4, np.int64)  # child lookups [0] and triangle pairs tested [3] (_pairs)
         # Conservative distance grids of the scene for the pre-pass.
@@ -604,6 +614,20 @@ class CollisionChecker:
         self.stats.fcl_calls += 1
         return fcl.collide(a, b, self._request, fcl.CollisionResult()) > 0
 
+    def _distance_pair(self, a: fcl.CollisionObject, b: fcl.CollisionObject) -> float:
+        self.stats.fcl_calls += 1
+        return float(fcl.distance(a, b, fcl.DistanceRequest(), fcl.DistanceResult()))
+
+    def _distance_scene(self, obj: fcl.CollisionObject) -> float:
+        if not self._has_scene:
+            return np.inf
+        if self._manager is None:
+            self._manager, self._scene_objs = self.scene.fcl_manager()
+        self.stats.fcl_calls += 1
+        data = fcl.DistanceData()
+        self._manager.distance(obj, data, fcl.defaultDistanceCallback)
+        return float(data.result.min_distance)
+
     def _collide_scene(self, obj: fcl.CollisionObject) -> bool:
         if not self._has_scene:
             return False
@@ -622,10 +646,12 @@ class CollisionChecker:
         first state in contact with the scene and the arrays hold only the states up to it (N' <= N)."""
         return self._flags(qs, stop_on_hit)[:3]
 
-    def _flags(self, qs: np.ndarray, stop_on_hit: bool = False, scratch: bool = False
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
+    def _flags(self, qs: np.ndarray, stop_on_hit: bool = False, scratch: bool = False,
+               margin: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
         """``_need`` and two counts: states in contact, states flagging some exact test (-1: not counted).
-        With ``scratch`` small batches use the checker's own buffers: valid until the next call."""
+        With ``scratch`` small batches use the checker's own buffers: valid until the next call. With
+        ``margin`` (N, NB) metres the compiled tests ask "within the margin of" (see ``clear``), and every
+        flagged pair is left to FCL's distance (the compiled triangle-pair test only knows contact)."""
         n = len(qs)
         if scratch and n <= len(self._scratch[1]):  # small batches (motion checks, OMPL's single states)
             need, hit_scene, poses = (a[:n] for a in self._scratch)
@@ -634,10 +660,11 @@ class CollisionChecker:
             hit_scene = np.zeros(n, np.bool_)
             poses = np.empty((n, self.robot.dof, 4, 4))
         head, tail = self._prepass_args
-        done, hits, flagged = prepass(qs, *head, hit_scene, *tail, need, poses, stop_on_hit)
+        done, hits, flagged = prepass(qs, *head, hit_scene, *tail, self._no_margin if margin is None else margin,
+                                      need, poses, stop_on_hit)
         if done < n:
             poses, need, hit_scene = poses[:done], need[:done], hit_scene[:done]
-        if self._resolve_args is not None and flagged:  # most states flag no pair at all
+        if self._resolve_args is not None and flagged and margin is None:  # most states flag no pair at all
             resolve_pairs(poses, need, hit_scene, *self._resolve_args)
             hits, flagged = -1, -1  # unknown again
         if not self.fast:
@@ -721,6 +748,144 @@ class CollisionChecker:
         self.stats.seconds += time.perf_counter() - t0
         return valid
 
+    def clear(self, qs: np.ndarray, margin: np.ndarray) -> np.ndarray:
+        """(N,) True where every arm body b of state qs[i] is proven farther than margin[i, b] from the scene
+        and the robot's other bodies, and two arm bodies a, b farther apart than margin[i, a] + margin[i, b].
+
+        qs (N, 7) rad, margin (N, NB) metres >= 0 (NB = len(ARM_BODIES)). Conservative like ``check``: False
+        means "closer than the margin" or only "not proven" (the compiled tests grow each occupied cube by
+        the margin on every side, which holds its margin-neighbourhood with room to spare); what the compiled
+        pass leaves open is FCL's exact distance on the meshes. Zero margins give ``check``'s verdict.
+        """
+        qs = np.ascontiguousarray(np.asarray(qs, dtype=np.float64))
+        margin = np.ascontiguousarray(np.asarray(margin, dtype=np.float64))
+        if qs.ndim != 2 or qs.shape[1] != self.robot.dof or not np.isfinite(qs).all():
+            raise CollisionInputError(f"states must be finite (N, {self.robot.dof}), got {qs.shape}")
+        if margin.shape != (len(qs), len(ARM_BODIES)) or not (np.isfinite(margin).all() and (margin >= 0).all()):
+            raise CollisionInputError(f"margins must be finite, >= 0 and ({len(qs)}, {len(ARM_BODIES)})")
+        return self._clear(qs, margin)[0]
+
+    def _clear(self, qs: np.ndarray, margin: np.ndarray) -> tuple[np.ndarray, bool]:
+        """``clear`` on validated input, and whether FCL found some state's bodies in contact.
+
+        FCL's distances are remembered per test: a body whose points moved at most s (``sweep_radii``) from
+        a state where FCL measured distance D is still farther than D - s (D - s_a - s_b for two arm
+        bodies), so along a path most tests are decided by the last measurement (conservative advancement)."""
+        t0 = time.perf_counter()
+        poses, need, hit, _, flagged = self._flags(qs, margin=margin)
+        ok = ~hit
+        contact = False
+        if flagged:
+            checks, sweep, memo = self._checks, self._sweep, self._distances
+            for k in np.flatnonzero(need.any(axis=1) & ok):
+                self.stats.exact_states += 1
+                placed = set()
+                q = qs[k]
+                for c in np.nonzero(need[k])[0]:
+                    kind, i, other = checks[c]
+                    limit = margin[k, i] + (margin[k, other] if kind == 2 else 0.0)
+                    seen = memo.get(c)
+                    if seen is not None:
+                        step = np.abs(q - seen[0])
+                        moved = step @ sweep[i] + (step @ sweep[other] if kind == 2 else 0.0)
+                        if seen[1] - moved > limit:
+                            continue
+                    if i not in placed:
+                        self._set_body(i, poses[k])
+                        placed.add(i)
+                    if kind == 0:
+                        dist = self._distance_scene(self._links[i])
+                    elif kind == 1:
+                        dist = self._distance_pair(self._links[i], self._world_objects[other])
+                    else:
+                        if other not in placed:
+                            self._set_body(other, poses[k])
+                            placed.add(other)
+                        dist = self._distance_pair(self._links[i], self._links[other])
+                    memo[c] = (q.copy(), dist)
+                    if not dist > limit:  # FCL reports a contact as a distance <= 0
+                        ok[k] = False
+                        contact = contact or dist <= 0.0
+                        break
+        self.stats.states += len(qs)
+        self.stats.seconds += time.perf_counter() - t0
+        return ok, contact
+
+    def path_certified(self, path: np.ndarray, resolution: float, deadline: float | None = None,
+                       min_margin: float = CERTIFY_MIN_MARGIN) -> bool | None:
+        """True when every configuration on the straight joint-space segments of a (M, 7) path is proven
+        collision-free, between the samples too; False when that cannot be proven (a contact, or a
+        clearance below ``min_margin`` metres); None when ``deadline`` (time.perf_counter) passes first.
+
+        A discrete check at any step can step over a contact thinner than the step (a finger grazing the
+        pedestal for 0.001 rad of a 0.12 rad segment). Here the path is sampled at ``resolution`` rad
+        (max-norm) and each interval [qa, qb] is certified by its end states: a point of body b moves at most
+        S_b = sum_j |qb_j - qa_j| R[b, j] along it (R: ``sweep_radii``), so every configuration inside lies
+        within S_b / 2 of an end's pose, and both ends clearing everything by S_b / 2 (``clear``) proves the
+        interval free. An interval whose ends do not clear their margin is halved (the margin halves with it)
+        until it is certified or its margins fall below ``min_margin``.
+        """
+        path = self._path_input(path, resolution)
+        if len(path) == 1:
+            return bool(self.check(path)[0])
+        dq = np.abs(np.diff(path, axis=0))  # (M-1, 7)
+        steps = np.maximum(1, np.ceil(dq.max(axis=1) / resolution).astype(int))
+        half = 0.5 * (dq @ self._sweep.T) / steps[:, None]  # (M-1, NB): each interval's half-sweep
+        # sample points (P, 7) and their margins: the larger half-sweep of the intervals they end
+        seg = np.repeat(np.arange(len(steps)), steps)
+        frac = np.concatenate([np.arange(1, n + 1) / n for n in steps])
+        points = np.concatenate([path[:1], path[seg] + frac[:, None] * (path[seg + 1] - path[seg])])
+        margins = np.concatenate([half[:1], half[seg]])
+        ends = np.cumsum(steps)[:-1]  # the points shared by two segments
+        margins[ends] = np.maximum(half[:-1], half[1:])
+        ok = np.empty(len(points), bool)
+        for s in range(0, len(points), 256):  # the deadline is looked at every few ms
+            if deadline is not None and time.perf_counter() > deadline:
+                return None
+            ok[s : s + 256], contact = self._clear(points[s : s + 256], margins[s : s + 256])
+            if contact:
+                return False
+        bad = np.flatnonzero(~(ok[:-1] & ok[1:]))  # interval i runs from point i to point i + 1
+        if len(bad) == 0:
+            return True
+        # Halve the intervals not yet certified; an end that cleared a margin clears every smaller one.
+        qa, qb, h = points[bad], points[bad + 1], half[seg[bad]]
+        ka, kb = ok[bad], ok[bad + 1]
+        while len(qa):
+            if deadline is not None and time.perf_counter() > deadline:
+                return None
+            h = 0.5 * h
+            if (h.max(axis=1) < min_margin).any():
+                return False
+            mid = 0.5 * (qa + qb)
+            if not self._check(mid).all():
+                return False  # a state on the path in collision: no finer look can certify it
+            # each unknown end and the midpoint, tested at the halved margin
+            test = np.concatenate([qa[~ka], mid, qb[~kb]])
+            tm = np.concatenate([h[~ka], h, h[~kb]])
+            res = []
+            for s in range(0, len(test), 256):
+                part, contact = self._clear(test[s : s + 256], tm[s : s + 256])
+                if contact:
+                    return False
+                res.append(part)
+            res = np.concatenate(res)
+            na = int((~ka).sum())
+            ka = ka.copy()
+            kb = kb.copy()
+            ka[~ka] = res[:na]
+            km = res[na : na + len(mid)]
+            kb[~kb] = res[na + len(mid):]
+            # halves: [qa, mid] and [mid, qb]; keep those with an end still not clear
+            qa2 = np.concatenate([qa, mid])
+            qb2 = np.concatenate([mid, qb])
+            ka2 = np.concatenate([ka, km])
+            kb2 = np.concatenate([km, kb])
+            h2 = np.concatenate([h, h])
+            keep = ~(ka2 & kb2)
+            qa, qb, ka, kb, h = qa2[keep], qb2[keep], ka2[keep], kb2[keep], h2[keep]
+        return True
+
     def free_prefix(self, qs: np.ndarray) -> int:
         """How many of the states qs (N, 7), taken in order, are free before the first one in collision (N when
         all are): one compiled pass that stops at the first contact (a CONNECT's whole line in one call)."""
@@ -761,21 +926,26 @@ class CollisionChecker:
         qs = q0 + bisection_order(steps)[:, None] * (q1 - q0)
         return self._all_free(qs)  # one compiled pass that stops at the first contact
 
-    def path_valid(self, path: np.ndarray, resolution: float, deadline: float | None = None) -> bool | None:
-        """Every state of a (M, 7) path and every segment at ``resolution`` rad (max-norm), in big batches.
-
-        Returns None when ``deadline`` (time.perf_counter) passes before the answer is known.
-        """
+    def _path_input(self, path, resolution) -> np.ndarray:
         try:
             path = np.asarray(path, float)
+            resolution = float(resolution)
         except (TypeError, ValueError) as exc:
-            raise CollisionInputError("path must be an (M, 7) array of numbers") from exc
+            raise CollisionInputError("path must be an (M, 7) array of numbers, resolution a number") from exc
         if path.ndim != 2 or path.shape[1] != self.robot.dof or len(path) == 0:
             raise CollisionInputError(f"path must be (M>=1, {self.robot.dof}), got {path.shape}")
         if not np.all(np.isfinite(path)):
             raise CollisionInputError("path contains NaN or inf")
         if not (np.isfinite(resolution) and resolution > 0):
             raise CollisionInputError(f"resolution must be a positive number of radians, got {resolution}")
+        return path
+
+    def path_valid(self, path: np.ndarray, resolution: float, deadline: float | None = None) -> bool | None:
+        """Every state of a (M, 7) path and every segment at ``resolution`` rad (max-norm), in big batches.
+
+        Returns None when ``deadline`` (time.perf_counter) passes before the answer is known.
+        """
+        path = self._path_input(path, resolution)
         states = [path[:1]]
         for a, b in zip(path[:-1], path[1:]):
             n = max(1, int(np.ceil(np.max(np.abs(b - a)) / resolution)))
@@ -787,6 +957,32 @@ class CollisionChecker:
             if not self._all_free(np.ascontiguousarray(qs[s : s + 64])):
                 return False
         return True
+
+
+def sweep_radii(robot: Robot, vertices: list[np.ndarray], finger_offsets: dict[str, np.ndarray]) -> np.ndarray:
+    """R (NB, 7): metres a point of arm body b can move per radian of joint j, a bound valid in every state.
+
+    vertices[b] (V_b, 3): body b's mesh in its own frame (a finger's in the finger's frame, riding on the
+    wrist at ``finger_offsets``). A joint turning at unit rate moves a point at its distance from the
+    joint's axis; for the body's own link that is the vertex's distance from the frame's z axis, for a joint
+    j further up at most the chain of joint-origin offsets from joint j to the body's link plus the
+    vertex's distance from that link's origin (triangle inequality: no sampling, nothing state-dependent).
+    The motion of a straight segment qa -> qb moves every point of b by at most |qb - qa| @ R[b].
+    """
+    dof = robot.dof
+    offsets = np.linalg.norm(robot.joint_origins[:, :3, 3], axis=1)  # |origin of joint k - origin of joint k-1|
+    out = np.zeros((len(ARM_BODIES), dof))
+    for b, name in enumerate(ARM_BODIES):
+        v = np.asarray(vertices[b], float)
+        link = min(b, dof - 1)
+        if b >= dof:  # a finger: its vertices in the wrist's frame
+            off = finger_offsets[name]
+            v = v @ off[:3, :3].T + off[:3, 3]
+        reach = float(np.linalg.norm(v, axis=1).max())
+        out[b, link] = float(np.linalg.norm(v[:, :2], axis=1).max())
+        for j in range(link):
+            out[b, j] = float(offsets[j + 1 : link + 1].sum()) + reach
+    return np.where(out > 0.0, out * (1.0 + 1e-9) + 1e-9, 0.0)  # rounding: never below the bound
 
 
 @functools.lru_cache(maxsize=512)

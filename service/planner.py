@@ -345,10 +345,10 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
             path = _shortcut(path, checker, resolution, rng, min(deadline - need, t_s + 0.5 * (deadline - t_s)))
             timings["simplify"] = timings.get("simplify", 0.0) + time.perf_counter() - t_s
         t_v = time.perf_counter()
-        ok = checker.path_valid(path, settings.validation_resolution, deadline)
+        ok = checker.path_certified(path, settings.validation_resolution, deadline)
         if ok is False and path is not raw:
             path = raw
-            ok = checker.path_valid(path, settings.validation_resolution, deadline)
+            ok = checker.path_certified(path, settings.validation_resolution, deadline)
         timings["validate"] = timings.get("validate", 0.0) + time.perf_counter() - t_v
         if ok is None:
             status, message = PlanStatus.TIMED_OUT, "the time limit ran out while re-validating the path"
