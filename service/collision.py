@@ -39,6 +39,7 @@ SQRT3_2 = np.sqrt(3.0) / 2.0
 # one that cannot be certified with margins down to 0.01 mm is refused: the body comes that close to
 # something (or touches it) there, closer than FCL's distances and the voxels can be trusted to resolve.
 CERTIFY_MIN_MARGIN = 1e-5
+CERTIFY_MAX_MARGIN = 0.002  # the largest margin of a first pass (benchmarks: RESULTS.md, "Ninth round")
 
 # Near-contact pairs the compiled triangle test (_pairs) decides faster than FCL on the meshes: those where
 # two measurements on flagged uniform states (benchmarks/collision.py's pair table, RESULTS.md "Collision
@@ -392,6 +393,167 @@ class CheckStats:
         return dict(states=self.states, exact_states=self.exact_states, fcl_calls=self.fcl_calls, seconds=self.seconds)
 
 
+def _fixed_joints(state: RobotState) -> tuple:
+    """What of a state the robot part of a checker depends on: everything but the right arm."""
+    return (np.asarray(state.left, np.float64).tobytes(), float(state.head_pan), state.right_gripper,
+            state.left_gripper)
+
+
+@dataclass(frozen=True, eq=False)
+class _RobotPart:
+    """The robot's side of a checker at one fixed-joint state (``_fixed_joints``), packed for the kernels; read-only."""
+
+    arm_keys: list
+    finger_offsets: dict
+    world_keys: dict
+    world_poses: dict
+    fixed_pairs: list
+    self_pairs: list
+    checks: list
+    packed: dict
+    fixed_exact: np.ndarray
+    self_exact: np.ndarray
+    fixed_grid: np.ndarray
+    link_grid: np.ndarray
+    pair_grids: dict | None
+    arm_grid_args: tuple
+    sweep: np.ndarray  # (NB, 7) sweep_radii of the arm bodies at this state's gripper opening
+
+
+@functools.lru_cache(maxsize=16)
+def _robot_part(robot: Robot, fixed: tuple, compiled_pairs: frozenset | str, voxel_side: bool) -> _RobotPart:
+    """Build (once per robot, fixed-joint state, pair routing and scene-test design) what a checker needs of the
+    robot: arm bodies' spheres, triangles, runs and probes (fingers in the wrist frame), the fixed bodies'
+    poses, grids and clearance tables, the body pairs to test and how. The right arm is set to zeros: none of
+    this depends on it (the fingers ride on the wrist)."""
+    left, head_pan, right_gripper, left_gripper = fixed
+    st = RobotState(np.zeros(robot.dof), left=np.frombuffer(left).copy(), head_pan=head_pan,
+                    right_gripper=right_gripper, left_gripper=left_gripper)
+    g = robot_geometry(robot)
+    # Arm bodies: the 7 links, then the fingers riding on the wrist at the state's opening.
+    arm_keys = [robot.mesh_key(b, st) for b in ARM_BODIES]
+    finger_offsets = robot.finger_offsets(st)
+    centres, radii, frame, body, boff = [], [], [], [], [0]
+    tris, toffs, tidxs, n_tri, n_ref = [], [np.zeros(1, np.int64)], [], 0, 0
+    runs, run_offs, n_run = [], [np.zeros(1, np.int64)], 0
+    kid_c, kid_r, kid_off = [], [], [np.zeros(1, np.int64)]
+    probes = []
+    for b, (name, key) in enumerate(zip(ARM_BODIES, arm_keys)):
+        c, r, cc, cr, coff = g.spheres[key]
+        t, toff, tidx = g.triangles[key]  # per child sphere
+        chunks, chunk_off = g.triangle_runs[key]
+        pr = child_probes(robot, key)
+        if b >= 7:  # finger spheres and triangles expressed in the wrist frame
+            off = finger_offsets[name]
+            pr = pr @ off[:3, :3].T + off[:3, 3]
+            c = c @ off[:3, :3].T + off[:3, 3]
+            cc = cc @ off[:3, :3].T + off[:3, 3]
+            t = t @ off[:3, :3].T + off[:3, 3]
+            chunks = np.concatenate([chunks[:, :3] @ off[:3, :3].T + off[:3, 3], chunks[:, 3:]], axis=1)
+        probes.append(pr)
+        kid_off.append(coff[1:] + kid_off[-1][-1])
+        kid_c.append(cc)
+        kid_r.append(cr)
+        tris.append(t)
+        chunks = chunks.copy()
+        chunks[:, 4:] += n_ref  # positions in the concatenated tidx
+        runs.append(chunks)
+        run_offs.append(chunk_off[1:] + n_run)
+        n_run += len(chunks)
+        tidxs.append(tidx + n_tri)
+        toffs.append(toff[1:] + n_ref)
+        n_tri += len(t)
+        n_ref += len(tidx)
+        centres.append(c)
+        radii.append(r)
+        frame.append(np.full(len(r), min(b, 6)))
+        body.append(np.full(len(r), b))
+        boff.append(boff[-1] + len(r))
+    # World bodies posed once.
+    poses = robot.body_poses(st)
+    world_keys = {name: robot.mesh_key(name, st) for name in WORLD_BODIES}
+    nb = len(ARM_BODIES)
+    self_pairs = [(a, b) for a in range(nb) for b in range(a + 1, nb)
+                  if not robot.allowed(ARM_BODIES[a], ARM_BODIES[b])]
+    grid_index = {k: i for i, k in enumerate(g.grid_keys)}
+    world_names = [name for name in WORLD_BODIES]
+    fixed_pairs = [(a, name) for a in range(nb) for name in world_names if not robot.allowed(ARM_BODIES[a], name)]
+    winv = np.zeros((len(g.grid_keys), 4, 4))
+    wbound = np.zeros((len(g.grid_keys), 4))
+    wbound[:, 3] = -1e9  # grids of variants not in use: never near
+    for name, key in world_keys.items():
+        gi = grid_index[key]
+        winv[gi] = np.linalg.inv(poses[name])
+        c, rad = g.bounds[key]
+        wbound[gi, :3] = poses[name][:3, :3] @ c + poses[name][:3, 3]
+        wbound[gi, 3] = rad
+    # Every exact test there is: (0, body, None) scene, (1, body, world body), (2, body, body).
+    checks = ([(0, i, None) for i in range(nb)] + [(1, i, name) for i, name in fixed_pairs]
+                    + [(2, i, j) for i, j in self_pairs])
+    fd, fm, fg, fp = g.packed_grids
+    body_of_key = {key: name for name, key in world_keys.items()}
+    tables = [t for (link, name), t in g.tables.items() if name in body_of_key.values()]
+    td, tm, tg = pack_tables(tables, {name: grid_index[world_keys[name]] for name in WORLD_BODIES})
+    pd, pm, pg = pack_pair_tables(g.pair_tables, self_pairs)
+    sc_all, sr_all = np.concatenate(centres), np.concatenate(radii)
+    bsc = np.zeros((nb, 3))
+    bsr = np.zeros(nb)
+    for b in range(nb):
+        c, r_ = sc_all[boff[b]:boff[b + 1]], sr_all[boff[b]:boff[b + 1]]
+        bsc[b] = 0.5 * ((c - r_[:, None]).min(0) + (c + r_[:, None]).max(0))
+        bsr[b] = float((np.linalg.norm(c - bsc[b], axis=1) + r_).max())
+    packed = dict(
+        bsc=bsc, bsr=bsr, cc=np.ascontiguousarray(np.concatenate(kid_c)), cr=np.concatenate(kid_r).astype(np.float64),
+        coff=np.concatenate(kid_off).astype(np.int64), tris=np.ascontiguousarray(np.concatenate(tris)),
+        toff=np.concatenate(toffs).astype(np.int64), tidx=np.concatenate(tidxs).astype(np.int64),
+        base=np.ascontiguousarray(robot.base_to_mount), origins=np.ascontiguousarray(robot.joint_origins),
+        sc=np.ascontiguousarray(np.concatenate(centres)), sr=np.concatenate(radii).astype(np.float64),
+        sl=np.concatenate(frame).astype(np.int64), sb=np.concatenate(body).astype(np.int64),
+        boff=np.asarray(boff, np.int64),
+        fixed_data=fd, fixed_meta=fm, fixed_geo=fg, fixed_pad=fp, winv=winv, wbound=wbound,
+        tab_data=td, tab_meta=tm, tab_geo=tg, ptab_data=pd, ptab_meta=pm, ptab_geo=pg,
+        fixed_pairs=np.array([(i, grid_index[world_keys[nm]]) for i, nm in fixed_pairs], np.int64).reshape(-1, 2),
+        self_pairs=np.array(self_pairs, np.int64).reshape(-1, 2),
+        runs=np.ascontiguousarray(np.concatenate(runs)),
+        probes=np.ascontiguousarray(np.concatenate(probes)),
+        run_off=np.concatenate(run_offs).astype(np.int64),
+    )
+    # Exact compiled pair test (_pairs) for the routed pairs; the rest of the flagged pairs go to FCL.
+    if isinstance(compiled_pairs, str) and compiled_pairs not in ("all", "none"):
+        raise ValueError(f"compiled_pairs: a set of body pairs, 'all' or 'none', not {compiled_pairs!r}")
+
+    def routed(a: str, b: str) -> bool:
+        return compiled_pairs == "all" if isinstance(compiled_pairs, str) else frozenset((a, b)) in compiled_pairs
+
+    fixed_exact = np.array([routed(ARM_BODIES[i], nm) for i, nm in fixed_pairs], np.bool_)
+    # a finger's mesh has no grid of its own: such a pair is queried from the finger (b > a always)
+    self_exact = np.array([a < 7 and routed(ARM_BODIES[a], ARM_BODIES[b]) for a, b in self_pairs], np.bool_)
+    keys = sorted({world_keys[nm] for (i, nm), ok in zip(fixed_pairs, fixed_exact) if ok})
+    keys += [ARM_BODIES[a] for a in sorted({a for (a, _), ok in zip(self_pairs, self_exact) if ok})]
+    fixed_grid = np.array([keys.index(k) if k in keys else -1 for k in g.grid_keys], np.int64)
+    link_grid = np.array([keys.index(b) if b in keys else -1 for b in ARM_BODIES[:7]], np.int64)
+    pair_grids = triangle_grids(robot, tuple(keys)) if keys else None
+    # The arm bodies' own distance grids for the voxel-side scene test (none: the triangle-side test).
+    arm_packed = packed_arm_grids(robot, tuple(arm_keys)) if voxel_side else None
+    if arm_packed is not None:
+        ad, am, ag = arm_packed
+        gframe = np.stack([np.eye(4) if b < 7 else np.linalg.inv(finger_offsets[name])
+                           for b, name in enumerate(ARM_BODIES)])
+    else:
+        ad, am, ag, gframe = np.zeros(1, np.uint8), np.zeros((0, 4), np.int64), np.zeros((0, 5)), np.zeros((0, 4, 4))
+    arm_grid_args = (ad, am, ag, np.ascontiguousarray(gframe))
+    for a in packed.values():
+        a.setflags(write=False)
+    for a in (fixed_exact, self_exact, fixed_grid, link_grid, *arm_grid_args):
+        a.setflags(write=False)
+    sweep = sweep_radii(robot, [np.concatenate([g.triangles[k][0].reshape(-1, 3), np.asarray(robot.body_meshes[k].vertices)])
+                                for k in arm_keys], finger_offsets)
+    sweep.setflags(write=False)
+    return _RobotPart(arm_keys, finger_offsets, world_keys, {name: poses[name] for name in WORLD_BODIES},
+                      fixed_pairs, self_pairs, checks, packed, fixed_exact, self_exact, fixed_grid, link_grid,
+                      pair_grids, arm_grid_args, sweep)
+
+
 class CollisionChecker:
     """Validity of right-arm states against one scene, the rest of the robot posed at ``state``.
 
@@ -423,132 +585,26 @@ class CollisionChecker:
         self._has_scene = self.scene.floor_z is not None or any(
             not (isinstance(ob, VoxelOccupancy) and len(ob) == 0) for ob in self.scene.obstacles)
         self._request = fcl.CollisionRequest()
-        st = self.state
-        # Arm bodies: the 7 links, then the fingers riding on the wrist at the state's opening.
-        self._arm_keys = [robot.mesh_key(b, st) for b in ARM_BODIES]
+        # What depends on the robot only (its bodies' spheres, triangles, grids and pairs at this state's left
+        # arm, head and grippers: not on the right arm) is built once per such state and shared read-only.
+        pairs = compiled_pairs if isinstance(compiled_pairs, str) else frozenset(compiled_pairs)
+        part = _robot_part(robot, _fixed_joints(self.state), pairs, bool(voxel_side))
+        self._arm_keys, self._finger_offsets, self._world_keys = part.arm_keys, part.finger_offsets, part.world_keys
+        self._fixed_pairs, self._self_pairs, self._checks = part.fixed_pairs, part.self_pairs, part.checks
+        self._packed, self._fixed_exact, self._self_exact = part.packed, part.fixed_exact, part.self_exact
+        self._fixed_grid, self._link_grid, self._pair_grids = part.fixed_grid, part.link_grid, part.pair_grids
+        self._arm_grid_args = part.arm_grid_args
+        # FCL objects are the checker's own: a check moves its arm bodies.
         self._links = [fcl.CollisionObject(g.bvh[k], fcl.Transform()) for k in self._arm_keys]
-        self._finger_offsets = robot.finger_offsets(st)
-        centres, radii, frame, body, boff = [], [], [], [], [0]
-        tris, toffs, tidxs, n_tri, n_ref = [], [np.zeros(1, np.int64)], [], 0, 0
-        runs, run_offs, n_run = [], [np.zeros(1, np.int64)], 0
-        kid_c, kid_r, kid_off = [], [], [np.zeros(1, np.int64)]
-        probes = []
-        for b, (name, key) in enumerate(zip(ARM_BODIES, self._arm_keys)):
-            c, r, cc, cr, coff = g.spheres[key]
-            t, toff, tidx = g.triangles[key]  # per child sphere
-            chunks, chunk_off = g.triangle_runs[key]
-            pr = child_probes(robot, key)
-            if b >= 7:  # finger spheres and triangles expressed in the wrist frame
-                off = self._finger_offsets[name]
-                pr = pr @ off[:3, :3].T + off[:3, 3]
-                c = c @ off[:3, :3].T + off[:3, 3]
-                cc = cc @ off[:3, :3].T + off[:3, 3]
-                t = t @ off[:3, :3].T + off[:3, 3]
-                chunks = np.concatenate([chunks[:, :3] @ off[:3, :3].T + off[:3, 3], chunks[:, 3:]], axis=1)
-            probes.append(pr)
-            kid_off.append(coff[1:] + kid_off[-1][-1])
-            kid_c.append(cc)
-            kid_r.append(cr)
-            tris.append(t)
-            chunks = chunks.copy()
-            chunks[:, 4:] += n_ref  # positions in the concatenated tidx
-            runs.append(chunks)
-            run_offs.append(chunk_off[1:] + n_run)
-            n_run += len(chunks)
-            tidxs.append(tidx + n_tri)
-            toffs.append(toff[1:] + n_ref)
-            n_tri += len(t)
-            n_ref += len(tidx)
-            centres.append(c)
-            radii.append(r)
-            frame.append(np.full(len(r), min(b, 6)))
-            body.append(np.full(len(r), b))
-            boff.append(boff[-1] + len(r))
-        # World bodies posed once.
-        poses = robot.body_poses(st)
-        self._world_keys = {name: robot.mesh_key(name, st) for name in WORLD_BODIES}
-        self._world_objects = {}
-        for name, key in self._world_keys.items():
-            pose = poses[name]
-            self._world_objects[name] = fcl.CollisionObject(g.bvh[key], fcl.Transform(pose[:3, :3], pose[:3, 3]))
-        nb = len(ARM_BODIES)
-        self_pairs = [(a, b) for a in range(nb) for b in range(a + 1, nb)
-                      if not robot.allowed(ARM_BODIES[a], ARM_BODIES[b])]
-        grid_index = {k: i for i, k in enumerate(g.grid_keys)}
-        world_names = [name for name in WORLD_BODIES]
-        fixed_pairs = [(a, name) for a in range(nb) for name in world_names if not robot.allowed(ARM_BODIES[a], name)]
-        winv = np.zeros((len(g.grid_keys), 4, 4))
-        wbound = np.zeros((len(g.grid_keys), 4))
-        wbound[:, 3] = -1e9  # grids of variants not in use: never near
-        for name, key in self._world_keys.items():
-            gi = grid_index[key]
-            winv[gi] = np.linalg.inv(poses[name])
-            c, rad = g.bounds[key]
-            wbound[gi, :3] = poses[name][:3, :3] @ c + poses[name][:3, 3]
-            wbound[gi, 3] = rad
-        self._fixed_pairs = fixed_pairs
-        self._self_pairs = self_pairs
-        # Every exact test there is: (0, body, None) scene, (1, body, world body), (2, body, body).
-        self._checks = ([(0, i, None) for i in range(nb)] + [(1, i, name) for i, name in fixed_pairs]
-                        + [(2, i, j) for i, j in self_pairs])
-        fd, fm, fg, fp = g.packed_grids
-        body_of_key = {key: name for name, key in self._world_keys.items()}
-        tables = [t for (link, name), t in g.tables.items() if name in body_of_key.values()]
-        td, tm, tg = pack_tables(tables, {name: grid_index[self._world_keys[name]] for name in WORLD_BODIES})
-        pd, pm, pg = pack_pair_tables(g.pair_tables, self_pairs)
-        sc_all, sr_all = np.concatenate(centres), np.concatenate(radii)
-        bsc = np.zeros((nb, 3))
-        bsr = np.zeros(nb)
-        for b in range(nb):
-            c, r_ = sc_all[boff[b]:boff[b + 1]], sr_all[boff[b]:boff[b + 1]]
-            bsc[b] = 0.5 * ((c - r_[:, None]).min(0) + (c + r_[:, None]).max(0))
-            bsr[b] = float((np.linalg.norm(c - bsc[b], axis=1) + r_).max())
-        self._packed = dict(
-            bsc=bsc, bsr=bsr, cc=np.ascontiguousarray(np.concatenate(kid_c)), cr=np.concatenate(kid_r).astype(np.float64),
-            coff=np.concatenate(kid_off).astype(np.int64), tris=np.ascontiguousarray(np.concatenate(tris)),
-            toff=np.concatenate(toffs).astype(np.int64), tidx=np.concatenate(tidxs).astype(np.int64),
-            base=np.ascontiguousarray(robot.base_to_mount), origins=np.ascontiguousarray(robot.joint_origins),
-            sc=np.ascontiguousarray(np.concatenate(centres)), sr=np.concatenate(radii).astype(np.float64),
-            sl=np.concatenate(frame).astype(np.int64), sb=np.concatenate(body).astype(np.int64),
-            boff=np.asarray(boff, np.int64),
-            fixed_data=fd, fixed_meta=fm, fixed_geo=fg, fixed_pad=fp, winv=winv, wbound=wbound,
-            tab_data=td, tab_meta=tm, tab_geo=tg, ptab_data=pd, ptab_meta=pm, ptab_geo=pg,
-            fixed_pairs=np.array([(i, grid_index[self._world_keys[nm]]) for i, nm in fixed_pairs], np.int64).reshape(-1, 2),
-            self_pairs=np.array(self_pairs, np.int64).reshape(-1, 2),
-            runs=np.ascontiguousarray(np.concatenate(runs)),
-            probes=np.ascontiguousarray(np.concatenate(probes)),
-            run_off=np.concatenate(run_offs).astype(np.int64),
-        )
-        # Exact compiled pair test (_pairs) for the routed pairs; the rest of the flagged pairs go to FCL.
-        if isinstance(compiled_pairs, str) and compiled_pairs not in ("all", "none"):
-            raise ValueError(f"compiled_pairs: a set of body pairs, 'all' or 'none', not {compiled_pairs!r}")
-
-        def routed(a: str, b: str) -> bool:
-            return compiled_pairs == "all" if isinstance(compiled_pairs, str) else frozenset((a, b)) in compiled_pairs
-
-        self._fixed_exact = np.array([routed(ARM_BODIES[i], nm) for i, nm in fixed_pairs], np.bool_)
-        # a finger's mesh has no grid of its own: such a pair is queried from the finger (b > a always)
-        self._self_exact = np.array([a < 7 and routed(ARM_BODIES[a], ARM_BODIES[b]) for a, b in self_pairs], np.bool_)
-        keys = sorted({self._world_keys[nm] for (i, nm), ok in zip(fixed_pairs, self._fixed_exact) if ok})
-        keys += [ARM_BODIES[a] for a in sorted({a for (a, _), ok in zip(self_pairs, self._self_exact) if ok})]
-        self._fixed_grid = np.array([keys.index(k) if k in keys else -1 for k in g.grid_keys], np.int64)
-        self._link_grid = np.array([keys.index(b) if b in keys else -1 for b in ARM_BODIES[:7]], np.int64)
-        self._pair_grids = tg = triangle_grids(robot, tuple(keys)) if keys else None
-        # The arm bodies' own distance grids for the voxel-side scene test (none: the triangle-side test).
-        packed = packed_arm_grids(robot, tuple(self._arm_keys)) if voxel_side else None
-        if packed is not None:
-            ad, am, ag = packed
-            gframe = np.stack([np.eye(4) if b < 7 else np.linalg.inv(self._finger_offsets[name])
-                               for b, name in enumerate(ARM_BODIES)])
-        else:
-            ad, am, ag, gframe = np.zeros(1, np.uint8), np.zeros((0, 4), np.int64), np.zeros((0, 5)), np.zeros((0, 4, 4))
-        self._arm_grid_args = (ad, am, ag, np.ascontiguousarray(gframe))
-        self._no_margin = np.zeros((1, nb))
+        self._world_objects = {
+            name: fcl.CollisionObject(g.bvh[key], fcl.Transform(part.world_poses[name][:3, :3],
+                                                                 part.world_poses[name][:3, 3]))
+            for name, key in self._world_keys.items()}
+        self._pair_scratch = (np.zeros(len(part.pair_grids["tris"]) if part.pair_grids else 1, np.int64),
+                              np.zeros(1, np.int64))
+        self._no_margin = np.zeros((1, len(ARM_BODIES)))
         self._distances: dict[int, tuple[np.ndarray, float]] = {}  # check -> (state, FCL distance) last measured
-        self._sweep = sweep_radii(robot, [np.concatenate([g.triangles[k][0].reshape(-1, 3),
-                                                          np.asarray(robot.body_meshes[k].vertices)])
-                                          for k in self._arm_keys], self._finger_offsets)
-        self._pair_scratch = (np.zeros(len(tg["tris"]) if keys else 1, np.int64), np.zeros(1, np.int64))
+        self._sweep = part.sweep
         self.pair_counts = np.zeros(4, np.int64)  # child lookups [0] and triangle pairs tested [3] (_pairs)
         # Conservative distance grids of the scene for the pre-pass.
         grids = []
@@ -765,8 +821,10 @@ class CollisionChecker:
             raise CollisionInputError(f"margins must be finite, >= 0 and ({len(qs)}, {len(ARM_BODIES)})")
         return self._clear(qs, margin)[0]
 
-    def _clear(self, qs: np.ndarray, margin: np.ndarray) -> tuple[np.ndarray, bool]:
-        """``clear`` on validated input, and whether FCL found some state's bodies in contact.
+    def _clear(self, qs: np.ndarray, margin: np.ndarray, deadline: float | None = None
+               ) -> tuple[np.ndarray, bool] | None:
+        """``clear`` on validated input, and whether FCL found some state's bodies in contact; None when
+        ``deadline`` (time.perf_counter) passes (looked at before each state that needs FCL).
 
         FCL's distances are remembered per test: a body whose points moved at most s (``sweep_radii``) from
         a state where FCL measured distance D is still farther than D - s (D - s_a - s_b for two arm
@@ -778,6 +836,9 @@ class CollisionChecker:
         if flagged:
             checks, sweep, memo = self._checks, self._sweep, self._distances
             for k in np.flatnonzero(need.any(axis=1) & ok):
+                if deadline is not None and time.perf_counter() > deadline:
+                    self.stats.seconds += time.perf_counter() - t0
+                    return None
                 self.stats.exact_states += 1
                 placed = set()
                 q = qs[k]
@@ -787,7 +848,12 @@ class CollisionChecker:
                     seen = memo.get(c)
                     if seen is not None:
                         step = np.abs(q - seen[0])
-                        moved = step @ sweep[i] + (step @ sweep[other] if kind == 2 else 0.0)
+                        if kind == 2:
+                            # two arm bodies: the joints up to the proximal one's link move both rigidly
+                            first = min(i, self.robot.dof - 1) + 1
+                            moved = step[first:] @ sweep[other, first:]
+                        else:
+                            moved = step @ sweep[i]
                         if seen[1] - moved > limit:
                             continue
                     if i not in placed:
@@ -812,7 +878,7 @@ class CollisionChecker:
         return ok, contact
 
     def path_certified(self, path: np.ndarray, resolution: float, deadline: float | None = None,
-                       min_margin: float = CERTIFY_MIN_MARGIN) -> bool | None:
+                       min_margin: float = CERTIFY_MIN_MARGIN, max_margin: float = CERTIFY_MAX_MARGIN) -> bool | None:
         """True when every configuration on the straight joint-space segments of a (M, 7) path is proven
         collision-free, between the samples too; False when that cannot be proven (a contact, or a
         clearance below ``min_margin`` metres); None when ``deadline`` (time.perf_counter) passes first.
@@ -829,8 +895,12 @@ class CollisionChecker:
         if len(path) == 1:
             return bool(self.check(path)[0])
         dq = np.abs(np.diff(path, axis=0))  # (M-1, 7)
-        steps = np.maximum(1, np.ceil(dq.max(axis=1) / resolution).astype(int))
-        half = 0.5 * (dq @ self._sweep.T) / steps[:, None]  # (M-1, NB): each interval's half-sweep
+        sweep = dq @ self._sweep.T  # (M-1, NB): how far each body's points can move along each segment
+        # samples at most ``resolution`` apart and close enough that no margin exceeds ``max_margin``: a margin
+        # of several millimetres makes every test near a surface expensive (more voxels and triangles in reach)
+        steps = np.maximum(1, np.maximum(np.ceil(dq.max(axis=1) / resolution),
+                                         np.ceil(sweep.max(axis=1) / (2.0 * max_margin))).astype(int))
+        half = 0.5 * sweep / steps[:, None]  # (M-1, NB): each interval's half-sweep
         # sample points (P, 7) and their margins: the larger half-sweep of the intervals they end
         seg = np.repeat(np.arange(len(steps)), steps)
         frac = np.concatenate([np.arange(1, n + 1) / n for n in steps])
@@ -839,15 +909,20 @@ class CollisionChecker:
         ends = np.cumsum(steps)[:-1]  # the points shared by two segments
         margins[ends] = np.maximum(half[:-1], half[1:])
         ok = np.empty(len(points), bool)
-        for s in range(0, len(points), 256):  # the deadline is looked at every few ms
+        for s in range(0, len(points), 64):  # the deadline is looked at every few ms
             if deadline is not None and time.perf_counter() > deadline:
                 return None
-            ok[s : s + 256], contact = self._clear(points[s : s + 256], margins[s : s + 256])
+            part = self._clear(points[s : s + 64], margins[s : s + 64], deadline)
+            if part is None:
+                return None
+            ok[s : s + 64], contact = part
             if contact:
                 return False
         bad = np.flatnonzero(~(ok[:-1] & ok[1:]))  # interval i runs from point i to point i + 1
         if len(bad) == 0:
             return True
+        if not self._check(points[~ok]).all():
+            return False  # a sample in collision: no finer look can certify the path
         # Halve the intervals not yet certified; an end that cleared a margin clears every smaller one.
         qa, qb, h = points[bad], points[bad + 1], half[seg[bad]]
         ka, kb = ok[bad], ok[bad + 1]
@@ -864,11 +939,13 @@ class CollisionChecker:
             test = np.concatenate([qa[~ka], mid, qb[~kb]])
             tm = np.concatenate([h[~ka], h, h[~kb]])
             res = []
-            for s in range(0, len(test), 256):
-                part, contact = self._clear(test[s : s + 256], tm[s : s + 256])
-                if contact:
+            for s in range(0, len(test), 64):
+                part = self._clear(test[s : s + 64], tm[s : s + 64], deadline)
+                if part is None:
+                    return None
+                if part[1]:
                     return False
-                res.append(part)
+                res.append(part[0])
             res = np.concatenate(res)
             na = int((~ka).sum())
             ka = ka.copy()

@@ -19,8 +19,11 @@
   extra tree nodes, so it stays probabilistically complete.
 * Every planner uses the same validity checker and a motion validator that
   checks segments in batches at ``motion_resolution``. The returned path is
-  re-checked at the finer ``validation_resolution``; an approximate solution is
-  a failure.
+  certified free between its samples too (``CollisionChecker.path_certified``:
+  samples at ``validation_resolution``, each interval's ends clearing
+  everything by half of what any body can sweep along it, halved where they do
+  not): a sampled check at any step can step over a graze thinner than the
+  step. An approximate solution is a failure.
 """
 
 from __future__ import annotations
@@ -60,9 +63,9 @@ class SamplerKind(str, Enum):
 # A link point moves at most ~2.1 m per radian of joint-space (L2) motion (see
 # collision.max_link_speed and the README): 0.01 rad keeps the worst-case gap between
 # two motion-checked states at ~2 cm, the typical one (links near the shoulder) well
-# under 1 cm; the returned path is re-validated at 0.003 rad (worst case ~6 mm, typical
-# ~2 mm). The collision meshes are Baxter's own, unpadded (issue 9), so that residual
-# is not covered by a margin; the independent truth judges paths at 0.005 rad.
+# under 1 cm. The returned path is certified from samples 0.003 rad apart: each
+# interval's ends must clear everything by half the interval's sweep bound (a few mm),
+# so nothing is left between samples (the meshes are Baxter's own, unpadded, issue 9).
 DEFAULT_MOTION_RESOLUTION = 0.01
 DEFAULT_VALIDATION_RESOLUTION = 0.003
 
@@ -267,7 +270,7 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
     The whole call (checks, solve, simplification, dense validation) stays within
     settings.time_limit plus a few milliseconds. Every random draw comes from
     ``rng`` (OMPL's planners only ever ask our goal region for samples), so a
-    seeded call is reproducible. When a path fails the dense re-validation (it
+    seeded call is reproducible. When a path fails the certified re-validation (it
     clipped an obstacle between two motion-checked states) planning resumes at
     half the motion-check step with the time that is left.
     """
@@ -335,24 +338,24 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
         if raw is None:
             status = PlanStatus.TIMED_OUT
             break
-        path = raw
-        if settings.simplify and len(path) > 2:
-            # Simplify only with the time that dense validation of the raw path would not need, and with at
-            # most half of what is left: the per-state estimate is an average over mostly cheap states.
-            per_state = checker.stats.seconds / max(checker.stats.states, 1)
-            need = 1.5 * per_state * path_length(raw) / settings.validation_resolution
-            t_s = time.perf_counter()
-            path = _shortcut(path, checker, resolution, rng, min(deadline - need, t_s + 0.5 * (deadline - t_s)))
-            timings["simplify"] = timings.get("simplify", 0.0) + time.perf_counter() - t_s
+        # Certify the path as found first, so that a path in hand is never lost to polishing it; then shortcut
+        # it with half of what is left and keep the shorter path only if it is certified in time as well.
         t_v = time.perf_counter()
-        ok = checker.path_certified(path, settings.validation_resolution, deadline)
-        if ok is False and path is not raw:
-            path = raw
-            ok = checker.path_certified(path, settings.validation_resolution, deadline)
+        ok = checker.path_certified(raw, settings.validation_resolution, deadline)
         timings["validate"] = timings.get("validate", 0.0) + time.perf_counter() - t_v
         if ok is None:
             status, message = PlanStatus.TIMED_OUT, "the time limit ran out while re-validating the path"
             break
+        path = raw
+        if ok and settings.simplify and len(raw) > 2 and time.perf_counter() < deadline:
+            t_s = time.perf_counter()
+            short = _shortcut(raw, checker, resolution, rng, t_s + 0.5 * (deadline - t_s))
+            timings["simplify"] = timings.get("simplify", 0.0) + time.perf_counter() - t_s
+            if short is not raw and path_length(short) < path_length(raw):
+                t_v = time.perf_counter()
+                if checker.path_certified(short, settings.validation_resolution, deadline) is True:
+                    path = short
+                timings["validate"] += time.perf_counter() - t_v
         if ok:
             result = PlanResult(PlanStatus.SUCCESS, path=path, path_length=path_length(path), sampler=sampler.stats,
                                 timings=timings)
@@ -361,9 +364,10 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
                 result.times = time_parameterize(path, robot.velocity_limits, settings.velocity_scale,
                                                  accel, settings.acceleration_scale or 1.0)
             return _finish(result, t0, checker, stats0)
-        # The path clipped an obstacle between motion-checked states: plan again, finer.
+        # The path clipped an obstacle (or came within 0.01 mm of one) between motion-checked states: plan
+        # again, finer.
         resolution = max(resolution / 2.0, settings.validation_resolution)
-        message = "every path found failed dense re-validation"
+        message = "every path found failed the certified re-validation"
         status = PlanStatus.PLANNING_FAILED
     return _finish(PlanResult(status, message=message, sampler=sampler.stats, timings=timings), t0, checker, stats0)
 

@@ -574,3 +574,25 @@ def test_a_voxel_scene_is_decided_without_building_fcls_scene_and_agrees_with_fc
     np.testing.assert_array_equal(got, exact.check(qs))
     assert 0 < got.sum() < len(got)
     assert fast._manager is None and exact._manager is not None
+
+
+def test_checkers_at_the_same_fixed_joints_share_the_robot_part_and_agree(forearm_box):
+    from service.robot import RobotState
+
+    r = robot()
+    scene = Scene((forearm_box,), floor_z=-0.9)
+    a = CollisionChecker(r, scene, state=RobotState(EXTENDED))
+    b = CollisionChecker(r, scene, state=RobotState(FOLDED))  # only the right arm differs
+    other = RobotState(EXTENDED, left=np.asarray(RobotState(EXTENDED).left) + 0.3)
+    c = CollisionChecker(r, scene, state=other)
+    assert a._packed is b._packed and a._packed is not c._packed
+    assert a._links[0] is not b._links[0]  # each checker moves its own FCL bodies
+    with pytest.raises(ValueError):
+        a._packed["sc"][0, 0] = 1.0  # shared: read-only
+    qs = np.clip(EXTENDED + np.random.default_rng(13).normal(scale=0.3, size=(400, 7)),
+                 r.joint_limits[:, 0], r.joint_limits[:, 1])
+    got = a.check(qs)
+    np.testing.assert_array_equal(got, b.check(qs))
+    np.testing.assert_array_equal(got, CollisionChecker(r, scene, state=RobotState(EXTENDED), fast=False).check(qs))
+    np.testing.assert_array_equal(c.check(qs), CollisionChecker(r, scene, state=other, fast=False).check(qs))
+    assert 0 < got.sum() < len(got)
