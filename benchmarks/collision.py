@@ -166,6 +166,9 @@ def _pair_costs(robot, rng, n_states: int, reps: int = 3):
     acc: dict = {}
     for st in states:
         c = CollisionChecker(robot, state=st, compiled_pairs="all")
+        # the routing is switched pair by pair below: this checker's own copies (the shared ones are read-only)
+        c._fixed_exact, c._self_exact = c._fixed_exact.copy(), c._self_exact.copy()
+        c._pack_call_args()
         f = CollisionChecker(robot, state=st, compiled_pairs="none")
         qs = robot.sample_uniform(rng, n_states)
         c.check(qs[:4])
