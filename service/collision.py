@@ -670,6 +670,19 @@ class CollisionChecker:
         self.stats.fcl_calls += 1
         return fcl.collide(a, b, self._request, fcl.CollisionResult()) > 0
 
+    def _bodies(self, check: tuple, link_poses: np.ndarray, placed: set
+                ) -> tuple[fcl.CollisionObject, fcl.CollisionObject | None]:
+        """The two FCL objects of exact test ``check`` (kind, arm body, other) at one state's link poses (the
+        second None: the scene); arm bodies are posed once per state (``placed`` holds those done)."""
+        kind, i, other = check
+        for body in (i, other) if kind == 2 else (i,):
+            if body not in placed:
+                self._set_body(body, link_poses)
+                placed.add(body)
+        if kind == 0:
+            return self._links[i], None
+        return self._links[i], self._world_objects[other] if kind == 1 else self._links[other]
+
     def _distance_pair(self, a: fcl.CollisionObject, b: fcl.CollisionObject) -> float:
         self.stats.fcl_calls += 1
         return float(fcl.distance(a, b, fcl.DistanceRequest(), fcl.DistanceResult()))
@@ -775,24 +788,12 @@ class CollisionChecker:
                 rows &= valid
             todo = np.flatnonzero(rows)
         checks = self._checks
-        world = self._world_objects
         for k in todo:
             self.stats.exact_states += 1
             placed = set()
             for c in np.nonzero(need[k])[0]:
-                kind, i, other = checks[c]
-                if i not in placed:
-                    self._set_body(i, poses[k])
-                    placed.add(i)
-                if kind == 0:
-                    hit = self._collide_scene(self._links[i])
-                elif kind == 1:
-                    hit = self._collide_pair(self._links[i], world[other])
-                else:
-                    if other not in placed:
-                        self._set_body(other, poses[k])
-                        placed.add(other)
-                    hit = self._collide_pair(self._links[i], self._links[other])
+                a, b = self._bodies(checks[c], poses[k], placed)
+                hit = self._collide_scene(a) if b is None else self._collide_pair(a, b)
                 if hit:
                     valid[k] = False
                     break
@@ -856,18 +857,8 @@ class CollisionChecker:
                             moved = step @ sweep[i]
                         if seen[1] - moved > limit:
                             continue
-                    if i not in placed:
-                        self._set_body(i, poses[k])
-                        placed.add(i)
-                    if kind == 0:
-                        dist = self._distance_scene(self._links[i])
-                    elif kind == 1:
-                        dist = self._distance_pair(self._links[i], self._world_objects[other])
-                    else:
-                        if other not in placed:
-                            self._set_body(other, poses[k])
-                            placed.add(other)
-                        dist = self._distance_pair(self._links[i], self._links[other])
+                    a, b = self._bodies(checks[c], poses[k], placed)
+                    dist = self._distance_scene(a) if b is None else self._distance_pair(a, b)
                     memo[c] = (q.copy(), dist)
                     if not dist > limit:  # FCL reports a contact as a distance <= 0
                         ok[k] = False
