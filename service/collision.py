@@ -868,6 +868,22 @@ class CollisionChecker:
         self.stats.seconds += time.perf_counter() - t0
         return ok, contact
 
+    def _clear_batches(self, qs: np.ndarray, margin: np.ndarray, deadline: float | None
+                       ) -> np.ndarray | bool | None:
+        """``_clear`` in batches of 64 (the deadline is looked at every few ms): (N,) bool, False when FCL
+        found a contact (nothing can certify that path), None when the deadline passed."""
+        ok = np.empty(len(qs), bool)
+        for s in range(0, len(qs), 64):
+            if deadline is not None and time.perf_counter() > deadline:
+                return None
+            part = self._clear(qs[s : s + 64], margin[s : s + 64], deadline)
+            if part is None:
+                return None
+            if part[1]:
+                return False
+            ok[s : s + 64] = part[0]
+        return ok
+
     def path_certified(self, path: np.ndarray, resolution: float, deadline: float | None = None,
                        min_margin: float = CERTIFY_MIN_MARGIN, max_margin: float = CERTIFY_MAX_MARGIN) -> bool | None:
         """True when every configuration on the straight joint-space segments of a (M, 7) path is proven
@@ -899,16 +915,9 @@ class CollisionChecker:
         margins = np.concatenate([half[:1], half[seg]])
         ends = np.cumsum(steps)[:-1]  # the points shared by two segments
         margins[ends] = np.maximum(half[:-1], half[1:])
-        ok = np.empty(len(points), bool)
-        for s in range(0, len(points), 64):  # the deadline is looked at every few ms
-            if deadline is not None and time.perf_counter() > deadline:
-                return None
-            part = self._clear(points[s : s + 64], margins[s : s + 64], deadline)
-            if part is None:
-                return None
-            ok[s : s + 64], contact = part
-            if contact:
-                return False
+        ok = self._clear_batches(points, margins, deadline)
+        if ok is None or ok is False:
+            return ok
         bad = np.flatnonzero(~(ok[:-1] & ok[1:]))  # interval i runs from point i to point i + 1
         if len(bad) == 0:
             return True
@@ -927,17 +936,10 @@ class CollisionChecker:
             if not self._check(mid).all():
                 return False  # a state on the path in collision: no finer look can certify it
             # each unknown end and the midpoint, tested at the halved margin
-            test = np.concatenate([qa[~ka], mid, qb[~kb]])
-            tm = np.concatenate([h[~ka], h, h[~kb]])
-            res = []
-            for s in range(0, len(test), 64):
-                part = self._clear(test[s : s + 64], tm[s : s + 64], deadline)
-                if part is None:
-                    return None
-                if part[1]:
-                    return False
-                res.append(part[0])
-            res = np.concatenate(res)
+            res = self._clear_batches(np.concatenate([qa[~ka], mid, qb[~kb]]), np.concatenate([h[~ka], h, h[~kb]]),
+                                      deadline)
+            if res is None or res is False:
+                return res
             na = int((~ka).sum())
             ka = ka.copy()
             kb = kb.copy()
