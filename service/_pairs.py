@@ -206,8 +206,8 @@ def pack_triangle_grids(meshes: list[np.ndarray], h: float = CELL) -> dict[str, 
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _separated(ax, ay, az, p, q):
-    """True when axis (ax, ay, az) separates triangles p, q ((3, 3) each) by more than TOUCH."""
+def _separated(ax, ay, az, p, q, gap_min):
+    """True when axis (ax, ay, az) separates triangles p, q ((3, 3) each) by more than ``gap_min`` metres."""
     n2 = ax * ax + ay * ay + az * az
     if n2 < 1e-30:  # degenerate axis (parallel edges, zero-area triangle): proves nothing
         return False
@@ -218,18 +218,22 @@ def _separated(ax, ay, az, p, q):
     q1 = ax * q[1, 0] + ay * q[1, 1] + az * q[1, 2]
     q2 = ax * q[2, 0] + ay * q[2, 1] + az * q[2, 2]
     gap = max(min(q0, q1, q2) - max(p0, p1, p2), min(p0, p1, p2) - max(q0, q1, q2))
-    return gap > 0.0 and gap * gap > TOUCH * TOUCH * n2
+    return gap > 0.0 and gap * gap > gap_min * gap_min * n2
 
 
 @njit(cache=True, nogil=True)
-def tri_tri(p, q):
-    """True when triangles p and q ((3, 3) vertices, one frame) intersect or are within TOUCH.
+def tri_tri(p, q, gap):
+    """True when triangles p and q ((3, 3) vertices, one frame) intersect or may be within ``gap`` metres
+    (TOUCH for contact; TOUCH plus a margin for the certificate's "within the margin of").
 
     Separating axes of two flat convex polygons (the limit of thin prisms): both
     normals, each normal x own edges (in-plane sides, the coplanar case), the
     nine edge x edge products, each normal x the other's edges and n_p x n_q.
     Disjoint compact triangles always have one of these 24 axes separating them;
-    a degenerate axis is skipped, which can only answer "touching".
+    a degenerate axis is skipped, which can only answer "touching". Separation along a unit axis is a lower
+    bound on the distance, so "separated by more than gap" proves them farther apart than gap; the converse
+    does not hold (the closest points of two triangles need not lie along one of these axes), which makes a
+    gap > TOUCH conservative, never wrong.
     """
     # edges as scalars (no per-call allocation)
     a0x, a0y, a0z = p[1, 0] - p[0, 0], p[1, 1] - p[0, 1], p[1, 2] - p[0, 2]
@@ -241,12 +245,12 @@ def tri_tri(p, q):
     npx = a0y * a1z - a0z * a1y
     npy = a0z * a1x - a0x * a1z
     npz = a0x * a1y - a0y * a1x
-    if _separated(npx, npy, npz, p, q):
+    if _separated(npx, npy, npz, p, q, gap):
         return False
     nqx = b0y * b1z - b0z * b1y
     nqy = b0z * b1x - b0x * b1z
     nqz = b0x * b1y - b0y * b1x
-    if _separated(nqx, nqy, nqz, p, q):
+    if _separated(nqx, nqy, nqz, p, q, gap):
         return False
     for i in range(3):
         if i == 0:
@@ -262,7 +266,7 @@ def tri_tri(p, q):
                 bx, by, bz = b1x, b1y, b1z
             else:
                 bx, by, bz = b2x, b2y, b2z
-            if _separated(ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx, p, q):
+            if _separated(ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx, p, q, gap):
                 return False
         if i == 0:
             bx, by, bz = b0x, b0y, b0z
@@ -270,15 +274,15 @@ def tri_tri(p, q):
             bx, by, bz = b1x, b1y, b1z
         else:
             bx, by, bz = b2x, b2y, b2z
-        if _separated(npy * az - npz * ay, npz * ax - npx * az, npx * ay - npy * ax, p, q):
+        if _separated(npy * az - npz * ay, npz * ax - npx * az, npx * ay - npy * ax, p, q, gap):
             return False
-        if _separated(nqy * az - nqz * ay, nqz * ax - nqx * az, nqx * ay - nqy * ax, p, q):
+        if _separated(nqy * az - nqz * ay, nqz * ax - nqx * az, nqx * ay - nqy * ax, p, q, gap):
             return False
-        if _separated(nqy * bz - nqz * by, nqz * bx - nqx * bz, nqx * by - nqy * bx, p, q):
+        if _separated(nqy * bz - nqz * by, nqz * bx - nqx * bz, nqx * by - nqy * bx, p, q, gap):
             return False
-        if _separated(npy * bz - npz * by, npz * bx - npx * bz, npx * by - npy * bx, p, q):
+        if _separated(npy * bz - npz * by, npz * bx - npx * bz, npx * by - npy * bx, p, q, gap):
             return False
-    if _separated(npy * nqz - npz * nqy, npz * nqx - npx * nqz, npx * nqy - npy * nqx, p, q):
+    if _separated(npy * nqz - npz * nqy, npz * nqx - npx * nqz, npx * nqy - npy * nqx, p, q, gap):
         return False
     return True
 
@@ -314,8 +318,9 @@ def _sub(v, i):
 
 @njit(cache=True, nogil=True)
 def child_hits_grid(rel, j, qtris, tidx, chunks, coff_chunk,
-                    gtris, gbox, gmeta, ggeo, gstart, gcells, gemask, gcmask, g, stamp, tick, ptri, counts):
-    """True when a triangle of child sphere j touches one of grid g's triangles.
+                    gtris, gbox, gmeta, ggeo, gstart, gcells, gemask, gcmask, g, stamp, tick, ptri, counts, gap):
+    """True when a triangle of child sphere j touches one of grid g's triangles (comes within ``gap`` metres
+    of one: TOUCH for contact, more for a margin; every filter below is grown by it).
 
     rel (4, 4): query frame -> grid body frame. The child's triangles qtris[tidx[...]]
     come in spatially sorted runs, chunks[coff_chunk[j]:coff_chunk[j+1]] = (x, y, z, r,
@@ -334,7 +339,7 @@ def child_hits_grid(rel, j, qtris, tidx, chunks, coff_chunk,
     counts[0] += 1
     for u in range(coff_chunk[j], coff_chunk[j + 1]):
         x, y, z = _apply(rel, chunks[u, 0], chunks[u, 1], chunks[u, 2])
-        r = chunks[u, 3] + TOUCH
+        r = chunks[u, 3] + gap
         fi0 = int(np.floor((x - r - lox) * f))
         fi1 = int(np.floor((x + r - lox) * f))
         fj0 = int(np.floor((y - r - loy) * f))
@@ -360,12 +365,12 @@ def child_hits_grid(rel, j, qtris, tidx, chunks, coff_chunk,
             t = tidx[ti]
             for a in range(3):
                 ptri[a, 0], ptri[a, 1], ptri[a, 2] = _apply(rel, qtris[t, a, 0], qtris[t, a, 1], qtris[t, a, 2])
-            lx = min(ptri[0, 0], ptri[1, 0], ptri[2, 0]) - TOUCH
-            ly = min(ptri[0, 1], ptri[1, 1], ptri[2, 1]) - TOUCH
-            lz = min(ptri[0, 2], ptri[1, 2], ptri[2, 2]) - TOUCH
-            ux = max(ptri[0, 0], ptri[1, 0], ptri[2, 0]) + TOUCH
-            uy = max(ptri[0, 1], ptri[1, 1], ptri[2, 1]) + TOUCH
-            uz = max(ptri[0, 2], ptri[1, 2], ptri[2, 2]) + TOUCH
+            lx = min(ptri[0, 0], ptri[1, 0], ptri[2, 0]) - gap
+            ly = min(ptri[0, 1], ptri[1, 1], ptri[2, 1]) - gap
+            lz = min(ptri[0, 2], ptri[1, 2], ptri[2, 2]) - gap
+            ux = max(ptri[0, 0], ptri[1, 0], ptri[2, 0]) + gap
+            uy = max(ptri[0, 1], ptri[1, 1], ptri[2, 1]) + gap
+            uz = max(ptri[0, 2], ptri[1, 2], ptri[2, 2]) + gap
             fi0 = int(np.floor((lx - lox) * f))
             fi1 = int(np.floor((ux - lox) * f))
             fj0 = int(np.floor((ly - loy) * f))
@@ -397,7 +402,7 @@ def child_hits_grid(rel, j, qtris, tidx, chunks, coff_chunk,
                             cz = loz + (kk + 0.5) * h
                             if not _tri_cube(ptri[0, 0] - cx, ptri[0, 1] - cy, ptri[0, 2] - cz,
                                              ptri[1, 0] - cx, ptri[1, 1] - cy, ptri[1, 2] - cz,
-                                             ptri[2, 0] - cx, ptri[2, 1] - cy, ptri[2, 2] - cz, 0.5 * h + TOUCH):
+                                             ptri[2, 0] - cx, ptri[2, 1] - cy, ptri[2, 2] - cz, 0.5 * h + gap):
                                 continue
                         if mark < 0:
                             tick[0] += 1
@@ -413,7 +418,7 @@ def child_hits_grid(rel, j, qtris, tidx, chunks, coff_chunk,
                                 continue
                             stamp[w] = mark
                             counts[3] += 1
-                            if tri_tri(ptri, gtris[w]):
+                            if tri_tri(ptri, gtris[w], gap):
                                 return True
     return False
 
@@ -428,27 +433,28 @@ def _lookup_bound(data, meta, geo, pad, g, x, y, z):
 
 @njit(cache=True, nogil=True)
 def _any_child_hits(ckid, ckey, nc, rel, qtris, tidx, chunks, coff_chunk, gtris, gbox, gmeta, ggeo,
-                    gstart, gcells, gemask, gcmask, g, stamp, tick, ptri, counts):
+                    gstart, gcells, gemask, gcmask, g, stamp, tick, ptri, counts, gap):
     """child_hits_grid over children ckid[:nc] in ascending ckey (likeliest contact first)."""
     if nc == 0:
         return False
     order = np.argsort(ckey[:nc])
     for o in range(nc):
         if child_hits_grid(rel, ckid[order[o]], qtris, tidx, chunks, coff_chunk, gtris, gbox, gmeta, ggeo,
-                           gstart, gcells, gemask, gcmask, g, stamp, tick, ptri, counts):
+                           gstart, gcells, gemask, gcmask, g, stamp, tick, ptri, counts, gap):
             return True
     return False
 
 
 @njit(cache=True, nogil=True)
-def resolve_pairs(poses, need, hit, nb, fixed_pairs, fixed_exact, self_pairs, self_exact,
+def resolve_pairs(poses, need, hit, margin, nb, fixed_pairs, fixed_exact, self_pairs, self_exact,
                   sc, sr, sl, boff, cc, cr, coff, qtris, tidx, chunks, coff_chunk,
                   fixed_data, fixed_meta, fixed_geo, fixed_pad, winv,
                   gtris, gbox, gmeta, ggeo, gstart, gcells, gemask, gcmask, fixed_grid, link_grid, stamp, tick, counts):
     """Decide the pre-pass's flagged body pairs exactly, in place.
 
     poses (N, 7, 4, 4) link poses; need (N, NB + F + P) from the pre-pass; hit (N,)
-    set True where a pair touches. Fixed pair f = (arm body, world grid g) with
+    set True where a pair touches. margin (N or 1, NB) metres, as in the pre-pass: with margins, "touches"
+    reads "comes within the margin (the sum of both margins for two arm bodies) of" (zeros: contact). Fixed pair f = (arm body, world grid g) with
     fixed_exact[f]: the body's children that the distance grid of g cannot clear,
     likeliest contact first, look up triangle grid fixed_grid[g], frame winv[g].
     Self pair p = (a, b) with self_exact[p]: children of b that overlap a child of
@@ -468,6 +474,7 @@ def resolve_pairs(poses, need, hit, nb, fixed_pairs, fixed_exact, self_pairs, se
     for s in range(n):
         if hit[s]:
             continue
+        mrow = s if margin.shape[0] > 1 else 0
         col = nb
         for f in range(fixed_pairs.shape[0]):
             if hit[s]:
@@ -475,23 +482,24 @@ def resolve_pairs(poses, need, hit, nb, fixed_pairs, fixed_exact, self_pairs, se
             if need[s, col] and fixed_exact[f]:
                 B = fixed_pairs[f, 0]
                 g = fixed_pairs[f, 1]
+                gap = TOUCH + margin[mrow, B]
                 _matmul(winv[g], poses[s, sl[boff[B]]], rel)  # body frame -> world body g's frame
                 # children the distance grid cannot clear, deepest (smallest bound - radius) first
                 nc = 0
                 for k in range(boff[B], boff[B + 1]):
                     gx, gy, gz = _apply(rel, sc[k, 0], sc[k, 1], sc[k, 2])
-                    if not _may_touch(fixed_data, fixed_meta, fixed_geo, fixed_pad, g, gx, gy, gz, sr[k] + TOUCH):
+                    if not _may_touch(fixed_data, fixed_meta, fixed_geo, fixed_pad, g, gx, gy, gz, sr[k] + gap):
                         continue
                     for j in range(coff[k], coff[k + 1]):
                         jx, jy, jz = _apply(rel, cc[j, 0], cc[j, 1], cc[j, 2])
                         lb = _lookup_bound(fixed_data, fixed_meta, fixed_geo, fixed_pad, g, jx, jy, jz)
-                        if lb > cr[j] + TOUCH:
+                        if lb > cr[j] + gap:
                             continue
                         ckid[nc] = j
                         ckey[nc] = lb - cr[j]
                         nc += 1
                 if _any_child_hits(ckid, ckey, nc, rel, qtris, tidx, chunks, coff_chunk, gtris, gbox, gmeta, ggeo,
-                                   gstart, gcells, gemask, gcmask, fixed_grid[g], stamp, tick, ptri, counts):
+                                   gstart, gcells, gemask, gcmask, fixed_grid[g], stamp, tick, ptri, counts, gap):
                     hit[s] = True
                 else:
                     need[s, col] = False
@@ -503,6 +511,7 @@ def resolve_pairs(poses, need, hit, nb, fixed_pairs, fixed_exact, self_pairs, se
                 a = self_pairs[q, 0]
                 b = self_pairs[q, 1]
                 g = link_grid[a]
+                gap = TOUCH + margin[mrow, a] + margin[mrow, b]
                 _rigid_inverse(poses[s, a], inv)
                 _matmul(inv, poses[s, sl[boff[b]]], rel)  # b's spheres' frame -> a's frame (a's spheres' own)
                 # children of b that overlap a child of a, deepest overlap first
@@ -513,7 +522,7 @@ def resolve_pairs(poses, need, hit, nb, fixed_pairs, fixed_exact, self_pairs, se
                         dx = x2 - sc[k1, 0]
                         dy = y2 - sc[k1, 1]
                         dz = z2 - sc[k1, 2]
-                        rr = sr[k1] + sr[k2] + 2 * TOUCH
+                        rr = sr[k1] + sr[k2] + TOUCH + gap
                         if dx * dx + dy * dy + dz * dz <= rr * rr:
                             wk1[k1 - boff[a]] = True
                         else:
@@ -527,7 +536,7 @@ def resolve_pairs(poses, need, hit, nb, fixed_pairs, fixed_exact, self_pairs, se
                             dx = jx - sc[k1, 0]
                             dy = jy - sc[k1, 1]
                             dz = jz - sc[k1, 2]
-                            rr = sr[k1] + cr[j] + 2 * TOUCH
+                            rr = sr[k1] + cr[j] + TOUCH + gap
                             if dx * dx + dy * dy + dz * dz > rr * rr:
                                 continue
                             for j1 in range(coff[k1], coff[k1 + 1]):
@@ -537,13 +546,13 @@ def resolve_pairs(poses, need, hit, nb, fixed_pairs, fixed_exact, self_pairs, se
                                 d = np.sqrt(dx * dx + dy * dy + dz * dz) - cr[j1] - cr[j]
                                 if d < best:
                                     best = d
-                        if best > 2 * TOUCH:
+                        if best > TOUCH + gap:
                             continue
                         ckid[nc] = j
                         ckey[nc] = best
                         nc += 1
                 if _any_child_hits(ckid, ckey, nc, rel, qtris, tidx, chunks, coff_chunk, gtris, gbox, gmeta, ggeo,
-                                   gstart, gcells, gemask, gcmask, g, stamp, tick, ptri, counts):
+                                   gstart, gcells, gemask, gcmask, g, stamp, tick, ptri, counts, gap):
                     hit[s] = True
                 else:
                     need[s, col] = False

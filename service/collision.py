@@ -420,15 +420,73 @@ class _RobotPart:
     sweep: np.ndarray  # (NB, 7) sweep_radii of the arm bodies at this state's gripper opening
 
 
+def _fixed_state(robot: Robot, fixed: tuple) -> RobotState:
+    """The state of ``_fixed_joints`` with the right arm at zeros."""
+    left, head_pan, right_gripper, left_gripper = fixed
+    return RobotState(np.zeros(robot.dof), left=np.frombuffer(left).copy(), head_pan=head_pan,
+                      right_gripper=right_gripper, left_gripper=left_gripper)
+
+
+def _body_pairs(robot: Robot, st: RobotState) -> tuple[dict, list, list]:
+    """The world bodies' mesh keys at state ``st``, and the body pairs to test: fixed pairs (arm body index,
+    world body name) and self pairs (arm body a, arm body b > a); the robot's allowed pairs left out."""
+    world_keys = {name: robot.mesh_key(name, st) for name in WORLD_BODIES}
+    nb = len(ARM_BODIES)
+    self_pairs = [(a, b) for a in range(nb) for b in range(a + 1, nb)
+                  if not robot.allowed(ARM_BODIES[a], ARM_BODIES[b])]
+    fixed_pairs = [(a, name) for a in range(nb) for name in WORLD_BODIES if not robot.allowed(ARM_BODIES[a], name)]
+    return world_keys, fixed_pairs, self_pairs
+
+
+def _pair_routing(robot: Robot, world_keys: dict, fixed_pairs: list, self_pairs: list, compiled_pairs: frozenset | str
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict | None]:
+    """Which flagged body pairs the compiled triangle test (``_pairs.resolve_pairs``) decides: fixed_exact (F,)
+    and self_exact (P,) bool, the triangle grid of each world grid (fixed_grid) and arm link (link_grid), -1
+    for none, and those grids (``triangle_grids``; None when no pair is routed). Read-only arrays."""
+    g = robot_geometry(robot)
+
+    def routed(a: str, b: str) -> bool:
+        return compiled_pairs == "all" if isinstance(compiled_pairs, str) else frozenset((a, b)) in compiled_pairs
+
+    fixed_exact = np.array([routed(ARM_BODIES[i], nm) for i, nm in fixed_pairs], np.bool_)
+    # a finger's mesh has no grid of its own: such a pair is queried from the finger (b > a always)
+    self_exact = np.array([a < 7 and routed(ARM_BODIES[a], ARM_BODIES[b]) for a, b in self_pairs], np.bool_)
+    keys = sorted({world_keys[nm] for (i, nm), ok in zip(fixed_pairs, fixed_exact) if ok})
+    keys += [ARM_BODIES[a] for a in sorted({a for (a, _), ok in zip(self_pairs, self_exact) if ok})]
+    fixed_grid = np.array([keys.index(k) if k in keys else -1 for k in g.grid_keys], np.int64)
+    link_grid = np.array([keys.index(b) if b in keys else -1 for b in ARM_BODIES[:7]], np.int64)
+    pair_grids = triangle_grids(robot, tuple(keys)) if keys else None
+    for a in (fixed_exact, self_exact, fixed_grid, link_grid):
+        a.setflags(write=False)
+    return fixed_exact, self_exact, fixed_grid, link_grid, pair_grids
+
+
+@functools.lru_cache(maxsize=16)
+def _margin_routing(robot: Robot, fixed: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+    """``_pair_routing`` for margin tests (``CollisionChecker.clear``): every pair to the compiled test. FCL's
+    distance costs ~1 ms a call on these meshes (its collision query ~0.1 ms), the compiled test with a
+    margin tens of microseconds. The grids hold every world mesh variant and arm link, so one build (~1.5 s,
+    on first use: Pipeline.warm_up does it) serves every fixed-joint state."""
+    g = robot_geometry(robot)
+    _, fixed_pairs, self_pairs = _body_pairs(robot, _fixed_state(robot, fixed))
+    keys = tuple(g.grid_keys) + tuple(ARM_BODIES[:7])
+    fixed_exact = np.ones(len(fixed_pairs), np.bool_)
+    # a finger's mesh has no grid of its own: such a pair is queried from the finger (b > a always)
+    self_exact = np.array([a < 7 for a, _ in self_pairs], np.bool_)
+    fixed_grid = np.arange(len(g.grid_keys), dtype=np.int64)
+    link_grid = len(g.grid_keys) + np.arange(7, dtype=np.int64)
+    for arr in (fixed_exact, self_exact, fixed_grid, link_grid):
+        arr.setflags(write=False)
+    return fixed_exact, self_exact, fixed_grid, link_grid, triangle_grids(robot, keys)
+
+
 @functools.lru_cache(maxsize=16)
 def _robot_part(robot: Robot, fixed: tuple, compiled_pairs: frozenset | str, voxel_side: bool) -> _RobotPart:
     """Build (once per robot, fixed-joint state, pair routing and scene-test design) what a checker needs of the
     robot: arm bodies' spheres, triangles, runs and probes (fingers in the wrist frame), the fixed bodies'
     poses, grids and clearance tables, the body pairs to test and how. The right arm is set to zeros: none of
     this depends on it (the fingers ride on the wrist)."""
-    left, head_pan, right_gripper, left_gripper = fixed
-    st = RobotState(np.zeros(robot.dof), left=np.frombuffer(left).copy(), head_pan=head_pan,
-                    right_gripper=right_gripper, left_gripper=left_gripper)
+    st = _fixed_state(robot, fixed)
     g = robot_geometry(robot)
     # Arm bodies: the 7 links, then the fingers riding on the wrist at the state's opening.
     arm_keys = [robot.mesh_key(b, st) for b in ARM_BODIES]
@@ -471,13 +529,9 @@ def _robot_part(robot: Robot, fixed: tuple, compiled_pairs: frozenset | str, vox
         boff.append(boff[-1] + len(r))
     # World bodies posed once.
     poses = robot.body_poses(st)
-    world_keys = {name: robot.mesh_key(name, st) for name in WORLD_BODIES}
+    world_keys, fixed_pairs, self_pairs = _body_pairs(robot, st)
     nb = len(ARM_BODIES)
-    self_pairs = [(a, b) for a in range(nb) for b in range(a + 1, nb)
-                  if not robot.allowed(ARM_BODIES[a], ARM_BODIES[b])]
     grid_index = {k: i for i, k in enumerate(g.grid_keys)}
-    world_names = [name for name in WORLD_BODIES]
-    fixed_pairs = [(a, name) for a in range(nb) for name in world_names if not robot.allowed(ARM_BODIES[a], name)]
     winv = np.zeros((len(g.grid_keys), 4, 4))
     wbound = np.zeros((len(g.grid_keys), 4))
     wbound[:, 3] = -1e9  # grids of variants not in use: never near
@@ -521,18 +575,8 @@ def _robot_part(robot: Robot, fixed: tuple, compiled_pairs: frozenset | str, vox
     # Exact compiled pair test (_pairs) for the routed pairs; the rest of the flagged pairs go to FCL.
     if isinstance(compiled_pairs, str) and compiled_pairs not in ("all", "none"):
         raise ValueError(f"compiled_pairs: a set of body pairs, 'all' or 'none', not {compiled_pairs!r}")
-
-    def routed(a: str, b: str) -> bool:
-        return compiled_pairs == "all" if isinstance(compiled_pairs, str) else frozenset((a, b)) in compiled_pairs
-
-    fixed_exact = np.array([routed(ARM_BODIES[i], nm) for i, nm in fixed_pairs], np.bool_)
-    # a finger's mesh has no grid of its own: such a pair is queried from the finger (b > a always)
-    self_exact = np.array([a < 7 and routed(ARM_BODIES[a], ARM_BODIES[b]) for a, b in self_pairs], np.bool_)
-    keys = sorted({world_keys[nm] for (i, nm), ok in zip(fixed_pairs, fixed_exact) if ok})
-    keys += [ARM_BODIES[a] for a in sorted({a for (a, _), ok in zip(self_pairs, self_exact) if ok})]
-    fixed_grid = np.array([keys.index(k) if k in keys else -1 for k in g.grid_keys], np.int64)
-    link_grid = np.array([keys.index(b) if b in keys else -1 for b in ARM_BODIES[:7]], np.int64)
-    pair_grids = triangle_grids(robot, tuple(keys)) if keys else None
+    fixed_exact, self_exact, fixed_grid, link_grid, pair_grids = _pair_routing(
+        robot, world_keys, fixed_pairs, self_pairs, compiled_pairs)
     # The arm bodies' own distance grids for the voxel-side scene test (none: the triangle-side test).
     arm_packed = packed_arm_grids(robot, tuple(arm_keys)) if voxel_side else None
     if arm_packed is not None:
@@ -544,7 +588,7 @@ def _robot_part(robot: Robot, fixed: tuple, compiled_pairs: frozenset | str, vox
     arm_grid_args = (ad, am, ag, np.ascontiguousarray(gframe))
     for a in packed.values():
         a.setflags(write=False)
-    for a in (fixed_exact, self_exact, fixed_grid, link_grid, *arm_grid_args):
+    for a in arm_grid_args:
         a.setflags(write=False)
     sweep = sweep_radii(robot, [np.concatenate([g.triangles[k][0].reshape(-1, 3), np.asarray(robot.body_meshes[k].vertices)])
                                 for k in arm_keys], finger_offsets)
@@ -647,16 +691,29 @@ class CollisionChecker:
         )
         self._resolve_args = None
         if self.fast and (self._fixed_exact.any() or self._self_exact.any()):
-            tg = self._pair_grids
-            self._resolve_args = (
-                len(ARM_BODIES), p["fixed_pairs"], self._fixed_exact, p["self_pairs"],
-                self._self_exact, p["sc"], p["sr"], p["sl"], p["boff"], p["cc"], p["cr"], p["coff"], p["tris"],
-                p["tidx"], p["runs"], p["run_off"], p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"],
-                p["winv"], tg["tris"], tg["box"], tg["meta"], tg["geo"], tg["start"], tg["cells"], tg["emask"], tg["cmask"],
-                self._fixed_grid, self._link_grid, *self._pair_scratch, self.pair_counts)
+            self._resolve_args = self._resolve_pack(self._fixed_exact, self._self_exact, self._fixed_grid,
+                                                    self._link_grid, self._pair_grids, self._pair_scratch)
+        self._margin_resolve_args = None  # built on the first margin test (``_margin_args``)
         m = 64
         self._scratch = (np.empty((m, len(self._checks)), np.bool_), np.zeros(m, np.bool_),
                          np.empty((m, self.robot.dof, 4, 4)))
+
+    def _resolve_pack(self, fixed_exact, self_exact, fixed_grid, link_grid, tg: dict, scratch: tuple) -> tuple:
+        """resolve_pairs' arguments after (poses, need, hit, margin) for one pair routing (``_pair_routing``)."""
+        p = self._packed
+        return (len(ARM_BODIES), p["fixed_pairs"], fixed_exact, p["self_pairs"],
+                self_exact, p["sc"], p["sr"], p["sl"], p["boff"], p["cc"], p["cr"], p["coff"], p["tris"],
+                p["tidx"], p["runs"], p["run_off"], p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"],
+                p["winv"], tg["tris"], tg["box"], tg["meta"], tg["geo"], tg["start"], tg["cells"], tg["emask"], tg["cmask"],
+                fixed_grid, link_grid, *scratch, self.pair_counts)
+
+    def _margin_args(self) -> tuple:
+        """resolve_pairs' arguments for margin tests: every pair routed to the compiled test (``_margin_routing``)."""
+        if self._margin_resolve_args is None:
+            fe, se, fg, lg, tg = _margin_routing(self.robot, _fixed_joints(self.state))
+            scratch = (np.zeros(len(tg["tris"]), np.int64), np.zeros(1, np.int64))
+            self._margin_resolve_args = self._resolve_pack(fe, se, fg, lg, tg, scratch)
+        return self._margin_resolve_args
 
     # ------------------------------------------------------------------ exact
     def _set_body(self, i: int, link_poses: np.ndarray) -> fcl.CollisionObject:
@@ -719,8 +776,9 @@ class CollisionChecker:
                margin: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
         """``_need`` and two counts: states in contact, states flagging some exact test (-1: not counted).
         With ``scratch`` small batches use the checker's own buffers: valid until the next call. With
-        ``margin`` (N, NB) metres the compiled tests ask "within the margin of" (see ``clear``), and every
-        flagged pair is left to FCL's distance (the compiled triangle-pair test only knows contact)."""
+        ``margin`` (N, NB) metres the compiled tests ask "within the margin of" (see ``clear``); the flagged
+        pairs go to the compiled triangle test with the margin (every pair it has grids for) rather than to FCL's
+        distance."""
         n = len(qs)
         if scratch and n <= len(self._scratch[1]):  # small batches (motion checks, OMPL's single states)
             need, hit_scene, poses = (a[:n] for a in self._scratch)
@@ -733,9 +791,13 @@ class CollisionChecker:
                                       need, poses, stop_on_hit)
         if done < n:
             poses, need, hit_scene = poses[:done], need[:done], hit_scene[:done]
-        if self._resolve_args is not None and flagged and margin is None:  # most states flag no pair at all
-            resolve_pairs(poses, need, hit_scene, *self._resolve_args)
-            hits, flagged = -1, -1  # unknown again
+        if flagged and self.fast:  # most states flag no pair at all
+            if margin is None and self._resolve_args is not None:
+                resolve_pairs(poses, need, hit_scene, self._no_margin, *self._resolve_args)
+                hits, flagged = -1, -1  # unknown again
+            elif margin is not None:
+                resolve_pairs(poses, need, hit_scene, margin, *self._margin_args())
+                hits, flagged = -1, -1
         if not self.fast:
             need[:] = True
             hit_scene[:] = False

@@ -223,6 +223,44 @@ def test_clear_never_claims_more_clearance_than_fcl_measures(make):
     np.testing.assert_array_equal(fast.clear(qs, np.zeros((len(qs), NB))), fast.check(qs))
 
 
+@pytest.mark.parametrize("left", ["zero", "untucked"])
+def test_clear_between_robot_bodies_never_claims_more_than_fcl_measures(left):
+    """Margins between the right arm and the robot's own bodies (torso, head, pedestal, the left arm, the right
+    arm's own links; the compiled triangle test with a gap decides every such pair): 200 free states that
+    FCL measures within 2 cm of them, margins 0-10 mm per body. clear True only where FCL's distance on the
+    meshes exceeds every margin (the sum of both for two arm bodies); and not vacuous: most states FCL
+    measures clear by 1.5x the margin are cleared."""
+    r = robot()
+    state = RobotState.default() if left == "zero" else RobotState(
+        np.zeros(7), left=np.array([0.4, -0.6, -0.9, 1.6, 0.5, 1.0, 0.3]))
+    fast = CollisionChecker(r, state=state)
+    exact = CollisionChecker(r, state=state, fast=False)
+    rng = np.random.default_rng(17 if left == "zero" else 18)
+    qs = r.sample_uniform(rng, 8000)
+    qs = qs[fast.check(qs)]
+    candidates = qs[~fast.clear(qs, np.full((len(qs), NB), 0.01))]  # a cheap pre-filter; FCL decides below
+    near, measured = [], []
+    for q in candidates[:1500]:
+        body, pair = _fcl_clearances(exact, q, lambda p: np.full(len(p), np.inf))
+        if min(body.min(), pair.min()) < 0.02:
+            near.append(q)
+            measured.append((body, pair))
+        if len(near) == 200:
+            break
+    assert len(near) == 200, len(near)
+    margins = rng.uniform(0.0, 0.01, (len(near), NB))
+    got = fast.clear(np.array(near), margins)
+    wide = clear_wide = 0
+    for q, m, ok, (body, pair) in zip(near, margins, got, measured):
+        limit = m[:, None] + m[None, :]
+        truly = (body > m).all() and (pair > limit).all()
+        assert truly or not ok, (q.tolist(), m.tolist(), body.tolist())
+        if (body > 1.5 * m + 1e-3).all() and (pair > 1.5 * limit + 1e-3).all():
+            wide += 1
+            clear_wide += ok
+    assert wide >= 30 and clear_wide >= 0.8 * wide, (wide, clear_wide)
+
+
 def test_certified_segments_are_free_at_every_fine_sample():
     """150 segments from states near a trimmed voxel scene with a floor: every certified one is free at
     2,000 states (far finer than any contact the voxels allow), every one with a colliding state is refused,
