@@ -466,7 +466,7 @@ def _margin_routing(robot: Robot, fixed: tuple) -> tuple[np.ndarray, np.ndarray,
     """``_pair_routing`` for margin tests (``CollisionChecker.clear``): every pair to the compiled test. FCL's
     distance costs ~1 ms a call on these meshes (its collision query ~0.1 ms), the compiled test with a
     margin tens of microseconds. The grids hold every world mesh variant and arm link, so one build (~1.5 s,
-    on first use: Pipeline.warm_up does it) serves every fixed-joint state."""
+    by the first checker of a process) serves every fixed-joint state."""
     g = robot_geometry(robot)
     _, fixed_pairs, self_pairs = _body_pairs(robot, _fixed_state(robot, fixed))
     keys = tuple(g.grid_keys) + tuple(ARM_BODIES[:7])
@@ -693,7 +693,10 @@ class CollisionChecker:
         if self.fast and (self._fixed_exact.any() or self._self_exact.any()):
             self._resolve_args = self._resolve_pack(self._fixed_exact, self._self_exact, self._fixed_grid,
                                                     self._link_grid, self._pair_grids, self._pair_scratch)
-        self._margin_resolve_args = None  # built on the first margin test (``_margin_args``)
+        self._margin_resolve_args = None  # packed on the first margin test (``_margin_args``)
+        if self.fast:
+            # the margin tests' grids of every body (~1.5 s, once per process): here, not inside a plan's budget
+            _margin_routing(self.robot, _fixed_joints(self.state))
         m = 64
         self._scratch = (np.empty((m, len(self._checks)), np.bool_), np.zeros(m, np.bool_),
                          np.empty((m, self.robot.dof, 4, 4)))

@@ -158,8 +158,7 @@ class Pipeline:
         # flagged states, so without them its first compile (seconds) would fall into a request
         checker.check(self.robot.sample_uniform(np.random.default_rng(0), 256))
         checker.motion_valid(q, q + 0.05, 0.01)
-        # the certificate's margin tests route every flagged pair to the compiled test: its triangle grids
-        # (~1.5 s to build) and its compile belong to start-up too
+        # the certificate's margin tests (every flagged pair in the compiled test, with a margin) run once here
         qs = self.robot.sample_uniform(np.random.default_rng(1), 256)
         checker.clear(qs, np.full((len(qs), len(ARM_BODIES)), 0.005))
         reproject.warm_up()  # the encoding's re-projection kernels

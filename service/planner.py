@@ -28,6 +28,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from enum import Enum
@@ -68,6 +69,9 @@ class SamplerKind(str, Enum):
 # so nothing is left between samples (the meshes are Baxter's own, unpadded, issue 9).
 DEFAULT_MOTION_RESOLUTION = 0.01
 DEFAULT_VALIDATION_RESOLUTION = 0.003
+# Share of its solve budget after which RRT* stops improving a path it has (it is anytime; the path's
+# certificate and shortcut need the rest: at 0.1 s, planning to the end left too little, 15% vs RRT's 25%).
+RRTSTAR_IMPROVE = 0.6
 
 # Baxter's URDF gives velocity limits but no acceleration limits (MoveIt needs them for time
 # parameterisation all the same): these are assumed, conservative values in rad/s^2 for the right
@@ -293,7 +297,7 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
     if learned and settings.planner is PlannerKind.RRTCONNECT:
         # The chain's checks count against the budget like every other check (deadline less the reserve below).
         chain = exemplar_chain(start, goal, problem.exemplars, checker, settings.motion_resolution,
-                               deadline - float(np.clip(0.3 * settings.time_limit, 0.01, 0.3)))
+                               deadline - _reserve(settings.time_limit))
         centres = chain.gap
     else:
         centres = generated
@@ -310,9 +314,7 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
     if chain is not None:
         sampler.stats.chain_nodes = chain.nodes
         sampler.stats.chain_complete = chain.complete
-    # Leave time for simplification and dense validation of the result (RRT* solves for all the rest):
-    # 0.3 s at most; on 2 busy cores (load 3x) validating an RRT* path alone took up to 0.17 s.
-    reserve = float(np.clip(0.3 * settings.time_limit, 0.01, 0.3))
+    reserve = _reserve(settings.time_limit)
     timings: dict[str, float] = {"solve": 0.0}
     resolution = settings.motion_resolution
     message = "no exact solution within the time limit"
@@ -372,6 +374,13 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
     return _finish(PlanResult(status, message=message, sampler=sampler.stats, timings=timings), t0, checker, stats0)
 
 
+def _reserve(time_limit: float) -> float:
+    """Seconds kept back from the solve for the path's certificate and shortcut: 30% of the budget, within
+    [0.01, 0.15]. A certificate took 10-80 ms in process (p50 ~20 ms, 60 held-out hard problems); 0.15 s leaves
+    room for a loaded machine, where more would only stop the search early on hard problems."""
+    return float(np.clip(0.3 * time_limit, 0.01, 0.15))
+
+
 def _finish(result: PlanResult, t0: float, checker: CollisionChecker, stats0: dict) -> PlanResult:
     result.planning_time = time.perf_counter() - t0
     now = checker.stats.as_dict()
@@ -403,7 +412,21 @@ def _solve_ompl(start, goal, checker, sampler: ExemplarSampler, settings: PlanSe
     planner.setGoalBias(1.0)
     planner.setProblemDefinition(pdef)
     planner.setup()
-    planner.solve(budget)
+    if settings.planner is PlannerKind.RRTSTAR:
+        # RRT* is anytime: once it has a path it stops improving at 60% of its budget, so that the path's
+        # certificate (often 20-50 ms) still fits the request's time; without a path it plans to the end.
+        # (RRT* hands its path to the problem only when solve returns: its best cost says whether it has one)
+        t_end = time.perf_counter() + budget
+        t_soft = time.perf_counter() + RRTSTAR_IMPROVE * budget
+        best = planner.bestCost
+
+        def done() -> bool:
+            now = time.perf_counter()
+            return now >= t_end or (now >= t_soft and math.isfinite(best().value()))
+
+        planner.solve(ob.PlannerTerminationCondition(done))
+    else:
+        planner.solve(budget)
     _keep = (svc, mv, goal_obj)  # the Python adapters must outlive solve()
     if not pdef.hasExactSolution():
         return None

@@ -105,9 +105,9 @@ def _plan(checker, planner, sampler="uniform", exemplars=None, *, seed=0, again_
     for this seed fails.
 
     RRT and RRT-Connect stop at their first solution (~0.1-1 s here), so their generous default
-    budget only matters on a loaded machine; RRT* uses all of its budget but the last 0.3 s, for
-    shortcutting and dense validation, which a very busy machine can still overrun (TIMED_OUT "while
-    re-validating"). TIMED_OUT is the one outcome that depends on the machine and not on the seed, so
+    budget only matters on a loaded machine; RRT* plans until 60% of its solve budget once it has a path (to
+    the end without one), keeping the rest for the certificate and shortcut, which a very busy machine can
+    still overrun (TIMED_OUT "while re-validating"). TIMED_OUT is the one outcome that depends on the machine and not on the seed, so
     it alone gets one more try, with the same seed (the same draws).
     """
     settings.setdefault("time_limit", 3.0 if planner == "rrtstar" else 10.0)
