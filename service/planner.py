@@ -351,11 +351,13 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
         path = raw
         if ok and settings.simplify and len(raw) > 2 and time.perf_counter() < deadline:
             t_s = time.perf_counter()
-            short = _shortcut(raw, checker, resolution, rng, t_s + 0.5 * (deadline - t_s))
+            short, kept = _shortcut(raw, checker, resolution, rng, t_s + 0.5 * (deadline - t_s))
             timings["simplify"] = timings.get("simplify", 0.0) + time.perf_counter() - t_s
-            if short is not raw and path_length(short) < path_length(raw):
+            if path_length(short) < path_length(raw):
                 t_v = time.perf_counter()
-                if checker.path_certified(short, settings.validation_resolution, deadline) is True:
+                # only the segments the shortcut made: the rest lie on the certified path
+                if all(checker.path_certified(short[k : k + 2], settings.validation_resolution, deadline) is True
+                       for k in np.flatnonzero(~kept)):
                     path = short
                 timings["validate"] += time.perf_counter() - t_v
         if ok:
@@ -437,21 +439,27 @@ def _solve_ompl(start, goal, checker, sampler: ExemplarSampler, settings: PlanSe
 
 
 def _shortcut(path: np.ndarray, checker: CollisionChecker, resolution: float, rng: np.random.Generator,
-              deadline: float, rounds: int = 60) -> np.ndarray:
-    """Random shortcutting: join two random points of the path when the straight segment is free."""
+              deadline: float, rounds: int = 60) -> tuple[np.ndarray, np.ndarray]:
+    """Random shortcutting: join two random points of the path when the straight segment is free.
+
+    Returns the path (M', 7) and kept (M'-1,) bool: True where a segment lies on one of the input's segments
+    (its certificate carries over), False where shortcutting made it (it needs its own)."""
     path = np.asarray(path, float)
     # Greedy pass first: from each waypoint jump to the farthest directly reachable one.
     out = [path[0]]
+    kept = []
     i = 0
     while i < len(path) - 1:
         j = len(path) - 1
         while j > i + 1 and time.perf_counter() < deadline and not checker.motion_valid(path[i], path[j], resolution):
             j -= 1
         if time.perf_counter() >= deadline:
-            return path  # out of time: keep the path as planned (already motion-checked)
+            return path, np.ones(len(path) - 1, bool)  # out of time: keep the path as planned
         out.append(path[j])
+        kept.append(j == i + 1)
         i = j
     path = np.array(out)
+    kept = np.array(kept, bool)
     for _ in range(rounds):
         if len(path) < 3 or time.perf_counter() >= deadline:
             break
@@ -468,7 +476,9 @@ def _shortcut(path: np.ndarray, checker: CollisionChecker, resolution: float, rn
             continue
         if checker.motion_valid(qa, qb, resolution):
             path = np.concatenate([path[: ia + 1], [qa, qb], path[ib + 1 :]])
-    return path
+            # path[ia] -> qa lies on old segment ia, qb -> path[ib + 1] on old segment ib
+            kept = np.concatenate([kept[: ia + 1], [False], kept[ib:]])
+    return path, kept
 
 
 @dataclass(frozen=True)

@@ -608,3 +608,30 @@ def test_learned_rrtconnect_with_exemplars_far_off_still_solves(big_box, judge):
     res = _plan(big_box, "rrtconnect", "learned", far)
     assert res.ok, res.status.name
     assert not truth_path_hits(truth_checker(blocked_scene((0.3, 0.3, 0.3))), res.path)
+
+
+def _on_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray, tol: float = 1e-9) -> bool:
+    """p lies on the closed segment a -> b (joint space)."""
+    d = b - a
+    t = float(np.clip((p - a) @ d / max(d @ d, 1e-300), 0.0, 1.0))
+    return bool(np.linalg.norm(a + t * d - p) <= tol)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_shortcut_marks_only_the_segments_that_lie_on_the_input(checker, seed):
+    """_shortcut's ``kept`` flags carry the input's certificate over to the short path: a kept segment lies
+    on one segment of the input, so the planner re-certifies only the others. The blocked problem's
+    unsimplified RRT-Connect paths (around the box: the greedy pass leaves corners for the random rounds),
+    shortcut with the real checker."""
+    from service.planner import _shortcut
+
+    res = _plan(checker, "rrtconnect", seed=seed, simplify=False)
+    assert res.status is PlanStatus.SUCCESS, res.message
+    raw = res.path
+    short, kept = _shortcut(raw, checker, 0.01, np.random.default_rng(seed), time.perf_counter() + 5.0)
+    assert kept.shape == (len(short) - 1,)
+    assert path_length(short) < path_length(raw) and (~kept).any()
+    for k in np.flatnonzero(kept):
+        assert any(_on_segment(short[k], raw[i], raw[i + 1]) and _on_segment(short[k + 1], raw[i], raw[i + 1])
+                   for i in range(len(raw) - 1)), k
+    np.testing.assert_allclose(short[[0, -1]], raw[[0, -1]])
