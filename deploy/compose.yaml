@@ -38,7 +38,7 @@ services:
       nofile: { soft: 20000, hard: 20000 }
       nproc: { soft: 32768, hard: 32768 }
     cpus: 2
-    mem_limit: 2g
+    mem_limit: 3g                               # ~0.95 GB a planning worker after warm-up (collision grids), 2 workers
     healthcheck:                               # ready = model loaded and warmed
       test: ["CMD", "ganplan-probe", "/readyz"]
       interval: 5s
