@@ -635,3 +635,15 @@ def test_shortcut_marks_only_the_segments_that_lie_on_the_input(checker, seed):
         assert any(_on_segment(short[k], raw[i], raw[i + 1]) and _on_segment(short[k + 1], raw[i], raw[i + 1])
                    for i in range(len(raw) - 1)), k
     np.testing.assert_allclose(short[[0, -1]], raw[[0, -1]])
+
+
+def test_rrtstar_with_a_path_stops_improving_before_the_end_of_its_budget():
+    """RRT* is anytime: with a path in hand it stops at 60% of its solve budget (RRTSTAR_IMPROVE), so the
+    certificate and shortcut get the rest; without the stop it would use the whole budget but the reserve."""
+    from service.planner import RRTSTAR_IMPROVE
+
+    checker = CollisionChecker(robot(), Scene())  # free space: RRT* has a path at once
+    settings = PlanSettings(planner="rrtstar", sampler="uniform", time_limit=1.0)
+    res = plan(PlanningProblem(BLOCKED_START, BLOCKED_GOAL, checker), settings, np.random.default_rng(0))
+    assert res.status is PlanStatus.SUCCESS, res.message
+    assert RRTSTAR_IMPROVE * 0.85 * 0.9 < res.timings["solve"] < 0.8, res.timings
