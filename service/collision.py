@@ -876,8 +876,10 @@ class CollisionChecker:
 
         qs (N, 7) rad, margin (N, NB) metres >= 0 (NB = len(ARM_BODIES)). Conservative like ``check``: False
         means "closer than the margin" or only "not proven" (the compiled tests grow each occupied cube by
-        the margin on every side, which holds its margin-neighbourhood with room to spare); what the compiled
-        pass leaves open is FCL's exact distance on the meshes. Zero margins give ``check``'s verdict.
+        the margin on every side, which holds its margin-neighbourhood with room to spare; two bodies' triangles
+        count as within the margin unless a separating axis proves them farther apart). What the compiled
+        tests leave open (scene tests against primitives, a finger against the other finger) is FCL's exact
+        distance on the meshes. Zero margins give ``check``'s verdict.
         """
         qs = np.ascontiguousarray(np.asarray(qs, dtype=np.float64))
         margin = np.ascontiguousarray(np.asarray(margin, dtype=np.float64))
