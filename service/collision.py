@@ -442,7 +442,8 @@ def _pair_routing(robot: Robot, world_keys: dict, fixed_pairs: list, self_pairs:
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict | None]:
     """Which flagged body pairs the compiled triangle test (``_pairs.resolve_pairs``) decides: fixed_exact (F,)
     and self_exact (P,) bool, the triangle grid of each world grid (fixed_grid) and arm link (link_grid), -1
-    for none, and those grids (``triangle_grids``; None when no pair is routed). Read-only arrays."""
+    for none, and those grids (``triangle_grids``; None when no pair is routed). Read-only arrays. "all" builds
+    the grids of every world mesh variant and arm link, whatever the state: one build serves every state."""
     g = robot_geometry(robot)
 
     def routed(a: str, b: str) -> bool:
@@ -451,8 +452,11 @@ def _pair_routing(robot: Robot, world_keys: dict, fixed_pairs: list, self_pairs:
     fixed_exact = np.array([routed(ARM_BODIES[i], nm) for i, nm in fixed_pairs], np.bool_)
     # a finger's mesh has no grid of its own: such a pair is queried from the finger (b > a always)
     self_exact = np.array([a < 7 and routed(ARM_BODIES[a], ARM_BODIES[b]) for a, b in self_pairs], np.bool_)
-    keys = sorted({world_keys[nm] for (i, nm), ok in zip(fixed_pairs, fixed_exact) if ok})
-    keys += [ARM_BODIES[a] for a in sorted({a for (a, _), ok in zip(self_pairs, self_exact) if ok})]
+    if compiled_pairs == "all":
+        keys = list(g.grid_keys) + list(ARM_BODIES[:7])
+    else:
+        keys = sorted({world_keys[nm] for (i, nm), ok in zip(fixed_pairs, fixed_exact) if ok})
+        keys += [ARM_BODIES[a] for a in sorted({a for (a, _), ok in zip(self_pairs, self_exact) if ok})]
     fixed_grid = np.array([keys.index(k) if k in keys else -1 for k in g.grid_keys], np.int64)
     link_grid = np.array([keys.index(b) if b in keys else -1 for b in ARM_BODIES[:7]], np.int64)
     pair_grids = triangle_grids(robot, tuple(keys)) if keys else None
@@ -467,17 +471,7 @@ def _margin_routing(robot: Robot, fixed: tuple) -> tuple[np.ndarray, np.ndarray,
     distance costs ~1 ms a call on these meshes (its collision query ~0.1 ms), the compiled test with a
     margin tens of microseconds. The grids hold every world mesh variant and arm link, so one build (~1.5 s,
     by the first checker of a process) serves every fixed-joint state."""
-    g = robot_geometry(robot)
-    _, fixed_pairs, self_pairs = _body_pairs(robot, _fixed_state(robot, fixed))
-    keys = tuple(g.grid_keys) + tuple(ARM_BODIES[:7])
-    fixed_exact = np.ones(len(fixed_pairs), np.bool_)
-    # a finger's mesh has no grid of its own: such a pair is queried from the finger (b > a always)
-    self_exact = np.array([a < 7 for a, _ in self_pairs], np.bool_)
-    fixed_grid = np.arange(len(g.grid_keys), dtype=np.int64)
-    link_grid = len(g.grid_keys) + np.arange(7, dtype=np.int64)
-    for arr in (fixed_exact, self_exact, fixed_grid, link_grid):
-        arr.setflags(write=False)
-    return fixed_exact, self_exact, fixed_grid, link_grid, triangle_grids(robot, keys)
+    return _pair_routing(robot, *_body_pairs(robot, _fixed_state(robot, fixed)), "all")
 
 
 @functools.lru_cache(maxsize=16)
@@ -632,7 +626,8 @@ class CollisionChecker:
         # What depends on the robot only (its bodies' spheres, triangles, grids and pairs at this state's left
         # arm, head and grippers: not on the right arm) is built once per such state and shared read-only.
         pairs = compiled_pairs if isinstance(compiled_pairs, str) else frozenset(compiled_pairs)
-        part = _robot_part(robot, _fixed_joints(self.state), pairs, bool(voxel_side))
+        self._fixed = _fixed_joints(self.state)
+        part = _robot_part(robot, self._fixed, pairs, bool(voxel_side))
         self._arm_keys, self._finger_offsets, self._world_keys = part.arm_keys, part.finger_offsets, part.world_keys
         self._fixed_pairs, self._self_pairs, self._checks = part.fixed_pairs, part.self_pairs, part.checks
         self._packed, self._fixed_exact, self._self_exact = part.packed, part.fixed_exact, part.self_exact
@@ -696,7 +691,7 @@ class CollisionChecker:
         self._margin_resolve_args = None  # packed on the first margin test (``_margin_args``)
         if self.fast:
             # the margin tests' grids of every body (~1.5 s, once per process): here, not inside a plan's budget
-            _margin_routing(self.robot, _fixed_joints(self.state))
+            _margin_routing(self.robot, self._fixed)
         m = 64
         self._scratch = (np.empty((m, len(self._checks)), np.bool_), np.zeros(m, np.bool_),
                          np.empty((m, self.robot.dof, 4, 4)))
@@ -713,7 +708,7 @@ class CollisionChecker:
     def _margin_args(self) -> tuple:
         """resolve_pairs' arguments for margin tests: every pair routed to the compiled test (``_margin_routing``)."""
         if self._margin_resolve_args is None:
-            fe, se, fg, lg, tg = _margin_routing(self.robot, _fixed_joints(self.state))
+            fe, se, fg, lg, tg = _margin_routing(self.robot, self._fixed)
             scratch = (np.zeros(len(tg["tris"]), np.int64), np.zeros(1, np.int64))
             self._margin_resolve_args = self._resolve_pack(fe, se, fg, lg, tg, scratch)
         return self._margin_resolve_args

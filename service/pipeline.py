@@ -28,7 +28,7 @@ from .collision import CollisionChecker
 from .inference import Generator, ModelCard, check_card
 from .perception import BadFrame, PerceptionSettings, carve_state, depth_to_metres, perceive
 from .planner import PlannerKind, PlanResult, PlanSettings, PlanningProblem, PlanStatus, SamplerKind, plan
-from .robot import ALL_JOINTS, ARM_BODIES, ARM_JOINTS, InvalidRobotState, Robot, RobotState, load_robot
+from .robot import ALL_JOINTS, ARM_JOINTS, InvalidRobotState, Robot, RobotState, load_robot
 from .sampler import SamplerSettings
 from .scene import Scene
 
@@ -158,9 +158,6 @@ class Pipeline:
         # flagged states, so without them its first compile (seconds) would fall into a request
         checker.check(self.robot.sample_uniform(np.random.default_rng(0), 256))
         checker.motion_valid(q, q + 0.05, 0.01)
-        # the certificate's margin tests (every flagged pair in the compiled test, with a margin) run once here
-        qs = self.robot.sample_uniform(np.random.default_rng(1), 256)
-        checker.clear(qs, np.full((len(qs), len(ARM_BODIES)), 0.005))
         reproject.warm_up()  # the encoding's re-projection kernels
 
     def model_card(self) -> wire.ModelCard:
