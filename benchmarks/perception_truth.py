@@ -12,13 +12,21 @@ robot, every perception variant named on the command line is judged against ``be
 * moves free: the share of 0.1 rad joint-space moves from the start (random directions, checked at
   0.01 rad) that are free in the occupancy, next to the share free in truth: whether perception walls
   the arm in;
-* perception time (median over problems, this machine).
+* perception time (median over problems, this machine);
+* with ``--plan SECONDS``, the ceiling the occupancy puts on any planner: a true path (OMPL RRT* on the
+  world's true primitives with the service's checker, then RRT-Connect if RRT* finds none; kept only when
+  the truth finds it free at 0.005 rad) and the share of its states (0.01 rad apart) the occupancy
+  blocks, split by what blocks them (seen surfaces; space hidden behind what is seen; space assumed:
+  behind the robot, out of view), and whether uniform RRT-Connect solves the problem in the occupancy
+  within SECONDS (5 s: far past any budget the service is asked for). A problem neither the true path
+  nor a 5 s search gets through is beyond every planner at 0.1-1 s.
 
 Variants are ``name=key:value,key:value`` over ``PerceptionSettings`` fields (``trim`` takes
 ``trim.enabled`` etc.), or the presets ``default``, ``no-trim``, ``fixed`` (shadows behind the static bodies
 only), ``slab0`` (an obstacle continued behind the arm at the arm's back pixel by pixel).
 
     python -m benchmarks.perception_truth [--quick] [--problems N] [--first I] [--variants default,no-trim]
+                                          [--plan SECONDS]
 """
 
 from __future__ import annotations
@@ -34,6 +42,7 @@ PRESETS = {
 }
 MOVE = 0.1  # rad (2-norm) of the moves from the start
 RESOLUTION = 0.01  # rad, motion checks
+KINDS = ("seen", "hidden", "assumed")  # what a perceived voxel is (PerceptionResult.hidden / .assumed)
 
 
 def parse_variant(text: str) -> tuple[str, dict]:
@@ -89,6 +98,58 @@ def _samples(problem, robot, rng):
     return np.clip(qs, lim[:, 0], lim[:, 1]), ends
 
 
+def _true_path(prob, robot, judge, budget: float, seed: int, i: int):
+    """(K, 7) states 0.01 rad apart along a path free in truth, or None: the service's planner on the world's
+    true primitives (RRT* then RRT-Connect, ``budget`` s each), confirmed by the truth at 0.005 rad."""
+    import numpy as np
+
+    from service.collision import CollisionChecker
+    from trainer.dataset import ground_truth
+
+    state = robot.parse_state(list(prob.start), list(prob.start.values()))
+    checker = CollisionChecker(robot, prob.world.to_scene(), state=state)
+    res, _ = ground_truth(checker, prob.start_arm, prob.goal_arm, budget, np.random.default_rng([seed, i, 7]))
+    if not res.ok or judge.path_collisions(res.path, prob.other, 0.005) is not None:
+        return None
+    path = np.asarray(res.path, float)
+    dense = [path[:1]]
+    for a, b in zip(path[:-1], path[1:]):
+        n = max(1, int(np.ceil(np.max(np.abs(b - a)) / RESOLUTION)))
+        dense.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
+    return np.concatenate(dense)
+
+
+def _ceiling(seen, robot, state, prob, dense, budget: float, rng) -> dict:
+    """How the occupancy ``seen`` blocks the true path ``dense`` (None: there is none), by kind of voxel, and
+    whether uniform RRT-Connect solves the problem in it within ``budget`` s."""
+    import numpy as np
+
+    from service.collision import CollisionChecker
+    from service.planner import PlannerKind, PlanningProblem, PlanSettings, SamplerKind, plan
+    from service.scene import Scene, VoxelOccupancy
+
+    checker = CollisionChecker(robot, seen.scene(), state=state)
+    out = {}
+    if dense is not None:
+        out["path_blocked"] = float(1.0 - checker.check(dense).mean())
+        occ = seen.occupancy
+        kinds = {"seen": ~seen.hidden, "hidden": seen.hidden & ~seen.assumed, "assumed": seen.assumed}
+        for kind, mask in kinds.items():
+            part = VoxelOccupancy(occ.centers[mask], occ.voxel_size,
+                                  cells=None if occ.cells is None else occ.cells[mask]) if mask.any() else None
+            sub = CollisionChecker(robot, Scene(() if part is None else (part,), floor_z=seen.floor_z), state=state)
+            out[f"blocked_{kind}"] = float(1.0 - sub.check(dense).mean())
+    ends_free = checker.is_valid(prob.start_arm) and checker.is_valid(prob.goal_arm)
+    solved = False
+    if ends_free:
+        res = plan(PlanningProblem(prob.start_arm, prob.goal_arm, checker),
+                   PlanSettings(planner=PlannerKind.RRTCONNECT, sampler=SamplerKind.UNIFORM, time_limit=budget,
+                                simplify=False, time_parameterize=False), rng)
+        solved = bool(res.ok)
+    out["solved"] = solved
+    return out
+
+
 def _body(argv: list[str]) -> int:
     p = parser("perception_truth", __doc__.split("\n\n")[0])
     p.add_argument("--problems", type=positive_int, default=None, help="hard problems (default 60, quick 6)")
@@ -96,7 +157,12 @@ def _body(argv: list[str]) -> int:
     p.add_argument("--variants", default="default,no-trim",
                    help=f"presets ({', '.join(PRESETS)}) separated by ',', or variants with fields "
                         "(name=key:value,key:value) separated by ';'")
+    p.add_argument("--plan", type=float, default=None, metavar="SECONDS",
+                   help="also the ceiling: the true path through each variant's occupancy, and uniform RRT-Connect "
+                        "in it for SECONDS (e.g. 5; slow: a true path and a plan per problem and variant)")
     args = p.parse_args(argv)
+    if args.plan is not None and not 0.05 <= args.plan <= 60:
+        raise UsageError("--plan must be within [0.05, 60] s")
     n = args.problems or (6 if args.quick else 60)
     if args.first < 0:
         raise UsageError("--first must be >= 0")
@@ -137,6 +203,9 @@ def _body(argv: list[str]) -> int:
                                for e in ends])
         row = {"problem": i, "kind": prob.kind, "camera": prob.camera_kind, "true_colliding": int(hit.sum()),
                "true_moves_free": float(true_moves.mean()), "variants": {}}
+        dense = _true_path(prob, robot, judge, 2.0, args.seed, i) if args.plan is not None else None
+        if args.plan is not None:
+            row["true_path"] = dense is not None
         for name, s in settings.items():
             t = time.perf_counter()
             seen = carve_state(perceive(depth, prob.camera, robot, state, s), robot, state.with_arm(prob.goal_arm))
@@ -153,6 +222,9 @@ def _body(argv: list[str]) -> int:
                 "seconds": dt,
                 "voxels_trimmed": int(seen.stats.get("voxels_trimmed", 0)),
             }
+            if args.plan is not None:
+                row["variants"][name].update(_ceiling(seen, robot, state, prob, dense, args.plan,
+                                                      np.random.default_rng([args.seed, i, 11])))
         rows.append(row)
     if not rows:
         raise UsageError("no usable problem in that range")
@@ -169,6 +241,16 @@ def _body(argv: list[str]) -> int:
             "moves_free_mean": float(np.mean([x["moves_free"] for x in v])),
             "seconds": stats([x["seconds"] for x in v]),
         }
+        if args.plan is not None:
+            with_path = [x for r, x in zip(rows, v) if r["true_path"]]
+            blocked = [x for x in with_path if x["path_blocked"] > 0]
+            summary[name]["ceiling"] = {
+                "true_paths": len(with_path),
+                "true_path_free": len(with_path) - len(blocked),
+                "blocked_by": {k: sum(x[f"blocked_{k}"] > 0 for x in blocked) for k in KINDS},
+                "solved": int(sum(x["solved"] for x in v)),
+                "blocked_and_unsolved": int(sum(x["path_blocked"] > 0 and not x["solved"] for x in with_path)),
+            }
     true_free = float(np.mean([r["true_moves_free"] for r in rows]))
     results = {"problems": len(rows), "true_moves_free_mean": true_free, "summary": summary, "rows": rows}
     md = [
@@ -184,6 +266,17 @@ def _body(argv: list[str]) -> int:
                    f"{d['goal_refused']}/{d['problems']}", f"{d['moves_free_mean']:.0%}",
                    f"{d['seconds']['p50'] * 1e3:.0f}") for k, d in summary.items()]),
     ]
+    if args.plan is not None:
+        md += ["", f"The ceiling: true paths through each occupancy (states {RESOLUTION} rad apart; a path is "
+                   f"blocked if one state is), and uniform RRT-Connect in it within {args.plan:g} s. Blocked by: "
+                   "problems whose true path the seen surfaces / the space hidden behind them / the assumed space "
+                   "(behind the robot, out of view) alone block.", "",
+               md_table(("variant", "true paths", "free in the occupancy", "blocked by seen / hidden / assumed",
+                         f"solved in {args.plan:g} s", "blocked and unsolved"),
+                        [(k, c["true_paths"], c["true_path_free"],
+                          " / ".join(str(c["blocked_by"][x]) for x in KINDS),
+                          f"{c['solved']}/{d['problems']}", c["blocked_and_unsolved"])
+                         for k, d in summary.items() for c in [d["ceiling"]]])]
     return finish("perception_truth", args, info, results, "\n".join(md))
 
 
