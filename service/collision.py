@@ -41,13 +41,15 @@ SQRT3_2 = np.sqrt(3.0) / 2.0
 CERTIFY_MIN_MARGIN = 1e-5
 CERTIFY_MAX_MARGIN = 0.002  # the largest margin of a first pass (benchmarks: RESULTS.md, "Ninth round")
 
-# Near-contact pairs the compiled triangle test (_pairs) decides faster than FCL on the meshes: those where
-# two measurements on flagged uniform states (benchmarks/collision.py's pair table, RESULTS.md "Collision
-# speed") agreed it was faster: small arm links against the left arm's lower links and gripper, and the
-# lower shoulder. Elsewhere (the torso, head, the big shoulder meshes, the dense finger meshes as the
-# query side) FCL was as fast or up to 10x faster. right_wrist / pedestal was faster too (20 vs 45-57 us)
-# but is rare in planning and the pedestal's grid costs ~1.5 s per process to build. Both routes give
-# the same verdict.
+# Near-contact pairs the compiled triangle test (_pairs) decides faster than FCL on the meshes, pair by pair:
+# those where two measurements on flagged uniform states (benchmarks/collision.py's pair table, RESULTS.md
+# "Collision speed") agreed it was faster: small arm links against the left arm's lower links and gripper,
+# and the lower shoulder. Elsewhere (the torso, head, the big shoulder meshes, the dense finger meshes as the
+# query side) FCL was as fast or up to 10x faster on uniform states. Checkers no longer default to this set
+# but to "all" (every pair compiled): on the states planners query in perceived scenes that measured faster
+# overall (median in-service rate +5%, 59 held-out problems) and keeps FCL off the hot path entirely (one
+# timed-out plan made 4,199 FCL calls under this set); the certificate's margin tests need every pair's grids
+# anyway, so "all" costs no extra build. Both routes give the same verdict (tests/test_collision.py).
 COMPILED_PAIRS = frozenset(frozenset(p) for p in (
     ("right_lower_forearm", "left_lower_forearm"), ("right_upper_forearm", "left_lower_elbow"), ("right_lower_forearm", "left_lower_elbow"),
     ("right_upper_forearm", "left_upper_elbow"), ("right_lower_forearm", "left_wrist"),
@@ -600,15 +602,15 @@ class CollisionChecker:
     thread-safe. fast=False turns the sphere pre-pass off (every state goes to
     FCL): the reference the fast path is tested against. The pre-pass's flagged self
     and other-body pairs go to the compiled triangle test (``_pairs``) for the pairs in
-    ``compiled_pairs`` (default COMPILED_PAIRS, measured faster there; "all" or "none"
-    for comparisons), to FCL otherwise. ``voxel_side`` (default): a child sphere that meets voxels is
+    ``compiled_pairs`` ("all", the default; or a set such as COMPILED_PAIRS, or "none", for comparisons), to
+    FCL otherwise. ``voxel_side`` (default): a child sphere that meets voxels is
     decided from the voxels' side (each occupied (sub-)cube against the body's own distance grid, only the
     cubes within their half-diagonal of the mesh against its triangles); False: every triangle of the child
     against the voxels (the earlier design, for comparisons). Both are exact.
     """
 
     def __init__(self, robot: Robot, scene: Scene | None = None, *, state: RobotState | None = None,
-                 fast: bool = True, scene_pitch: float = 0.02, compiled_pairs: frozenset | str = COMPILED_PAIRS,
+                 fast: bool = True, scene_pitch: float = 0.02, compiled_pairs: frozenset | str = "all",
                  voxel_side: bool = True):
         self.robot = robot
         self.geometry = g = robot_geometry(robot)
