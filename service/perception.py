@@ -685,11 +685,11 @@ def perceive(
             settings.image_band_base, settings.self_filter_sigmas, settings.depth_noise_coeff)
         stats["seconds_image_filter"] = time.perf_counter() - t
         stats["static_cache_hit"] = bool(img.static_cached)
-        stats["pixels_silhouette"] = int(own.sum())
+        stats["pixels_silhouette"] = int(np.count_nonzero(own))
         # the static bodies' nearest depth at each strided pixel (shadows behind them; where the arm is in front)
         zstatic = _static_depth(img, camera, stride, settings.image_filter_scale)
         is_self = is_robot[pix] & keep
-        n_self = int(is_self.sum())
+        n_self = int(np.count_nonzero(is_self))
         keep &= ~is_self
         kept_pix = pix[keep]
         pts, z = pts[keep], z[keep]
@@ -717,8 +717,8 @@ def perceive(
         seen_starts = _robot_shadow_starts(img, is_robot, own, zsurf, zstatic, obstacle_z, rays, eye, camera, settings)
         robot_seen = _segments_grid(seen_starts, eye, settings.shadow_depth, lo, vs, dims)
         robot_fixed = _fixed_shadow(img, zstatic, rays, eye, settings, lo, vs, dims)
-        stats["voxels_robot_shadow"] = int((robot_seen if robot_fixed is None else robot_fixed | robot_seen).sum())
-    n_surface = int(surface.sum())
+        stats["voxels_robot_shadow"] = int(np.count_nonzero(robot_seen if robot_fixed is None else robot_fixed | robot_seen))
+    n_surface = int(np.count_nonzero(surface))
     # Hidden space comes in two kinds (module doc, rule 7): behind something seen (an obstacle's shadow, an
     # obstacle continued behind the arm) and with nothing seen near it (behind the static bodies, out of view).
     if n_surface or (robot_seen is not None and robot_seen.any()):
@@ -732,7 +732,7 @@ def perceive(
     if settings.support and n_surface:
         # Rule 5b: hidden space under what is seen is occupied down to the floor (module doc).
         below = frustum.hidden_below(surface, depth_m, camera, stride, lo, vs) & ~surface
-        stats["voxels_below"] = int((below & ~behind_seen).sum())
+        stats["voxels_below"] = int(np.count_nonzero(below & ~behind_seen))
         behind_seen |= below
     unseen = robot_fixed.copy() if robot_fixed is not None else np.zeros_like(surface)
     if settings.out_of_view == "occupied":
@@ -743,10 +743,10 @@ def perceive(
             # Rule 6c: what the image's border cuts continues out of view (a person's arm leaving the image)
             cut = _cut_by_border(kept_row * stride, kept_col * stride, border_key, surface, camera, stride,
                                  settings.border_px)
-            stats["voxels_cut_by_border"] = int(cut.sum())
+            stats["voxels_cut_by_border"] = int(np.count_nonzero(cut))
             if cut.any():
                 held |= outside & frustum.within(cut, settings.border_reach, vs)
-        stats["voxels_out_of_view"] = int(held.sum())
+        stats["voxels_out_of_view"] = int(np.count_nonzero(held))
         unseen |= held
     unseen &= ~(surface | behind_seen)
     hidden = lo + (_lattice(behind_seen) + 0.5) * vs
@@ -765,7 +765,7 @@ def perceive(
             margin = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(zc) + SAMPLE_ERR
             released = _distance_to_bodies(bodies, both, float(margin.max())) <= margin
             inside, inside_assumed = released[:len(hidden)], released[len(hidden):]
-        n_carved = int(inside.sum() + inside_assumed.sum())
+        n_carved = int(np.count_nonzero(inside) + np.count_nonzero(inside_assumed))
         hidden, assumed = hidden[~inside], assumed[~inside_assumed]
     stats["voxels_carved"] = n_carved
     seen_idx = _lattice(surface)
@@ -777,9 +777,9 @@ def perceive(
         if stride == 1:
             arm_px = _arm_pixels(is_robot, z_all, zsurf, zstatic).reshape(camera.height, camera.width)
         cells = _trim(seen_idx, pts, key, dims, depth_m, camera, settings, arm_px)
-        stats["voxels_trimmed"] = int((cells != trim.FULL_CELL).sum())
+        stats["voxels_trimmed"] = int(np.count_nonzero(cells != trim.FULL_CELL))
         noise = cells == 0  # wholly in front of the surface: its noise (service.trim)
-        stats["voxels_surface_noise"] = int(noise.sum())
+        stats["voxels_surface_noise"] = int(np.count_nonzero(noise))
         if noise.any():
             seen, cells = seen[~noise], cells[~noise]
     centres = np.concatenate([seen, hidden, assumed])
@@ -1080,7 +1080,7 @@ def _radius_filter(bodies, pts, z, key, lo, dims, camera, settings) -> tuple[np.
         margin = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(z[cand]) + SAMPLE_ERR
         dmin = _distance_to_bodies(bodies, pts[cand], float(margin.max()))
         is_self[np.nonzero(cand)[0][dmin <= margin]] = True
-    return key[~is_self], int(is_self.sum())
+    return key[~is_self], int(np.count_nonzero(is_self))
 
 
 def _within_reach(seen: np.ndarray, cells: np.ndarray, reach: float, vs: float) -> np.ndarray:
