@@ -39,7 +39,14 @@ SQRT3_2 = np.sqrt(3.0) / 2.0
 # one that cannot be certified with margins down to 0.01 mm is refused: the body comes that close to
 # something (or touches it) there, closer than FCL's distances and the voxels can be trusted to resolve.
 CERTIFY_MIN_MARGIN = 1e-5
-CERTIFY_MAX_MARGIN = 0.002  # the largest margin of a first pass (benchmarks: RESULTS.md, "Ninth round")
+# The largest margin of a first pass; it sets the samples' spacing wherever that is finer than the caller's
+# resolution (everywhere at 0.01 rad). 4 mm: 39k samples on 27 recorded paths where 2 mm (with the old 0.003
+# rad spacing) took 63k, the certificate 1.40 -> 1.17-1.21 s in all; 6 mm 33k but each test dearer, 32 mm
+# 2.1 s (RESULTS.md, "Eleventh round").
+CERTIFY_MAX_MARGIN = 0.004
+# With primitives in the scene (their margin tests near a surface are FCL's distance, ~1 ms a call) the first pass
+# keeps to 2 mm: at 4 mm more samples fall to FCL (one planner test's certificate 3.3 -> 4.8 s).
+CERTIFY_MAX_MARGIN_FCL = 0.002
 
 # Near-contact pairs the compiled triangle test (_pairs) decides faster than FCL on the meshes, pair by pair:
 # those where two measurements on flagged uniform states (benchmarks/collision.py's pair table, RESULTS.md
@@ -949,20 +956,24 @@ class CollisionChecker:
         return ok
 
     def path_certified(self, path: np.ndarray, resolution: float, deadline: float | None = None,
-                       min_margin: float = CERTIFY_MIN_MARGIN, max_margin: float = CERTIFY_MAX_MARGIN) -> bool | None:
+                       min_margin: float = CERTIFY_MIN_MARGIN, max_margin: float | None = None) -> bool | None:
         """True when every configuration on the straight joint-space segments of a (M, 7) path is proven
         collision-free, between the samples too; False when that cannot be proven (a contact, or a
         clearance below ``min_margin`` metres); None when ``deadline`` (time.perf_counter) passes first.
 
         A discrete check at any step can step over a contact thinner than the step (a finger grazing the
-        pedestal for 0.001 rad of a 0.12 rad segment). Here the path is sampled at ``resolution`` rad
-        (max-norm) and each interval [qa, qb] is certified by its end states: a point of body b moves at most
+        pedestal for 0.001 rad of a 0.12 rad segment). Here the path is sampled at most ``resolution`` rad
+        apart (max-norm), and closer where a body sweeps more than 2 * ``max_margin`` between samples, and each
+        interval [qa, qb] is certified by its end states: a point of body b moves at most
         S_b = sum_j |qb_j - qa_j| R[b, j] along it (R: ``sweep_radii``), so every configuration inside lies
         within S_b / 2 of an end's pose, and both ends clearing everything by S_b / 2 (``clear``) proves the
         interval free. An interval whose ends do not clear their margin is halved (the margin halves with it)
-        until it is certified or its margins fall below ``min_margin``.
+        until it is certified or its margins fall below ``min_margin``. ``max_margin`` defaults to
+        CERTIFY_MAX_MARGIN, or CERTIFY_MAX_MARGIN_FCL when the scene holds primitives.
         """
         path = self._path_input(path, resolution)
+        if max_margin is None:
+            max_margin = CERTIFY_MAX_MARGIN_FCL if self._scene_grids else CERTIFY_MAX_MARGIN
         if len(path) == 1:
             return bool(self.check(path)[0])
         dq = np.abs(np.diff(path, axis=0))  # (M-1, 7)

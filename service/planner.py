@@ -20,7 +20,8 @@
 * Every planner uses the same validity checker and a motion validator that
   checks segments in batches at ``motion_resolution``. The returned path is
   certified free between its samples too (``CollisionChecker.path_certified``:
-  samples at ``validation_resolution``, each interval's ends clearing
+  samples at most ``validation_resolution`` apart and closer where a body
+  sweeps more than 8 mm between them, each interval's ends clearing
   everything by half of what any body can sweep along it, halved where they do
   not): a sampled check at any step can step over a graze thinner than the
   step. An approximate solution is a failure.
@@ -68,7 +69,12 @@ class SamplerKind(str, Enum):
 # interval's ends must clear everything by half the interval's sweep bound (a few mm),
 # so nothing is left between samples (the meshes are Baxter's own, unpadded, issue 9).
 DEFAULT_MOTION_RESOLUTION = 0.01
-DEFAULT_VALIDATION_RESOLUTION = 0.003
+# The certificate's largest sample spacing (rad, max-norm); its margins set a finer one along almost every
+# segment, so a finer value only adds samples (0.003 rad did: the certificate took 33% longer, the plan p50
+# 144 vs 115 ms on 27 held-out answers). Re-plans after a failed certificate go finer, down to
+# REPLAN_MIN_RESOLUTION.
+DEFAULT_VALIDATION_RESOLUTION = 0.01
+REPLAN_MIN_RESOLUTION = 0.003
 # Share of its solve budget after which RRT* stops improving a path it has (it is anytime; the path's
 # certificate and shortcut need the rest: at 0.1 s, planning to the end left too little, 15% vs RRT's 25%).
 RRTSTAR_IMPROVE = 0.6
@@ -370,7 +376,7 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
             return _finish(result, t0, checker, stats0)
         # The path clipped an obstacle (or came within 0.01 mm of one) between motion-checked states: plan
         # again, finer.
-        resolution = max(resolution / 2.0, settings.validation_resolution)
+        resolution = max(resolution / 2.0, min(settings.validation_resolution, REPLAN_MIN_RESOLUTION))
         message = "every path found failed the certified re-validation"
         status = PlanStatus.PLANNING_FAILED
     return _finish(PlanResult(status, message=message, sampler=sampler.stats, timings=timings), t0, checker, stats0)
