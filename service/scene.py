@@ -329,9 +329,44 @@ class Scene:
             objs.append(fcl.CollisionObject(slab, fcl.Transform(np.array([0.0, 0.0, self.floor_z - 0.5]))))
         return objs
 
-    def fcl_manager(self) -> tuple[fcl.DynamicAABBTreeCollisionManager, list[fcl.CollisionObject]]:
-        """A set-up broadphase manager; the object list is returned to keep it alive."""
-        objs = self.fcl_objects()
+    def grown_fcl_objects(self, margin: float) -> list[fcl.CollisionObject] | None:
+        """FCL objects that hold the ``margin``-neighbourhood of every obstacle and of the floor (what
+        ``fcl_objects`` gives, each grown by ``margin`` metres): a body that does not collide with them is
+        farther than ``margin`` from the scene. Boxes (voxel runs too) grow by the margin on every side,
+        spheres, capsules and cylinders are FCL's own shapes around their circumscribed meshes, grown; the
+        floor rises by the margin. None when the scene holds a mesh obstacle (a mesh cannot be grown so)."""
+        if any(isinstance(ob, MeshObstacle) for ob in self.obstacles):
+            return None
+        m = float(margin)
+        objs: list[fcl.CollisionObject] = []
+        for ob in self.obstacles:
+            if isinstance(ob, VoxelOccupancy):
+                for centre, size in zip(*ob.column_boxes()):
+                    objs.append(fcl.CollisionObject(fcl.Box(*(size + 2.0 * m)), fcl.Transform(centre)))
+            elif isinstance(ob, Box):
+                objs.append(fcl.CollisionObject(fcl.Box(*(np.asarray(ob.size) + 2.0 * m)), _fcl_transform(ob.pose)))
+            elif isinstance(ob, Sphere):  # the icosphere's vertices lie on radius * _ICO2_SCALE
+                objs.append(fcl.CollisionObject(fcl.Sphere(ob.radius * _ICO2_SCALE + m), _fcl_transform(ob.pose)))
+            elif isinstance(ob, Capsule):  # the mesh's vertices lie on radius * _CIRCUM around the segment
+                objs.append(fcl.CollisionObject(fcl.Capsule(ob.radius * _CIRCUM + m, ob.length),
+                                                _fcl_transform(ob.pose)))
+            elif isinstance(ob, Cylinder):
+                objs.append(fcl.CollisionObject(fcl.Cylinder(ob.radius * _CIRCUM + m, ob.length + 2.0 * m),
+                                                _fcl_transform(ob.pose)))
+            else:
+                return None
+        if self.floor_z is not None:
+            slab = fcl.Box(20.0, 20.0, 1.0)
+            objs.append(fcl.CollisionObject(slab, fcl.Transform(np.array([0.0, 0.0, self.floor_z + m - 0.5]))))
+        return objs
+
+    def fcl_manager(self, grow: float | None = None
+                    ) -> tuple[fcl.DynamicAABBTreeCollisionManager | None, list[fcl.CollisionObject]]:
+        """A set-up broadphase manager; the object list is returned to keep it alive. With ``grow``, over
+        ``grown_fcl_objects(grow)`` (manager None when the scene cannot be grown)."""
+        objs = self.fcl_objects() if grow is None else self.grown_fcl_objects(grow)
+        if objs is None:
+            return None, []
         manager = fcl.DynamicAABBTreeCollisionManager()
         if objs:
             manager.registerObjects(objs)

@@ -16,7 +16,7 @@ import pytest
 from service.collision import CollisionChecker, CollisionInputError, sweep_radii
 from service.planner import PlannerKind, PlanningProblem, PlanSettings, PlanStatus, SamplerKind, plan
 from service.robot import ARM_BODIES, ARM_JOINTS, RobotState
-from service.scene import Scene
+from service.scene import MeshObstacle, Scene
 
 from .engine_helpers import empty_checker, robot
 from .test_collision import _near_states, _primitive_scene, _thin_plate_problem, _trimmed_voxel_scene
@@ -191,7 +191,16 @@ def _small_trimmed_voxels(rng):
     return Scene((VoxelOccupancy(centres, v, cells=cells),)), lambda p: tree.query(p)[0] - v * np.sqrt(3) / 2
 
 
-@pytest.mark.parametrize("make", [_small_trimmed_voxels, _primitive_scene], ids=["trimmed-voxels", "primitives"])
+def _grown_primitives(rng):
+    """The primitive scene without its mesh obstacle: every scene test of clear() is then FCL's collision
+    query against the scene grown by the margin (CollisionChecker._collide_grown), not FCL's distance."""
+    scene, dist = _primitive_scene(rng)
+    obstacles = tuple(ob for ob in scene.obstacles if not isinstance(ob, MeshObstacle))
+    return Scene(obstacles), lambda p: np.min([ob.signed_distance(p) for ob in obstacles], axis=0)
+
+
+@pytest.mark.parametrize("make", [_small_trimmed_voxels, _primitive_scene, _grown_primitives],
+                         ids=["trimmed-voxels", "primitives", "grown-primitives"])
 def test_clear_never_claims_more_clearance_than_fcl_measures(make):
     """clear(q, m) True means every body is farther than its margin from everything (FCL distance on the
     meshes, per body and per arm pair): 300 states within 2 cm of obstacles or of the robot itself, margins
@@ -221,6 +230,21 @@ def test_clear_never_claims_more_clearance_than_fcl_measures(make):
     assert wide >= 40 and clear_wide >= 0.8 * wide, (wide, clear_wide)
     # zero margins: the plain verdict
     np.testing.assert_array_equal(fast.clear(qs, np.zeros((len(qs), NB))), fast.check(qs))
+
+
+def test_grown_scene_rungs_never_fall_below_the_margin_asked():
+    """A margin test against primitives grows the scene by a rung of a sqrt(2) ladder: never less than the
+    margin (+ the slack), at most sqrt(2) more (exact rungs, their neighbours by 1 ulp, and random margins)."""
+    from service.collision import GROWN_BASE, GROWN_SLACK, grown_rung
+
+    rng = np.random.default_rng(5)
+    exact = GROWN_BASE * 2.0 ** (np.arange(0, 24) / 2.0) - GROWN_SLACK
+    margins = np.concatenate([[0.0, 1e-9], exact, np.nextafter(exact, 0), np.nextafter(exact, 1),
+                              rng.uniform(0, 0.03, 500), 10 ** rng.uniform(-7, -1.5, 500)])
+    for m in margins:
+        rung, grow = grown_rung(m)
+        assert grow >= m + GROWN_SLACK and grow == GROWN_BASE * 2.0 ** (rung / 2.0), (m, rung, grow)
+        assert grow <= max(GROWN_BASE, (m + GROWN_SLACK) * np.sqrt(2.0) * (1 + 1e-12)), (m, grow)
 
 
 @pytest.mark.parametrize("left", ["zero", "untucked"])
