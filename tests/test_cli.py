@@ -331,7 +331,8 @@ def test_bench_collision_quick(tmp_path):
     assert (tmp_path / "collision-quick.md").is_file()
 
 
-@pytest.mark.parametrize("argv", [[], ["nope"], ["collision", "--scenes", "moon"], ["oracle", "--budgets", "x"]])
+@pytest.mark.parametrize("argv", [[], ["nope"], ["collision", "--scenes", "moon"], ["oracle", "--budgets", "x"],
+                                  ["perception_truth", "--plan", "0"]])
 def test_bench_bad_input_is_one_line(argv, capfd):
     """In-process for the names it refuses itself, from the benchmark's own child process for its options."""
     from service.cli_bench import main
