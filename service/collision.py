@@ -636,7 +636,7 @@ class CollisionChecker:
         # (every perceived scene) is decided by the compiled pass alone, and building a box per voxel column
         # took longer than most plans (~130 ms for a perceived frame).
         self._manager = self._scene_objs = None
-        # margin tests against primitives: the scene grown by a rung of GROWN_LADDER, built on first use
+        # margin tests against primitives: the scene grown by a rung of grown_rung's ladder, built on first use
         self._grown: dict[int, tuple] = {}
         self._growable = not any(isinstance(ob, MeshObstacle) for ob in self.scene.obstacles)
         self._has_scene = self.scene.floor_z is not None or any(
