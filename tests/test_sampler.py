@@ -364,3 +364,56 @@ def test_batched_uniform_gives_up_after_uniform_tries_draws():
     assert calls == [8, 8, 4]  # 20 draws, then the last one is returned for the planner to reject
     with pytest.raises(SamplerError):
         SamplerSettings(uniform_batch=0)
+
+
+@pytest.mark.parametrize("m, batch", [(8, 8), (8, 3), (5, 8), (32, 8)])
+def test_batched_gaussian_draws_keep_the_schedule_of_one_draw_at_a_time(m, batch):
+    """With ``check_many`` Algorithm 1's draws of a level are checked ``learned_batch`` at a time, never past
+    the level's end: the per-level draw and valid counts, the level reached, the fallback and the exemplar
+    order are what drawing one at a time gives, and every learned state handed out was checked valid."""
+    ex = _exemplars(4)
+    blocked = lambda q: q[1] > ex[:, 1].mean()  # noqa: E731 - some exemplars' neighbourhoods blocked
+    calls: list[int] = []
+
+    def check_many(qs):
+        calls.append(len(qs))
+        return np.array([not blocked(q) for q in qs])
+
+    def run(with_batch):
+        settings = SamplerSettings(sigmas=(0.0, 0.1, 0.3), samples_per_level=m, goal_bias=0.0, learned_batch=batch,
+                                   uniform_batch=min(batch, m))  # so that no call of either kind exceeds it
+        s = ExemplarSampler(ex, LIMITS, CountingValidity(blocked), settings, np.random.default_rng(3),
+                            check_many=check_many if with_batch else None)
+        out = [s.sample() for _ in range(60)]
+        return s, out
+
+    one, out_one = run(False)
+    many, out_many = run(True)
+    assert calls and max(calls) <= min(batch, m)
+    for s in (one, many):
+        assert sum(s.stats.draws_per_level) == 3 * m or not s.stats.exhausted
+    assert many.stats.draws_per_level == one.stats.draws_per_level
+    assert many.stats.valid_per_level[0] == one.stats.valid_per_level[0]  # sigma 0: the same exemplar copies
+    assert many.stats.exhausted == one.stats.exhausted and many.stats.fell_back == one.stats.fell_back
+    learned = [q for q, kind in out_many if kind is SampleKind.LEARNED]
+    assert learned and all(not blocked(q) for q in learned)
+    zero = [q for q, kind in out_many[: many.stats.valid_per_level[0]]]
+    assert all(np.any(np.all(np.isclose(ex, q), axis=1)) for q in zero)
+
+
+def test_every_level_blocked_falls_back_after_its_draws_with_a_batch_checker():
+    """The paper's fallback with batched draws: level 0's m draws all invalid -> uniform for good, after
+    exactly m draws (checked in ceil(m / learned_batch) calls)."""
+    calls: list[int] = []
+
+    def check_many(qs):
+        calls.append(len(qs))
+        return np.zeros(len(qs), bool)
+
+    s = ExemplarSampler(_exemplars(3), LIMITS, CountingValidity(), SamplerSettings(samples_per_level=10, goal_bias=0.0,
+                        learned_batch=4, uniform_batch=8), np.random.default_rng(0), check_many=check_many)
+    q, kind = s.sample()
+    assert kind is SampleKind.UNIFORM and s.stats.fell_back
+    assert s.stats.draws_per_level[0] == 10 and calls[:3] == [4, 4, 2]
+    with pytest.raises(SamplerError):
+        SamplerSettings(learned_batch=0)
