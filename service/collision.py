@@ -31,7 +31,7 @@ import trimesh
 from ._pairs import chunk_runs, pack_triangle_grids, resolve_pairs
 from ._prepass import occupancy_table, pack_grids, pack_pair_tables, pack_tables, prepass
 from .robot import ARM_BODIES, ENVELOPE, WORLD_BODIES, Robot, RobotState
-from .scene import MeshObstacle, Scene, VoxelOccupancy, bvh_model
+from .scene import Box, Scene, VoxelOccupancy, bvh_model
 
 SQRT3_2 = np.sqrt(3.0) / 2.0
 
@@ -45,11 +45,11 @@ CERTIFY_MIN_MARGIN = 1e-5
 # 2.1 s (RESULTS.md, "Eleventh round").
 CERTIFY_MAX_MARGIN = 0.004
 # With primitives in the scene (their margin tests near a surface go to FCL: a collision query against the scene
-# grown by the margin, or FCL's distance where a mesh obstacle cannot be grown) the first pass keeps to 2 mm: with
+# grown by the margin where it holds only boxes, FCL's distance otherwise) the first pass keeps to 2 mm: with
 # FCL's distance 4 mm sent more samples to it (one planner test's certificate 3.3 -> 4.8 s); with the grown scene
 # 2 and 4 mm cost the same (0.28 vs 0.31 s).
 CERTIFY_MAX_MARGIN_FCL = 0.002
-# Margin tests against a scene of primitives ask FCL whether a body collides with the scene grown by the margin,
+# Margin tests against a scene of boxes ask FCL whether a body collides with the scene grown by the margin,
 # rounded up to a rung of this ladder (factor sqrt(2) from 10 um: at most 41% more margin than asked, which is
 # conservative), plus a slack for the shape queries' round-off.
 GROWN_BASE = 1e-5
@@ -638,7 +638,7 @@ class CollisionChecker:
         self._manager = self._scene_objs = None
         # margin tests against primitives: the scene grown by a rung of grown_rung's ladder, built on first use
         self._grown: dict[int, tuple] = {}
-        self._growable = not any(isinstance(ob, MeshObstacle) for ob in self.scene.obstacles)
+        self._growable = all(isinstance(ob, (Box, VoxelOccupancy)) for ob in self.scene.obstacles)
         self._has_scene = self.scene.floor_z is not None or any(
             not (isinstance(ob, VoxelOccupancy) and len(ob) == 0) for ob in self.scene.obstacles)
         self._request = fcl.CollisionRequest()

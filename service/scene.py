@@ -332,10 +332,12 @@ class Scene:
     def grown_fcl_objects(self, margin: float) -> list[fcl.CollisionObject] | None:
         """FCL objects that hold the ``margin``-neighbourhood of every obstacle and of the floor (what
         ``fcl_objects`` gives, each grown by ``margin`` metres): a body that does not collide with them is
-        farther than ``margin`` from the scene. Boxes (voxel runs too) grow by the margin on every side,
-        spheres, capsules and cylinders are FCL's own shapes around their circumscribed meshes, grown; the
-        floor rises by the margin. None when the scene holds a mesh obstacle (a mesh cannot be grown so)."""
-        if any(isinstance(ob, MeshObstacle) for ob in self.obstacles):
+        farther than ``margin`` from the scene. Boxes (voxel runs too) grow by the margin on every side, the
+        floor rises by it. None when the scene holds anything else: a sphere's, capsule's or cylinder's
+        circumscribed mesh grown the same way overshoots by its tessellation (3.5 mm on a 20 cm capsule, far
+        above the margins asked), and FCL's own shapes against the arm's meshes cost ~1 ms a query, as much
+        as its distance (measured on examples/problem_scene.json)."""
+        if not all(isinstance(ob, (Box, VoxelOccupancy)) for ob in self.obstacles):
             return None
         m = float(margin)
         objs: list[fcl.CollisionObject] = []
@@ -343,18 +345,8 @@ class Scene:
             if isinstance(ob, VoxelOccupancy):
                 for centre, size in zip(*ob.column_boxes()):
                     objs.append(fcl.CollisionObject(fcl.Box(*(size + 2.0 * m)), fcl.Transform(centre)))
-            elif isinstance(ob, Box):
-                objs.append(fcl.CollisionObject(fcl.Box(*(np.asarray(ob.size) + 2.0 * m)), _fcl_transform(ob.pose)))
-            elif isinstance(ob, Sphere):  # the icosphere's vertices lie on radius * _ICO2_SCALE
-                objs.append(fcl.CollisionObject(fcl.Sphere(ob.radius * _ICO2_SCALE + m), _fcl_transform(ob.pose)))
-            elif isinstance(ob, Capsule):  # the mesh's vertices lie on radius * _CIRCUM around the segment
-                objs.append(fcl.CollisionObject(fcl.Capsule(ob.radius * _CIRCUM + m, ob.length),
-                                                _fcl_transform(ob.pose)))
-            elif isinstance(ob, Cylinder):
-                objs.append(fcl.CollisionObject(fcl.Cylinder(ob.radius * _CIRCUM + m, ob.length + 2.0 * m),
-                                                _fcl_transform(ob.pose)))
             else:
-                return None
+                objs.append(fcl.CollisionObject(fcl.Box(*(np.asarray(ob.size) + 2.0 * m)), _fcl_transform(ob.pose)))
         if self.floor_z is not None:
             slab = fcl.Box(20.0, 20.0, 1.0)
             objs.append(fcl.CollisionObject(slab, fcl.Transform(np.array([0.0, 0.0, self.floor_z + m - 0.5]))))

@@ -16,7 +16,7 @@ import pytest
 from service.collision import CollisionChecker, CollisionInputError, sweep_radii
 from service.planner import PlannerKind, PlanningProblem, PlanSettings, PlanStatus, SamplerKind, plan
 from service.robot import ARM_BODIES, ARM_JOINTS, RobotState
-from service.scene import MeshObstacle, Scene
+from service.scene import Scene
 
 from .engine_helpers import empty_checker, robot
 from .test_collision import _near_states, _primitive_scene, _thin_plate_problem, _trimmed_voxel_scene
@@ -191,16 +191,25 @@ def _small_trimmed_voxels(rng):
     return Scene((VoxelOccupancy(centres, v, cells=cells),)), lambda p: tree.query(p)[0] - v * np.sqrt(3) / 2
 
 
-def _grown_primitives(rng):
-    """The primitive scene without its mesh obstacle: every scene test of clear() is then FCL's collision
-    query against the scene grown by the margin (CollisionChecker._collide_grown), not FCL's distance."""
-    scene, dist = _primitive_scene(rng)
-    obstacles = tuple(ob for ob in scene.obstacles if not isinstance(ob, MeshObstacle))
-    return Scene(obstacles), lambda p: np.min([ob.signed_distance(p) for ob in obstacles], axis=0)
+def _grown_boxes(rng):
+    """Boxes (rotated, where the arm of random free states is): every scene test of clear() is then FCL's
+    collision query against the scene grown by the margin (CollisionChecker._collide_grown), not FCL's distance."""
+    import trimesh
+
+    from service.scene import Box
+
+    from .engine_helpers import free_states, link_points
+
+    boxes = []
+    for q, link in zip(free_states(rng, 3), (6, 5, 4)):
+        pose = trimesh.transformations.random_rotation_matrix(rng.random(3))
+        pose[:3, 3] = link_points(q, link).mean(0)
+        boxes.append(Box(tuple(rng.uniform(0.06, 0.2, 3)), pose))
+    return Scene(tuple(boxes)), lambda p: np.min([b.signed_distance(p) for b in boxes], axis=0)
 
 
-@pytest.mark.parametrize("make", [_small_trimmed_voxels, _primitive_scene, _grown_primitives],
-                         ids=["trimmed-voxels", "primitives", "grown-primitives"])
+@pytest.mark.parametrize("make", [_small_trimmed_voxels, _primitive_scene, _grown_boxes],
+                         ids=["trimmed-voxels", "primitives", "grown-boxes"])
 def test_clear_never_claims_more_clearance_than_fcl_measures(make):
     """clear(q, m) True means every body is farther than its margin from everything (FCL distance on the
     meshes, per body and per arm pair): 300 states within 2 cm of obstacles or of the robot itself, margins
@@ -215,6 +224,8 @@ def test_clear_never_claims_more_clearance_than_fcl_measures(make):
     qs = _near_states(rng, dist, n_near=240, n_random=60)
     margins = rng.uniform(0.0, 0.015, (len(qs), NB)) * (rng.random((len(qs), 1)) < 0.9)
     got = fast.clear(qs, margins)
+    if make is _grown_boxes:
+        assert fast._grown, "the boxes' margin tests did not use the grown scene"
     wide = clear_wide = 0
 
     def scene_lower(p):
