@@ -31,7 +31,7 @@ import trimesh
 from ._pairs import chunk_runs, pack_triangle_grids, resolve_pairs
 from ._prepass import occupancy_table, pack_grids, pack_pair_tables, pack_tables, prepass
 from .robot import ARM_BODIES, ENVELOPE, WORLD_BODIES, Robot, RobotState
-from .scene import Box, Scene, VoxelOccupancy, bvh_model
+from .scene import Scene, VoxelOccupancy, bvh_model
 
 SQRT3_2 = np.sqrt(3.0) / 2.0
 
@@ -44,16 +44,9 @@ CERTIFY_MIN_MARGIN = 1e-5
 # rad spacing) took 63k, the certificate 1.40 -> 1.17-1.21 s in all; 6 mm 33k but each test dearer, 32 mm
 # 2.1 s (RESULTS.md, "Eleventh round").
 CERTIFY_MAX_MARGIN = 0.004
-# With primitives in the scene (their margin tests near a surface go to FCL: a collision query against the scene
-# grown by the margin where it holds only boxes, FCL's distance otherwise) the first pass keeps to 2 mm: with
-# FCL's distance 4 mm sent more samples to it (one planner test's certificate 3.3 -> 4.8 s); with the grown scene
-# 2 and 4 mm cost the same (0.28 vs 0.31 s).
+# With primitives in the scene (their margin tests near a surface are FCL's distance, ~1 ms a call) the first pass
+# keeps to 2 mm: at 4 mm more samples fall to FCL (one planner test's certificate 3.3 -> 4.8 s).
 CERTIFY_MAX_MARGIN_FCL = 0.002
-# Margin tests against a scene of boxes ask FCL whether a body collides with the scene grown by the margin,
-# rounded up to a rung of this ladder (factor sqrt(2) from 10 um: at most 41% more margin than asked, which is
-# conservative), plus a slack for the shape queries' round-off.
-GROWN_BASE = 1e-5
-GROWN_SLACK = 1e-6
 
 # Near-contact pairs the compiled triangle test (_pairs) decides faster than FCL on the meshes, pair by pair:
 # those where two measurements on flagged uniform states (benchmarks/collision.py's pair table, RESULTS.md
@@ -636,9 +629,6 @@ class CollisionChecker:
         # (every perceived scene) is decided by the compiled pass alone, and building a box per voxel column
         # took longer than most plans (~130 ms for a perceived frame).
         self._manager = self._scene_objs = None
-        # margin tests against primitives: the scene grown by a rung of grown_rung's ladder, built on first use
-        self._grown: dict[int, tuple] = {}
-        self._growable = all(isinstance(ob, (Box, VoxelOccupancy)) for ob in self.scene.obstacles)
         self._has_scene = self.scene.floor_z is not None or any(
             not (isinstance(ob, VoxelOccupancy) and len(ob) == 0) for ob in self.scene.obstacles)
         self._request = fcl.CollisionRequest()
@@ -770,20 +760,6 @@ class CollisionChecker:
         data = fcl.DistanceData()
         self._manager.distance(obj, data, fcl.defaultDistanceCallback)
         return float(data.result.min_distance)
-
-    def _collide_grown(self, obj: fcl.CollisionObject, margin: float) -> bool:
-        """True unless ``obj`` is proven farther than ``margin`` from the scene: it does not collide with the
-        scene grown by the first rung GROWN_BASE * sqrt(2)^k at or above margin + GROWN_SLACK (round-off)."""
-        if not self._has_scene:
-            return False
-        rung, grow = grown_rung(margin)
-        got = self._grown.get(rung)
-        if got is None:
-            got = self._grown[rung] = self.scene.fcl_manager(grow=grow)
-        self.stats.fcl_calls += 1
-        data = fcl.CollisionData(request=self._request)
-        got[0].collide(obj, data, fcl.defaultCollisionCallback)
-        return bool(data.result.is_collision)
 
     def _collide_scene(self, obj: fcl.CollisionObject) -> bool:
         if not self._has_scene:
@@ -941,14 +917,6 @@ class CollisionChecker:
                 for c in np.nonzero(need[k])[0]:
                     kind, i, other = checks[c]
                     limit = margin[k, i] + (margin[k, other] if kind == 2 else 0.0)
-                    if kind == 0 and self._growable:
-                        # the scene grown by (at least) the margin: FCL's collision query, ~10x cheaper than
-                        # its distance on these meshes (no distance to remember: the next state asks again)
-                        a, _ = self._bodies(checks[c], poses[k], placed)
-                        if self._collide_grown(a, limit):
-                            ok[k] = False
-                            break
-                        continue
                     seen = memo.get(c)
                     if seen is not None:
                         step = np.abs(q - seen[0])
@@ -1134,15 +1102,6 @@ class CollisionChecker:
             if not self._all_free(np.ascontiguousarray(qs[s : s + 64])):
                 return False
         return True
-
-
-def grown_rung(margin: float) -> tuple[int, float]:
-    """(k, GROWN_BASE * sqrt(2)^k): the first rung of the grown-scene ladder at or above margin + GROWN_SLACK."""
-    need = max(float(margin) + GROWN_SLACK, GROWN_BASE)
-    rung = int(np.ceil(2.0 * np.log2(need / GROWN_BASE)))
-    while GROWN_BASE * 2.0 ** (rung / 2.0) < need:  # float round-off at an exact rung
-        rung += 1
-    return rung, GROWN_BASE * 2.0 ** (rung / 2.0)
 
 
 def sweep_radii(robot: Robot, vertices: list[np.ndarray], finger_offsets: dict[str, np.ndarray]) -> np.ndarray:

@@ -15,11 +15,6 @@ Which exemplar j: ``round_robin`` walks the exemplars in path order (every
 exemplar gets the same share and the tree grows along the path), ``random``
 picks uniformly. The oracle benchmark compares both.
 
-With a batch checker (``check_many``, the planner's), SampleFree's tests are made several draws at a
-time (``uniform_batch``, ``learned_batch``: one compiled call for 8 states costs little more than one
-for a single state); a level's batch never runs past its last draw, so the schedule, the counts and the
-fallback are those of one draw at a time.
-
 True-goal samples are the planner's ordinary goal bias (OMPL's RRT default
 0.05), drawn before Algorithm 1 is consulted; they are counted separately.
 """
@@ -60,9 +55,6 @@ class SamplerSettings:
     # SampleFree(U) with a batch checker: draws checked per call (the valid ones are handed out in order); one
     # compiled call for 8 states costs little more than one for a single state.
     uniform_batch: int = 8
-    # Algorithm 1's Gaussian draws with a batch checker: draws of one level checked per call (never across a
-    # level's end, so the fallback and the schedule see the same counts as one draw at a time).
-    learned_batch: int = 8
 
     def __post_init__(self) -> None:
         s = np.asarray(self.sigmas, float)
@@ -70,8 +62,8 @@ class SamplerSettings:
             raise SamplerError("sigmas must start at 0 and strictly increase")
         if self.samples_per_level < 1:
             raise SamplerError("samples_per_level must be >= 1")
-        if self.uniform_tries < 1 or self.uniform_batch < 1 or self.learned_batch < 1:
-            raise SamplerError("uniform_tries, uniform_batch and learned_batch must be >= 1")
+        if self.uniform_tries < 1 or self.uniform_batch < 1:
+            raise SamplerError("uniform_tries and uniform_batch must be >= 1")
         if not (0.0 <= self.goal_bias < 1.0):
             raise SamplerError("goal_bias must be in [0, 1)")
 
@@ -166,7 +158,6 @@ class ExemplarSampler:
         self.is_valid = is_valid
         self.check_many = check_many
         self._free: list[np.ndarray] = []  # checked valid uniform draws not yet handed out
-        self._pending: list[tuple[np.ndarray, bool]] = []  # checked Gaussian draws of the current level, in order
         self.settings = settings
         self.rng = rng
         self.goal = None if goal is None else np.asarray(goal, float)
@@ -218,22 +209,6 @@ class ExemplarSampler:
             tries -= k
         return qs[-1]
 
-    def _gaussian_draws(self, s: int) -> list[tuple[np.ndarray, bool]]:
-        """The next draws of level s, each (q (dof,), valid): one with ``is_valid``, or up to ``learned_batch``
-        (not past the level's last draw) in one ``check_many`` call."""
-        m = self.settings.samples_per_level
-        k = min(self.settings.learned_batch, m - self._draws % m) if self.check_many is not None else 1
-        sigma = self.settings.sigmas[s]
-        if self.settings.choice is ExemplarChoice.ROUND_ROBIN:
-            j = (self._next + np.arange(k)) % len(self.ex)
-            self._next += k
-        else:
-            j = self.rng.integers(len(self.ex), size=k)
-        qs = self.ex[j] + (self.rng.normal(0.0, sigma, size=(k, self.ex.shape[1])) if sigma > 0 else 0.0)
-        qs = np.clip(qs, self.limits[:, 0], self.limits[:, 1])
-        valid = self.check_many(qs) if self.check_many is not None else [self.is_valid(qs[0])]
-        return [(q, bool(v)) for q, v in zip(qs, valid)]
-
     def sample(self) -> tuple[np.ndarray, SampleKind]:
         """One state for the planner and what it is."""
         if self.goal is not None and self.rng.random() < self.settings.goal_bias:
@@ -241,12 +216,18 @@ class ExemplarSampler:
             return self.goal.copy(), SampleKind.GOAL
         while not self._uniform_only:
             s = self.level
-            if not self._pending:
-                self._pending = self._gaussian_draws(s)
-            q, ok = self._pending.pop(0)
+            sigma = self.settings.sigmas[s]
+            if self.settings.choice is ExemplarChoice.ROUND_ROBIN:
+                j = self._next % len(self.ex)
+                self._next += 1
+            else:
+                j = int(self.rng.integers(len(self.ex)))
+            q = self.ex[j] + (self.rng.normal(0.0, sigma, size=self.ex.shape[1]) if sigma > 0 else 0.0)
+            q = np.clip(q, self.limits[:, 0], self.limits[:, 1])
             self._draws += 1
             self.stats.draws_per_level[s] += 1
             self.stats.level_reached = s
+            ok = self.is_valid(q)
             if ok:
                 self.stats.valid_per_level[s] += 1
             self._switch_level_if_needed()

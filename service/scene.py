@@ -329,36 +329,9 @@ class Scene:
             objs.append(fcl.CollisionObject(slab, fcl.Transform(np.array([0.0, 0.0, self.floor_z - 0.5]))))
         return objs
 
-    def grown_fcl_objects(self, margin: float) -> list[fcl.CollisionObject] | None:
-        """FCL objects that hold the ``margin``-neighbourhood of every obstacle and of the floor (what
-        ``fcl_objects`` gives, each grown by ``margin`` metres): a body that does not collide with them is
-        farther than ``margin`` from the scene. Boxes (voxel runs too) grow by the margin on every side, the
-        floor rises by it. None when the scene holds anything else: a sphere's, capsule's or cylinder's
-        circumscribed mesh grown the same way overshoots by its tessellation (3.5 mm on a 20 cm capsule, far
-        above the margins asked), and FCL's own shapes against the arm's meshes cost ~1 ms a query, as much
-        as its distance (measured on examples/problem_scene.json)."""
-        if not all(isinstance(ob, (Box, VoxelOccupancy)) for ob in self.obstacles):
-            return None
-        m = float(margin)
-        objs: list[fcl.CollisionObject] = []
-        for ob in self.obstacles:
-            if isinstance(ob, VoxelOccupancy):
-                for centre, size in zip(*ob.column_boxes()):
-                    objs.append(fcl.CollisionObject(fcl.Box(*(size + 2.0 * m)), fcl.Transform(centre)))
-            else:
-                objs.append(fcl.CollisionObject(fcl.Box(*(np.asarray(ob.size) + 2.0 * m)), _fcl_transform(ob.pose)))
-        if self.floor_z is not None:
-            slab = fcl.Box(20.0, 20.0, 1.0)
-            objs.append(fcl.CollisionObject(slab, fcl.Transform(np.array([0.0, 0.0, self.floor_z + m - 0.5]))))
-        return objs
-
-    def fcl_manager(self, grow: float | None = None
-                    ) -> tuple[fcl.DynamicAABBTreeCollisionManager | None, list[fcl.CollisionObject]]:
-        """A set-up broadphase manager; the object list is returned to keep it alive. With ``grow``, over
-        ``grown_fcl_objects(grow)`` (manager None when the scene cannot be grown)."""
-        objs = self.fcl_objects() if grow is None else self.grown_fcl_objects(grow)
-        if objs is None:
-            return None, []
+    def fcl_manager(self) -> tuple[fcl.DynamicAABBTreeCollisionManager, list[fcl.CollisionObject]]:
+        """A set-up broadphase manager; the object list is returned to keep it alive."""
+        objs = self.fcl_objects()
         manager = fcl.DynamicAABBTreeCollisionManager()
         if objs:
             manager.registerObjects(objs)

@@ -191,25 +191,7 @@ def _small_trimmed_voxels(rng):
     return Scene((VoxelOccupancy(centres, v, cells=cells),)), lambda p: tree.query(p)[0] - v * np.sqrt(3) / 2
 
 
-def _grown_boxes(rng):
-    """Boxes (rotated, where the arm of random free states is): every scene test of clear() is then FCL's
-    collision query against the scene grown by the margin (CollisionChecker._collide_grown), not FCL's distance."""
-    import trimesh
-
-    from service.scene import Box
-
-    from .engine_helpers import free_states, link_points
-
-    boxes = []
-    for q, link in zip(free_states(rng, 3), (6, 5, 4)):
-        pose = trimesh.transformations.random_rotation_matrix(rng.random(3))
-        pose[:3, 3] = link_points(q, link).mean(0)
-        boxes.append(Box(tuple(rng.uniform(0.06, 0.2, 3)), pose))
-    return Scene(tuple(boxes)), lambda p: np.min([b.signed_distance(p) for b in boxes], axis=0)
-
-
-@pytest.mark.parametrize("make", [_small_trimmed_voxels, _primitive_scene, _grown_boxes],
-                         ids=["trimmed-voxels", "primitives", "grown-boxes"])
+@pytest.mark.parametrize("make", [_small_trimmed_voxels, _primitive_scene], ids=["trimmed-voxels", "primitives"])
 def test_clear_never_claims_more_clearance_than_fcl_measures(make):
     """clear(q, m) True means every body is farther than its margin from everything (FCL distance on the
     meshes, per body and per arm pair): 300 states within 2 cm of obstacles or of the robot itself, margins
@@ -224,8 +206,6 @@ def test_clear_never_claims_more_clearance_than_fcl_measures(make):
     qs = _near_states(rng, dist, n_near=240, n_random=60)
     margins = rng.uniform(0.0, 0.015, (len(qs), NB)) * (rng.random((len(qs), 1)) < 0.9)
     got = fast.clear(qs, margins)
-    if make is _grown_boxes:
-        assert fast._grown, "the boxes' margin tests did not use the grown scene"
     wide = clear_wide = 0
 
     def scene_lower(p):
@@ -241,21 +221,6 @@ def test_clear_never_claims_more_clearance_than_fcl_measures(make):
     assert wide >= 40 and clear_wide >= 0.8 * wide, (wide, clear_wide)
     # zero margins: the plain verdict
     np.testing.assert_array_equal(fast.clear(qs, np.zeros((len(qs), NB))), fast.check(qs))
-
-
-def test_grown_scene_rungs_never_fall_below_the_margin_asked():
-    """A margin test against primitives grows the scene by a rung of a sqrt(2) ladder: never less than the
-    margin (+ the slack), at most sqrt(2) more (exact rungs, their neighbours by 1 ulp, and random margins)."""
-    from service.collision import GROWN_BASE, GROWN_SLACK, grown_rung
-
-    rng = np.random.default_rng(5)
-    exact = GROWN_BASE * 2.0 ** (np.arange(0, 24) / 2.0) - GROWN_SLACK
-    margins = np.concatenate([[0.0, 1e-9], exact, np.nextafter(exact, 0), np.nextafter(exact, 1),
-                              rng.uniform(0, 0.03, 500), 10 ** rng.uniform(-7, -1.5, 500)])
-    for m in margins:
-        rung, grow = grown_rung(m)
-        assert grow >= m + GROWN_SLACK and grow == GROWN_BASE * 2.0 ** (rung / 2.0), (m, rung, grow)
-        assert grow <= max(GROWN_BASE, (m + GROWN_SLACK) * np.sqrt(2.0) * (1 + 1e-12)), (m, grow)
 
 
 @pytest.mark.parametrize("left", ["zero", "untucked"])
