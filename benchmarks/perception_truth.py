@@ -103,6 +103,7 @@ def _true_path(prob, robot, judge, budget: float, seed: int, i: int):
     true primitives (RRT* then RRT-Connect, ``budget`` s each), confirmed by the truth at 0.005 rad."""
     import numpy as np
 
+    from benchmarks import truth
     from service.collision import CollisionChecker
     from trainer.dataset import ground_truth
 
@@ -111,24 +112,17 @@ def _true_path(prob, robot, judge, budget: float, seed: int, i: int):
     res, _ = ground_truth(checker, prob.start_arm, prob.goal_arm, budget, np.random.default_rng([seed, i, 7]))
     if not res.ok or judge.path_collisions(res.path, prob.other, 0.005) is not None:
         return None
-    path = np.asarray(res.path, float)
-    dense = [path[:1]]
-    for a, b in zip(path[:-1], path[1:]):
-        n = max(1, int(np.ceil(np.max(np.abs(b - a)) / RESOLUTION)))
-        dense.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
-    return np.concatenate(dense)
+    return truth._interpolate(np.asarray(res.path, float), RESOLUTION)[0]
 
 
-def _ceiling(seen, robot, state, prob, dense, budget: float, rng) -> dict:
-    """How the occupancy ``seen`` blocks the true path ``dense`` (None: there is none), by kind of voxel, and
-    whether uniform RRT-Connect solves the problem in it within ``budget`` s."""
-    import numpy as np
-
+def _ceiling(seen, checker, ends_free: bool, robot, state, prob, dense, budget: float, rng) -> dict:
+    """How the occupancy ``seen`` (``checker``: the variant's checker on it; ``ends_free``: start and goal valid
+    there) blocks the true path ``dense`` (None: there is none), by kind of voxel, and whether uniform
+    RRT-Connect solves the problem in it within ``budget`` s."""
     from service.collision import CollisionChecker
     from service.planner import PlannerKind, PlanningProblem, PlanSettings, SamplerKind, plan
     from service.scene import Scene, VoxelOccupancy
 
-    checker = CollisionChecker(robot, seen.scene(), state=state)
     out = {}
     if dense is not None:
         out["path_blocked"] = float(1.0 - checker.check(dense).mean())
@@ -139,7 +133,6 @@ def _ceiling(seen, robot, state, prob, dense, budget: float, rng) -> dict:
                                   cells=None if occ.cells is None else occ.cells[mask]) if mask.any() else None
             sub = CollisionChecker(robot, Scene(() if part is None else (part,), floor_z=seen.floor_z), state=state)
             out[f"blocked_{kind}"] = float(1.0 - sub.check(dense).mean())
-    ends_free = checker.is_valid(prob.start_arm) and checker.is_valid(prob.goal_arm)
     solved = False
     if ends_free:
         res = plan(PlanningProblem(prob.start_arm, prob.goal_arm, checker),
@@ -203,8 +196,9 @@ def _body(argv: list[str]) -> int:
                                for e in ends])
         row = {"problem": i, "kind": prob.kind, "camera": prob.camera_kind, "true_colliding": int(hit.sum()),
                "true_moves_free": float(true_moves.mean()), "variants": {}}
-        dense = _true_path(prob, robot, judge, 2.0, args.seed, i) if args.plan is not None else None
+        dense = None
         if args.plan is not None:
+            dense = _true_path(prob, robot, judge, 2.0, args.seed, i)
             row["true_path"] = dense is not None
         for name, s in settings.items():
             t = time.perf_counter()
@@ -223,8 +217,10 @@ def _body(argv: list[str]) -> int:
                 "voxels_trimmed": int(seen.stats.get("voxels_trimmed", 0)),
             }
             if args.plan is not None:
-                row["variants"][name].update(_ceiling(seen, robot, state, prob, dense, args.plan,
-                                                      np.random.default_rng([args.seed, i, 11])))
+                mine = row["variants"][name]
+                ends_free = not (mine["start_refused"] or mine["goal_refused"])
+                mine.update(_ceiling(seen, checker, ends_free, robot, state, prob, dense, args.plan,
+                                     np.random.default_rng([args.seed, i, 11])))
         rows.append(row)
     if not rows:
         raise UsageError("no usable problem in that range")
