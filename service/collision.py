@@ -483,75 +483,141 @@ def _margin_routing(robot: Robot, fixed: tuple) -> tuple[np.ndarray, np.ndarray,
     return _pair_routing(robot, *_body_pairs(robot, _fixed_state(robot, fixed)), "all")
 
 
+@dataclass(frozen=True, eq=False)
+class _ArmPart:
+    """The right arm's side of a checker at one right-gripper opening, packed for the kernels; read-only."""
+
+    arm_keys: list
+    finger_offsets: dict
+    packed: dict  # spheres, children, triangles, runs, probes, bounding spheres, FK constants
+    arm_grid_args: tuple
+    sweep: np.ndarray  # (NB, 7) sweep_radii of the arm bodies at this opening
+
+
+def _sweep_points(robot: Robot, key: str) -> np.ndarray:
+    """(V, 3) every point of body ``key`` (own frame) whose motion ``sweep_radii`` bounds: the triangles'
+    corners and the mesh's vertices."""
+    return np.concatenate([robot_geometry(robot).triangles[key][0].reshape(-1, 3),
+                           np.asarray(robot.body_meshes[key].vertices)])
+
+
+@functools.lru_cache(maxsize=64)
+def _extreme_points(robot: Robot, key: str) -> np.ndarray:
+    """(2, 3): of ``_sweep_points``, the farthest from the frame's origin and from its z axis: all a link's
+    ``sweep_radii`` row depends on (maxima over its points, no offset applied)."""
+    v = _sweep_points(robot, key)
+    return v[[int(np.argmax(np.einsum("ij,ij->i", v, v))), int(np.argmax(np.einsum("ij,ij->i", v[:, :2], v[:, :2])))]]
+
+
+@functools.lru_cache(maxsize=64)
+def _hull_points(robot: Robot, key: str) -> np.ndarray:
+    """(H, 3): the vertices of the convex hull of ``_sweep_points``. A finger's sweep radii are maxima of
+    convex functions of its points (distances from an axis or a point, after its offset on the wrist), which a
+    hull vertex attains: the same radii from a few hundred points as from all of them."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    v = _sweep_points(robot, key)
+    try:
+        return np.ascontiguousarray(v[ConvexHull(v).vertices])
+    except (QhullError, ValueError):  # a flat or degenerate body: all of its points
+        return v
+
+
+@dataclass
+class _BodyPieces:
+    """Per-body arrays of arm bodies, in kernel order, with their offsets into the concatenated arrays."""
+
+    centres: list = field(default_factory=list)
+    radii: list = field(default_factory=list)
+    frame: list = field(default_factory=list)
+    body: list = field(default_factory=list)
+    boff: list = field(default_factory=lambda: [0])
+    kid_c: list = field(default_factory=list)
+    kid_r: list = field(default_factory=list)
+    kid_off: list = field(default_factory=lambda: [np.zeros(1, np.int64)])
+    tris: list = field(default_factory=list)
+    toffs: list = field(default_factory=lambda: [np.zeros(1, np.int64)])
+    tidxs: list = field(default_factory=list)
+    runs: list = field(default_factory=list)
+    run_offs: list = field(default_factory=lambda: [np.zeros(1, np.int64)])
+    probes: list = field(default_factory=list)
+    n_tri: int = 0
+    n_ref: int = 0
+    n_run: int = 0
+
+    @classmethod
+    def of(cls, robot: Robot, bodies: list, after: "_BodyPieces | None" = None) -> "_BodyPieces":
+        """The pieces of ``bodies`` [(index, name, mesh key, offset (4, 4) on the wrist or None)], placed
+        after those of ``after`` (their own lists then hold only the new bodies; offsets continue)."""
+        g = robot_geometry(robot)
+        out = cls()
+        if after is not None:
+            out.boff = [after.boff[-1]]
+            out.kid_off = [after.kid_off[-1][-1:]]
+            out.toffs, out.run_offs = [after.toffs[-1][-1:]], [after.run_offs[-1][-1:]]
+            out.n_tri, out.n_ref, out.n_run = after.n_tri, after.n_ref, after.n_run
+        for b, name, key, off in bodies:
+            c, r, cc, cr, coff = g.spheres[key]
+            t, toff, tidx = g.triangles[key]  # per child sphere
+            chunks, chunk_off = g.triangle_runs[key]
+            pr = child_probes(robot, key)
+            if off is not None:  # finger spheres and triangles expressed in the wrist frame
+                pr = pr @ off[:3, :3].T + off[:3, 3]
+                c = c @ off[:3, :3].T + off[:3, 3]
+                cc = cc @ off[:3, :3].T + off[:3, 3]
+                t = t @ off[:3, :3].T + off[:3, 3]
+                chunks = np.concatenate([chunks[:, :3] @ off[:3, :3].T + off[:3, 3], chunks[:, 3:]], axis=1)
+            out.probes.append(pr)
+            out.kid_off.append(coff[1:] + out.kid_off[-1][-1])
+            out.kid_c.append(cc)
+            out.kid_r.append(cr)
+            out.tris.append(t)
+            chunks = chunks.copy()
+            chunks[:, 4:] += out.n_ref  # positions in the concatenated tidx
+            out.runs.append(chunks)
+            out.run_offs.append(chunk_off[1:] + out.n_run)
+            out.n_run += len(chunks)
+            out.tidxs.append(tidx + out.n_tri)
+            out.toffs.append(toff[1:] + out.n_ref)
+            out.n_tri += len(t)
+            out.n_ref += len(tidx)
+            out.centres.append(c)
+            out.radii.append(r)
+            out.frame.append(np.full(len(r), min(b, 6)))
+            out.body.append(np.full(len(r), b))
+            out.boff.append(out.boff[-1] + len(r))
+        if after is not None:  # the seeds above were the previous pieces' ends, not new entries
+            out.kid_off, out.toffs, out.run_offs = out.kid_off[1:], out.toffs[1:], out.run_offs[1:]
+        return out
+
+
+@functools.lru_cache(maxsize=4)
+def _link_pieces(robot: Robot) -> _BodyPieces:
+    """The 7 links' pieces: the same at every state (only the fingers ride on an opening)."""
+    return _BodyPieces.of(robot, [(b, name, name, None) for b, name in enumerate(ARM_BODIES[:7])])
+
+
 @functools.lru_cache(maxsize=16)
-def _robot_part(robot: Robot, fixed: tuple, compiled_pairs: frozenset | str, voxel_side: bool) -> _RobotPart:
-    """Build (once per robot, fixed-joint state, pair routing and scene-test design) what a checker needs of the
-    robot: arm bodies' spheres, triangles, runs and probes (fingers in the wrist frame), the fixed bodies'
-    poses, grids and clearance tables, the body pairs to test and how. The right arm is set to zeros: none of
-    this depends on it (the fingers ride on the wrist)."""
-    st = _fixed_state(robot, fixed)
+def _arm_part(robot: Robot, right_gripper: float | None, voxel_side: bool) -> _ArmPart:
+    """Build (once per robot, right-gripper opening and scene-test design) the arm bodies' spheres, triangles,
+    runs and probes (fingers in the wrist frame), their own distance grids and sweep radii. Nothing here
+    depends on the left arm or the head: a request with its own left-arm state (each of them, typically)
+    reuses it, and only the cheap world part is built anew (the sweep radii alone took ~35 ms a request)."""
+    st = RobotState(np.zeros(robot.dof), right_gripper=right_gripper)
     g = robot_geometry(robot)
     # Arm bodies: the 7 links, then the fingers riding on the wrist at the state's opening.
     arm_keys = [robot.mesh_key(b, st) for b in ARM_BODIES]
     finger_offsets = robot.finger_offsets(st)
-    centres, radii, frame, body, boff = [], [], [], [], [0]
-    tris, toffs, tidxs, n_tri, n_ref = [], [np.zeros(1, np.int64)], [], 0, 0
-    runs, run_offs, n_run = [], [np.zeros(1, np.int64)], 0
-    kid_c, kid_r, kid_off = [], [], [np.zeros(1, np.int64)]
-    probes = []
-    for b, (name, key) in enumerate(zip(ARM_BODIES, arm_keys)):
-        c, r, cc, cr, coff = g.spheres[key]
-        t, toff, tidx = g.triangles[key]  # per child sphere
-        chunks, chunk_off = g.triangle_runs[key]
-        pr = child_probes(robot, key)
-        if b >= 7:  # finger spheres and triangles expressed in the wrist frame
-            off = finger_offsets[name]
-            pr = pr @ off[:3, :3].T + off[:3, 3]
-            c = c @ off[:3, :3].T + off[:3, 3]
-            cc = cc @ off[:3, :3].T + off[:3, 3]
-            t = t @ off[:3, :3].T + off[:3, 3]
-            chunks = np.concatenate([chunks[:, :3] @ off[:3, :3].T + off[:3, 3], chunks[:, 3:]], axis=1)
-        probes.append(pr)
-        kid_off.append(coff[1:] + kid_off[-1][-1])
-        kid_c.append(cc)
-        kid_r.append(cr)
-        tris.append(t)
-        chunks = chunks.copy()
-        chunks[:, 4:] += n_ref  # positions in the concatenated tidx
-        runs.append(chunks)
-        run_offs.append(chunk_off[1:] + n_run)
-        n_run += len(chunks)
-        tidxs.append(tidx + n_tri)
-        toffs.append(toff[1:] + n_ref)
-        n_tri += len(t)
-        n_ref += len(tidx)
-        centres.append(c)
-        radii.append(r)
-        frame.append(np.full(len(r), min(b, 6)))
-        body.append(np.full(len(r), b))
-        boff.append(boff[-1] + len(r))
-    # World bodies posed once.
-    poses = robot.body_poses(st)
-    world_keys, fixed_pairs, self_pairs = _body_pairs(robot, st)
+    links = _link_pieces(robot)
+    fingers = _BodyPieces.of(robot, [(b, name, key, finger_offsets[name]) for b, (name, key)
+                                     in enumerate(zip(ARM_BODIES, arm_keys)) if b >= 7], links)
+    centres, radii, frame, body = (links.centres + fingers.centres, links.radii + fingers.radii,
+                                   links.frame + fingers.frame, links.body + fingers.body)
+    kid_c, kid_r, kid_off = links.kid_c + fingers.kid_c, links.kid_r + fingers.kid_r, links.kid_off + fingers.kid_off
+    tris, toffs, tidxs = links.tris + fingers.tris, links.toffs + fingers.toffs, links.tidxs + fingers.tidxs
+    runs, run_offs, probes = links.runs + fingers.runs, links.run_offs + fingers.run_offs, links.probes + fingers.probes
+    boff = links.boff + fingers.boff[1:]
     nb = len(ARM_BODIES)
-    grid_index = {k: i for i, k in enumerate(g.grid_keys)}
-    winv = np.zeros((len(g.grid_keys), 4, 4))
-    wbound = np.zeros((len(g.grid_keys), 4))
-    wbound[:, 3] = -1e9  # grids of variants not in use: never near
-    for name, key in world_keys.items():
-        gi = grid_index[key]
-        winv[gi] = np.linalg.inv(poses[name])
-        c, rad = g.bounds[key]
-        wbound[gi, :3] = poses[name][:3, :3] @ c + poses[name][:3, 3]
-        wbound[gi, 3] = rad
-    # Every exact test there is: (0, body, None) scene, (1, body, world body), (2, body, body).
-    checks = ([(0, i, None) for i in range(nb)] + [(1, i, name) for i, name in fixed_pairs]
-                    + [(2, i, j) for i, j in self_pairs])
-    fd, fm, fg, fp = g.packed_grids
-    body_of_key = {key: name for name, key in world_keys.items()}
-    tables = [t for (link, name), t in g.tables.items() if name in body_of_key.values()]
-    td, tm, tg = pack_tables(tables, {name: grid_index[world_keys[name]] for name in WORLD_BODIES})
-    pd, pm, pg = pack_pair_tables(g.pair_tables, self_pairs)
     sc_all, sr_all = np.concatenate(centres), np.concatenate(radii)
     bsc = np.zeros((nb, 3))
     bsr = np.zeros(nb)
@@ -564,22 +630,13 @@ def _robot_part(robot: Robot, fixed: tuple, compiled_pairs: frozenset | str, vox
         coff=np.concatenate(kid_off).astype(np.int64), tris=np.ascontiguousarray(np.concatenate(tris)),
         toff=np.concatenate(toffs).astype(np.int64), tidx=np.concatenate(tidxs).astype(np.int64),
         base=np.ascontiguousarray(robot.base_to_mount), origins=np.ascontiguousarray(robot.joint_origins),
-        sc=np.ascontiguousarray(np.concatenate(centres)), sr=np.concatenate(radii).astype(np.float64),
+        sc=np.ascontiguousarray(sc_all), sr=sr_all.astype(np.float64),
         sl=np.concatenate(frame).astype(np.int64), sb=np.concatenate(body).astype(np.int64),
         boff=np.asarray(boff, np.int64),
-        fixed_data=fd, fixed_meta=fm, fixed_geo=fg, fixed_pad=fp, winv=winv, wbound=wbound,
-        tab_data=td, tab_meta=tm, tab_geo=tg, ptab_data=pd, ptab_meta=pm, ptab_geo=pg,
-        fixed_pairs=np.array([(i, grid_index[world_keys[nm]]) for i, nm in fixed_pairs], np.int64).reshape(-1, 2),
-        self_pairs=np.array(self_pairs, np.int64).reshape(-1, 2),
         runs=np.ascontiguousarray(np.concatenate(runs)),
         probes=np.ascontiguousarray(np.concatenate(probes)),
         run_off=np.concatenate(run_offs).astype(np.int64),
     )
-    # Exact compiled pair test (_pairs) for the routed pairs; the rest of the flagged pairs go to FCL.
-    if isinstance(compiled_pairs, str) and compiled_pairs not in ("all", "none"):
-        raise ValueError(f"compiled_pairs: a set of body pairs, 'all' or 'none', not {compiled_pairs!r}")
-    fixed_exact, self_exact, fixed_grid, link_grid, pair_grids = _pair_routing(
-        robot, world_keys, fixed_pairs, self_pairs, compiled_pairs)
     # The arm bodies' own distance grids for the voxel-side scene test (none: the triangle-side test).
     arm_packed = packed_arm_grids(robot, tuple(arm_keys)) if voxel_side else None
     if arm_packed is not None:
@@ -589,16 +646,62 @@ def _robot_part(robot: Robot, fixed: tuple, compiled_pairs: frozenset | str, vox
     else:
         ad, am, ag, gframe = np.zeros(1, np.uint8), np.zeros((0, 4), np.int64), np.zeros((0, 5)), np.zeros((0, 4, 4))
     arm_grid_args = (ad, am, ag, np.ascontiguousarray(gframe))
-    for a in packed.values():
+    for a in (*packed.values(), *arm_grid_args):
         a.setflags(write=False)
-    for a in arm_grid_args:
-        a.setflags(write=False)
-    sweep = sweep_radii(robot, [np.concatenate([g.triangles[k][0].reshape(-1, 3), np.asarray(robot.body_meshes[k].vertices)])
-                                for k in arm_keys], finger_offsets)
+    # a link's sweep radii need only its two extreme points (the fingers' depend on their offset: all of them)
+    sweep = sweep_radii(robot, [_extreme_points(robot, k) if b < robot.dof else _hull_points(robot, k)
+                                for b, k in enumerate(arm_keys)], finger_offsets)
     sweep.setflags(write=False)
-    return _RobotPart(arm_keys, finger_offsets, world_keys, {name: poses[name] for name in WORLD_BODIES},
-                      fixed_pairs, self_pairs, checks, packed, fixed_exact, self_exact, fixed_grid, link_grid,
-                      pair_grids, arm_grid_args, sweep)
+    return _ArmPart(arm_keys, finger_offsets, packed, arm_grid_args, sweep)
+
+
+@functools.lru_cache(maxsize=16)
+def _robot_part(robot: Robot, fixed: tuple, compiled_pairs: frozenset | str, voxel_side: bool) -> _RobotPart:
+    """Build (once per robot, fixed-joint state, pair routing and scene-test design) what a checker needs of the
+    robot: the arm's part (``_arm_part``, shared by every state with the same right-gripper opening), the fixed
+    bodies' poses, grids and clearance tables, the body pairs to test and how. The right arm is set to zeros:
+    none of this depends on it (the fingers ride on the wrist)."""
+    st = _fixed_state(robot, fixed)
+    g = robot_geometry(robot)
+    arm = _arm_part(robot, st.right_gripper, voxel_side)
+    # World bodies posed once.
+    poses = robot.body_poses(st)
+    world_keys, fixed_pairs, self_pairs = _body_pairs(robot, st)
+    grid_index = {k: i for i, k in enumerate(g.grid_keys)}
+    winv = np.zeros((len(g.grid_keys), 4, 4))
+    wbound = np.zeros((len(g.grid_keys), 4))
+    wbound[:, 3] = -1e9  # grids of variants not in use: never near
+    for name, key in world_keys.items():
+        gi = grid_index[key]
+        winv[gi] = np.linalg.inv(poses[name])
+        c, rad = g.bounds[key]
+        wbound[gi, :3] = poses[name][:3, :3] @ c + poses[name][:3, 3]
+        wbound[gi, 3] = rad
+    nb = len(ARM_BODIES)
+    # Every exact test there is: (0, body, None) scene, (1, body, world body), (2, body, body).
+    checks = ([(0, i, None) for i in range(nb)] + [(1, i, name) for i, name in fixed_pairs]
+                    + [(2, i, j) for i, j in self_pairs])
+    fd, fm, fg, fp = g.packed_grids
+    body_of_key = {key: name for name, key in world_keys.items()}
+    tables = [t for (link, name), t in g.tables.items() if name in body_of_key.values()]
+    td, tm, tg = pack_tables(tables, {name: grid_index[world_keys[name]] for name in WORLD_BODIES})
+    pd, pm, pg = pack_pair_tables(g.pair_tables, self_pairs)
+    world = dict(
+        fixed_data=fd, fixed_meta=fm, fixed_geo=fg, fixed_pad=fp, winv=winv, wbound=wbound,
+        tab_data=td, tab_meta=tm, tab_geo=tg, ptab_data=pd, ptab_meta=pm, ptab_geo=pg,
+        fixed_pairs=np.array([(i, grid_index[world_keys[nm]]) for i, nm in fixed_pairs], np.int64).reshape(-1, 2),
+        self_pairs=np.array(self_pairs, np.int64).reshape(-1, 2),
+    )
+    for a in world.values():
+        a.setflags(write=False)
+    # Exact compiled pair test (_pairs) for the routed pairs; the rest of the flagged pairs go to FCL.
+    if isinstance(compiled_pairs, str) and compiled_pairs not in ("all", "none"):
+        raise ValueError(f"compiled_pairs: a set of body pairs, 'all' or 'none', not {compiled_pairs!r}")
+    fixed_exact, self_exact, fixed_grid, link_grid, pair_grids = _pair_routing(
+        robot, world_keys, fixed_pairs, self_pairs, compiled_pairs)
+    return _RobotPart(arm.arm_keys, arm.finger_offsets, world_keys, {name: poses[name] for name in WORLD_BODIES},
+                      fixed_pairs, self_pairs, checks, {**arm.packed, **world}, fixed_exact, self_exact, fixed_grid,
+                      link_grid, pair_grids, arm.arm_grid_args, arm.sweep)
 
 
 class CollisionChecker:

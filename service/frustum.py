@@ -37,25 +37,29 @@ def _outside(k, pose, width, height, z_min, z_max, lo, vs, out):
     nx, ny, nz = out.shape
     r = pose[:3, :3]
     t = pose[:3, 3]
+    # each corner once, then each cell from its 8 corners (marking the cells of every bad corner cost twice)
+    bad = np.empty((nx + 1, ny + 1, nz + 1), np.bool_)
     for i in range(nx + 1):
         for j in range(ny + 1):
             for l in range(nz + 1):
                 px = lo[0] + i * vs - t[0]
                 py = lo[1] + j * vs - t[1]
                 pz = lo[2] + l * vs - t[2]
-                x = r[0, 0] * px + r[1, 0] * py + r[2, 0] * pz
-                y = r[0, 1] * px + r[1, 1] * py + r[2, 1] * pz
                 z = r[0, 2] * px + r[1, 2] * py + r[2, 2] * pz
-                bad = z < z_min or z > z_max
-                if not bad:
+                b = z < z_min or z > z_max
+                if not b:
+                    x = r[0, 0] * px + r[1, 0] * py + r[2, 0] * pz
+                    y = r[0, 1] * px + r[1, 1] * py + r[2, 1] * pz
                     u = k[0, 0] * x / z + k[0, 2]
                     v = k[1, 1] * y / z + k[1, 2]
-                    bad = u < 0.0 or u > width or v < 0.0 or v > height
-                if bad:  # every cell with this corner
-                    for a in range(max(i - 1, 0), min(i, nx - 1) + 1):
-                        for b in range(max(j - 1, 0), min(j, ny - 1) + 1):
-                            for c in range(max(l - 1, 0), min(l, nz - 1) + 1):
-                                out[a, b, c] = True
+                    b = u < 0.0 or u > width or v < 0.0 or v > height
+                bad[i, j, l] = b
+    for i in range(nx):
+        for j in range(ny):
+            for l in range(nz):
+                out[i, j, l] = (bad[i, j, l] or bad[i, j, l + 1] or bad[i, j + 1, l] or bad[i, j + 1, l + 1]
+                                or bad[i + 1, j, l] or bad[i + 1, j, l + 1] or bad[i + 1, j + 1, l]
+                                or bad[i + 1, j + 1, l + 1])
 
 
 @functools.lru_cache(maxsize=16)

@@ -403,12 +403,23 @@ def _pixel_rays(width: int, height: int, k_bytes: bytes, pose_bytes: bytes, stri
     """Base-frame direction of each (strided) pixel scaled so its optical-axis component is 1: (N, 3)."""
     k = np.frombuffer(k_bytes).reshape(3, 3)
     pose = np.frombuffer(pose_bytes).reshape(4, 4)
-    v, u = np.mgrid[0:height:stride, 0:width:stride]
-    x = (u.reshape(-1) + 0.5 - k[0, 2]) / k[0, 0]
-    y = (v.reshape(-1) + 0.5 - k[1, 2]) / k[1, 1]
-    rays = np.stack([x, y, np.ones_like(x)], axis=1) @ pose[:3, :3].T
+    rays = np.empty((len(range(0, height, stride)) * len(range(0, width, stride)), 3))
+    _rays(k, pose, width, height, stride, rays)  # compiled: the numpy form took 5-80 ms for every new camera
     rays.setflags(write=False)
     return rays
+
+
+@njit(cache=True, nogil=True)
+def _rays(k, pose, width, height, stride, out):
+    """out[n] = R @ (x, y, 1) for the n-th strided pixel centre, (x, y) its normalised image coordinates."""
+    n = 0
+    for v in range(0, height, stride):
+        y = (v + 0.5 - k[1, 2]) / k[1, 1]
+        for u in range(0, width, stride):
+            x = (u + 0.5 - k[0, 2]) / k[0, 0]
+            for a in range(3):
+                out[n, a] = x * pose[a, 0] + y * pose[a, 1] + pose[a, 2]
+            n += 1
 
 
 # ----------------------------------------------------------------------------- the robot's bodies

@@ -152,6 +152,12 @@ class Pipeline:
         cam = Camera.from_dict(self.config.camera) if self.config.camera is not None else DEFAULT_CAMERA
         depth = np.full((cam.height, cam.width), 2.5, np.float32)  # a wall 2.5 m in front of the camera
         seen = perceive(depth, cam, self.robot, q, self.config.perception)
+        # A gripper whose opening the request gives is its finger meshes, one not given their envelope: every
+        # combination has its own robot render and body volumes (~0.9 s to build), paid here rather than by
+        # the first request that sends openings
+        for right, left in ((0.01, 0.01), (0.01, None), (None, 0.01)):
+            state = RobotState(q, right_gripper=right, left_gripper=left)
+            carve_state(perceive(depth, cam, self.robot, state, self.config.perception), self.robot, state)
         checker = CollisionChecker(self.robot, seen.scene())
         checker.check(np.stack([q, q]))
         # random states flag self and other-body pairs: the compiled pair test (resolve_pairs) runs only for
