@@ -4,18 +4,21 @@ Uses exactly what a planning worker runs: ``codec.decode_frame`` on the
 base64 images of a JSON body, then ``Pipeline.plan``. Frames are 640x480
 renders of random worlds with a person (``trainer.render``; the sample frame
 without it), sent as PNG colour with depth both as ``npy_f32_m`` and as
-``png16_mm``. Also ONNX Runtime inference of the shipped generator alone at
+``png16_mm``. ``--hard``: the held-out hard problems instead (``hard_worlds``,
+png16_mm depth): every request has its own camera mount, left arm, head and
+gripper openings, so every per-camera and per-state cache starts cold, as for
+a client whose camera or robot moves between requests. Also ONNX Runtime inference of the shipped generator alone at
 batch 1 and at the pipeline's batch (its number of proposals).
 
 Targets (issue 5): ONNX p50 <= 0.5 ms; everything but planning <= 30 ms p50.
 
-    python -m benchmarks.request [--quick] [--frames N] [--planner rrtconnect] [--time 1.0]
+    python -m benchmarks.request [--quick] [--frames N] [--planner rrtconnect] [--time 1.0] [--hard]
 """
 
 from __future__ import annotations
 
-from benchmarks._common import (UsageError, finish, machine_info, md_table, parser, progress, run_main, single_core,
-                                stats)
+from benchmarks._common import (UsageError, finish, machine_info, md_table, parser, progress, progress_bar, run_main,
+                                single_core, stats)
 
 STAGES = ("parse", "decode", "perception", "encoding", "inference", "collision_setup", "planning")
 
@@ -28,6 +31,8 @@ def _body(argv: list[str]) -> int:
     p.add_argument("--time", type=float, default=1.0, help="allowed_planning_time per request, seconds")
     p.add_argument("--onnx-runs", type=int, default=None, help="ONNX calls timed per batch size (default 2000, quick 200)")
     p.add_argument("--model", default=None, help="ONNX generator (default: the shipped model)")
+    p.add_argument("--hard", action="store_true",
+                   help="held-out hard problems (a new camera and robot state every request) instead of random worlds")
     args = p.parse_args(argv)
     n = args.frames or (3 if args.quick else 20)
     runs = args.onnx_runs or (200 if args.quick else 2000)
@@ -35,6 +40,7 @@ def _body(argv: list[str]) -> int:
         raise UsageError("--frames and --onnx-runs must be >= 1, --time in (0, 60]")
     single_core(pin=False)
 
+    import json
     import time
 
     import numpy as np
@@ -50,16 +56,23 @@ def _body(argv: list[str]) -> int:
     pipeline = Pipeline.load(PipelineConfig(model_path=args.model))
     load_s = time.perf_counter() - t
     robot = pipeline.robot
-    frames, source = rendered_frames(robot, n, args.seed, args)
+    if args.hard:
+        bodies, source = _hard_bodies(n, args)
+        jobs = [(i, "png16_mm") for i in range(len(bodies))]
+    else:
+        frames, source = rendered_frames(robot, n, args.seed, args)
+        jobs = [(i, enc) for i in range(len(frames)) for enc in ("npy_f32_m", "png16_mm")]
     samples: dict[str, dict[str, list[float]]] = {}
     outcomes: dict[str, dict[str, int]] = {}
     body_bytes: dict[str, list[int]] = {}
-    jobs = [(i, enc) for i in range(len(frames)) for enc in ("npy_f32_m", "png16_mm")]
     for i, enc in progress(jobs, args, "requests"):
-        world, rgb, depth, start, goal, camera = frames[i]
-        d = depth if enc == "npy_f32_m" else np.clip(np.rint(np.nan_to_num(depth) * 1000.0), 0, 65535).astype(np.uint16)
-        body = build_plan_request(rgb, d, start, goal, camera=camera.to_dict(), planner=args.planner,
-                                  sampler=args.sampler, time=args.time, seed=args.seed + i).model_dump_json()
+        if args.hard:
+            body = json.dumps(bodies[i])
+        else:
+            world, rgb, depth, start, goal, camera = frames[i]
+            d = depth if enc == "npy_f32_m" else np.clip(np.rint(np.nan_to_num(depth) * 1000.0), 0, 65535).astype(np.uint16)
+            body = build_plan_request(rgb, d, start, goal, camera=camera.to_dict(), planner=args.planner,
+                                      sampler=args.sampler, time=args.time, seed=args.seed + i).model_dump_json()
         body_bytes.setdefault(enc, []).append(len(body))
         t = time.perf_counter()
         req = PlanRequest.model_validate_json(body)
@@ -110,7 +123,32 @@ def _body(argv: list[str]) -> int:
     md += ["", f"Targets: ONNX batch 1 p50 {onnx['batch_1']['p50'] * 1e3:.3f} ms (<= 0.5 ms: "
                f"{'met' if onnx['batch_1']['p50'] <= 5e-4 else 'NOT met'}); overhead p50 {ov * 1e3:.1f} ms "
                f"(<= 30 ms: {'met' if ov <= 0.030 else 'NOT met'})."]
-    return finish("request", args, info, results, "\n".join(md))
+    return finish("request-hard" if args.hard else "request", args, info, results, "\n".join(md))
+
+
+def _hard_bodies(n: int, args) -> tuple[list[dict], str]:
+    """JSON bodies of the first ``n`` held-out hard problems of stream ``args.seed`` that exist."""
+    from benchmarks import truth
+    from benchmarks._e2e import base_body
+    from benchmarks.hard_worlds import HardWorldError, hard_problem
+
+    robot = truth.TruthRobot.load()
+    bodies, kinds, index = [], {}, 0
+    with progress_bar(args, "problems", n) as bar:
+        while len(bodies) < n and index < 10 * n + 10:
+            try:
+                problem = hard_problem(args.seed, index, robot)
+            except HardWorldError:
+                index += 1
+                continue
+            bodies.append(dict(base_body(problem, arm_only=False), planner=args.planner, sampler=args.sampler,
+                               allowed_planning_time=args.time, seed=args.seed + index))
+            kinds[problem.camera_kind] = kinds.get(problem.camera_kind, 0) + 1
+            index += 1
+            bar.update(1)
+    cams = ", ".join(f"{k} {v}" for k, v in sorted(kinds.items()))
+    return bodies, (f"benchmarks.hard_worlds: held-out hard problems of seed {args.seed} ({len(bodies)}; cameras: {cams}), "
+                    f"each with its own camera pose, left arm, head and gripper openings; png16_mm depth")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -329,3 +329,16 @@ def test_sweep_radii_of_a_finger_include_its_offset_on_the_wrist():
     wide = sweep_radii(r, meshes, r.finger_offsets(RobotState(np.zeros(7), right_gripper=0.02)))
     assert (wide[7:, 6] > closed[7:, 6]).all()
     np.testing.assert_array_equal(wide[:7], closed[:7])
+
+
+def test_a_checker_sweep_radii_equal_those_of_every_point_of_its_bodies():
+    """A checker takes each link's sweep radii from two extreme points and each finger's from its hull: the
+    same radii as ``sweep_radii`` over every triangle corner and vertex, at any opening."""
+    from service.collision import _sweep_points
+
+    r = robot()
+    for opening in (None, 0.0, 0.0137, 0.02):
+        state = RobotState(np.zeros(7), right_gripper=opening)
+        checker = CollisionChecker(r, None, state=state)
+        every = sweep_radii(r, [_sweep_points(r, k) for k in checker._arm_keys], r.finger_offsets(state))
+        np.testing.assert_array_equal(checker._sweep, every)

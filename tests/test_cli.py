@@ -352,3 +352,18 @@ def test_bench_runs_the_benchmark_in_a_child_process(tmp_path, monkeypatch, capf
     assert main(["planner", "--help"]) == 0
     assert "usage: ganplan bench planner" in capfd.readouterr().out
     assert not [m for m in sys.modules if m.split(".")[0] == "benchmarks"]
+
+
+def test_request_bench_on_hard_problems_times_every_stage_with_a_cold_camera(tmp_path):
+    """``benchmarks.request --hard``: held-out hard problems, each with its own camera and robot state, through
+    the worker's decode and the pipeline; every stage before planning is timed and written."""
+    from benchmarks.request import main
+
+    assert main(["--quick", "--hard", "--frames", "1", "--time", "0.05", "--onnx-runs", "5", "--out", str(tmp_path),
+                 "--no-progress"]) == 0
+    doc = json.loads((tmp_path / "request-hard-quick.json").read_text())
+    assert "hard problems" in doc["results"]["source"]
+    stages = doc["results"]["stages"]["png16_mm"]
+    for k in ("decode", "perception", "collision_setup", "planning", "overhead"):
+        assert stages[k]["n"] == 1 and stages[k]["p50"] > 0, k
+    assert stages["overhead"]["p50"] >= stages["perception"]["p50"] + stages["decode"]["p50"]

@@ -596,3 +596,29 @@ def test_checkers_at_the_same_fixed_joints_share_the_robot_part_and_agree(forear
     np.testing.assert_array_equal(got, CollisionChecker(r, scene, state=RobotState(EXTENDED), fast=False).check(qs))
     np.testing.assert_array_equal(c.check(qs), CollisionChecker(r, scene, state=other, fast=False).check(qs))
     assert 0 < got.sum() < len(got)
+
+
+def test_checkers_at_other_left_arm_states_share_the_arm_and_pose_the_rest_anew():
+    """The arm's packed part depends on the right gripper's opening only: checkers for another left arm or head
+    reuse it (not a copy: a request with its own left arm paid ~50 ms to rebuild it), while the fixed bodies are
+    posed at each state; another opening repacks the fingers (their triangles ride on the wrist there) and
+    keeps the links' triangles as they were."""
+    from service.robot import LEFT_ARM_REST, RobotState
+
+    r = robot()
+    rest = np.asarray(LEFT_ARM_REST, float)
+    a = CollisionChecker(r, None, state=RobotState(np.zeros(7), left=rest, right_gripper=0.01))
+    b = CollisionChecker(r, None, state=RobotState(np.zeros(7), left=rest + 0.3, head_pan=0.5, right_gripper=0.01))
+    c = CollisionChecker(r, None, state=RobotState(np.zeros(7), left=rest, right_gripper=0.015))
+    assert a._packed["tris"] is b._packed["tris"] and a._packed["sc"] is b._packed["sc"]
+    assert not np.array_equal(a._packed["winv"], b._packed["winv"])
+    links = a._packed["toff"][a._packed["coff"][a._packed["boff"][7]]]  # where the fingers' triangle refs start
+    n_link_tris = int(a._packed["tidx"][:links].max()) + 1
+    np.testing.assert_array_equal(c._packed["tris"][:n_link_tris], a._packed["tris"][:n_link_tris])
+    assert not np.array_equal(c._packed["tris"][n_link_tris:], a._packed["tris"][n_link_tris:])
+    # and the verdicts follow each checker's own state: the left arm moved into the right arm's way is seen
+    q = r.sample_uniform(np.random.default_rng(3), 400)
+    assert (a.check(q) == CollisionChecker(r, None, state=RobotState(np.zeros(7), left=rest, right_gripper=0.01),
+                                           fast=False).check(q)).all()
+    assert (b.check(q) == CollisionChecker(r, None, state=RobotState(np.zeros(7), left=rest + 0.3, head_pan=0.5,
+                                                                     right_gripper=0.01), fast=False).check(q)).all()
