@@ -463,6 +463,40 @@ def _matmul(a, b, out):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
+def _children_hit(p, mB, B, k, d, cc, cr, coff, runs, run_off, tris, tidx, floor_z, occ_sum, occ_grid, occ_lo, occ_v,
+                  adata, ameta, ageo, run_w, cubes):
+    """Exact: does body B (posed by p; mB base -> its grid frame) touch the floor or an occupied voxel within
+    sphere k (margin d)? Each child of k that meets a voxel tests its own triangles: from the voxels' side with
+    the body's distance grid (``cubes``), or its runs' triangles against the voxels."""
+    for j in range(coff[k], coff[k + 1]):
+        jx = p[0, 0] * cc[j, 0] + p[0, 1] * cc[j, 1] + p[0, 2] * cc[j, 2] + p[0, 3]
+        jy = p[1, 0] * cc[j, 0] + p[1, 1] * cc[j, 1] + p[1, 2] * cc[j, 2] + p[1, 3]
+        jz = p[2, 0] * cc[j, 0] + p[2, 1] * cc[j, 1] + p[2, 2] * cc[j, 2] + p[2, 3]
+        if jz - cr[j] - d > floor_z and cubes:
+            # voxels only: decided from the voxels' side with the body's own distance grid
+            if occ_v <= 0.0:
+                continue
+            if _child_hits_cubes(p, mB, B, j, cc, cr, runs, run_off, tris, tidx, occ_sum, occ_grid, occ_lo, occ_v,
+                                 adata, ameta, ageo, run_w, d):
+                return True
+            continue
+        if jz - cr[j] - d > floor_z and not (occ_v > 0.0 and _sphere_hits_voxels(
+                occ_sum, occ_grid, occ_lo, occ_v, jx, jy, jz, cr[j] + d)):
+            continue
+        # the child's runs: only those whose sphere meets the floor or a voxel test triangles
+        for u in range(run_off[j], run_off[j + 1]):
+            ux = p[0, 0] * runs[u, 0] + p[0, 1] * runs[u, 1] + p[0, 2] * runs[u, 2] + p[0, 3]
+            uy = p[1, 0] * runs[u, 0] + p[1, 1] * runs[u, 1] + p[1, 2] * runs[u, 2] + p[1, 3]
+            uz = p[2, 0] * runs[u, 0] + p[2, 1] * runs[u, 1] + p[2, 2] * runs[u, 2] + p[2, 3]
+            if uz - runs[u, 3] - d > floor_z and not (occ_v > 0.0 and _sphere_hits_voxels(
+                    occ_sum, occ_grid, occ_lo, occ_v, ux, uy, uz, runs[u, 3] + d)):
+                continue
+            if _triangles_hit(p, tris, tidx, int(runs[u, 4]), int(runs[u, 5]), floor_z, occ_grid, occ_lo, occ_v, d):
+                return True
+    return False
+
+
+@njit(cache=True, fastmath=False, nogil=True)
 def prepass(
     qs, base, origins,
     sc, sr, sl, sb, boff, bsc, bsr, cc, cr, coff, tris, toff, tidx, runs, run_off, hit_scene,
@@ -520,12 +554,14 @@ def prepass(
     flagged = 0
     tmp = np.empty((4, 4))
     cubes = ameta.shape[0] == nb  # every arm body has a distance grid: the voxel-side test
-    mB = np.empty((4, 4))
     mB_inv = np.empty((4, 4))
     max_runs = 1
     for j in range(run_off.shape[0] - 1):
         max_runs = max(max_runs, run_off[j + 1] - run_off[j])
     run_w = np.empty((max_runs, 3))
+    deferred = np.empty(ns, np.int64)  # a state's spheres near voxels whose probes found no contact
+    frame_ready = np.zeros(nb, np.bool_)
+    mB_all = np.empty((nb, 4, 4))
     for s_i in range(n):
         mrow = s_i if margin.shape[0] > 1 else 0
         # forward kinematics: tf = base * prod(origin_i * Rz(q_i))
@@ -555,6 +591,8 @@ def prepass(
         for c in range(need.shape[1]):
             need[s_i, c] = False
         hit_scene[s_i] = False
+        n_deferred = 0
+        frame_ready[:] = False
         near_fixed[:, :] = False
         # joint-space clearance tables of the proximal links first: a clear entry skips their sphere tests
         tab_clear[:, :] = False
@@ -586,7 +624,6 @@ def prepass(
             bcw[B, 2] = bz
             d = margin[mrow, B]
             R = bsr[B] + d
-            m_ready = False
             scene_clear = bz - R > floor_z
             if scene_clear and occ_v > 0.0:
                 scene_clear = not _box_has_voxels(occ_sum, occ_lo, occ_v, bx, by, bz, R)
@@ -618,41 +655,11 @@ def prepass(
                             p, probes, coff[k] * PROBES, coff[k + 1] * PROBES, floor_z, occ_grid, occ_lo, occ_v):
                         hit_scene[s_i] = True  # a point of the mesh inside an occupied cube: a contact
                     elif near and nscene == 0:
-                        # floor and voxels only: the sphere's children that meet a voxel test their own
-                        # triangles exactly, no FCL
-                        for j in range(coff[k], coff[k + 1]):
-                            jx = p[0, 0] * cc[j, 0] + p[0, 1] * cc[j, 1] + p[0, 2] * cc[j, 2] + p[0, 3]
-                            jy = p[1, 0] * cc[j, 0] + p[1, 1] * cc[j, 1] + p[1, 2] * cc[j, 2] + p[1, 3]
-                            jz = p[2, 0] * cc[j, 0] + p[2, 1] * cc[j, 1] + p[2, 2] * cc[j, 2] + p[2, 3]
-                            if jz - cr[j] - d > floor_z and cubes:
-                                # voxels only: decided from the voxels' side with the body's own distance grid
-                                if occ_v <= 0.0:
-                                    continue
-                                if not m_ready:
-                                    _grid_frame(p, gframe[B], mB_inv, mB)
-                                    m_ready = True
-                                if _child_hits_cubes(p, mB, B, j, cc, cr, runs, run_off, tris, tidx, occ_sum,
-                                                     occ_grid, occ_lo, occ_v, adata, ameta, ageo, run_w, d):
-                                    hit_scene[s_i] = True
-                                    break
-                                continue
-                            if jz - cr[j] - d > floor_z and not (occ_v > 0.0 and _sphere_hits_voxels(
-                                    occ_sum, occ_grid, occ_lo, occ_v, jx, jy, jz, cr[j] + d)):
-                                continue
-                            # the child's runs: only those whose sphere meets the floor or a voxel test triangles
-                            for u in range(run_off[j], run_off[j + 1]):
-                                ux = p[0, 0] * runs[u, 0] + p[0, 1] * runs[u, 1] + p[0, 2] * runs[u, 2] + p[0, 3]
-                                uy = p[1, 0] * runs[u, 0] + p[1, 1] * runs[u, 1] + p[1, 2] * runs[u, 2] + p[1, 3]
-                                uz = p[2, 0] * runs[u, 0] + p[2, 1] * runs[u, 1] + p[2, 2] * runs[u, 2] + p[2, 3]
-                                if uz - runs[u, 3] - d > floor_z and not (occ_v > 0.0 and _sphere_hits_voxels(
-                                        occ_sum, occ_grid, occ_lo, occ_v, ux, uy, uz, runs[u, 3] + d)):
-                                    continue
-                                if _triangles_hit(p, tris, tidx, int(runs[u, 4]), int(runs[u, 5]), floor_z, occ_grid,
-                                                  occ_lo, occ_v, d):
-                                    hit_scene[s_i] = True
-                                    break
-                            if hit_scene[s_i]:
-                                break
+                        # floor and voxels only: the sphere's children test their own triangles exactly, but
+                        # only once no other sphere's probes prove a contact (most states near obstacles are in
+                        # contact, and a probe finds that for a fraction of a child's exact test)
+                        deferred[n_deferred] = k
+                        n_deferred += 1
                     elif near:
                         need[s_i, B] = True
                     else:
@@ -680,6 +687,18 @@ def prepass(
                         near_fixed[g, B] = True
             if hit_scene[s_i]:
                 break
+        if not hit_scene[s_i]:
+            for t_i in range(n_deferred):
+                k = deferred[t_i]
+                B = sb[k]
+                p = poses[s_i, sl[k]]
+                if not frame_ready[B]:
+                    _grid_frame(p, gframe[B], mB_inv, mB_all[B])
+                    frame_ready[B] = True
+                if _children_hit(p, mB_all[B], B, k, margin[mrow, B], cc, cr, coff, runs, run_off, tris, tidx,
+                                 floor_z, occ_sum, occ_grid, occ_lo, occ_v, adata, ameta, ageo, run_w, cubes):
+                    hit_scene[s_i] = True
+                    break
         if hit_scene[s_i]:
             hits += 1
             if stop_on_hit:

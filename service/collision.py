@@ -30,6 +30,7 @@ import trimesh
 
 from ._pairs import chunk_runs, pack_triangle_grids, resolve_pairs
 from ._prepass import occupancy_table, pack_grids, pack_pair_tables, pack_tables, prepass
+from ._primitives import body_near, pack_primitives
 from .robot import ARM_BODIES, ENVELOPE, WORLD_BODIES, Robot, RobotState
 from .scene import Scene, VoxelOccupancy, bvh_model
 
@@ -44,8 +45,9 @@ CERTIFY_MIN_MARGIN = 1e-5
 # rad spacing) took 63k, the certificate 1.40 -> 1.17-1.21 s in all; 6 mm 33k but each test dearer, 32 mm
 # 2.1 s (RESULTS.md, "Eleventh round").
 CERTIFY_MAX_MARGIN = 0.004
-# With primitives in the scene (their margin tests near a surface are FCL's distance, ~1 ms a call) the first pass
-# keeps to 2 mm: at 4 mm more samples fall to FCL (one planner test's certificate 3.3 -> 4.8 s).
+# With mesh obstacles in the scene (their margin tests near a surface are FCL's distance, ~1 ms a call) the first
+# pass keeps to 2 mm: at 4 mm more samples fall to FCL (one planner test's certificate 3.3 -> 4.8 s). Analytic
+# primitives have a compiled margin test (``_primitives``) and take the 4 mm of voxels.
 CERTIFY_MAX_MARGIN_FCL = 0.002
 
 # Near-contact pairs the compiled triangle test (_pairs) decides faster than FCL on the meshes, pair by pair:
@@ -780,6 +782,11 @@ class CollisionChecker:
             pts, margin = _cover_points(trimesh.util.concatenate(prim_meshes), scene_pitch)
             grids.append(points_distance_grid(pts, scene_pitch, margin))
         self._scene_grids = grids
+        # a scene of analytic primitives (and the floor): the certificate's margin tests go to the compiled test
+        # first (``_primitives.body_near``, tens of microseconds), FCL's distance on the meshes (~1 ms a call)
+        # only for what it cannot prove (it holds the round primitives' meshes in their circumscribing shapes:
+        # within a few millimetres of one only FCL can tell)
+        self._primitives = pack_primitives(analytic) if analytic and not prim_meshes and not voxels else None
         self._floor_z = -np.inf if self.scene.floor_z is None else float(self.scene.floor_z)
         self._scene_packed = pack_grids(grids)
         self._pack_call_args()
@@ -796,6 +803,9 @@ class CollisionChecker:
              sd, sm, sg, spad, p["tab_data"], p["tab_meta"], p["tab_geo"], p["ptab_data"], p["ptab_meta"], p["ptab_geo"],
              p["fixed_pairs"], p["self_pairs"], self._floor_z, *self._occ, *self._arm_grid_args, p["probes"]),
         )
+        self._primitive_args = None if self._primitives is None else (
+            p["boff"], p["coff"], p["cc"], p["cr"], p["runs"], p["run_off"], p["tris"], p["tidx"], self._floor_z,
+            *self._primitives)
         self._resolve_args = None
         if self.fast and (self._fixed_exact.any() or self._self_exact.any()):
             self._resolve_args = self._resolve_pack(self._fixed_exact, self._self_exact, self._fixed_grid,
@@ -985,8 +995,9 @@ class CollisionChecker:
         means "closer than the margin" or only "not proven" (the compiled tests grow each occupied cube by
         the margin on every side, which holds its margin-neighbourhood with room to spare; two bodies' triangles
         count as within the margin unless a separating axis proves them farther apart). What the compiled
-        tests leave open (scene tests against primitives, a finger against the other finger) is FCL's exact
-        distance on the meshes. Zero margins give ``check``'s verdict.
+        tests leave open (scene tests against primitives that ``_primitives.body_near`` cannot prove clear, a
+        finger against the other finger) is FCL's exact distance on the meshes. Zero margins give ``check``'s
+        verdict.
         """
         qs = np.ascontiguousarray(np.asarray(qs, dtype=np.float64))
         margin = np.ascontiguousarray(np.asarray(margin, dtype=np.float64))
@@ -1020,6 +1031,9 @@ class CollisionChecker:
                 for c in np.nonzero(need[k])[0]:
                     kind, i, other = checks[c]
                     limit = margin[k, i] + (margin[k, other] if kind == 2 else 0.0)
+                    if kind == 0 and self._primitives is not None and not body_near(
+                            poses[k, min(i, self.robot.dof - 1)], i, limit, *self._primitive_args):
+                        continue  # compiled proof (the link frame: a finger's triangles ride in the wrist's)
                     seen = memo.get(c)
                     if seen is not None:
                         step = np.abs(q - seen[0])
@@ -1072,11 +1086,11 @@ class CollisionChecker:
         within S_b / 2 of an end's pose, and both ends clearing everything by S_b / 2 (``clear``) proves the
         interval free. An interval whose ends do not clear their margin is halved (the margin halves with it)
         until it is certified or its margins fall below ``min_margin``. ``max_margin`` defaults to
-        CERTIFY_MAX_MARGIN, or CERTIFY_MAX_MARGIN_FCL when the scene holds primitives.
+        CERTIFY_MAX_MARGIN, or CERTIFY_MAX_MARGIN_FCL when the scene holds mesh obstacles (FCL's distance).
         """
         path = self._path_input(path, resolution)
         if max_margin is None:
-            max_margin = CERTIFY_MAX_MARGIN_FCL if self._scene_grids else CERTIFY_MAX_MARGIN
+            max_margin = CERTIFY_MAX_MARGIN_FCL if self._scene_grids and self._primitives is None else CERTIFY_MAX_MARGIN
         if len(path) == 1:
             return bool(self.check(path)[0])
         dq = np.abs(np.diff(path, axis=0))  # (M-1, 7)
