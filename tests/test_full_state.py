@@ -187,8 +187,13 @@ def test_the_pipeline_perceives_the_robot_at_the_requests_full_start_state():
     told = wire.PlanRequest(**dict(body, start_state=_full_state(START, left=left, head=0.1, r_grip=0.01,
                                                                  l_grip=0.02)))
     untold = wire.PlanRequest(**body)  # the right arm alone: the rest at the model's defaults
+    from service import perception
+
+    built = perception._raster.cache_info().misses
     voxels = [pipeline.plan(req, rgb, depth_mm).stats.model_dump()["occupied_voxels"] for req in (told, untold)]
     assert voxels[0] + 50 < voxels[1], voxels
+    # warm-up built the robot's render for fingers given and enveloped: no request pays for one (~0.9 s)
+    assert perception._raster.cache_info().misses == built
 
 
 # ----------------------------------------------------------------------------- against the independent truth
