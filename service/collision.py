@@ -1221,6 +1221,17 @@ class CollisionChecker:
         return True
 
 
+def compile_primitive_test(robot: Robot) -> None:
+    """Compile (or load from numba's cache) the margin test against primitives (``_primitives.body_near``,
+    ~4 s to compile) by one call on a small scene: a checker built later finds it ready, and the first
+    certificate of a problem file's scene does not pay for it inside its planning time."""
+    from .scene import Sphere, translation
+
+    checker = CollisionChecker(robot, Scene((Sphere(0.1, translation((0.7, -0.4, 0.3))),), floor_z=-0.9))
+    poses = robot.fk(np.zeros((1, robot.dof)))[0]
+    body_near(poses[robot.dof - 1], len(ARM_BODIES) - 1, 0.002, *checker._primitive_args)
+
+
 def sweep_radii(robot: Robot, vertices: list[np.ndarray], finger_offsets: dict[str, np.ndarray]) -> np.ndarray:
     """R (NB, 7): metres a point of arm body b can move per radian of joint j, a bound valid in every state.
 

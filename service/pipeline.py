@@ -24,7 +24,7 @@ from ganplan_client import models as wire
 from . import encoding, reproject
 from .camera import (DEFAULT_CAMERA, DEFAULT_DEPTH_RANGE, NO_CAMERA, Camera, CameraError, CameraSizeMismatch,
                      NoCameraError)
-from .collision import CollisionChecker
+from .collision import CollisionChecker, compile_primitive_test
 from .inference import Generator, ModelCard, check_card
 from .perception import BadFrame, PerceptionSettings, carve_state, depth_to_metres, perceive
 from .planner import PlannerKind, PlanResult, PlanSettings, PlanningProblem, PlanStatus, SamplerKind, plan
@@ -164,6 +164,7 @@ class Pipeline:
         # flagged states, so without them its first compile (seconds) would fall into a request
         checker.check(self.robot.sample_uniform(np.random.default_rng(0), 256))
         checker.motion_valid(q, q + 0.05, 0.01)
+        compile_primitive_test(self.robot)  # problem files' scenes of primitives (the CLI, plan_scene)
         reproject.warm_up()  # the encoding's re-projection kernels
 
     def model_card(self) -> wire.ModelCard:

@@ -8,6 +8,10 @@ measures the body within the margin.
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import fcl
 import numpy as np
 import pytest
@@ -146,3 +150,15 @@ def test_body_near_never_proves_clear_a_body_fcl_measures_within_the_margin():
                 proven += clear
                 near += dist <= 0.02
     assert proven > 0 and near > 0  # both kinds of case occurred
+
+
+def test_the_pipeline_warm_up_compiles_the_primitive_test():
+    """A fresh process: loading the pipeline compiles (or loads) ``body_near``, so a problem file's first
+    certificate does not compile it inside its planning time (with an empty numba cache that took ~4 s and
+    timed ``ganplan plan examples/problem_scene.json`` out)."""
+    code = ("from service.pipeline import Pipeline; Pipeline.load(); from service import _primitives; "
+            "print(len(_primitives.body_near.signatures))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1], capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert int(out.stdout.split()[-1]) >= 1
