@@ -16,7 +16,7 @@ import pytest
 from service.collision import CollisionChecker, CollisionInputError, sweep_radii
 from service.planner import PlannerKind, PlanningProblem, PlanSettings, PlanStatus, SamplerKind, plan
 from service.robot import ARM_BODIES, ARM_JOINTS, RobotState
-from service.scene import Scene
+from service.scene import MeshObstacle, Scene
 
 from .engine_helpers import empty_checker, robot
 from .test_collision import _near_states, _primitive_scene, _thin_plate_problem, _trimmed_voxel_scene
@@ -191,7 +191,16 @@ def _small_trimmed_voxels(rng):
     return Scene((VoxelOccupancy(centres, v, cells=cells),)), lambda p: tree.query(p)[0] - v * np.sqrt(3) / 2
 
 
-@pytest.mark.parametrize("make", [_small_trimmed_voxels, _primitive_scene], ids=["trimmed-voxels", "primitives"])
+def _analytic_primitives(rng):
+    """The primitive scene without its mesh obstacle: every scene test of clear() then goes to the compiled
+    margin test against primitives first (``_primitives.body_near``), FCL's distance only for the rest."""
+    scene, _ = _primitive_scene(rng)
+    obstacles = tuple(ob for ob in scene.obstacles if not isinstance(ob, MeshObstacle))
+    return Scene(obstacles), lambda p: np.min([ob.signed_distance(p) for ob in obstacles], axis=0)
+
+
+@pytest.mark.parametrize("make", [_small_trimmed_voxels, _primitive_scene, _analytic_primitives],
+                         ids=["trimmed-voxels", "primitives", "analytic-primitives"])
 def test_clear_never_claims_more_clearance_than_fcl_measures(make):
     """clear(q, m) True means every body is farther than its margin from everything (FCL distance on the
     meshes, per body and per arm pair): 300 states within 2 cm of obstacles or of the robot itself, margins

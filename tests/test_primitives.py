@@ -80,7 +80,8 @@ def test_triangle_against_a_box_agrees_with_fcl():
     assert 40 < hits < 360  # both answers occur
 
 
-def _primitive_scene(seed: int) -> Scene:
+def _random_primitives(seed: int) -> Scene:
+    """Eight boxes, spheres, capsules and cylinders, randomly placed and turned in the arm's reach, and the floor."""
     rng = np.random.default_rng(seed)
     obstacles = []
     for k in range(8):
@@ -112,7 +113,7 @@ def test_margin_tests_with_the_compiled_primitive_test_equal_fcl_distance_alone(
     """``clear`` proves most near states with the compiled test and leaves FCL's distance the rest: the same
     verdict as FCL's distance for every flagged test, with fewer FCL calls."""
     r = robot()
-    scene = _primitive_scene(seed)
+    scene = _random_primitives(seed)
     fast = CollisionChecker(r, scene)
     assert fast._primitives is not None
     reference = CollisionChecker(r, scene)
@@ -133,7 +134,7 @@ def test_body_near_never_proves_clear_a_body_fcl_measures_within_the_margin():
     """Per body and margin: ``body_near`` False (proven farther than d) only where FCL's distance from the
     body's mesh to the scene's (circumscribed) meshes exceeds d."""
     r = robot()
-    scene = _primitive_scene(2)
+    scene = _random_primitives(2)
     checker = CollisionChecker(r, scene)
     qs = _near_contact(checker, np.random.default_rng(2), 100)
     poses = r.fk(qs)
