@@ -224,11 +224,11 @@ def _pair_costs(robot, rng, n_states: int, reps: int = 3):
 def _body(argv: list[str]) -> int:
     p = parser("collision", __doc__.split("\n\n")[0])
     p.add_argument("--scenes", default=",".join(SCENES), help="comma-separated subset of " + ", ".join(SCENES))
-    p.add_argument("--states", type=int, default=None, help="states per set for the fast path "
+    p.add_argument("--states", type=positive_int, default=None, help="states per set for the fast path "
                                                             "(default 20000, quick 2000)")
-    p.add_argument("--exact-states", type=int, default=None, help="states per set for exact FCL "
+    p.add_argument("--exact-states", type=positive_int, default=None, help="states per set for exact FCL "
                                                                   "(default 2000, quick 200)")
-    p.add_argument("--motions", type=int, default=None, help="motion checks per scene (default 300, quick 30)")
+    p.add_argument("--motions", type=positive_int, default=None, help="motion checks per scene (default 300, quick 30)")
     p.add_argument("--no-pin", action="store_true", help="do not bind the process to one CPU")
     p.add_argument("--no-pairs", action="store_true", help="skip the per-pair cost table (compiled vs FCL)")
     p.add_argument("--hard", type=positive_int, default=None, help="held-out hard problems for the `hard` scene "
@@ -241,8 +241,6 @@ def _body(argv: list[str]) -> int:
     n_fast = args.states or (2000 if args.quick else 20000)
     n_exact = args.exact_states or (200 if args.quick else 2000)
     n_motions = args.motions or (30 if args.quick else 300)
-    if min(n_fast, n_exact, n_motions) < 1:
-        raise UsageError("--states, --exact-states and --motions must be >= 1")
     cpu = single_core(pin=not args.no_pin)
 
     import time

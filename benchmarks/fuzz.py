@@ -24,7 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from benchmarks._common import UsageError, finish, machine_info, md_table, parser, run_main
+from benchmarks._common import UsageError, finish, machine_info, md_table, parser, positive_int, run_main
 from benchmarks._server import ROOT, local_server, metric_counts, peak_rss_mib, status_counts, worker_pids
 
 NAME = "fuzz"
@@ -100,13 +100,13 @@ def _markdown(r: dict, args) -> str:
 
 def _body(argv: list[str]) -> int:
     p = parser(NAME, __doc__.split("\n\n")[0])
-    p.add_argument("--examples", type=int, default=None, help="examples per operation and pass (default 1000; "
+    p.add_argument("--examples", type=positive_int, default=None, help="examples per operation and pass (default 1000; "
                                                                 "--quick 100)")
     p.add_argument("--workers", type=int, default=2, help="planning workers of the local server")
     args = p.parse_args(argv)
     args.examples = args.examples or (100 if args.quick else 1000)
-    if args.examples < 1 or args.workers < 1:
-        raise UsageError("--examples and --workers must be >= 1")
+    if args.workers < 1:
+        raise UsageError("--workers must be >= 1")
     info = machine_info()
     log = Path(tempfile.mkdtemp(prefix="ganplan-fuzz-")) / "server.log"
     with local_server(log, GANPLAN_WORKERS=str(args.workers)) as srv:

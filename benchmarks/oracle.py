@@ -24,8 +24,8 @@ ground truth's, and how often Algorithm 1 fell back to uniform.
 
 from __future__ import annotations
 
-from benchmarks._common import (UsageError, finish, machine_info, md_table, parser, progress, progress_bar, run_main,
-                                single_core)
+from benchmarks._common import (UsageError, finish, machine_info, md_table, parser, positive_int, progress,
+                                progress_bar, run_main, single_core)
 
 BUDGETS = (0.1, 0.2, 0.5, 1.0)
 SIGMAS_A = (0.0, 0.05, 0.1, 0.2, 0.4)
@@ -78,8 +78,8 @@ def _fmt(v, scale: float = 1.0, pct: bool = False) -> str:
 
 def _body(argv: list[str]) -> int:
     p = parser("oracle", __doc__.split("\n\n")[0])
-    p.add_argument("--worlds", type=int, default=None, help="random worlds (default 12, quick 2)")
-    p.add_argument("--problems", type=int, default=None, help="blocked problems per world (default 3, quick 2)")
+    p.add_argument("--worlds", type=positive_int, default=None, help="random worlds (default 12, quick 2)")
+    p.add_argument("--problems", type=positive_int, default=None, help="blocked problems per world (default 3, quick 2)")
     p.add_argument("--gt-time", type=float, default=None, help="ground-truth RRT* budget per problem, seconds "
                                                                "(default 3, quick 0.5)")
     p.add_argument("--repeats", type=int, default=1, help="planner seeds per problem and method")
@@ -100,8 +100,8 @@ def _body(argv: list[str]) -> int:
     n_worlds = args.worlds or (2 if args.quick else 12)
     per_world = args.problems or (2 if args.quick else 3)
     gt_time = args.gt_time or (0.5 if args.quick else 3.0)
-    if min(n_worlds, per_world, args.repeats) < 1 or not 0.05 <= gt_time <= 120:
-        raise UsageError("--worlds, --problems, --repeats must be >= 1 and --gt-time in [0.05, 120] s")
+    if args.repeats < 1 or not 0.05 <= gt_time <= 120:
+        raise UsageError("--repeats must be >= 1 and --gt-time in [0.05, 120] s")
     single_core(pin=False)
 
     import numpy as np

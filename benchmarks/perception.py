@@ -24,8 +24,8 @@ robot's render meshes, surface samples and volume grids):
 
 from __future__ import annotations
 
-from benchmarks._common import (UsageError, finish, machine_info, md_table, parser, progress, run_main, single_core,
-                                stats)
+from benchmarks._common import (UsageError, finish, machine_info, md_table, parser, positive_int, progress, run_main,
+                                single_core, stats)
 
 SCOPES = ("extend", "all", "fixed", "off")
 MOVE = 0.15  # rad (max-norm) of the moves from the start
@@ -93,9 +93,9 @@ def _refusals(robot, world, start, results: dict, n_states: int, n_moves: int, r
 
 def _body(argv: list[str]) -> int:
     p = parser("perception", __doc__.split("\n\n")[0])
-    p.add_argument("--frames", type=int, default=None, help="frames to time (default 20, quick 4)")
-    p.add_argument("--states", type=int, default=None, help="truth-free states per frame (default 300, quick 100)")
-    p.add_argument("--moves", type=int, default=None, help="truth-free moves from the start per frame "
+    p.add_argument("--frames", type=positive_int, default=None, help="frames to time (default 20, quick 4)")
+    p.add_argument("--states", type=positive_int, default=None, help="truth-free states per frame (default 300, quick 100)")
+    p.add_argument("--moves", type=positive_int, default=None, help="truth-free moves from the start per frame "
                    "(default 30, quick 10)")
     p.add_argument("--repeat", type=int, default=3, help="timed runs per frame and filter (their median counts)")
     args = p.parse_args(argv)

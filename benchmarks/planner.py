@@ -12,7 +12,8 @@ is blocked), mean planning time, how far the budget was overrun at worst, and
 
 from __future__ import annotations
 
-from benchmarks._common import UsageError, finish, machine_info, md_table, parser, progress, run_main, single_core
+from benchmarks._common import (UsageError, finish, machine_info, md_table, parser, positive_int, progress, run_main,
+                                single_core)
 
 
 def problems_in_worlds(robot, n_worlds: int, per_world: int, seed: int, args, *, blocked_only: bool = False,
@@ -49,9 +50,9 @@ def _body(argv: list[str]) -> int:
     p = parser("planner", __doc__.split("\n\n")[0])
     p.add_argument("--budget", type=float, default=0.1, help="allowed planning time per plan, seconds")
     p.add_argument("--planners", default="rrt,rrtconnect", help="comma-separated: rrt, rrtstar, rrtconnect")
-    p.add_argument("--worlds", type=int, default=None, help="random worlds (default 10, quick 2)")
-    p.add_argument("--problems", type=int, default=None, help="start/goal pairs per world (default 10, quick 3)")
-    p.add_argument("--repeats", type=int, default=None, help="seeds per problem and planner (default 2, quick 1)")
+    p.add_argument("--worlds", type=positive_int, default=None, help="random worlds (default 10, quick 2)")
+    p.add_argument("--problems", type=positive_int, default=None, help="start/goal pairs per world (default 10, quick 3)")
+    p.add_argument("--repeats", type=positive_int, default=None, help="seeds per problem and planner (default 2, quick 1)")
     args = p.parse_args(argv)
     planners = [s.strip() for s in args.planners.split(",") if s.strip()]
     if not planners or any(s not in ("rrt", "rrtstar", "rrtconnect") for s in planners):
@@ -61,8 +62,6 @@ def _body(argv: list[str]) -> int:
     n_worlds = args.worlds or (2 if args.quick else 10)
     per_world = args.problems or (3 if args.quick else 10)
     repeats = args.repeats or (1 if args.quick else 2)
-    if min(n_worlds, per_world, repeats) < 1:
-        raise UsageError("--worlds, --problems and --repeats must be >= 1")
     cpu = single_core(pin=False)
 
     import time

@@ -15,7 +15,8 @@ holes, and the same error for the raw (not re-projected) frame. Cost: ``encode_f
 
 from __future__ import annotations
 
-from benchmarks._common import finish, machine_info, md_table, parser, progress, run_main, single_core, stats
+from benchmarks._common import (finish, machine_info, md_table, parser, positive_int, progress, run_main, single_core,
+                                stats)
 
 #: Mixed into the seed so this benchmark's worlds are none of training's ([seed, index]) or hard_worlds'.
 SEED_TAG = 0x5245504A  # "REPJ"
@@ -42,7 +43,7 @@ def _mount(kind: str, rng):
 
 def _body(argv: list[str]) -> int:
     p = parser("reproject", __doc__.split("\n\n")[0])
-    p.add_argument("--worlds", type=int, default=None, help="random worlds (default 12, quick 3)")
+    p.add_argument("--worlds", type=positive_int, default=None, help="random worlds (default 12, quick 3)")
     args = p.parse_args(argv)
     n_worlds = args.worlds or (3 if args.quick else 12)
     single_core(pin=False)

@@ -17,27 +17,27 @@ Targets (issue 5): ONNX p50 <= 0.5 ms; everything but planning <= 30 ms p50.
 
 from __future__ import annotations
 
-from benchmarks._common import (UsageError, finish, machine_info, md_table, parser, progress, progress_bar, run_main,
-                                single_core, stats)
+from benchmarks._common import (UsageError, finish, machine_info, md_table, parser, positive_int, progress,
+                                progress_bar, run_main, single_core, stats)
 
 STAGES = ("parse", "decode", "perception", "encoding", "inference", "collision_setup", "planning")
 
 
 def _body(argv: list[str]) -> int:
     p = parser("request", __doc__.split("\n\n")[0])
-    p.add_argument("--frames", type=int, default=None, help="frames (requests per depth encoding; default 20, quick 3)")
+    p.add_argument("--frames", type=positive_int, default=None, help="frames (requests per depth encoding; default 20, quick 3)")
     p.add_argument("--planner", default="rrtconnect", choices=("rrt", "rrtstar", "rrtconnect"))
     p.add_argument("--sampler", default="learned", choices=("learned", "uniform"))
     p.add_argument("--time", type=float, default=1.0, help="allowed_planning_time per request, seconds")
-    p.add_argument("--onnx-runs", type=int, default=None, help="ONNX calls timed per batch size (default 2000, quick 200)")
+    p.add_argument("--onnx-runs", type=positive_int, default=None, help="ONNX calls timed per batch size (default 2000, quick 200)")
     p.add_argument("--model", default=None, help="ONNX generator (default: the shipped model)")
     p.add_argument("--hard", action="store_true",
                    help="held-out hard problems (a new camera and robot state every request) instead of random worlds")
     args = p.parse_args(argv)
     n = args.frames or (3 if args.quick else 20)
     runs = args.onnx_runs or (200 if args.quick else 2000)
-    if n < 1 or runs < 1 or not 0 < args.time <= 60:
-        raise UsageError("--frames and --onnx-runs must be >= 1, --time in (0, 60]")
+    if not 0 < args.time <= 60:
+        raise UsageError("--time must be in (0, 60]")
     single_core(pin=False)
 
     import json

@@ -343,6 +343,18 @@ def test_bench_bad_input_is_one_line(argv, capfd):
         assert line.startswith(f"ganplan bench {argv[0]}: {argv[1]}"), line
 
 
+@pytest.mark.parametrize("argv", [["request", "--frames", "0"], ["planner", "--worlds", "0"],
+                                  ["collision", "--motions", "0"]])
+def test_bench_counts_of_zero_are_refused_not_read_as_the_default(argv, capfd):
+    """A count of 0 is a one-line error: it used to read as "not given" and run the default (request's 20
+    frames, overwriting its results)."""
+    from service.cli_bench import main
+
+    assert main(argv) == 2
+    line = one_line_error(capfd.readouterr().err, "ganplan bench")
+    assert line.startswith(f"ganplan bench {argv[0]}: ") and f"{argv[1]}: '0': must be >= 1" in line, line
+
+
 def test_bench_runs_the_benchmark_in_a_child_process(tmp_path, monkeypatch, capfd):
     """``ganplan bench NAME`` is ``python -m benchmarks.NAME`` in a child: the benchmarks are never imported here."""
     from service.cli_bench import main
