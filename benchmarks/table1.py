@@ -48,16 +48,23 @@ from benchmarks._e2e import base_body, checkpoint, floats, judge, local_server, 
 NAME = "table1"
 BUDGETS = (0.1, 0.2, 0.5, 1.0)
 QUICK_BUDGETS = (0.1, 0.5)
-# (planner, sampler) over HTTP, in the paper's order, then RRT-Connect.
-SERVICE_CONFIGS = (("rrt", "uniform"), ("rrtstar", "uniform"), ("rrt", "learned"),
-                   ("rrtconnect", "uniform"), ("rrtconnect", "learned"))
+# (planner, sampler, num_planning_attempts) over HTTP, in the paper's order, then RRT-Connect, then the best of
+# several learned RRT-Connect attempts within the same budget (the shortest path; MoveIt's num_planning_attempts).
+SERVICE_CONFIGS = (("rrt", "uniform", 1), ("rrtstar", "uniform", 1), ("rrt", "learned", 1),
+                   ("rrtconnect", "uniform", 1), ("rrtconnect", "learned", 1), ("rrtconnect", "learned", 8))
 ORACLE_PLANNERS = ("rrt", "rrtconnect")
 LABELS = {
     "rrt/uniform": "RRT", "rrtstar/uniform": "RRT*", "rrt/learned": "RRT + learned",
     "rrtconnect/uniform": "RRT-Connect", "rrtconnect/learned": "RRT-Connect + learned",
     "peer/uniform": "OMPL RRTConnect (peer)", "rrt/oracle": "RRT + oracle exemplars",
     "rrtconnect/oracle": "RRT-Connect + oracle exemplars",
+    "rrtconnect-x8/learned": "RRT-Connect + learned, 8 attempts",
 }
+
+
+def config_name(planner: str, sampler: str, attempts: int = 1) -> str:
+    """A service configuration's row name: planner/sampler, the planner marked -xN for N attempts."""
+    return f"{planner}/{sampler}" if attempts == 1 else f"{planner}-x{attempts}/{sampler}"
 # The paper's Table I (3,500 unseen scenarios, Baxter and a human): success %, time s, length rad.
 PAPER = {
     ("RRT", 0.1): ("35%", "0.07 ± 0.02", "10.12 ± 3.18"), ("RRT*", 0.1): ("30%", "0.1 ± 0.0", "10.04 ± 3.11"),
@@ -124,6 +131,8 @@ class Cell:
     exemplars: int = 0  # generated exemplar rows judged
     exemplars_free: int = 0
     exemplar_ci: tuple[float, float] = (0.0, 1.0)
+    sampled: int = 0  # rows Algorithm 1 used (the generated ones, those in collision repaired) judged
+    sampled_free: int = 0
     learned_answers: int = 0  # answers with sampler stats of a learned run
     fell_back: int = 0
     chain_complete: int = 0
@@ -140,12 +149,17 @@ class Cell:
         return self.exemplars_free / self.exemplars if self.exemplars else float("nan")
 
     @property
+    def sampled_validity(self) -> float:
+        return self.sampled_free / self.sampled if self.sampled else float("nan")
+
+    @property
     def fallback_rate(self) -> float:
         return self.fell_back / self.learned_answers if self.learned_answers else float("nan")
 
     def as_dict(self) -> dict:
         d = dict(vars(self))
         d.update(success_rate=self.success_rate, exemplar_validity=self.exemplar_validity,
+                 sampled_validity=self.sampled_validity,
                  fallback_rate=self.fallback_rate)
         return d
 
@@ -169,6 +183,8 @@ def aggregate(rows: list[dict], configs: Sequence[str], budgets: Sequence[float]
             c.exemplars = sum(r.get("exemplars") or 0 for r in mine)
             c.exemplars_free = sum(r.get("exemplars_free") or 0 for r in mine)
             c.exemplar_ci = wilson(c.exemplars_free, c.exemplars)
+            c.sampled = sum(r.get("sampled_exemplars") or 0 for r in mine)
+            c.sampled_free = sum(r.get("sampled_exemplars_free") or 0 for r in mine)
             stats = [r for r in mine if r.get("fell_back") is not None]
             c.learned_answers = len(stats)
             c.fell_back = sum(bool(r["fell_back"]) for r in stats)
@@ -244,12 +260,13 @@ def _oracle_exemplars(problem, seed: int, gt_time: float):
         encoding.exemplars_to_matrix(raw, encoding.EXEMPLAR_ROWS, lim).astype(np.float32), lim)
 
 
-def _judge_exemplars(problem, checker, resp) -> tuple[int, int]:
-    """(rows, rows free in truth at the problem's full state, the whole robot) of a response's exemplars."""
+def _judge_exemplars(problem, checker, resp, field: str = "exemplar_states") -> tuple[int, int]:
+    """(rows, rows free in truth at the problem's full state, the whole robot) of a response's exemplars
+    (``field``: the generated ``exemplar_states`` or the ``sampled_exemplar_states`` Algorithm 1 used)."""
     from benchmarks import truth
 
     st = getattr(resp, "stats", None)
-    ex = getattr(st, "exemplar_states", None) if st is not None else None
+    ex = getattr(st, field, None) if st is not None else None
     if not ex:
         return 0, 0
     free = 0
@@ -263,6 +280,8 @@ def _judge_exemplars(problem, checker, resp) -> tuple[int, int]:
 def _add_stats(row: dict, problem, checker, status: int, resp, learned: bool) -> dict:
     if learned and status == 200 and resp.stats is not None:
         row["exemplars"], row["exemplars_free"] = _judge_exemplars(problem, checker, resp)
+        row["sampled_exemplars"], row["sampled_exemplars_free"] = _judge_exemplars(
+            problem, checker, resp, "sampled_exemplar_states")
         row["fell_back"] = bool(resp.stats.fell_back)
         row["chain_complete"] = bool(getattr(resp.stats, "chain_complete", False))
         row["chain_nodes"] = int(getattr(resp.stats, "chain_nodes", 0) or 0)
@@ -295,14 +314,16 @@ def _problem_rows(task: dict) -> dict:
     ns = _Namespace(budgets=opt["budgets"], seed=opt["seed"], resolution=opt["resolution"])
     rows = peer_rows(problem, checker, ns, i) if opt["peer"] else []
     with httpx.Client(base_url=task["url"], timeout=max(opt["budgets"]) + 120.0) as http:
-        for c, (planner, sampler) in enumerate(opt["configs"]):
+        for c, (planner, sampler, attempts) in enumerate(opt["configs"]):
             for b, budget in enumerate(opt["budgets"]):
                 req = dict(body, planner=planner, sampler=sampler, allowed_planning_time=budget,
                            seed=(opt["seed"] * 1_000_003 + i * 101 + c * 11 + b) % 2**32)
+                if attempts != 1:
+                    req["num_planning_attempts"] = attempts
                 status, resp = post(http, req)
                 row = judge(problem, checker, status, resp, opt["resolution"])
                 _add_stats(row, problem, checker, status, resp, sampler == "learned")
-                row.update(meta, config=f"{planner}/{sampler}/{budget:g}")
+                row.update(meta, config=f"{config_name(planner, sampler, attempts)}/{budget:g}")
                 rows.append(row)
     if opt["oracle"]:
         rows.extend(_oracle_rows(problem, checker, body, meta, opt, i))
@@ -353,7 +374,7 @@ def _oracle_rows(problem, checker, body: dict, meta: dict, opt: dict, i: int) ->
 
 
 def _configs(args) -> list[str]:
-    out = (["peer/uniform"] if args.peer else []) + [f"{p}/{s}" for p, s in SERVICE_CONFIGS]
+    out = (["peer/uniform"] if args.peer else []) + [config_name(*c) for c in SERVICE_CONFIGS]
     return out + ([f"{p}/oracle" for p in ORACLE_PLANNERS] if args.oracle else [])
 
 
@@ -435,7 +456,7 @@ def must_show(cells: list[Cell], other_cells: list[dict]) -> dict:
     per_budget = {}
     for b in budgets:
         peer = by.get(("peer/uniform", b))
-        mine = [by[(k, b)] for k in ("rrt/learned", "rrtconnect/learned") if (k, b) in by]
+        mine = [by[(k, b)] for k in ("rrt/learned", "rrtconnect/learned", "rrtconnect-x8/learned") if (k, b) in by]
         if peer is None or not mine:
             continue
         best = max(mine, key=lambda c: (c.true_success, -c.length_vs_peer if c.length_vs_peer == c.length_vs_peer
@@ -449,6 +470,9 @@ def must_show(cells: list[Cell], other_cells: list[dict]) -> dict:
     n, k = sum(c.exemplars for c in gen), sum(c.exemplars_free for c in gen)
     out["exemplars_free_in_truth"] = {"rows": n, "free": k, "share": k / n if n else float("nan"),
                                       "ci": wilson(k, n), "passed": bool(n) and k / n >= 0.9}
+    n, k = sum(c.sampled for c in gen), sum(c.sampled_free for c in gen)
+    out["sampled_exemplars_free_in_truth"] = {"rows": n, "free": k, "share": k / n if n else float("nan"),
+                                              "ci": wilson(k, n), "passed": bool(n) and k / n >= 0.9}
     bad = sum(c.claimed_colliding for c in cells if c.config != "peer/uniform")
     out["claimed_colliding_service"] = {"count": bad, "passed": bad == 0}
     return out
@@ -475,17 +499,19 @@ def _frac(v: float) -> str:
 def _markdown(results: dict, args) -> str:
     cells = results["cells"]
     head = ["method", "budget s", "true success [95% CI]", "time s", "length rad", "length / peer (paired n)",
-            "claimed but colliding", "refusals", "exemplars free in truth", "fell back", "chain was the path"]
+            "claimed but colliding", "refusals", "exemplars free in truth", "after repair", "fell back",
+            "chain was the path"]
     body = []
     for c in cells:
         exv = "-" if not c["exemplars"] else (f"{_frac(c['exemplar_validity'])} "
                                                f"[{100 * c['exemplar_ci'][0]:.0f}, {100 * c['exemplar_ci'][1]:.0f}]")
-        chain = (f"{c['chain_complete']}/{c['learned_answers']}" if c["config"].startswith("rrtconnect/")
+        sampled = "-" if not c.get("sampled") else _frac(c["sampled_validity"])
+        chain = (f"{c['chain_complete']}/{c['learned_answers']}" if c["config"].startswith("rrtconnect")
                  and c["learned_answers"] else "-")
         ratio = "-" if c["length_vs_peer"] != c["length_vs_peer"] else f"{c['length_vs_peer']:.2f} ({c['paired']})"
         body.append([LABELS[c["config"]], f"{c['budget']:g}", _pct_ci(c), _pm(c["time_mean"], c["time_std"]),
                      _pm(c["length_mean"], c["length_std"]), ratio, c["claimed_colliding"], c["refusals"], exv,
-                     _frac(c["fallback_rate"]) if c["learned_answers"] else "-", chain])
+                     sampled, _frac(c["fallback_rate"]) if c["learned_answers"] else "-", chain])
     paper = []
     by = {(c["config"], c["budget"]): c for c in cells}
     for b in (0.1, 0.2, 0.5):
@@ -503,7 +529,9 @@ def _markdown(results: dict, args) -> str:
            f"Claimed but colliding over all answers: {total_bad}.",
            "", "Time and length: mean ± std over true successes. Length / peer: mean ratio of path lengths on the "
            "problems this row and the peer both solved at that budget. Exemplars free in truth: share of the "
-           "generated (oracle: true-path) exemplar rows free at the problem's full state, whole robot. Fell back: "
+           "generated (oracle: true-path) exemplar rows free at the problem's full state, whole robot; after "
+           "repair: the same for the rows Algorithm 1 used (rows in collision in the perceived scene moved to a "
+           "valid state next to them, service.repair). Fell back: "
            "share of learned answers where Algorithm 1 gave up on the exemplars. Chain was the path: learned "
            "RRT-Connect answers where the exemplar chain alone joined start and goal.",
            "", md_table(head, body), "",
@@ -534,6 +562,10 @@ def _markdown(results: dict, args) -> str:
         lines.append(f"- generated exemplars free in truth: {100 * e['share']:.1f}% of {e['rows']} rows "
                      f"[{100 * e['ci'][0]:.1f}, {100 * e['ci'][1]:.1f}] (need >= 90%): "
                      f"{'yes' if e['passed'] else 'no'}")
+    e = ms.get("sampled_exemplars_free_in_truth", {"rows": 0})
+    if e["rows"]:
+        lines.append(f"- the same after the service's repair (the exemplars Algorithm 1 used): {100 * e['share']:.1f}% "
+                     f"of {e['rows']} rows [{100 * e['ci'][0]:.1f}, {100 * e['ci'][1]:.1f}]")
     c = ms["claimed_colliding_service"]
     lines.append(f"- service answers claimed but colliding in truth: {c['count']} (need 0): "
                  f"{'yes' if c['passed'] else 'no'}")

@@ -64,7 +64,7 @@ def _placeholder_image(encoding: str):
     return ImageData(encoding=encoding, data="AA==")
 
 
-def plan_request(problem: Problem):
+def plan_request(problem: Problem, attempts: int = 1):
     """The ``POST /v1/plan`` request a problem file stands for (images travel beside it, decoded)."""
     from ganplan_client import models as wire
 
@@ -77,6 +77,7 @@ def plan_request(problem: Problem):
         planner=problem.planner, sampler=problem.sampler,
         allowed_planning_time=min(problem.time, WIRE_MAX_TIME), seed=problem.seed,
         simplify=problem.simplify, time_parameterization=problem.time_parameterization,
+        num_planning_attempts=attempts,
     )
     if problem.time > WIRE_MAX_TIME:
         request = request.model_copy(update={"allowed_planning_time": problem.time})
@@ -104,7 +105,7 @@ def run(problem: Problem, args: argparse.Namespace):
     if problem.scene is not None and problem.rgb is None and problem.sampler == "learned":
         raise ProblemError(NO_IMAGE)
     pipeline = _load_pipeline(args)
-    request = plan_request(problem)
+    request = plan_request(problem, args.attempts)
     try:
         if problem.scene is None:
             return pipeline.plan(request, problem.rgb, problem.depth, request_id="cli")
@@ -192,6 +193,10 @@ def _build_parser() -> argparse.ArgumentParser:
                    help=f"planning budget in seconds, at most {MAX_TIME:g} (file's 'time', else 0.5)")
     p.add_argument("--seed", type=int, help="seed of every random draw; the same seed gives the same path "
                                             "(file's 'seed', else 0)")
+    p.add_argument("--attempts", type=int, default=1, metavar="N",
+                   help="plan N times within the budget and print the shortest path (the wire's "
+                        "num_planning_attempts, MoveIt's name; default 1). Attempts after the first run while time is "
+                        "left, so more attempts trade planning time for path length")
     p.add_argument("--model", type=Path, default=None,
                    help="ONNX generator (default: the shipped model); its card must match the robot")
     p.add_argument("--proposals", type=int, default=4,
@@ -229,6 +234,8 @@ def _main(argv: list[str] | None) -> int:
         raise ProblemError("--seed must be in [0, 2^32)")
     if not 1 <= args.proposals <= 256:
         raise ProblemError("--proposals must be in [1, 256]")
+    if not 1 <= args.attempts <= 64:
+        raise ProblemError("--attempts must be in [1, 64]")
     if args.model is not None and not args.model.is_file():
         raise ProblemError(f"model file not found: {args.model}")
     from .robot import load_robot

@@ -245,6 +245,7 @@ class Pipeline:
             velocity_scale=float(request.max_velocity_scaling_factor),
             acceleration_scale=float(request.max_acceleration_scaling_factor),
             sampler_settings=self.config.sampler,
+            attempts=int(request.num_planning_attempts),
         )
         t = time.perf_counter()
         result = plan(PlanningProblem(start, goal, checker, exemplars), settings, rng)

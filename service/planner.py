@@ -42,6 +42,7 @@ from ompl import util as ou
 
 from .collision import CollisionChecker, bisection_order
 from .robot import InvalidRobotState, JointLimitError
+from .repair import repair_exemplars
 from .sampler import ExemplarSampler, SamplerSettings, SamplerStats, unique_exemplars
 
 ou.setLogLevel(ou.LOG_WARN)
@@ -78,6 +79,7 @@ REPLAN_MIN_RESOLUTION = 0.003
 # Share of its solve budget after which RRT* stops improving a path it has (it is anytime; the path's
 # certificate and shortcut need the rest: at 0.1 s, planning to the end left too little, 15% vs RRT's 25%).
 RRTSTAR_IMPROVE = 0.6
+MAX_ATTEMPTS = 64
 
 # Baxter's URDF gives velocity limits but no acceleration limits (MoveIt needs them for time
 # parameterisation all the same): these are assumed, conservative values in rad/s^2 for the right
@@ -103,8 +105,13 @@ class PlanSettings:
     # fraction of ACCELERATION_LIMITS used for timing; None: constant speed per segment (no acceleration limit)
     acceleration_scale: float | None = 0.5
     sampler_settings: SamplerSettings = SamplerSettings()
+    # MoveIt's num_planning_attempts: plan this many times (one after the other, within time_limit) and return
+    # the shortest certified path. Attempts after the first start only while time is left.
+    attempts: int = 1
 
     def __post_init__(self) -> None:
+        if isinstance(self.attempts, bool) or not isinstance(self.attempts, int) or not 1 <= self.attempts <= MAX_ATTEMPTS:
+            raise ValueError(f"attempts must be an integer in [1, {MAX_ATTEMPTS}]")
         if not (0.0 < self.time_limit <= 120.0):
             raise ValueError("time_limit must be in (0, 120] s")
         if not (0.0 < self.motion_resolution <= 0.2 and 0.0 < self.validation_resolution <= self.motion_resolution):
@@ -299,14 +306,21 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
     if learned and problem.exemplars is None:
         raise ValueError("the learned sampler needs exemplars")
     generated = unique_exemplars(problem.exemplars) if learned else None
+    exemplars, repair = None, None
+    if learned:
+        # Rows in collision moved to a valid state next to them (service.repair); their checks count against
+        # the budget like every other check.
+        sst = settings.sampler_settings
+        exemplars, repair = repair_exemplars(problem.exemplars, checker.check, robot.joint_limits, rng,
+                                             sst.repair_sigmas, sst.repair_draws)
     chain = None
     if learned and settings.planner is PlannerKind.RRTCONNECT:
         # The chain's checks count against the budget like every other check (deadline less the reserve below).
-        chain = exemplar_chain(start, goal, problem.exemplars, checker, settings.motion_resolution,
+        chain = exemplar_chain(start, goal, exemplars, checker, settings.motion_resolution,
                                deadline - _reserve(settings.time_limit))
         centres = chain.gap
     else:
-        centres = generated
+        centres = exemplars
     # The gap's rows were all checked by the chain (the free ones could not be joined, the others are in
     # collision): sigma_0's exact copies of them would only spend a level and trigger the fallback.
     first = 1 if chain is not None and settings.sampler_settings.levels > 1 else 0
@@ -317,23 +331,57 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
     if generated is not None:
         # What the generator proposed (radians), so a caller can judge the exemplars themselves.
         sampler.stats.exemplar_states = np.round(generated, 6).tolist()
+        sampler.stats.sampled_exemplar_states = np.round(unique_exemplars(exemplars), 6).tolist()
+        sampler.stats.exemplars_invalid = repair.invalid
+        sampler.stats.exemplars_repaired = repair.repaired
     if chain is not None:
         sampler.stats.chain_nodes = chain.nodes
         sampler.stats.chain_complete = chain.complete
     reserve = _reserve(settings.time_limit)
     timings: dict[str, float] = {"solve": 0.0}
+    best: np.ndarray | None = None
+    status, message = PlanStatus.TIMED_OUT, "no exact solution within the time limit"
+    attempts = 0
+    while attempts < settings.attempts and time.perf_counter() < deadline - reserve:
+        # Later attempts search afresh (no exemplar chain: a complete chain would give the same path again).
+        outcome, path, why = _attempt(start, goal, checker, sampler, chain if attempts == 0 else None,
+                                      exemplars, settings, deadline, reserve, rng, timings,
+                                      None if best is None else path_length(best))
+        attempts += 1
+        if path is not None and (best is None or path_length(path) < path_length(best)):
+            best = path
+        if best is None:  # the first attempt found nothing in the time it had
+            status, message = outcome, why
+            break
+    timings["attempts"] = float(attempts)
+    if best is not None:
+        result = PlanResult(PlanStatus.SUCCESS, path=best, path_length=path_length(best), sampler=sampler.stats,
+                            timings=timings)
+        if settings.time_parameterize:
+            accel = None if settings.acceleration_scale is None else ACCELERATION_LIMITS[: robot.dof]
+            result.times = time_parameterize(best, robot.velocity_limits, settings.velocity_scale,
+                                             accel, settings.acceleration_scale or 1.0)
+        return _finish(result, t0, checker, stats0)
+    return _finish(PlanResult(status, message=message, sampler=sampler.stats, timings=timings), t0, checker, stats0)
+
+
+def _attempt(start, goal, checker: CollisionChecker, sampler: ExemplarSampler, chain, exemplars,
+             settings: PlanSettings, deadline: float, reserve: float, rng: np.random.Generator,
+             timings: dict, shorter_than: float | None) -> tuple[PlanStatus, np.ndarray | None, str]:
+    """One planning attempt: solve, certify, shortcut; re-planned at a finer motion-check step while a found
+    path fails its certificate. Returns (status, certified path or None, message). With ``shorter_than``
+    (the best path's length so far) a path that is not shorter is dropped before its certificate."""
     resolution = settings.motion_resolution
     message = "no exact solution within the time limit"
     while True:
         solve_budget = deadline - time.perf_counter() - reserve
         if solve_budget <= 1e-3:
-            status = PlanStatus.TIMED_OUT
-            break
+            return PlanStatus.TIMED_OUT, None, message
         t_solve = time.perf_counter()
         if settings.planner is PlannerKind.RRTCONNECT:
             if chain is not None and resolution != settings.motion_resolution:
                 # A re-plan at a finer step: the chain's segments were checked at the coarser one.
-                chain = exemplar_chain(start, goal, problem.exemplars, checker, resolution,
+                chain = exemplar_chain(start, goal, exemplars, checker, resolution,
                                        time.perf_counter() + solve_budget)
             seeds = None if chain is None else (chain.prefix, chain.suffix)
             if chain is not None and chain.complete:
@@ -344,42 +392,47 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
             raw = _solve_ompl(start, goal, checker, sampler, settings, solve_budget, resolution)
         timings["solve"] += time.perf_counter() - t_solve
         if raw is None:
-            status = PlanStatus.TIMED_OUT
-            break
-        # Certify the path as found first, so that a path in hand is never lost to polishing it; then shortcut
-        # it with half of what is left and keep the shorter path only if it is certified in time as well.
-        t_v = time.perf_counter()
-        ok = checker.path_certified(raw, settings.validation_resolution, deadline)
-        timings["validate"] = timings.get("validate", 0.0) + time.perf_counter() - t_v
-        if ok is None:
-            status, message = PlanStatus.TIMED_OUT, "the time limit ran out while re-validating the path"
-            break
+            return PlanStatus.TIMED_OUT, None, message
         path = raw
-        if ok and settings.simplify and len(raw) > 2 and time.perf_counter() < deadline:
+        if shorter_than is not None:
+            # Another path is in hand: shortcut first, and certify only a path shorter than it.
             t_s = time.perf_counter()
-            short, kept = _shortcut(raw, checker, resolution, rng, t_s + 0.5 * (deadline - t_s))
+            short, kept = _shortcut(raw, checker, resolution, rng, t_s + 0.5 * (deadline - t_s)) \
+                if settings.simplify and len(raw) > 2 else (raw, np.ones(len(raw) - 1, bool))
             timings["simplify"] = timings.get("simplify", 0.0) + time.perf_counter() - t_s
-            if path_length(short) < path_length(raw):
-                t_v = time.perf_counter()
-                # only the segments the shortcut made: the rest lie on the certified path
-                if all(checker.path_certified(short[k : k + 2], settings.validation_resolution, deadline) is True
-                       for k in np.flatnonzero(~kept)):
-                    path = short
-                timings["validate"] += time.perf_counter() - t_v
-        if ok:
-            result = PlanResult(PlanStatus.SUCCESS, path=path, path_length=path_length(path), sampler=sampler.stats,
-                                timings=timings)
-            if settings.time_parameterize:
-                accel = None if settings.acceleration_scale is None else ACCELERATION_LIMITS[: robot.dof]
-                result.times = time_parameterize(path, robot.velocity_limits, settings.velocity_scale,
-                                                 accel, settings.acceleration_scale or 1.0)
-            return _finish(result, t0, checker, stats0)
+            if path_length(short) >= shorter_than:
+                return PlanStatus.SUCCESS, None, ""
+            t_v = time.perf_counter()
+            ok = checker.path_certified(short, settings.validation_resolution, deadline)
+            timings["validate"] = timings.get("validate", 0.0) + time.perf_counter() - t_v
+            if ok is None:
+                return PlanStatus.TIMED_OUT, None, "the time limit ran out while re-validating the path"
+            return PlanStatus.SUCCESS, short if ok else None, ""  # a path is in hand: no finer re-plan
+        else:
+            # Certify the path as found first, so that a path in hand is never lost to polishing it; then
+            # shortcut it with half of what is left and keep the shorter path only if it is certified as well.
+            t_v = time.perf_counter()
+            ok = checker.path_certified(raw, settings.validation_resolution, deadline)
+            timings["validate"] = timings.get("validate", 0.0) + time.perf_counter() - t_v
+            if ok is None:
+                return PlanStatus.TIMED_OUT, None, "the time limit ran out while re-validating the path"
+            if ok and settings.simplify and len(raw) > 2 and time.perf_counter() < deadline:
+                t_s = time.perf_counter()
+                short, kept = _shortcut(raw, checker, resolution, rng, t_s + 0.5 * (deadline - t_s))
+                timings["simplify"] = timings.get("simplify", 0.0) + time.perf_counter() - t_s
+                if path_length(short) < path_length(raw):
+                    t_v = time.perf_counter()
+                    # only the segments the shortcut made: the rest lie on the certified path
+                    if all(checker.path_certified(short[k : k + 2], settings.validation_resolution, deadline)
+                           is True for k in np.flatnonzero(~kept)):
+                        path = short
+                    timings["validate"] += time.perf_counter() - t_v
+            if ok:
+                return PlanStatus.SUCCESS, path, ""
         # The path clipped an obstacle (or came within 0.01 mm of one) between motion-checked states: plan
         # again, finer.
         resolution = max(resolution / 2.0, min(settings.validation_resolution, REPLAN_MIN_RESOLUTION))
         message = "every path found failed the certified re-validation"
-        status = PlanStatus.PLANNING_FAILED
-    return _finish(PlanResult(status, message=message, sampler=sampler.stats, timings=timings), t0, checker, stats0)
 
 
 def _reserve(time_limit: float) -> float:

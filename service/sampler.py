@@ -55,6 +55,10 @@ class SamplerSettings:
     # SampleFree(U) with a batch checker: draws checked per call (the valid ones are handed out in order); one
     # compiled call for 8 states costs little more than one for a single state.
     uniform_batch: int = 8
+    # service.repair: an exemplar in collision becomes the nearest valid of repair_draws draws around it at
+    # each of these sigmas (rad), smallest first; () leaves the generator's rows as they are (the paper).
+    repair_sigmas: tuple[float, ...] = (0.02, 0.05, 0.1)
+    repair_draws: int = 8
 
     def __post_init__(self) -> None:
         s = np.asarray(self.sigmas, float)
@@ -66,6 +70,9 @@ class SamplerSettings:
             raise SamplerError("uniform_tries and uniform_batch must be >= 1")
         if not (0.0 <= self.goal_bias < 1.0):
             raise SamplerError("goal_bias must be in [0, 1)")
+        r = np.asarray(self.repair_sigmas, float)
+        if not (np.all(np.isfinite(r)) and np.all(r > 0)) or self.repair_draws < 1:
+            raise SamplerError("repair_sigmas must be positive and finite, repair_draws >= 1")
 
     @property
     def levels(self) -> int:
@@ -92,6 +99,11 @@ class SamplerStats:
     chain_complete: bool = False
     # The generated exemplars (unique rows, radians), whichever the planner used them for.
     exemplar_states: list | None = None
+    # The exemplars Algorithm 1 and the chain used: the generated rows, those in collision moved next to them
+    # (service.repair); how many rows were in collision and how many of those were moved.
+    sampled_exemplar_states: list | None = None
+    exemplars_invalid: int = 0
+    exemplars_repaired: int = 0
 
     def __post_init__(self) -> None:
         if not self.draws_per_level:
@@ -112,6 +124,9 @@ class SamplerStats:
             "chain_nodes": self.chain_nodes,
             "chain_complete": self.chain_complete,
             "exemplar_states": self.exemplar_states,
+            "sampled_exemplar_states": self.sampled_exemplar_states,
+            "exemplars_invalid": self.exemplars_invalid,
+            "exemplars_repaired": self.exemplars_repaired,
         }
 
 

@@ -264,7 +264,8 @@ def test_exemplars_inside_the_obstacle_fall_back_and_still_solve(checker, judge,
     ex = _inside_box_exemplars(checker)
     assert not checker.check(ex).any()
     m = SamplerSettings().samples_per_level
-    res = _plan(checker, planner, "learned", ex)
+    # the paper's Algorithm 1 as published: no repair of the rows in collision (service.repair)
+    res = _plan(checker, planner, "learned", ex, sampler_settings=SamplerSettings(repair_sigmas=()))
     _assert_good_path(res, judge)
     st = res.sampler
     if planner == "rrtconnect":
@@ -551,7 +552,7 @@ def test_exemplar_chain_broken_between_adjacent_free_rows_keeps_them_as_the_gap(
 def test_learned_rrtconnect_samples_only_around_the_gap(checker, judge, sample_log):
     line = np.linspace(BLOCKED_START, BLOCKED_GOAL, 8)
     gap = int((~checker.check(line)).sum())
-    res = _plan(checker, "rrtconnect", "learned", line)
+    res = _plan(checker, "rrtconnect", "learned", line, sampler_settings=SamplerSettings(repair_sigmas=()))
     _assert_good_path(res, judge)
     st = res.sampler
     assert st.exemplars == gap and st.chain_nodes == 8 - gap and not st.chain_complete
@@ -647,3 +648,82 @@ def test_rrtstar_with_a_path_stops_improving_before_the_end_of_its_budget():
     res = plan(PlanningProblem(BLOCKED_START, BLOCKED_GOAL, checker), settings, np.random.default_rng(0))
     assert res.status is PlanStatus.SUCCESS, res.message
     assert RRTSTAR_IMPROVE * 0.85 * 0.9 < res.timings["solve"] < 0.8, res.timings
+
+
+# ----------------------------------------------------------------------------- exemplar repair, attempts
+
+
+def test_exemplars_in_collision_are_moved_to_valid_states_next_to_them(checker, judge):
+    from service.repair import repair_exemplars
+
+    inside = _inside_box_exemplars(checker)
+    free = np.linspace(BLOCKED_START, BLOCKED_GOAL, 8)[[0, 1, 7]]
+    assert checker.check(free).all() and not checker.check(inside).any()
+    ex = np.concatenate([free[:2], inside, free[2:]])[None]  # (1, 9, 7): one proposal in path order
+    rng = np.random.default_rng(0)
+    out, st = repair_exemplars(ex, checker.check, robot().joint_limits, rng, sigmas=(0.02, 0.05, 0.1, 0.2))
+    assert out.shape == ex.shape and st.rows == 9 and st.invalid == len(inside)
+    np.testing.assert_array_equal(out[0, [0, 1, 8]], ex[0, [0, 1, 8]])  # valid rows stay exactly
+    moved = out[0, 2:8]
+    ok = checker.check(moved)
+    assert st.repaired == int(ok.sum()) >= len(inside) - 1, st  # the box is 10 cm: 0.2 rad draws leave it
+    np.testing.assert_array_equal(moved[~ok], inside[~ok])  # rows with no valid draw near them stay
+    # every moved row is one of its own draws: within a few sigmas of the row it replaces
+    assert np.all(np.linalg.norm(moved - inside, axis=1) <= 0.2 * 5 * np.sqrt(7))
+    # and free in the independent truth too (the checker is conservative, never the other way)
+    for q in moved[ok]:
+        assert not truth_path_hits(judge, np.array([q, q])), q
+
+
+def test_repair_draws_nothing_for_valid_rows_and_can_be_off(checker):
+    from service.repair import repair_exemplars
+
+    free = np.linspace(BLOCKED_START, BLOCKED_GOAL, 8)[[0, 1, 7]]
+    rng = np.random.default_rng(3)
+    out, st = repair_exemplars(free, checker.check, robot().joint_limits, rng)
+    np.testing.assert_array_equal(out, free)
+    assert (st.invalid, st.repaired) == (0, 0)
+    assert rng.random() == np.random.default_rng(3).random()  # no draw taken
+    inside = _inside_box_exemplars(checker)
+    out, st = repair_exemplars(inside, checker.check, robot().joint_limits, rng, sigmas=())
+    np.testing.assert_array_equal(out, inside)
+    assert st.repaired == 0
+
+
+def test_the_learned_planner_reports_and_uses_the_repaired_exemplars(checker, judge):
+    inside = _inside_box_exemplars(checker)
+    res = _plan(checker, "rrt", "learned", inside)
+    _assert_good_path(res, judge)
+    st = res.sampler
+    assert st.exemplars_invalid == len(inside) and st.exemplars_repaired > 0
+    np.testing.assert_allclose(st.exemplar_states, inside, atol=1e-6)  # what the generator gave, as given
+    used = np.asarray(st.sampled_exemplar_states)
+    assert used.shape == inside.shape
+    assert checker.check(used).sum() == st.exemplars_repaired
+    # sigma_0 draws the exact rows: the repaired ones are valid, so the level is not lost to the box
+    assert st.valid_per_level[0] > 0 and not (st.fell_back and st.level_reached == 0)
+
+
+def test_more_attempts_give_a_path_no_longer_than_one(checker, judge):
+    """Attempt 1 of N is the one-attempt plan (same seed, same draws); later ones are kept only if shorter."""
+    one = _plan(checker, "rrtconnect", seed=5)
+    many = _plan(checker, "rrtconnect", seed=5, attempts=6)
+    _assert_good_path(one, judge)
+    _assert_good_path(many, judge)
+    assert one.timings["attempts"] == 1 and many.timings["attempts"] == 6
+    assert many.path_length <= one.path_length + 1e-12
+    print(f"lengths: 1 attempt {one.path_length:.3f}, 6 attempts {many.path_length:.3f}")
+
+
+def test_attempts_stop_when_the_budget_runs_out(checker):
+    t = time.perf_counter()
+    res = _plan(checker, "rrtconnect", seed=1, attempts=64, time_limit=0.3, again_if_timed_out=False)
+    wall = time.perf_counter() - t
+    assert res.ok, res.status.name
+    assert 1 <= res.timings["attempts"] < 64 and wall < 0.3 + 0.25
+
+
+@pytest.mark.parametrize("attempts", [0, 65, 2.0, True])
+def test_bad_attempts_are_refused(attempts):
+    with pytest.raises(ValueError, match="attempts"):
+        PlanSettings(attempts=attempts)

@@ -92,7 +92,7 @@ def test_quick_table1_end_to_end(tmp_path):
     doc = json.loads((tmp_path / "table1-quick.json").read_text())
     res = doc["results"]
     configs = ["peer/uniform", "rrt/uniform", "rrtstar/uniform", "rrt/learned", "rrtconnect/uniform",
-               "rrtconnect/learned", "rrt/oracle", "rrtconnect/oracle"]
+               "rrtconnect/learned", "rrtconnect-x8/learned", "rrt/oracle", "rrtconnect/oracle"]
     assert res["configs"] == configs and res["budgets"] == [0.1, 0.5]
     skipped = len(res["skipped"])
     assert res["problems"] + skipped == 1
@@ -103,10 +103,12 @@ def test_quick_table1_end_to_end(tmp_path):
     assert sum(c["claimed_colliding"] for c in cells) == 0  # the truth saw no colliding SUCCESS
     rows = res["rows"]
     learned = [r for r in rows if r["config"].split("/")[1] == "learned"]
-    assert len(learned) == 4
+    assert len(learned) == 6
     for r in learned:  # what the server generated came back on the wire and was judged
         if r["code"] in ("SUCCESS", "TIMED_OUT", "PLANNING_FAILED"):
             assert r["exemplars"] > 0 and 0 <= r["exemplars_free"] <= r["exemplars"]
+            # and the rows Algorithm 1 used (the generated ones, those in collision repaired)
+            assert r["sampled_exemplars"] > 0 and 0 <= r["sampled_exemplars_free"] <= r["sampled_exemplars"]
             assert isinstance(r["fell_back"], bool)
     with open(tmp_path / "table1-quick.csv") as f:
         table = list(csv.DictReader(f))

@@ -312,6 +312,8 @@ _PLAN_DOC = """Plan a path from ``start`` to ``goal`` in the scene seen by one R
             ``limits().max_planning_time``); seed: 0 .. 2**32-1 or None.
         max_velocity_scaling_factor, max_acceleration_scaling_factor: (0, 1], MoveIt's names:
             the fraction of each joint's velocity / acceleration limit the timed path may use.
+        num_planning_attempts: 1-64 (MoveIt's name): plan that many times within ``time`` and get the
+            shortest path; later attempts run while time is left (more time spent, shorter paths).
         request_id: sent as ``X-Request-ID`` (1-128 of A-Z a-z 0-9 . _ : -); None: the service makes one.
 
         Returns a ``PlanResult`` (``.ok`` False with an ``error_code`` when no path was
@@ -375,12 +377,14 @@ class Client(_BaseClient):
         seed: int | None = None,
         max_velocity_scaling_factor: float = 0.5,
         max_acceleration_scaling_factor: float = 0.5,
+        num_planning_attempts: int = 1,
         request_id: str | None = None,
     ) -> PlanResult:
         request = build_plan_request(
             rgb, depth, start, goal, camera=camera, planner=planner, sampler=sampler,
             time=time, seed=seed, max_velocity_scaling_factor=max_velocity_scaling_factor,
             max_acceleration_scaling_factor=max_acceleration_scaling_factor,
+            num_planning_attempts=num_planning_attempts,
         )
         return self.plan_request(request, request_id=request_id)
 
@@ -475,12 +479,14 @@ class AsyncClient(_BaseClient):
         seed: int | None = None,
         max_velocity_scaling_factor: float = 0.5,
         max_acceleration_scaling_factor: float = 0.5,
+        num_planning_attempts: int = 1,
         request_id: str | None = None,
     ) -> PlanResult:
         request = build_plan_request(
             rgb, depth, start, goal, camera=camera, planner=planner, sampler=sampler,
             time=time, seed=seed, max_velocity_scaling_factor=max_velocity_scaling_factor,
             max_acceleration_scaling_factor=max_acceleration_scaling_factor,
+            num_planning_attempts=num_planning_attempts,
         )
         return await self.plan_request(request, request_id=request_id)
 

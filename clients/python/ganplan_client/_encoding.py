@@ -79,6 +79,7 @@ def build_plan_request(
     seed: int | None = None,
     max_velocity_scaling_factor: float = 0.5,
     max_acceleration_scaling_factor: float = 0.5,
+    num_planning_attempts: int = 1,
 ) -> PlanRequest:
     """Build the ``PlanRequest`` that ``plan`` sends (see ``Client.plan`` for the arguments)."""
     if camera is not None and not isinstance(camera, CameraInfo):
@@ -95,4 +96,5 @@ def build_plan_request(
         seed=seed,
         max_velocity_scaling_factor=max_velocity_scaling_factor,
         max_acceleration_scaling_factor=max_acceleration_scaling_factor,
+        num_planning_attempts=num_planning_attempts,
     )

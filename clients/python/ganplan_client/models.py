@@ -215,6 +215,10 @@ class PlanRequest(_Request):
     max_acceleration_scaling_factor: ScalingFactor = Field(
         0.5, description="fraction of each joint's acceleration limit the timed trajectory may reach (MoveIt's name)")
     seed: Annotated[int, Field(ge=0, le=2**32 - 1)] | None = None
+    num_planning_attempts: Annotated[int, Field(ge=1, le=64)] = Field(
+        1, description="plan this many times within allowed_planning_time and return the shortest path (MoveIt's "
+        "name); attempts after the first run one after the other while time is left, so more attempts trade "
+        "planning time for path length")
     simplify: bool = True
     time_parameterization: bool = True
 
@@ -282,6 +286,11 @@ class SamplerStats(_Open):
     # The generator's exemplars (unique rows, right-arm radians in the trajectory's joint order), so a
     # caller can judge them; None for the uniform sampler.
     exemplar_states: list[list[float]] | None = None
+    # The exemplars the sampler used: the generator's, each row in collision in the perceived scene moved to
+    # the nearest valid of a few draws around it (rows with none near them stay); counts of both.
+    sampled_exemplar_states: list[list[float]] | None = None
+    exemplars_invalid: int = 0
+    exemplars_repaired: int = 0
 
 
 class PlanResponse(_Response):
