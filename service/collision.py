@@ -1148,6 +1148,13 @@ class CollisionChecker:
             qa, qb, ka, kb, h = qa2[keep], qb2[keep], ka2[keep], kb2[keep], h2[keep]
         return True
 
+    def sweep_radii(self) -> np.ndarray:
+        """(NB, 7) metres per radian: how far any point of arm body b can move per radian of joint j at this
+        checker's gripper opening (``sweep_radii``); read-only."""
+        out = self._sweep.view()
+        out.flags.writeable = False
+        return out
+
     def free_prefix(self, qs: np.ndarray) -> int:
         """How many of the states qs (N, 7), taken in order, are free before the first one in collision (N when
         all are): one compiled pass that stops at the first contact (a CONNECT's whole line in one call)."""

@@ -434,6 +434,29 @@ class _Body:
     moving: bool  # moves with the planned (right) arm
 
 
+def release_start(result: PerceptionResult, robot: Robot, q) -> PerceptionResult:
+    """The occupancy less every voxel, seen or hidden, whose cube may reach the moving arm at ``q`` (the start).
+
+    The robot is where its start state says, so what perception puts there is noise or the robot itself (a
+    table's 1 cm cells and its noise band under a gripper 1-2 cm above it): a start in contact with the voxels
+    is a perception artefact, not a collision. This scene is only for the first short motion away from the start
+    (``service.escape``); everything after it is checked against the whole occupancy. ``q``: a RobotState or
+    (7,) right-arm joints. ``stats["voxels_start_released"]`` counts what was freed.
+    """
+    _, bodies = _robot_bodies(robot, q)
+    vs = result.occupancy.voxel_size
+    centres = result.occupancy.centers
+    drop = _inside_volume([b for b in bodies if b.moving], centres, vs * np.sqrt(3.0) / 2.0)
+    if not drop.any():
+        return result
+    keep = ~drop
+    cells = result.occupancy.cells
+    occupancy = VoxelOccupancy(centres[keep], vs, cells=None if cells is None else cells[keep])
+    return replace(result, occupancy=occupancy, hidden=None if result.hidden is None else result.hidden[keep],
+                   assumed=None if result.assumed is None else result.assumed[keep],
+                   stats=dict(result.stats, voxels_start_released=int(drop.sum())))
+
+
 def _robot_bodies(robot: Robot, q, what: str = "q_start") -> tuple[np.ndarray, list[_Body]]:
     """The one place that reads the robot model: (right arm (7,), every body at state ``q``).
 

@@ -26,7 +26,7 @@ from .camera import (DEFAULT_CAMERA, DEFAULT_DEPTH_RANGE, NO_CAMERA, Camera, Cam
                      NoCameraError)
 from .collision import CollisionChecker, compile_primitive_test
 from .inference import Generator, ModelCard, check_card
-from .perception import BadFrame, PerceptionSettings, carve_state, depth_to_metres, perceive
+from .perception import BadFrame, PerceptionSettings, carve_state, depth_to_metres, perceive, release_start
 from .planner import PlannerKind, PlanResult, PlanSettings, PlanningProblem, PlanStatus, SamplerKind, plan
 from .robot import ALL_JOINTS, ARM_JOINTS, InvalidRobotState, Robot, RobotState, load_robot
 from .sampler import SamplerSettings
@@ -57,6 +57,9 @@ class PipelineConfig:
     # Release the hidden (never seen) voxels the arm fills at the requested goal: the caller
     # asserts that pose is free. Seen surfaces are never released.
     carve_goal: bool = True
+    # A start in contact with perceived voxels (never with the robot's own bodies) is left by a short certified
+    # step through what the robot fills there (service.escape) instead of being refused.
+    escape_start: bool = True
     perception: PerceptionSettings = PerceptionSettings()
     sampler: SamplerSettings = SamplerSettings()
     # The installed camera (GANPLAN_CAMERA) as on the wire, for requests without `camera`;
@@ -207,6 +210,7 @@ class Pipeline:
             frame = make_frame(rgb, depth, camera)
         rng = np.random.default_rng(request.seed)
 
+        seen = None
         if scene is None:
             t = time.perf_counter()
             # the whole robot as the request gives it (left arm, head, grippers): its silhouette is what the
@@ -232,6 +236,10 @@ class Pipeline:
             timings["inference"] = time.perf_counter() - t
         t = time.perf_counter()
         checker = CollisionChecker(robot, scene, state=start_state)
+        release = None
+        if seen is not None and self.config.escape_start and not checker.is_valid(start):
+            # the start touches the occupancy: the scene less what touches it, for the step off it only
+            release = CollisionChecker(robot, release_start(seen, robot, start_state).scene(), state=start_state)
         timings["collision_setup"] = time.perf_counter() - t
         time_limit = float(request.allowed_planning_time)
         if answer_by is not None:  # a budget above what the request's hard cap leaves is cut to fit
@@ -248,7 +256,7 @@ class Pipeline:
             attempts=int(request.num_planning_attempts),
         )
         t = time.perf_counter()
-        result = plan(PlanningProblem(start, goal, checker, exemplars), settings, rng)
+        result = plan(PlanningProblem(start, goal, checker, exemplars, start_release=release), settings, rng)
         timings["planning"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t0
         return self._response(result, exemplars, request_id, timings, scene_stats)
@@ -274,6 +282,7 @@ class Pipeline:
                 **s,
                 collision_checks=int(result.collision.get("states", 0)),
                 collision_time=float(result.collision.get("seconds", 0.0)),
+                start_escape=result.start_escape,
                 **scene_stats,
                 message=result.message,
             )

@@ -29,6 +29,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -41,6 +42,7 @@ from ompl import geometric as og
 from ompl import util as ou
 
 from .collision import CollisionChecker, bisection_order
+from .escape import escape_start
 from .robot import InvalidRobotState, JointLimitError
 from .repair import repair_exemplars
 from .sampler import ExemplarSampler, SamplerSettings, SamplerStats, unique_exemplars
@@ -132,6 +134,9 @@ class PlanningProblem:
     goal: np.ndarray
     checker: CollisionChecker
     exemplars: np.ndarray | None = None
+    # The scene less the voxels the start touches (perception.release_start): with it, a start in contact with
+    # perceived voxels (not with the robot's own bodies) is left by a short certified step (service.escape).
+    start_release: CollisionChecker | None = None
 
 
 @dataclass
@@ -145,6 +150,7 @@ class PlanResult:
     message: str = ""
     timings: dict = field(default_factory=dict)
     collision: dict = field(default_factory=dict)
+    start_escape: float | None = None  # rad: the certified step off a start that touched perceived voxels
 
     @property
     def ok(self) -> bool:
@@ -297,6 +303,10 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
     robot = checker.robot
     stats0 = checker.stats.as_dict()
     bad = _validate_endpoints(problem)
+    if bad is not None and bad.status is PlanStatus.START_STATE_IN_COLLISION and problem.start_release is not None:
+        off = _plan_off_start(problem, settings, rng, t0, deadline)
+        if off is not None:
+            return off
     if bad is not None:
         bad.planning_time = time.perf_counter() - t0
         return bad
@@ -433,6 +443,34 @@ def _attempt(start, goal, checker: CollisionChecker, sampler: ExemplarSampler, c
         # again, finer.
         resolution = max(resolution / 2.0, min(settings.validation_resolution, REPLAN_MIN_RESOLUTION))
         message = "every path found failed the certified re-validation"
+
+
+def _plan_off_start(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Generator, t0: float,
+                    deadline: float) -> PlanResult | None:
+    """A start in contact with perceived voxels: plan from a state a short certified step away (service.escape)
+    and put the start in front of the path. None when no such step is found (the start stays refused)."""
+    away = escape_start(problem.start, problem.checker, problem.start_release, rng,
+                        deadline=deadline - _reserve(settings.time_limit))
+    left = deadline - time.perf_counter()
+    if away is None or left <= 1e-3:
+        return None
+    inner = plan(dataclasses.replace(problem, start=away, start_release=None),
+                 dataclasses.replace(settings, time_limit=left), rng)
+    start = np.asarray(problem.start, float)
+    if inner.ok:
+        inner.path = np.vstack([start, inner.path])
+        inner.path_length = path_length(inner.path)
+        if inner.times is not None:
+            robot = problem.checker.robot
+            accel = None if settings.acceleration_scale is None else ACCELERATION_LIMITS[: robot.dof]
+            inner.times = time_parameterize(inner.path, robot.velocity_limits, settings.velocity_scale,
+                                            accel, settings.acceleration_scale or 1.0)
+    inner.start_escape = float(np.linalg.norm(away - start))
+    inner.message = (inner.message + "; " if inner.message else "") + (
+        f"the start touched perceived voxels: planned from a state {inner.start_escape:.3f} rad away, reached by a "
+        "certified step through what the robot fills at the start")
+    inner.planning_time = time.perf_counter() - t0
+    return inner
 
 
 def _reserve(time_limit: float) -> float:

@@ -291,6 +291,9 @@ class SamplerStats(_Open):
     sampled_exemplar_states: list[list[float]] | None = None
     exemplars_invalid: int = 0
     exemplars_repaired: int = 0
+    # Radians: a start in contact with perceived voxels was left by a certified step this long (the path's first
+    # segment); None when the start was free.
+    start_escape: float | None = None
 
 
 class PlanResponse(_Response):
