@@ -150,7 +150,7 @@ def _run(args, url: str) -> dict:
     bar = progress_bar(args, "requests", args.problems * (len(configs) + (len(args.budgets) if args.peer else 0)))
     with httpx.Client(base_url=url, timeout=max(args.budgets) + 120.0) as http:
         model = http.get("/v1/model").json()
-        for i in range(args.first, args.first + args.problems):
+        for i in _indices(args):
             try:
                 problem = hard_problem(args.seed, i, robot)
             except HardWorldError as exc:  # no such problem for this draw: skip it, say so
@@ -178,6 +178,20 @@ def _run(args, url: str) -> dict:
     return out
 
 
+def _indices(args) -> list[int]:
+    """The problems to run: ``problems`` from index ``first`` on, with ``kind`` only those of that kind."""
+    from benchmarks.hard_worlds import assignment
+
+    if args.kind is None:
+        return list(range(args.first, args.first + args.problems))
+    out, i = [], args.first
+    while len(out) < args.problems:
+        if assignment(i)[0] == args.kind:
+            out.append(i)
+        i += 1
+    return out
+
+
 def _results(rows: list[dict], configs, url: str, model: dict, args) -> dict:
     if args.peer:
         configs = [("peer", "uniform", b) for b in args.budgets] + list(configs)
@@ -202,6 +216,10 @@ def _body(argv: list[str]) -> int:
     p.add_argument("--budgets", default=",".join(f"{b:g}" for b in BUDGETS), help="allowed_planning_time values, s")
     p.add_argument("--first", type=int, default=0,
                    help="index of the first problem (shards: --first 0 --problems 150, --first 150 ...)")
+    from benchmarks.hard_worlds import KINDS
+
+    p.add_argument("--kind", choices=KINDS, default=None,
+                   help="only problems of this kind (the first PROBLEMS of it from --first on)")
     p.add_argument("--merge", nargs="+", type=Path, default=None, metavar="JSON",
                    help="no planning: merge the rows of shard result files into one report")
     p.add_argument("--resolution", type=float, default=0.005, help="truth path interpolation, rad (max-norm)")

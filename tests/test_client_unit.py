@@ -538,7 +538,7 @@ def test_request_id_and_scaling_factors_are_sent():
     rgb, depth = frame()
     with client_with(rec) as client:
         client.plan(rgb, depth, START, GOAL, request_id="cell-7:pick.42", max_velocity_scaling_factor=0.2,
-                    max_acceleration_scaling_factor=0.1)
+                    max_acceleration_scaling_factor=0.1, num_planning_attempts=4)
         client.plan(rgb, depth, START, GOAL)
         with pytest.raises(ValueError, match="request_id"):
             client.plan(rgb, depth, START, GOAL, request_id="has spaces")
@@ -550,6 +550,7 @@ def test_request_id_and_scaling_factors_are_sent():
     assert first.headers["x-request-id"] == "cell-7:pick.42" and "x-request-id" not in second.headers
     body = json.loads(first.content)
     assert body["max_velocity_scaling_factor"] == 0.2 and body["max_acceleration_scaling_factor"] == 0.1
+    assert body["num_planning_attempts"] == 4 and json.loads(second.content)["num_planning_attempts"] == 1
     assert json.loads(second.content)["max_velocity_scaling_factor"] == 0.5
     assert len(rec.requests) == 2  # nothing was sent for the refused arguments
 

@@ -47,8 +47,10 @@ def test_scaling_factors_time_the_same_path(http, plan_body):
 
 @pytest.mark.parametrize("field, value", [("max_velocity_scaling_factor", 0.0),
                                           ("max_velocity_scaling_factor", 1.01),
-                                          ("max_acceleration_scaling_factor", -0.5)])
-def test_scaling_factors_outside_0_1_are_422(http, plan_body, field, value):
+                                          ("max_acceleration_scaling_factor", -0.5),
+                                          ("num_planning_attempts", 0), ("num_planning_attempts", 65),
+                                          ("num_planning_attempts", 2.5), ("num_planning_attempts", "many")])
+def test_scaling_factors_outside_0_1_and_bad_attempts_are_422(http, plan_body, field, value):
     body = assert_problem(http.post("/v1/plan", json={**plan_body, field: value}), 422, "validation_error")
     assert body["errors"][0]["loc"] == ["body", field]
 
