@@ -206,10 +206,11 @@ def _body(argv: list[str]) -> int:
     p.add_argument("--budget", type=float, default=0.2, help="allowed_planning_time of every request, s")
     p.add_argument("--cancels", type=int, default=5, help="running jobs whose client leaves")
     args = p.parse_args(argv)
-    args.seconds = args.seconds or (4.0 if args.quick else 10.0)
+    args.seconds = args.seconds if args.seconds is not None else (4.0 if args.quick else 10.0)
     args.levels = _floats(args.levels)
-    if args.workers < 1 or not 0 < args.budget <= 5 or not args.levels or min(args.levels) <= 0:
-        raise UsageError("--workers >= 1, 0 < --budget <= 5, --levels > 0")
+    if args.workers < 1 or not 0 < args.budget <= 5 or not args.levels or min(args.levels) <= 0 \
+            or not 0 < args.seconds <= 3600:
+        raise UsageError("--workers >= 1, 0 < --budget <= 5, --levels > 0, 0 < --seconds <= 3600")
     info = machine_info()
     log = Path(tempfile.mkdtemp(prefix="ganplan-load-")) / "server.log"
     with local_server(log, GANPLAN_WORKERS=str(args.workers)) as srv:

@@ -99,7 +99,7 @@ def _body(argv: list[str]) -> int:
         raise UsageError("budgets must be in (0, 30] seconds")
     n_worlds = args.worlds or (2 if args.quick else 12)
     per_world = args.problems or (2 if args.quick else 3)
-    gt_time = args.gt_time or (0.5 if args.quick else 3.0)
+    gt_time = args.gt_time if args.gt_time is not None else (0.5 if args.quick else 3.0)  # 0 is refused below
     if args.repeats < 1 or not 0.05 <= gt_time <= 120:
         raise UsageError("--repeats must be >= 1 and --gt-time in [0.05, 120] s")
     single_core(pin=False)

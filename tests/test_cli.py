@@ -355,6 +355,24 @@ def test_bench_counts_of_zero_are_refused_not_read_as_the_default(argv, capfd):
     assert line.startswith(f"ganplan bench {argv[0]}: ") and f"{argv[1]}: '0': must be >= 1" in line, line
 
 
+@pytest.mark.parametrize("argv, says", [(["oracle", "--gt-time", "0"], "--gt-time in [0.05, 120]"),
+                                        (["load", "--seconds", "0"], "0 < --seconds <= 3600")])
+def test_bench_durations_of_zero_are_refused_not_read_as_the_default(argv, says, capfd):
+    from service.cli_bench import main
+
+    assert main(argv) == 2
+    line = one_line_error(capfd.readouterr().err, "ganplan bench")
+    assert line.startswith(f"ganplan bench {argv[0]}: ") and says in line, line
+
+
+def test_plan_attempts_out_of_range_is_one_line(capfd):
+    from service.cli_plan import main
+
+    assert main([str(ROOT / "examples" / "problem_scene.json"), "--attempts", "0"]) == 2
+    line = one_line_error(capfd.readouterr().err, "ganplan plan")
+    assert "--attempts must be in [1, 64]" in line, line
+
+
 def test_bench_runs_the_benchmark_in_a_child_process(tmp_path, monkeypatch, capfd):
     """``ganplan bench NAME`` is ``python -m benchmarks.NAME`` in a child: the benchmarks are never imported here."""
     from service.cli_bench import main
