@@ -45,6 +45,8 @@ _SERVE_OPTIONS: list[tuple[str, str, type, str]] = [
     ("--border-reach", "border_reach", float, "perception rule 6c, metres: out-of-view space this near an obstacle "
                                               "the image's edge cuts is occupied (0: off, for a camera that sees "
                                               "the arm's whole workspace)"),
+    ("--escape-start", "escape_start", str, "true | false: a start that touches perceived voxels (not the robot's own "
+                                            "bodies) is left by a short certified step instead of refused"),
     ("--log-level", "log_level", str, "critical | error | warning | info | debug"),
     ("--camera", "camera", str, "the installed (calibrated) camera: a JSON file or inline JSON with the wire's camera "
                                 "fields (width, height, k, pose); requests without `camera` use it, and without it "

@@ -74,6 +74,20 @@ def test_border_reach_setting_reaches_the_planning_workers():
     assert Settings(workers=1).border_reach == 0.9  # on by default
 
 
+def test_escape_start_setting_reaches_the_planning_workers(monkeypatch):
+    """GANPLAN_ESCAPE_START (service.escape) is on by default and handed to every worker's pipeline."""
+    from service.api.metrics import Metrics
+    from service.api.pool import PlannerPool
+
+    assert Settings(workers=1).escape_start is True
+    monkeypatch.setenv("GANPLAN_ESCAPE_START", "false")
+    s = Settings(workers=1)
+    assert s.escape_start is False
+    assert PlannerPool(s, Metrics(), s.resolved_model_path()).config.escape_start is False
+    with pytest.raises(ValidationError):
+        Settings(workers=1, escape_start="sometimes")
+
+
 def _camera() -> dict:
     from service.camera import DEFAULT_CAMERA
 

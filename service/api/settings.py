@@ -77,6 +77,11 @@ class Settings(BaseSettings):
         "edge cuts is occupied (a person's arm leaving the image); 0 turns the rule off, for a camera that sees "
         "the whole workspace the arm moves in (where the arm leaves the view, the rule costs success)"
     )
+    escape_start: bool = Field(
+        True, description="a start that touches perceived voxels (a table's noise band under the gripper), never "
+        "the robot's own bodies, is left by a short certified step through what the robot fills there instead "
+        "of answered START_STATE_IN_COLLISION; false refuses such starts"
+    )
     log_level: LogLevel = Field("info", description="log level")
 
     @field_validator("queue_size", "model_path", "request_timeout", "token", mode="before")

@@ -34,6 +34,7 @@ class WorkerConfig:
     log_level: str = "info"
     camera: dict | None = None  # the installed camera (GANPLAN_CAMERA) as on the wire; None = none installed
     border_reach: float = 0.9  # perception rule 6c (GANPLAN_BORDER_REACH)
+    escape_start: bool = True  # service.escape (GANPLAN_ESCAPE_START)
 
 
 @dataclass(frozen=True)
@@ -89,6 +90,7 @@ def initialize(config: WorkerConfig) -> None:
                 max_planning_time=config.max_planning_time,
                 camera=config.camera,
                 perception=PerceptionSettings(border_reach=config.border_reach),
+                escape_start=config.escape_start,
             )
         )
     except BaseException as exc:  # reported by ping(); the parent decides what to do
