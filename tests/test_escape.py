@@ -63,6 +63,16 @@ def _checkers(occupancy: VoxelOccupancy, q: np.ndarray):
     return full, CollisionChecker(r, released.scene())
 
 
+@pytest.fixture(scope="module", autouse=True)
+def compiled():
+    """One untimed plan of the same kind first: with an empty numba cache (a clean clone) the kernels compile on
+    first use, seconds that would otherwise fall inside the timed plans below (the service's warm-up does this)."""
+    _, occupancy = _table_under(BLOCKED_START, gap=0.008, reach=0.004)
+    full, release = _checkers(occupancy, BLOCKED_START)
+    plan(PlanningProblem(BLOCKED_START, BLOCKED_GOAL, full, start_release=release),
+         PlanSettings(planner="rrtconnect", sampler="uniform", time_limit=60.0), np.random.default_rng(1))
+
+
 def test_a_start_the_voxels_reach_into_is_left_by_a_certified_step_and_planned_from():
     start, goal = BLOCKED_START, BLOCKED_GOAL
     truth_scene, occupancy = _table_under(start, gap=0.008, reach=0.004)
