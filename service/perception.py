@@ -321,12 +321,20 @@ def carve_state(result: PerceptionResult, robot: Robot, q, margin: float | None 
         return result
     keep = np.ones(len(centres), bool)
     keep[drop] = False
-    stats = dict(result.stats, voxels_goal_carved=int(len(drop)))
+    return _keep_voxels(result, keep, voxels_goal_carved=int(len(drop)))
+
+
+def _keep_voxels(result: PerceptionResult, keep: np.ndarray, **stats) -> PerceptionResult:
+    """``result`` with only the voxels where ``keep`` (N,) is True (their sub-cells and hidden / assumed flags with
+    them; ``voxels_shadow`` less the hidden ones dropped) and ``stats`` added to its stats."""
     cells = result.occupancy.cells
-    occupancy = VoxelOccupancy(centres[keep], vs, cells=None if cells is None else cells[keep])
-    return replace(result, occupancy=occupancy, hidden=result.hidden[keep], stats=stats,
+    occupancy = VoxelOccupancy(result.occupancy.centers[keep], result.occupancy.voxel_size,
+                               cells=None if cells is None else cells[keep])
+    hidden_dropped = 0 if result.hidden is None else int(np.count_nonzero(result.hidden[~keep]))
+    return replace(result, occupancy=occupancy, stats=dict(result.stats, **stats),
+                   hidden=None if result.hidden is None else result.hidden[keep],
                    assumed=None if result.assumed is None else result.assumed[keep],
-                   voxels_shadow=result.voxels_shadow - int(len(drop)))
+                   voxels_shadow=result.voxels_shadow - hidden_dropped)
 
 
 def depth_to_metres(depth: np.ndarray) -> np.ndarray:
@@ -445,16 +453,10 @@ def release_start(result: PerceptionResult, robot: Robot, q) -> PerceptionResult
     """
     _, bodies = _robot_bodies(robot, q)
     vs = result.occupancy.voxel_size
-    centres = result.occupancy.centers
-    drop = _inside_volume([b for b in bodies if b.moving], centres, vs * np.sqrt(3.0) / 2.0)
+    drop = _inside_volume([b for b in bodies if b.moving], result.occupancy.centers, vs * np.sqrt(3.0) / 2.0)
     if not drop.any():
         return result
-    keep = ~drop
-    cells = result.occupancy.cells
-    occupancy = VoxelOccupancy(centres[keep], vs, cells=None if cells is None else cells[keep])
-    return replace(result, occupancy=occupancy, hidden=None if result.hidden is None else result.hidden[keep],
-                   assumed=None if result.assumed is None else result.assumed[keep],
-                   stats=dict(result.stats, voxels_start_released=int(drop.sum())))
+    return _keep_voxels(result, ~drop, voxels_start_released=int(np.count_nonzero(drop)))
 
 
 def _robot_bodies(robot: Robot, q, what: str = "q_start") -> tuple[np.ndarray, list[_Body]]:

@@ -366,11 +366,7 @@ def plan(problem: PlanningProblem, settings: PlanSettings, rng: np.random.Genera
     timings["attempts"] = float(attempts)
     if best is not None:
         result = PlanResult(PlanStatus.SUCCESS, path=best, path_length=path_length(best), sampler=sampler.stats,
-                            timings=timings)
-        if settings.time_parameterize:
-            accel = None if settings.acceleration_scale is None else ACCELERATION_LIMITS[: robot.dof]
-            result.times = time_parameterize(best, robot.velocity_limits, settings.velocity_scale,
-                                             accel, settings.acceleration_scale or 1.0)
+                            times=_times(best, robot, settings), timings=timings)
         return _finish(result, t0, checker, stats0)
     return _finish(PlanResult(status, message=message, sampler=sampler.stats, timings=timings), t0, checker, stats0)
 
@@ -407,8 +403,8 @@ def _attempt(start, goal, checker: CollisionChecker, sampler: ExemplarSampler, c
         if shorter_than is not None:
             # Another path is in hand: shortcut first, and certify only a path shorter than it.
             t_s = time.perf_counter()
-            short, kept = _shortcut(raw, checker, resolution, rng, t_s + 0.5 * (deadline - t_s)) \
-                if settings.simplify and len(raw) > 2 else (raw, np.ones(len(raw) - 1, bool))
+            short = _shortcut(raw, checker, resolution, rng, t_s + 0.5 * (deadline - t_s))[0] \
+                if settings.simplify and len(raw) > 2 else raw
             timings["simplify"] = timings.get("simplify", 0.0) + time.perf_counter() - t_s
             if path_length(short) >= shorter_than:
                 return PlanStatus.SUCCESS, None, ""
@@ -460,17 +456,22 @@ def _plan_off_start(problem: PlanningProblem, settings: PlanSettings, rng: np.ra
     if inner.ok:
         inner.path = np.vstack([start, inner.path])
         inner.path_length = path_length(inner.path)
-        if inner.times is not None:
-            robot = problem.checker.robot
-            accel = None if settings.acceleration_scale is None else ACCELERATION_LIMITS[: robot.dof]
-            inner.times = time_parameterize(inner.path, robot.velocity_limits, settings.velocity_scale,
-                                            accel, settings.acceleration_scale or 1.0)
+        inner.times = _times(inner.path, problem.checker.robot, settings)
     inner.start_escape = float(np.linalg.norm(away - start))
     inner.message = (inner.message + "; " if inner.message else "") + (
         f"the start touched perceived voxels: planned from a state {inner.start_escape:.3f} rad away, reached by a "
         "certified step through what the robot fills at the start")
     inner.planning_time = time.perf_counter() - t0
     return inner
+
+
+def _times(path: np.ndarray, robot, settings: PlanSettings) -> np.ndarray | None:
+    """The waypoint times of a returned path under the request's scaling (None when timing is off)."""
+    if not settings.time_parameterize:
+        return None
+    accel = None if settings.acceleration_scale is None else ACCELERATION_LIMITS[: robot.dof]
+    return time_parameterize(path, robot.velocity_limits, settings.velocity_scale, accel,
+                             settings.acceleration_scale or 1.0)
 
 
 def _reserve(time_limit: float) -> float:
