@@ -7,6 +7,9 @@ the HTTP layer turns into a 422 problem+json; :class:`ImageTooLarge` is the
 pixel-cap refusal. Nothing here trusts sizes: an image's dimensions are read
 from its header and checked against ``max_pixels`` before it is decompressed.
 
+8-bit RGB and 16-bit grey PNGs, the layouts clients send, are decoded by :mod:`service.png` (strict,
+2-3x faster); every other file, and any file that path does not accept, goes through Pillow.
+
 Formats:
   rgb    ``png`` / ``jpeg``: 8-bit colour; grey, palette, RGBA, CMYK are converted
          to RGB; 16-bit and float images are refused. -> (H, W, 3) uint8.
@@ -23,6 +26,9 @@ import warnings
 from typing import Final
 
 import numpy as np
+import pybase64
+
+from . import png
 
 PNG_MAGIC: Final = b"\x89PNG\r\n\x1a\n"
 JPEG_MAGIC: Final = b"\xff\xd8\xff"
@@ -83,8 +89,9 @@ def b64decode(data: str | bytes, field: str) -> bytes:
         except UnicodeEncodeError:
             raise CodecError(f"{field} is not valid base64 (non-ASCII characters)", field, "bad_base64") from None
     try:
-        # strict mode rejects what b64decode(validate=True) rejects, without its extra regex pass (2x faster)
-        raw = binascii.a2b_base64(data, strict_mode=True)
+        # SIMD base64 (4x binascii's strict mode on 1.6 MB); validate=True refuses what strict mode refuses:
+        # characters outside the alphabet, misplaced or excess padding, data after the padding
+        raw = pybase64.b64decode(data, validate=True)
     except (binascii.Error, ValueError) as exc:
         raise CodecError(f"{field} is not valid base64: {exc}", field, "bad_base64") from None
     if not raw:
@@ -127,6 +134,10 @@ def decode_rgb(raw: bytes, encoding: str, max_pixels: int = DEFAULT_MAX_PIXELS, 
     """PNG/JPEG bytes -> (H, W, 3) uint8 RGB. ``encoding``: ``png`` | ``jpeg``."""
     if encoding not in ("png", "jpeg"):
         raise CodecError(f"{field}.encoding must be 'png' or 'jpeg', not {encoding!r}", f"{field}.encoding", "bad_encoding")
+    if encoding == "png":
+        arr = png.decode(raw, max_pixels)  # the common layout, strictly checked; anything else goes to Pillow
+        if arr is not None and arr.ndim == 3:
+            return arr
     img = _open_image(raw, "PNG" if encoding == "png" else "JPEG", f"{field}.data", max_pixels)
     if img.mode not in _RGB_MODES_CONVERTIBLE:
         raise CodecError(
@@ -143,6 +154,9 @@ def decode_rgb(raw: bytes, encoding: str, max_pixels: int = DEFAULT_MAX_PIXELS, 
 
 
 def _decode_png16(raw: bytes, field: str, max_pixels: int) -> np.ndarray:
+    arr = png.decode(raw, max_pixels)
+    if arr is not None and arr.ndim == 2:
+        return arr
     img = _open_image(raw, "PNG", field, max_pixels)
     if img.mode not in _DEPTH16_MODES:
         hint = " (8-bit PNGs cannot hold millimetres; send 16-bit)" if img.mode in ("L", "P", "1") else ""

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from ganplan_client import models as wire
 
-from . import encoding, reproject
+from . import encoding, png, reproject
 from .camera import (DEFAULT_CAMERA, DEFAULT_DEPTH_RANGE, NO_CAMERA, Camera, CameraError, CameraSizeMismatch,
                      NoCameraError)
 from .collision import CollisionChecker, compile_primitive_test
@@ -169,6 +169,7 @@ class Pipeline:
         checker.motion_valid(q, q + 0.05, 0.01)
         compile_primitive_test(self.robot)  # problem files' scenes of primitives (the CLI, plan_scene)
         reproject.warm_up()  # the encoding's re-projection kernels
+        png.warm_up()  # the PNG row filters (codec)
 
     def model_card(self) -> wire.ModelCard:
         card = self.card.to_dict()
