@@ -24,7 +24,6 @@ import functools
 
 import numpy as np
 from numba import njit
-from scipy import ndimage
 
 from ._prepass import _tri_cube
 
@@ -109,17 +108,80 @@ def body_cells(robot, key: str, pose: np.ndarray, lo: np.ndarray, vs: float, dim
     cells = np.zeros(tuple(i1 - i0), np.bool_)
     _touch(vertices, faces, np.ascontiguousarray(pose, np.float64), np.asarray(lo, np.float64),
            float(vs), i0, cells, float(slack))
-    return i0, ndimage.binary_fill_holes(cells)
+    _fill_holes(cells)
+    return i0, cells
 
 
 def _body_box(robot, key: str, pose: np.ndarray, lo: np.ndarray, vs: float, dims: np.ndarray,
               slack: float = SLACK) -> tuple[np.ndarray, np.ndarray] | None:
     """(i0, i1) (3,) int64: the lattice cells [i0, i1) that body mesh ``key`` at ``pose`` can fill, with a cell
     to spare each way (None when it lies outside the grid)."""
-    v = _geometry(robot, key)[0] @ pose[:3, :3].T + pose[:3, 3]
-    i0 = np.maximum(np.floor((v.min(0) - slack - lo) / vs).astype(np.int64) - 1, 0)
-    i1 = np.minimum(np.floor((v.max(0) + slack - lo) / vs).astype(np.int64) + 2, dims)
-    return None if np.any(i1 <= i0) else (i0, i1)
+    box = np.empty((2, 3), np.int64)
+    if not _box(_geometry(robot, key)[0], np.ascontiguousarray(pose, np.float64), np.asarray(lo, np.float64),
+                float(vs), np.asarray(dims, np.int64), float(slack), box):
+        return None
+    return box[0], box[1]
+
+
+@njit(cache=True, nogil=True)
+def _box(hull, pose, lo, vs, dims, slack, out):
+    """_body_box's arithmetic in one call (numpy's per-call cost was 0.13 ms a body): out (2, 3) = (i0, i1);
+    False when the box is empty."""
+    for c in range(3):
+        vmin, vmax = np.inf, -np.inf
+        for v in range(hull.shape[0]):
+            w = pose[c, 0] * hull[v, 0] + pose[c, 1] * hull[v, 1] + pose[c, 2] * hull[v, 2] + pose[c, 3]
+            vmin = min(vmin, w)
+            vmax = max(vmax, w)
+        out[0, c] = max(int(np.floor((vmin - slack - lo[c]) / vs)) - 1, 0)
+        out[1, c] = min(int(np.floor((vmax + slack - lo[c]) / vs)) + 2, dims[c])
+        if out[1, c] <= out[0, c]:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _fill_holes(cells):
+    """scipy.ndimage.binary_fill_holes in place: every False cell not joined to the box's border through
+    False cells (6-connected, scipy's default structure) becomes True (a flood from the border; scipy's
+    iterated dilation took 0.2 ms a body)."""
+    nx, ny, nz = cells.shape
+    outside = np.zeros((nx, ny, nz), np.bool_)
+    stack = np.empty((nx * ny * nz, 3), np.int64)
+    top = 0
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                if (i == 0 or j == 0 or k == 0 or i == nx - 1 or j == ny - 1 or k == nz - 1) and not cells[i, j, k]:
+                    outside[i, j, k] = True
+                    stack[top, 0], stack[top, 1], stack[top, 2] = i, j, k
+                    top += 1
+    while top > 0:
+        top -= 1
+        i, j, k = stack[top, 0], stack[top, 1], stack[top, 2]
+        for d in range(6):
+            a, b, c = i, j, k
+            if d == 0:
+                a -= 1
+            elif d == 1:
+                a += 1
+            elif d == 2:
+                b -= 1
+            elif d == 3:
+                b += 1
+            elif d == 4:
+                c -= 1
+            else:
+                c += 1
+            if 0 <= a < nx and 0 <= b < ny and 0 <= c < nz and not cells[a, b, c] and not outside[a, b, c]:
+                outside[a, b, c] = True
+                stack[top, 0], stack[top, 1], stack[top, 2] = a, b, c
+                top += 1
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                if not outside[i, j, k]:
+                    cells[i, j, k] = True
 
 
 def robot_cells(bodies, lo: np.ndarray, vs: float, dims: np.ndarray, wanted: np.ndarray | None = None) -> np.ndarray:
@@ -160,8 +222,23 @@ def release(bodies, centres: np.ndarray, lo: np.ndarray, vs: float, dims: np.nda
     """(N,) True for the voxels (centres (N, 3) on the lattice lo + (i + 0.5) vs) that a body fills."""
     if len(centres) == 0 or not bodies:
         return np.zeros(len(centres), np.bool_)
-    idx = np.clip(np.floor((centres - lo) / vs).astype(np.int64), 0, np.asarray(dims) - 1)
-    wanted = np.zeros(tuple(int(d) for d in dims), np.bool_)
-    wanted[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    shape = tuple(int(d) for d in dims)
+    flat = _flat_cells(np.ascontiguousarray(centres, np.float64), np.asarray(lo, np.float64), float(vs),
+                       np.asarray(shape, np.int64))
+    wanted = np.zeros(shape, np.bool_)
+    wanted.reshape(-1)[flat] = True
     filled = robot_cells(bodies, lo, vs, dims, wanted)
-    return filled[idx[:, 0], idx[:, 1], idx[:, 2]]
+    return filled.reshape(-1)[flat]
+
+
+@njit(cache=True, nogil=True)
+def _flat_cells(centres, lo, vs, dims):
+    """(N,) int64: the flat (C-order) lattice index of each point's cell, clipped to the grid."""
+    out = np.empty(centres.shape[0], np.int64)
+    for n in range(centres.shape[0]):
+        f = 0
+        for c in range(3):
+            i = min(max(int(np.floor((centres[n, c] - lo[c]) / vs)), 0), dims[c] - 1)
+            f = f * dims[c] + i
+        out[n] = f
+    return out
