@@ -785,15 +785,20 @@ def perceive(
         stats["voxels_out_of_view"] = int(np.count_nonzero(held))
         unseen |= held
     unseen &= ~(surface | behind_seen)
+    # The robot itself fills part of the hidden space at the start state, so no obstacle can be there:
+    # carve those hidden voxels. Seen surface voxels stay: their points already passed the self-filter.
+    n_carved = 0
+    if settings.self_filter == "image" and behind_seen.any():
+        # on the grid, before the voxels become points: carve.release's verdict without the round trip
+        filled = carve.robot_cells(bodies, lo, vs, dims, behind_seen)
+        filled &= behind_seen
+        n_carved = int(np.count_nonzero(filled))
+        behind_seen &= ~filled
     hidden = lo + (_lattice(behind_seen) + 0.5) * vs
     assumed = lo + (_lattice(unseen) + 0.5) * vs
-    n_carved = 0
     if len(hidden) or len(assumed):
-        # The robot itself fills part of the hidden space at the start state, so no obstacle can be
-        # there: carve those hidden voxels. Seen surface voxels stay: their points already passed the
-        # self-filter.
         if settings.self_filter == "image":
-            inside = carve.release(bodies, hidden, lo, vs, dims)
+            inside = np.zeros(len(hidden), bool)  # carved above
             inside_assumed = _inside_volume(bodies, assumed, vs * np.sqrt(3.0) / 2.0)
         else:
             both = np.concatenate([hidden, assumed])
@@ -801,8 +806,11 @@ def perceive(
             margin = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(zc) + SAMPLE_ERR
             released = _distance_to_bodies(bodies, both, float(margin.max())) <= margin
             inside, inside_assumed = released[:len(hidden)], released[len(hidden):]
-        n_carved = int(np.count_nonzero(inside) + np.count_nonzero(inside_assumed))
-        hidden, assumed = hidden[~inside], assumed[~inside_assumed]
+        n_carved += int(np.count_nonzero(inside) + np.count_nonzero(inside_assumed))
+        if inside.any():
+            hidden = hidden[~inside]
+        if inside_assumed.any():
+            assumed = assumed[~inside_assumed]
     stats["voxels_carved"] = n_carved
     seen_idx = _lattice(surface)
     seen = lo + (seen_idx + 0.5) * vs
