@@ -131,34 +131,50 @@ class Urdf:
     def link_poses(self, values: dict[str, float]) -> dict[str, np.ndarray]:
         """Base-frame pose of every link; joints absent from ``values`` are at 0 (revolute and prismatic)."""
         poses = {self.root: np.eye(4)}
-        pending = list(self.joints.values())
-        while pending:
-            rest = []
-            for j in pending:
-                if j.parent not in poses:
-                    rest.append(j)
-                    continue
+        for j, unit in self._tree_order:
+            tf = poses[j.parent] @ j.origin
+            if unit is not None:
                 q = float(values.get(j.name, 0.0))
-                if j.type in ("revolute", "continuous"):
-                    motion = _axis_rotation(j.axis, q)
-                elif j.type == "prismatic":
-                    motion = np.eye(4)
-                    motion[:3, 3] = np.asarray(j.axis, float) * q
-                else:
-                    motion = np.eye(4)
-                poses[j.child] = poses[j.parent] @ j.origin @ motion
-            if len(rest) == len(pending):
-                raise ValueError("the URDF is not a tree rooted at " + self.root)
-            pending = rest
+                if q != 0.0:
+                    tf = tf @ _axis_rotation(unit, q)
+            elif j.type == "prismatic":
+                motion = np.eye(4)
+                motion[:3, 3] = np.asarray(j.axis, float) * float(values.get(j.name, 0.0))
+                tf = tf @ motion
+            poses[j.child] = tf
         return poses
 
+    @functools.cached_property
+    def _tree_order(self) -> list[tuple[Joint, tuple[float, float, float] | None]]:
+        """Every joint after its parent link's joint, with a revolute joint's unit axis (the per-call search
+        and normalisation were half of ``link_poses``' time)."""
+        done, order, pending = {self.root}, [], list(self.joints.values())
+        while pending:
+            rest = [j for j in pending if j.parent not in done]
+            if len(rest) == len(pending):
+                raise ValueError("the URDF is not a tree rooted at " + self.root)
+            for j in pending:
+                if j.parent in done:
+                    unit = None
+                    if j.type in ("revolute", "continuous"):
+                        unit = tuple(float(x) for x in trimesh.transformations.unit_vector(np.asarray(j.axis)[:3]))
+                    order.append((j, unit))
+            done |= {j.child for j in pending if j.parent in done}
+            pending = rest
+        return order
 
-def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    tf = np.eye(4)
-    if angle == 0.0:
-        return tf
-    tf[:3, :3] = trimesh.transformations.rotation_matrix(angle, axis)[:3, :3]
-    return tf
+
+def _axis_rotation(unit: tuple[float, float, float], angle: float) -> np.ndarray:
+    """(4, 4) rotation by ``angle`` about the unit axis: trimesh's ``rotation_matrix`` term by term (the same
+    floats), in scalars rather than a dozen small-array calls."""
+    s, c = float(np.sin(angle)), float(np.cos(angle))
+    x, y, z = unit
+    k = 1.0 - c
+    sx, sy, sz = x * s, y * s, z * s
+    return np.array([[c + (x * x) * k, (x * y) * k - sz, (x * z) * k + sy, 0.0],
+                     [(y * x) * k + sz, c + (y * y) * k, (y * z) * k - sx, 0.0],
+                     [(z * x) * k - sy, (z * y) * k + sx, c + (z * z) * k, 0.0],
+                     [0.0, 0.0, 0.0, 1.0]])
 
 
 def parse_urdf(path: Path) -> Urdf:
