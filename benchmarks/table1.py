@@ -138,6 +138,9 @@ class Cell:
     chain_complete: int = 0
     paired: int = 0  # problems this row and the peer both solved at this budget
     length_vs_peer: float = float("nan")  # mean of (our length / peer's length) over them
+    # the same mean for a planner whose every path is the straight line start -> goal (joint space): no path
+    # is shorter, so length_vs_peer can never be below it (nan: rows without straight_length)
+    length_floor: float = float("nan")
     other: dict = field(default_factory=dict)
 
     @property
@@ -189,17 +192,29 @@ def aggregate(rows: list[dict], configs: Sequence[str], budgets: Sequence[float]
             c.learned_answers = len(stats)
             c.fell_back = sum(bool(r["fell_back"]) for r in stats)
             c.chain_complete = sum(bool(r.get("chain_complete")) for r in stats)
-            ratios = []
+            ratios, floors = [], []
             for r in ok:
                 p = peer.get((r["problem"], f"{budget:g}"))
                 if p is not None and p["outcome"] == Outcome.TRUE_SUCCESS.value and p["path_length"]:
                     ratios.append(r["path_length"] / p["path_length"])
+                    floors.append(r.get("straight_length", float("nan")) / p["path_length"])
             c.paired = len(ratios)
             c.length_vs_peer = sum(ratios) / len(ratios) if ratios else float("nan")
+            c.length_floor = sum(floors) / len(floors) if floors else float("nan")
             c.other = {k: sum(1 for r in mine if r["outcome"] == Outcome.OTHER.value and r["code"] == k)
                        for k in sorted({str(r["code"]) for r in mine if r["outcome"] == Outcome.OTHER.value})}
             cells.append(c)
     return cells
+
+
+def straight_length(problem) -> float:
+    """Joint-space length of the straight line from the problem's start to its goal (right arm, radians):
+    the least any path between them can have."""
+    import numpy as np
+
+    from service.robot import ARM_JOINTS
+
+    return float(np.linalg.norm([problem.goal[j] - problem.start[j] for j in ARM_JOINTS]))
 
 
 def paired(rows: list[dict], a: str, b: str, budget: float) -> dict:
@@ -310,7 +325,7 @@ def _problem_rows(task: dict) -> dict:
     checker = truth.TruthChecker(_WORKER["robot"], list(problem.meshes), floor_z=truth.FLOOR_Z, names=problem.names)
     body = base_body(problem, arm_only=False)
     meta = dict(problem=i, kind=problem.kind, camera=problem.camera_kind, left_arm=problem.left_kind,
-                info=problem.info)
+                info=problem.info, straight_length=straight_length(problem))
     ns = _Namespace(budgets=opt["budgets"], seed=opt["seed"], resolution=opt["resolution"])
     rows = peer_rows(problem, checker, ns, i) if opt["peer"] else []
     with httpx.Client(base_url=task["url"], timeout=max(opt["budgets"]) + 120.0) as http:
@@ -463,7 +478,7 @@ def must_show(cells: list[Cell], other_cells: list[dict]) -> dict:
                                         else 0.0))
         per_budget[f"{b:g}"] = {"best": best.config, "best_success": best.true_success,
                                 "peer_success": peer.true_success, "length_vs_peer": best.length_vs_peer,
-                                "paired": best.paired,
+                                "paired": best.paired, "length_floor": best.length_floor,
                                 "passed": best.true_success >= peer.true_success and best.length_vs_peer <= 0.85}
     out["best_learned_vs_peer"] = per_budget
     gen = [c for c in cells if c.config.endswith("/learned")]
@@ -554,9 +569,11 @@ def _markdown(results: dict, args) -> str:
                      f"{r['requests']} = {r['ratio']:.2f}x (need >= 2x): {'yes' if r['passed'] else 'no'}")
     for b, v in ms["best_learned_vs_peer"].items():
         ratio = "-" if v["length_vs_peer"] != v["length_vs_peer"] else f"{v['length_vs_peer']:.2f}"
+        floor = v.get("length_floor", float("nan"))
+        floor = "" if floor != floor else f"; straight lines on the same problems: {floor:.2f}x, the least possible"
         lines.append(f"- {b} s: best learned ({LABELS[v['best']]}) {v['best_success']} vs peer {v['peer_success']} "
-                     f"true successes, paired length {ratio}x over {v['paired']} problems (need >= and <= 0.85x): "
-                     f"{'yes' if v['passed'] else 'no'}")
+                     f"true successes, paired length {ratio}x over {v['paired']} problems{floor} (need >= and "
+                     f"<= 0.85x): {'yes' if v['passed'] else 'no'}")
     e = ms["exemplars_free_in_truth"]
     if e["rows"]:
         lines.append(f"- generated exemplars free in truth: {100 * e['share']:.1f}% of {e['rows']} rows "

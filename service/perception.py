@@ -401,6 +401,38 @@ def _readings(z_all, rays, eye, lo, hi, min_range, max_range, floor_z, floor_ban
     return pix, z, pts, keep, n_valid
 
 
+@njit(cache=True, nogil=True)
+def _kept_readings(pix, z, pts, keep, is_robot, lo, vs, dims):
+    """The kept readings that are not the robot's, in one pass: (their pixels (M,), depths (M,), points (M, 3),
+    voxels' flat indices (M,) (lattice origin lo, edge vs, dims cells; clipped to the last cell each way),
+    how many kept readings the self-filter took). is_robot: (P,) per pixel."""
+    m = 0
+    n_self = 0
+    for i in range(pix.shape[0]):
+        if keep[i]:
+            if is_robot[pix[i]]:
+                n_self += 1
+            else:
+                m += 1
+    out_pix = np.empty(m, np.int64)
+    out_z = np.empty(m)
+    out_pts = np.empty((m, 3))
+    key = np.empty(m, np.int64)
+    j = 0
+    for i in range(pix.shape[0]):
+        if not keep[i] or is_robot[pix[i]]:
+            continue
+        out_pix[j] = pix[i]
+        out_z[j] = z[i]
+        f = 0
+        for a in range(3):
+            out_pts[j, a] = pts[i, a]
+            f = f * dims[a] + min(int(np.floor((pts[i, a] - lo[a]) / vs)), dims[a] - 1)
+        key[j] = f
+        j += 1
+    return out_pix, out_z, out_pts, key, n_self
+
+
 def _check_size(depth_m: np.ndarray, camera: Camera) -> None:
     if depth_m.shape != (camera.height, camera.width):
         raise BadFrame(f"depth is {depth_m.shape[1]}x{depth_m.shape[0]} but the camera is {camera.width}x{camera.height}")
@@ -724,13 +756,7 @@ def perceive(
         stats["pixels_silhouette"] = int(np.count_nonzero(own))
         # the static bodies' nearest depth at each strided pixel (shadows behind them; where the arm is in front)
         zstatic = _static_depth(img, camera, stride, settings.image_filter_scale)
-        is_self = is_robot[pix] & keep
-        n_self = int(np.count_nonzero(is_self))
-        keep &= ~is_self
-        kept_pix = pix[keep]
-        pts, z = pts[keep], z[keep]
-        idx = np.minimum(np.floor((pts - lo) / vs).astype(np.int64), dims - 1)
-        key = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
+        kept_pix, z, pts, key, n_self = _kept_readings(pix, z, pts, keep, is_robot, lo, float(vs), dims)
         border_key = key
     else:
         kept_pix = pix[keep]
@@ -794,8 +820,8 @@ def perceive(
         filled &= behind_seen
         n_carved = int(np.count_nonzero(filled))
         behind_seen &= ~filled
-    hidden = lo + (_lattice(behind_seen) + 0.5) * vs
-    assumed = lo + (_lattice(unseen) + 0.5) * vs
+    hidden = _centres(behind_seen, lo, float(vs))
+    assumed = _centres(unseen, lo, float(vs))
     if len(hidden) or len(assumed):
         if settings.self_filter == "image":
             inside = np.zeros(len(hidden), bool)  # carved above
@@ -1146,6 +1172,28 @@ def _lattice(mask: np.ndarray) -> np.ndarray:
     rest, out[:, 2] = np.divmod(flat, mask.shape[2])
     out[:, 0], out[:, 1] = np.divmod(rest, mask.shape[1])
     return out
+
+
+def _centres(mask: np.ndarray, lo: np.ndarray, vs: float) -> np.ndarray:
+    """(N, 3) float64: the centres lo + (i + 0.5) vs of the True cells of ``mask`` (nx, ny, nz), in C order
+    (``_lattice``'s cells, the same floats, without its intermediate arrays)."""
+    out = np.empty((int(np.count_nonzero(mask)), 3))
+    _fill_centres(mask, np.asarray(lo, np.float64), vs, out)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _fill_centres(mask, lo, vs, out):
+    n = 0
+    nx, ny, nz = mask.shape
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                if mask[i, j, k]:
+                    out[n, 0] = lo[0] + (i + 0.5) * vs
+                    out[n, 1] = lo[1] + (j + 0.5) * vs
+                    out[n, 2] = lo[2] + (k + 0.5) * vs
+                    n += 1
 
 
 def _bounding_box(mask: np.ndarray) -> tuple[slice, slice, slice] | None:

@@ -58,7 +58,8 @@ def test_aggregate_counts_what_the_truth_said():
         _row(1, "peer/uniform/0.1", ok, 2.0, 0.07),
         _row(2, "peer/uniform/0.1", other, code="TIMED_OUT"),
         # ours: problem 0 shorter than the peer, 1 colliding, 2 solved (the peer did not), 3 refused
-        _row(0, "rrt/learned/0.1", ok, 3.0, 0.02, exemplars=10, exemplars_free=9, fell_back=False),
+        _row(0, "rrt/learned/0.1", ok, 3.0, 0.02, exemplars=10, exemplars_free=9, fell_back=False,
+             straight_length=2.5),
         _row(1, "rrt/learned/0.1", bad, 1.0, 0.03, exemplars=10, exemplars_free=4, fell_back=True),
         _row(2, "rrt/learned/0.1", ok, 5.0, 0.06, exemplars=10, exemplars_free=10, fell_back=False),
         _row(3, "rrt/learned/0.1", Outcome.FALSE_REFUSAL, code="GOAL_IN_COLLISION"),
@@ -73,7 +74,9 @@ def test_aggregate_counts_what_the_truth_said():
     assert (c.exemplars, c.exemplars_free) == (30, 23) and c.exemplar_validity == pytest.approx(23 / 30)
     assert c.learned_answers == 3 and c.fallback_rate == pytest.approx(1 / 3)
     assert c.paired == 1 and c.length_vs_peer == pytest.approx(3.0 / 4.0)  # only problem 0 is solved by both
+    assert c.length_floor == pytest.approx(2.5 / 4.0)  # the straight line over the peer's length, same problems
     p = cells[("peer/uniform", 0.1)]
+    assert math.isnan(cells[("rrt/learned", 0.5)].length_floor)  # nothing paired there
     assert p.requests == 3 and p.true_success == 2 and p.other == {"TIMED_OUT": 1}
     assert math.isnan(p.exemplar_validity) and p.learned_answers == 0
     assert cells[("rrt/learned", 0.5)].requests == 1 and cells[("rrt/learned", 0.5)].true_success == 0
