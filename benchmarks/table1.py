@@ -617,7 +617,7 @@ def write_csv(results: dict, path: Path) -> Path:
 
     cols = ["config", "label", "budget", "requests", "true_success", "success_rate", "success_ci_lo",
             "success_ci_hi", "time_mean", "time_std", "length_mean", "length_std", "length_vs_peer", "paired",
-            "claimed_colliding", "refusals", "false_refusals", "exemplars", "exemplars_free", "exemplar_validity",
+            "length_floor", "claimed_colliding", "refusals", "false_refusals", "exemplars", "exemplars_free", "exemplar_validity",
             "learned_answers", "fell_back", "fallback_rate", "chain_complete"]
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
