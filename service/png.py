@@ -33,7 +33,7 @@ LAYOUTS = {(8, 2): (3, 1), (16, 0): (1, 2)}
 
 def header(raw: bytes) -> tuple[int, int, int, int, int] | None:
     """(width, height, bit depth, colour type, interlace) from a PNG's IHDR, or None if it has none."""
-    if len(raw) < 33 or not raw.startswith(_SIGNATURE) or raw[12:16] != b"IHDR":
+    if len(raw) < 33 or not raw.startswith(_SIGNATURE) or raw[8:16] != b"\x00\x00\x00\x0dIHDR":
         return None
     w, h, depth, colour, _, _, interlace = struct.unpack(">IIBBBBB", raw[16:29])
     return w, h, depth, colour, interlace
@@ -90,8 +90,8 @@ def _idat(raw: bytes) -> bytes | None:
             parts.append(view[pos + 8 : stop])
         elif kind == b"IEND":
             return b"".join(parts) if parts else None
-        elif kind == b"tRNS" or (kind != b"IHDR" and not kind[:1].islower()):
-            return None  # transparency or a critical chunk this path does not handle (PLTE, ...)
+        elif kind == b"tRNS" or (not kind[:1].islower() and not (kind == b"IHDR" and pos == 8)):
+            return None  # transparency, a second IHDR or a critical chunk this path does not handle (PLTE, ...)
         pos = stop + 4
     return None
 

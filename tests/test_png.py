@@ -110,6 +110,7 @@ def test_anything_not_fully_checked_is_left_to_pillow():
         "IDAT CRC": _flip(good, idat_at),
         "transparency": _png_file(img, 8, 2, [0], extra=_chunk(b"tRNS", b"\x00\x01\x00\x02\x00\x03")),
         "palette chunk": _png_file(img, 8, 2, [0], extra=_chunk(b"PLTE", bytes(range(9)))),
+        "second IHDR": _png_file(img, 8, 2, [0], extra=_chunk(b"IHDR", struct.pack(">IIBBBBB", 4, 4, 8, 2, 0, 0, 0))),
         "over the pixel cap": good,
     }
     for name, raw in cases.items():
@@ -126,6 +127,8 @@ def test_anything_not_fully_checked_is_left_to_pillow():
         buf = io.BytesIO()
         Image.fromarray(arr, mode).save(buf, format="PNG")
         assert png.decode(buf.getvalue(), 10_000) is None
+    long_ihdr = good.replace(good[8:33], _chunk(b"IHDR", struct.pack(">IIBBBBB", 8, 8, 8, 2, 0, 0, 0) + b"\x00"))
+    assert png.header(long_ihdr) is None and png.decode(long_ihdr, 10_000) is None  # IHDR is 13 bytes
     interlaced = good.replace(good[8:33], _chunk(b"IHDR", struct.pack(">IIBBBBB", 8, 8, 8, 2, 0, 0, 1)))
     assert png.header(interlaced)[4] == 1 and png.decode(interlaced, 10_000) is None
 
