@@ -977,6 +977,8 @@ def _at_pixels(rendered: np.ndarray | None, camera: Camera, stride: int, scale: 
     rows, cols = np.arange(0, camera.height, stride) // scale, np.arange(0, camera.width, stride) // scale
     if rendered is None:
         return np.full(len(rows) * len(cols), np.inf, np.float32)
+    if stride == scale == 1 and rendered.shape == (camera.height, camera.width):
+        return rendered.reshape(-1)  # every pixel: the image itself (read only by the callers), no copy
     return rendered[np.ix_(rows, cols)].reshape(-1)
 
 
