@@ -143,5 +143,6 @@ def _unfilter(rows, bpp, out):
 
 
 def warm_up() -> None:
-    """Compile the unfilter kernel (a fresh cache would otherwise compile it inside the first request)."""
-    _unfilter(np.zeros((2, 7), np.uint8), 3, np.zeros((2, 6), np.uint8))
+    """Compile the unfilter kernel (a fresh cache would otherwise compile it inside the first request), for the
+    read-only rows ``decode`` passes (a buffer's view: numba types it apart from a writable array)."""
+    _unfilter(np.frombuffer(bytes(14), np.uint8).reshape(2, 7), 3, np.zeros((2, 6), np.uint8))

@@ -149,3 +149,13 @@ def test_the_codec_still_explains_what_the_fast_path_refuses():
     with pytest.raises(codec.CodecError) as exc:
         codec.decode_depth(good, "png16_mm")
     assert exc.value.code == "bad_depth_format"
+
+
+def test_warm_up_compiles_what_decode_runs():
+    # decode's rows are a read-only view of the inflated bytes; numba compiles that type apart, so a warm-up on
+    # a writable array would leave the first request to compile (seconds with an empty cache)
+    png.warm_up()
+    before = set(png._unfilter.signatures)
+    img = np.random.default_rng(3).integers(0, 256, (5, 6, 3), dtype=np.uint8)
+    assert png.decode(_png_file(img, 8, 2, [4]), 100) is not None
+    assert set(png._unfilter.signatures) <= before
