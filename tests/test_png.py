@@ -6,7 +6,10 @@ from __future__ import annotations
 
 import io
 import struct
+import subprocess
+import sys
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -153,9 +156,10 @@ def test_the_codec_still_explains_what_the_fast_path_refuses():
 
 def test_warm_up_compiles_what_decode_runs():
     # decode's rows are a read-only view of the inflated bytes; numba compiles that type apart, so a warm-up on
-    # a writable array would leave the first request to compile (seconds with an empty cache)
-    png.warm_up()
-    before = set(png._unfilter.signatures)
-    img = np.random.default_rng(3).integers(0, 256, (5, 6, 3), dtype=np.uint8)
-    assert png.decode(_png_file(img, 8, 2, [4]), 100) is not None
-    assert set(png._unfilter.signatures) <= before
+    # a writable array would leave the first request to compile (seconds with an empty cache). A fresh process:
+    # this one may have decoded already.
+    code = ("from service import png; png.warm_up(); "
+            "print(sorted(s[0].mutable for s in png._unfilter.signatures))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1]).stdout.strip()
+    assert out == "[False]"
