@@ -1271,12 +1271,35 @@ def _shadow(surface: np.ndarray, robot_hidden: np.ndarray | None, lo: np.ndarray
     box = _bounding_box(occ)
     if box is None:
         return out & ~surface
-    sub = occ[box]
-    p = np.pad(sub, 1).astype(np.uint8)
-    count = (p[2:, 1:-1, 1:-1] + p[:-2, 1:-1, 1:-1] + p[1:-1, 2:, 1:-1] + p[1:-1, :-2, 1:-1]
-             + p[1:-1, 1:-1, 2:] + p[1:-1, 1:-1, :-2])
-    out[box] |= (count >= 4) & ~sub
+    _close_gaps(occ[box], out[box])
     return out
+
+
+@njit(cache=True, nogil=True)
+def _close_gaps(occ, out):
+    """out |= the cells of ``occ`` (a box: cells beyond it count as empty) that are empty with at least 4 of
+    their 6 face neighbours occupied (occ and out: views of the same shape; occ is only read)."""
+    nx, ny, nz = occ.shape
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                if occ[i, j, k]:
+                    continue
+                c = 0
+                if i > 0 and occ[i - 1, j, k]:
+                    c += 1
+                if i < nx - 1 and occ[i + 1, j, k]:
+                    c += 1
+                if j > 0 and occ[i, j - 1, k]:
+                    c += 1
+                if j < ny - 1 and occ[i, j + 1, k]:
+                    c += 1
+                if k > 0 and occ[i, j, k - 1]:
+                    c += 1
+                if k < nz - 1 and occ[i, j, k + 1]:
+                    c += 1
+                if c >= 4:
+                    out[i, j, k] = True
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
