@@ -375,9 +375,7 @@ def _readings(z_all, rays, eye, lo, hi, min_range, max_range, floor_z, floor_ban
     for p in range(z_all.shape[0]):
         if np.isfinite(z_all[p]):
             n += 1
-    pix = np.empty(n, np.int64)
-    z = np.empty(n)
-    pts = np.empty((n, 3))
+    pix, z, pts = _reading_arrays(n)
     keep = np.empty(n, np.bool_)
     n_valid = 0
     i = 0
@@ -402,6 +400,12 @@ def _readings(z_all, rays, eye, lo, hi, min_range, max_range, floor_z, floor_ban
 
 
 @njit(cache=True, nogil=True)
+def _reading_arrays(n):
+    """Empty (pixels (n,) int64, depths (n,), points (n, 3)) for n readings."""
+    return np.empty(n, np.int64), np.empty(n), np.empty((n, 3))
+
+
+@njit(cache=True, nogil=True)
 def _kept_readings(pix, z, pts, keep, is_robot, lo, vs, dims):
     """The kept readings that are not the robot's, in one pass: (their pixels (M,), depths (M,), points (M, 3),
     voxels' flat indices (M,) (lattice origin lo, edge vs, dims cells; clipped to the last cell each way),
@@ -414,9 +418,7 @@ def _kept_readings(pix, z, pts, keep, is_robot, lo, vs, dims):
                 n_self += 1
             else:
                 m += 1
-    out_pix = np.empty(m, np.int64)
-    out_z = np.empty(m)
-    out_pts = np.empty((m, 3))
+    out_pix, out_z, out_pts = _reading_arrays(m)
     key = np.empty(m, np.int64)
     j = 0
     for i in range(pix.shape[0]):
