@@ -599,7 +599,13 @@ def _link_pieces(robot: Robot) -> _BodyPieces:
     return _BodyPieces.of(robot, [(b, name, name, None) for b, name in enumerate(ARM_BODIES[:7])])
 
 
-@functools.lru_cache(maxsize=16)
+# ~16 MB an opening (the arm's triangles with the fingers' at that opening). A measured opening differs in
+# every request's joint state, so a deep cache mostly held parts never used again (16 of them: 256 MB a
+# worker); a few keep the openings a cell does reuse (open, closed, the envelope).
+_ARM_PARTS = 4
+
+
+@functools.lru_cache(maxsize=_ARM_PARTS)
 def _arm_part(robot: Robot, right_gripper: float | None, voxel_side: bool) -> _ArmPart:
     """Build (once per robot, right-gripper opening and scene-test design) the arm bodies' spheres, triangles,
     runs and probes (fingers in the wrist frame), their own distance grids and sweep radii. Nothing here
@@ -657,7 +663,7 @@ def _arm_part(robot: Robot, right_gripper: float | None, voxel_side: bool) -> _A
     return _ArmPart(arm_keys, finger_offsets, packed, arm_grid_args, sweep)
 
 
-@functools.lru_cache(maxsize=16)
+@functools.lru_cache(maxsize=_ARM_PARTS)  # each holds its arm part: no more of them than of those (~1 ms to build)
 def _robot_part(robot: Robot, fixed: tuple, compiled_pairs: frozenset | str, voxel_side: bool) -> _RobotPart:
     """Build (once per robot, fixed-joint state, pair routing and scene-test design) what a checker needs of the
     robot: the arm's part (``_arm_part``, shared by every state with the same right-gripper opening), the fixed
