@@ -1181,23 +1181,20 @@ def _lattice(mask: np.ndarray) -> np.ndarray:
 def _centres(mask: np.ndarray, lo: np.ndarray, vs: float) -> np.ndarray:
     """(N, 3) float64: the centres lo + (i + 0.5) vs of the True cells of ``mask`` (nx, ny, nz), in C order
     (``_lattice``'s cells, the same floats, without its intermediate arrays)."""
-    out = np.empty((int(np.count_nonzero(mask)), 3))
-    _fill_centres(mask, np.asarray(lo, np.float64), vs, out)
+    flat = np.flatnonzero(mask)
+    out = np.empty((len(flat), 3))
+    _fill_centres(flat, mask.shape[1], mask.shape[2], np.asarray(lo, np.float64), vs, out)
     return out
 
 
 @njit(cache=True, nogil=True)
-def _fill_centres(mask, lo, vs, out):
-    n = 0
-    nx, ny, nz = mask.shape
-    for i in range(nx):
-        for j in range(ny):
-            for k in range(nz):
-                if mask[i, j, k]:
-                    out[n, 0] = lo[0] + (i + 0.5) * vs
-                    out[n, 1] = lo[1] + (j + 0.5) * vs
-                    out[n, 2] = lo[2] + (k + 0.5) * vs
-                    n += 1
+def _fill_centres(flat, ny, nz, lo, vs, out):
+    for n in range(flat.shape[0]):
+        rest, k = divmod(flat[n], nz)
+        i, j = divmod(rest, ny)
+        out[n, 0] = lo[0] + (i + 0.5) * vs
+        out[n, 1] = lo[1] + (j + 0.5) * vs
+        out[n, 2] = lo[2] + (k + 0.5) * vs
 
 
 def _bounding_box(mask: np.ndarray) -> tuple[slice, slice, slice] | None:
