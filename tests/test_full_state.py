@@ -77,18 +77,20 @@ def test_a_worker_keeps_a_bounded_number_of_arm_parts():
     """Every request's measured gripper opening is its own (~16 MB of the arm's packed triangles each): a
     worker that saw many keeps only a few of them, and a checker still answers for its own opening."""
     import gc
+    import weakref
 
     from service import collision
 
     r = robot()
     q, _ = _gripper_down_state(np.random.default_rng(5))
     scene = Scene((Box((0.2, 0.2, 0.2), translation([0.9, -0.9, 0.3])),))
+    parts = []
     for k in range(3 * collision._ARM_PARTS):
         state = RobotState(arm=q, right_gripper=0.001 + 0.0013 * k, head_pan=0.01 * k)
         assert CollisionChecker(r, scene, state=state).is_valid(q)
+        parts.append(weakref.ref(collision._arm_part(r, state.right_gripper, True)))  # the one it used
     gc.collect()
-    alive = [o for o in gc.get_objects() if isinstance(o, collision._ArmPart)]
-    assert len(alive) <= collision._ARM_PARTS + 1  # the cache's, and at most one from before this test
+    assert sum(p() is not None for p in parts) <= collision._ARM_PARTS
 
 
 def test_left_arm_at_zero_and_at_untuck_give_different_verdicts():
