@@ -21,7 +21,9 @@ All functions take batches: q (N, 7) radians -> (N,) bool.
 from __future__ import annotations
 
 import functools
+import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import fcl
@@ -302,6 +304,31 @@ def sphere_triangles(mesh: trimesh.Trimesh, centres: np.ndarray, radii: np.ndarr
     return tris, np.asarray(offsets, np.int64), np.concatenate(index).astype(np.int64)
 
 
+class _LazyBVHs(Mapping):
+    """FCL BVHs of the robot's meshes, each built when first asked for. The compiled tests decide every check
+    of a perceived scene (no FCL call in 36 plans of three planners on held-out problems), so a worker
+    that never needs FCL no longer holds the ~225 MB of all 25 (nor spends 1.7 s building them at start-up);
+    a problem file's primitives or ``fast=False`` build the few they touch (0.05-0.3 s each)."""
+
+    def __init__(self, meshes: dict[str, trimesh.Trimesh]):
+        self._meshes = meshes
+        self._built: dict[str, fcl.BVHModel] = {}
+        self._lock = threading.Lock()
+
+    def __getitem__(self, key: str) -> fcl.BVHModel:
+        with self._lock:  # checkers of one robot share these
+            got = self._built.get(key)
+            if got is None:
+                got = self._built[key] = bvh_model(self._meshes[key])
+            return got
+
+    def __iter__(self):
+        return iter(self._meshes)
+
+    def __len__(self) -> int:
+        return len(self._meshes)
+
+
 @functools.lru_cache(maxsize=4)
 def robot_geometry(robot: Robot) -> RobotGeometry:
     from .collision_assets import sphere_covers, surface_distance_grid  # only for a robot dir without vendored assets
@@ -337,7 +364,7 @@ def robot_geometry(robot: Robot) -> RobotGeometry:
         triangle_runs=runs,
         pair_tables=pair_tables, triangles=triangles,
         robot=robot,
-        bvh={k: bvh_model(m) for k, m in robot.body_meshes.items()},
+        bvh=_LazyBVHs(robot.body_meshes),
         spheres=spheres, grids=grids, bounds=bounds, tables=tables,
         packed_grids=pack_grids([grids[k] for k in keys]), grid_keys=keys,
     )
@@ -753,12 +780,7 @@ class CollisionChecker:
         self._packed, self._fixed_exact, self._self_exact = part.packed, part.fixed_exact, part.self_exact
         self._fixed_grid, self._link_grid, self._pair_grids = part.fixed_grid, part.link_grid, part.pair_grids
         self._arm_grid_args = part.arm_grid_args
-        # FCL objects are the checker's own: a check moves its arm bodies.
-        self._links = [fcl.CollisionObject(g.bvh[k], fcl.Transform()) for k in self._arm_keys]
-        self._world_objects = {
-            name: fcl.CollisionObject(g.bvh[key], fcl.Transform(part.world_poses[name][:3, :3],
-                                                                 part.world_poses[name][:3, 3]))
-            for name, key in self._world_keys.items()}
+        self._world_poses = part.world_poses
         self._pair_scratch = (np.zeros(len(part.pair_grids["tris"]) if part.pair_grids else 1, np.int64),
                               np.zeros(1, np.int64))
         self._no_margin = np.zeros((1, len(ARM_BODIES)))
@@ -842,6 +864,20 @@ class CollisionChecker:
         return self._margin_resolve_args
 
     # ------------------------------------------------------------------ exact
+    # FCL objects are the checker's own (a check moves its arm bodies), made on the first exact test: most
+    # checkers never make one (the compiled tests decide), and making them would build the meshes' BVHs.
+    @functools.cached_property
+    def _links(self) -> list[fcl.CollisionObject]:
+        g = robot_geometry(self.robot)
+        return [fcl.CollisionObject(g.bvh[k], fcl.Transform()) for k in self._arm_keys]
+
+    @functools.cached_property
+    def _world_objects(self) -> dict[str, fcl.CollisionObject]:
+        g = robot_geometry(self.robot)
+        return {name: fcl.CollisionObject(g.bvh[key], fcl.Transform(self._world_poses[name][:3, :3],
+                                                                  self._world_poses[name][:3, 3]))
+                for name, key in self._world_keys.items()}
+
     def _set_body(self, i: int, link_poses: np.ndarray) -> fcl.CollisionObject:
         """Place arm body i (0..6 links, 7..8 fingers) from the 7 link poses of one state."""
         pose = link_poses[i] if i < 7 else link_poses[6] @ self._finger_offsets[ARM_BODIES[i]]

@@ -622,3 +622,19 @@ def test_checkers_at_other_left_arm_states_share_the_arm_and_pose_the_rest_anew(
                                            fast=False).check(q)).all()
     assert (b.check(q) == CollisionChecker(r, None, state=RobotState(np.zeros(7), left=rest + 0.3, head_pan=0.5,
                                                                      right_gripper=0.01), fast=False).check(q)).all()
+
+
+def test_a_perceived_scene_checker_makes_no_fcl_objects_and_a_mesh_scene_one_does():
+    """The compiled tests decide a voxel scene alone: its checker never makes its FCL bodies (which would build
+    the robot meshes' BVHs, ~225 MB for all of them); a check that needs FCL (fast=False) makes them then."""
+    r = robot()
+    rng = np.random.default_rng(4)
+    centres = np.array([0.75, -0.45, 0.1]) + rng.uniform(-0.15, 0.15, (400, 3))
+    scene = Scene((VoxelOccupancy(centres, 0.03),), floor_z=-0.9)
+    fast = CollisionChecker(r, scene)
+    qs = r.sample_uniform(rng, 300)
+    verdict = fast.check(qs)
+    assert fast.stats.fcl_calls == 0 and "_links" not in vars(fast) and "_world_objects" not in vars(fast)
+    exact = CollisionChecker(r, scene, fast=False)
+    np.testing.assert_array_equal(exact.check(qs[:40]), verdict[:40])  # FCL on the meshes, built on demand
+    assert exact.stats.fcl_calls > 0 and "_links" in vars(exact)
