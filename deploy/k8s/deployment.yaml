@@ -45,7 +45,7 @@ spec:
                 secretKeyRef: { name: ganplan-token, key: token, optional: true }
             - { name: GANPLAN_CAMERA, value: /etc/ganplan/camera.json }   # the installed camera (camera.yaml)
           resources:
-            requests: { cpu: "2", memory: 2Gi }               # ~0.95 GB a planning worker after warm-up
+            requests: { cpu: "2", memory: 2Gi }               # ~0.75 GB a planning worker after warm-up
             limits: { cpu: "2", memory: 3Gi }
           startupProbe:                                 # model load + warm-up
             httpGet: { path: /readyz, port: http }
