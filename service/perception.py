@@ -825,8 +825,7 @@ def perceive(
     hidden = _centres(behind_seen, lo, float(vs))
     assumed = _centres(unseen, lo, float(vs))
     if len(hidden) or len(assumed):
-        if settings.self_filter == "image":
-            inside = np.zeros(len(hidden), bool)  # carved above
+        if settings.self_filter == "image":  # the hidden voxels were carved on the grid above
             inside_assumed = _inside_volume(bodies, assumed, vs * np.sqrt(3.0) / 2.0)
         else:
             both = np.concatenate([hidden, assumed])
@@ -834,11 +833,10 @@ def perceive(
             margin = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(zc) + SAMPLE_ERR
             released = _distance_to_bodies(bodies, both, float(margin.max())) <= margin
             inside, inside_assumed = released[:len(hidden)], released[len(hidden):]
-        n_carved += int(np.count_nonzero(inside) + np.count_nonzero(inside_assumed))
-        if inside.any():
+            n_carved += int(np.count_nonzero(inside))
             hidden = hidden[~inside]
-        if inside_assumed.any():
-            assumed = assumed[~inside_assumed]
+        n_carved += int(np.count_nonzero(inside_assumed))
+        assumed = assumed[~inside_assumed]
     stats["voxels_carved"] = n_carved
     seen_idx = _lattice(surface)
     seen = lo + (seen_idx + 0.5) * vs

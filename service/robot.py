@@ -150,17 +150,16 @@ class Urdf:
         and normalisation were half of ``link_poses``' time)."""
         done, order, pending = {self.root}, [], list(self.joints.values())
         while pending:
-            rest = [j for j in pending if j.parent not in done]
-            if len(rest) == len(pending):
+            ready = [j for j in pending if j.parent in done]
+            if not ready:
                 raise ValueError("the URDF is not a tree rooted at " + self.root)
-            for j in pending:
-                if j.parent in done:
-                    unit = None
-                    if j.type in ("revolute", "continuous"):
-                        unit = tuple(float(x) for x in trimesh.transformations.unit_vector(np.asarray(j.axis)[:3]))
-                    order.append((j, unit))
-            done |= {j.child for j in pending if j.parent in done}
-            pending = rest
+            pending = [j for j in pending if j.parent not in done]
+            for j in ready:
+                unit = None
+                if j.type in ("revolute", "continuous"):
+                    unit = tuple(float(x) for x in trimesh.transformations.unit_vector(np.asarray(j.axis)[:3]))
+                order.append((j, unit))
+            done |= {j.child for j in ready}
         return order
 
 
