@@ -410,6 +410,23 @@ def test_obstacle_between_the_camera_and_the_arm_is_kept(empty_world):
     assert np.isfinite(near[v, u]) and near[v, u] > c[2] + 0.1
 
 
+@pytest.mark.parametrize("self_filter", ["image", "radius"])
+def test_the_shadow_the_arm_stands_in_is_carved(empty_world, self_filter):
+    """The plate 12 cm in front of the forearm hides the forearm: its shadow is occupied except where the arm
+    itself is, in both self-filters, so the start stays valid and the carve says how much it freed."""
+    r = robot()
+    q = HANGING
+    fore = link_points(q, 4).mean(0)
+    to_cam = DEFAULT_CAMERA.pose[:3, 3] - fore
+    to_cam /= np.linalg.norm(to_cam)
+    plate = _box_at_gap(lambda s: fore + to_cam * s, 0.12, 0.05, _robot_fcl(q))
+    depth = render_depth_only(World(seed=0, obstacles=(plate,)), r, q, DEFAULT_CAMERA, np.random.default_rng(5),
+                              noise=True)
+    seen = perceive(depth, DEFAULT_CAMERA, r, q, PerceptionSettings(self_filter=self_filter))
+    assert seen.stats["voxels_carved"] > 0
+    assert CollisionChecker(r, seen.scene()).is_valid(q)
+
+
 def test_reading_behind_the_rendered_robot_is_an_obstacle(empty_world):
     """Inside the silhouette, a reading farther than the robot's farthest surface contradicts the model; it
     is kept (conservative). The same frame with the true depths leaves nothing."""
