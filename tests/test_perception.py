@@ -390,16 +390,21 @@ def test_self_filter_keeps_an_obstacle_near_the_arm(empty_world, self_filter):
     assert (~perceived.check(touching)).mean() >= 0.9
 
 
-def test_obstacle_between_the_camera_and_the_arm_is_kept(empty_world):
-    """A plate 12 cm in front of the forearm, inside its silhouette: in front of the robot, so an obstacle."""
-    r = robot()
-    q = HANGING
+def _plate_before_forearm(q: np.ndarray):
+    """(plate, depth frame): a plate 12 cm in front of the forearm at q towards the camera, and its render."""
     fore = link_points(q, 4).mean(0)
     to_cam = DEFAULT_CAMERA.pose[:3, 3] - fore
     to_cam /= np.linalg.norm(to_cam)
     plate = _box_at_gap(lambda s: fore + to_cam * s, 0.12, 0.05, _robot_fcl(q))
-    depth = render_depth_only(World(seed=0, obstacles=(plate,)), r, q, DEFAULT_CAMERA, np.random.default_rng(5),
-                              noise=True)
+    depth = render_depth_only(World(seed=0, obstacles=(plate,)), robot(), q, DEFAULT_CAMERA,
+                              np.random.default_rng(5), noise=True)
+    return plate, depth
+
+
+def test_obstacle_between_the_camera_and_the_arm_is_kept(empty_world):
+    """A plate 12 cm in front of the forearm, inside its silhouette: in front of the robot, so an obstacle."""
+    r, q = robot(), HANGING
+    plate, depth = _plate_before_forearm(q)
     seen = perceive(depth, DEFAULT_CAMERA, r, q)
     assert (np.abs(plate.signed_distance(_seen(seen))) < 0.03).sum() >= 2
     # its pixels are inside the robot's silhouette: the filter looked at them and kept them
@@ -414,14 +419,8 @@ def test_obstacle_between_the_camera_and_the_arm_is_kept(empty_world):
 def test_the_shadow_the_arm_stands_in_is_carved(empty_world, self_filter):
     """The plate 12 cm in front of the forearm hides the forearm: its shadow is occupied except where the arm
     itself is, in both self-filters, so the start stays valid and the carve says how much it freed."""
-    r = robot()
-    q = HANGING
-    fore = link_points(q, 4).mean(0)
-    to_cam = DEFAULT_CAMERA.pose[:3, 3] - fore
-    to_cam /= np.linalg.norm(to_cam)
-    plate = _box_at_gap(lambda s: fore + to_cam * s, 0.12, 0.05, _robot_fcl(q))
-    depth = render_depth_only(World(seed=0, obstacles=(plate,)), r, q, DEFAULT_CAMERA, np.random.default_rng(5),
-                              noise=True)
+    r, q = robot(), HANGING
+    plate, depth = _plate_before_forearm(q)
     seen = perceive(depth, DEFAULT_CAMERA, r, q, PerceptionSettings(self_filter=self_filter))
     assert seen.stats["voxels_carved"] > 0
     assert CollisionChecker(r, seen.scene()).is_valid(q)
