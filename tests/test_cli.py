@@ -250,6 +250,16 @@ def test_render_problem_refuses_a_frame_file(tmp_path, capsys):
     assert "no 'scene' to render" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("share", ["1.5", "-0.2", "nan"])
+def test_dataset_refuses_a_blocked_share_outside_0_1(tmp_path, capsys, share):
+    from trainer.cli import main as train_main
+
+    assert train_main(["dataset", "--out", str(tmp_path / "ds"), "--worlds", "1", "--blocked-share", share]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("ganplan-train: error:") and "blocked_share" in err and "\n" not in err
+    assert not (tmp_path / "ds").exists() or not any((tmp_path / "ds").glob("shard-*"))
+
+
 def test_plan_bad_input_through_the_entry_point(tmp_path):
     r = ganplan("plan", str(_write(tmp_path, {**BASE, "goal": [9.0] + ZEROS[1:]})))
     assert r.returncode == 2

@@ -125,6 +125,27 @@ def test_problems_are_collision_free(robot, world_with_table):
     assert rep.fraction_blocked == rep.blocked.sum() / 4
 
 
+def test_blocked_share_makes_pairs_whose_straight_line_is_blocked(robot, world_with_table):
+    """blocked_share=1: every pair's straight segment collides (judged state by state by FCL on the meshes, not by
+    the motion check that chose them); 0: exactly the pairs drawn without the option (same rng stream)."""
+    w = world_with_table
+    exact = CollisionChecker(robot, w.to_scene(), fast=False)
+    blocked = random_problems(w, robot, np.random.default_rng(3), 6, blocked_share=1.0)
+    assert len(blocked) == 6
+    for a, b in blocked:
+        assert exact.check(np.array([a, b])).all()  # start and goal free
+        n = int(np.ceil(np.abs(b - a).max() / 0.02))
+        assert not exact.check(a + (b - a) * (np.arange(1, n + 1) / n)[:, None]).all()
+    as_drawn = random_problems(w, robot, np.random.default_rng(3), 6)
+    np.testing.assert_array_equal(np.array(random_problems(w, robot, np.random.default_rng(3), 6, blocked_share=0.0)),
+                                  np.array(as_drawn))
+    again = random_problems(w, robot, np.random.default_rng(3), 6, blocked_share=1.0)
+    np.testing.assert_array_equal(np.array(again), np.array(blocked))  # reproducible from the seed
+    for bad in (-0.1, 1.5, float("nan"), True, "half"):
+        with pytest.raises(WorldError):
+            random_problems(w, robot, np.random.default_rng(3), 2, blocked_share=bad)
+
+
 def test_bad_inputs(robot, worlds):
     with pytest.raises(WorldError):
         random_world("seven", robot=robot)

@@ -38,6 +38,9 @@ def _add_dataset_args(p: argparse.ArgumentParser, with_out: bool = True) -> None
                    help="consecutive pairs sharing one random full robot state (default: %(default)s)")
     p.add_argument("--training-camera-only", action="store_true",
                    help="every frame from the training camera (no random mounts; the paper's setting)")
+    p.add_argument("--blocked-share", type=float, default=0.0,
+                   help="share of pairs whose straight joint-space line must be blocked, so the path has to go round "
+                        "something (0 = pairs as drawn, the paper's; default: %(default)s)")
 
 
 def _add_fit_args(p: argparse.ArgumentParser, run_flag: str = "--out") -> None:
@@ -61,7 +64,7 @@ def cmd_dataset(args) -> int:
 
     cfg = DatasetConfig(worlds=args.worlds, pairs_per_world=args.pairs, seed=args.seed, rrtstar_time=args.rrtstar_time,
                         workers=args.workers, engine=args.engine, pairs_per_state=args.pairs_per_state,
-                        random_mounts=not args.training_camera_only)
+                        random_mounts=not args.training_camera_only, blocked_share=args.blocked_share)
     manifest = build_dataset(cfg, args.data_out)
     print(json.dumps({k: manifest[k] for k in ("worlds", "pairs", "digest", "failed_ground_truth")}))
     return 0

@@ -67,6 +67,7 @@ class DatasetConfig:
     engine: str = "process"  # "process" (local pool) or "ray"
     pairs_per_state: int = 5  # consecutive pairs sharing one random full robot state
     random_mounts: bool = True  # False: every frame from the training camera (the paper's setting)
+    blocked_share: float = 0.0  # share of pairs whose straight line must be blocked (0: as drawn, the paper's)
 
     def __post_init__(self) -> None:
         if self.worlds < 1 or self.pairs_per_world < 1:
@@ -79,6 +80,8 @@ class DatasetConfig:
             raise DatasetConfigError("engine must be 'process' or 'ray'")
         if self.workers < 1:
             raise DatasetConfigError("workers must be >= 1")
+        if not (0.0 <= self.blocked_share <= 1.0):
+            raise DatasetConfigError("blocked_share must be within [0, 1]")
 
     @property
     def camera(self):
@@ -165,7 +168,8 @@ def build_world_shard(config: DatasetConfig, index: int, out_dir: str) -> dict:
     robot = load_robot()
     rng = _world_rng(config.seed, index)
     world = random_world(rng, robot=robot)
-    problems = random_full_problems(world, robot, rng, config.pairs_per_world, per_state=config.pairs_per_state)
+    problems = random_full_problems(world, robot, rng, config.pairs_per_world, per_state=config.pairs_per_state,
+                                    blocked_share=config.blocked_share)
     canonical = config.canonical_camera
     keys = ("y0", "exemplars", "start", "goal", "path_length", "gt_connect", "left", "head_pan", "grippers",
             "state_group", "camera_kind", "camera_pose")

@@ -508,14 +508,19 @@ def random_problems(
     *,
     max_tries: int | None = None,
     checker: CollisionChecker | None = None,
+    blocked_share: float = 0.0,
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """n (start, goal) pairs of (7,) joint vectors (radians), each collision-free in ``world``.
 
     States are uniform within the joint limits, kept if valid (arm vs world,
     fixed bodies and itself). ``max_tries`` caps the states drawn (default
     200 * n). Pass ``checker`` (built on ``world.to_scene()``) to reuse one.
+    ``blocked_share``: each pair, with this probability, must have its straight
+    joint-space segment blocked (``checker.motion_valid`` at
+    ``BLOCKED_LINE_RESOLUTION`` fails), so a planner has to go round something;
+    0 keeps the draws (and the rng's stream) exactly as without it.
     Raises WorldError for bad arguments, WorldGenerationError when too few
-    valid states are found.
+    valid states (or blocked pairs) are found.
     """
     if not isinstance(world, World):
         raise WorldError(f"world must be a World, got {type(world).__name__}")
@@ -526,7 +531,12 @@ def random_problems(
     max_tries = 200 * int(n) if max_tries is None else max_tries
     if isinstance(max_tries, bool) or not isinstance(max_tries, (int, np.integer)) or max_tries < 2 * n:
         raise WorldError(f"max_tries must be an int >= 2 * n, got {max_tries!r}")
+    if not (isinstance(blocked_share, (int, float)) and not isinstance(blocked_share, bool)
+            and 0.0 <= blocked_share <= 1.0):
+        raise WorldError(f"blocked_share must be in [0, 1], got {blocked_share!r}")
     checker = checker if checker is not None else CollisionChecker(robot, world.to_scene())
+    if blocked_share > 0.0:
+        return _pairs_with_blocked_lines(world, robot, rng, int(n), max_tries, checker, float(blocked_share))
     need = 2 * int(n)
     found: list[np.ndarray] = []
     drawn = 0
@@ -540,6 +550,40 @@ def random_problems(
             f"only {len(found)} of {need} collision-free states in {drawn} draws (world seed {world.seed})"
         )
     return [(found[2 * i], found[2 * i + 1]) for i in range(int(n))]
+
+
+#: Max-norm step (rad) at which a pair's straight segment is checked for ``blocked_share``.
+BLOCKED_LINE_RESOLUTION = 0.02
+#: Pairs tried per wanted blocked pair before giving up on the world (a nearly empty workspace).
+BLOCKED_PAIR_TRIES = 200
+
+
+def _pairs_with_blocked_lines(world, robot, rng, n, max_tries, checker, share):
+    """random_problems' pairs when a share of them must have a blocked straight line: each pair draws whether it
+    must be blocked, then takes two free states at a time until one pair qualifies (free states are drawn in
+    batches of 64, the states of a rejected pair are dropped: they would bias the next pair towards easy lines)."""
+    want = rng.random(n) < share
+    pool: list[np.ndarray] = []
+    drawn = 0
+    cap = max_tries + BLOCKED_PAIR_TRIES * 2 * int(want.sum())  # room for the rejected pairs' states
+    out = []
+    for must_block in want:
+        for _ in range(BLOCKED_PAIR_TRIES):
+            while len(pool) < 2:
+                if drawn >= cap:
+                    raise WorldGenerationError(
+                        f"only {len(out)} of {n} pairs in {drawn} draws (world seed {world.seed})")
+                qs = robot.sample_uniform(rng, 64)
+                drawn += 64
+                pool.extend(qs[checker.check(qs)])
+            start, goal = pool.pop(), pool.pop()
+            if not must_block or not checker.motion_valid(start, goal, BLOCKED_LINE_RESOLUTION):
+                out.append((start, goal))
+                break
+        else:
+            raise WorldGenerationError(
+                f"no pair with a blocked straight line in {BLOCKED_PAIR_TRIES} tries (world seed {world.seed})")
+    return out
 
 
 # ----------------------------------------------------------------------------- the whole robot
@@ -642,6 +686,7 @@ def random_full_problems(
     *,
     per_state: int = 5,
     max_tries: int | None = None,
+    blocked_share: float = 0.0,
 ) -> list[tuple[Problem, CollisionChecker]]:
     """n problems with random full robot states, each state shared by ``per_state`` consecutive problems.
 
@@ -651,7 +696,8 @@ def random_full_problems(
     world and the whole robot at that state. (Sharing a state among a few
     problems amortises the checker's ~0.4 s of scene set-up.) A state that
     leaves too few free right-arm states (a left arm reaching over the right
-    shoulder) is replaced by another, up to 20 times. Returns
+    shoulder) is replaced by another, up to 20 times. ``blocked_share``: as in
+    :func:`random_problems` (blocked by the world or the robot at that state). Returns
     [(problem, its checker)]. Raises WorldError, WorldGenerationError.
     """
     if isinstance(per_state, bool) or not isinstance(per_state, (int, np.integer)) or per_state < 1:
@@ -666,7 +712,8 @@ def random_full_problems(
         state = random_robot_state(robot, rng, world)
         checker = CollisionChecker(robot, scene, state=state)
         try:
-            pairs = random_problems(world, robot, rng, m, max_tries=max_tries, checker=checker)
+            pairs = random_problems(world, robot, rng, m, max_tries=max_tries, checker=checker,
+                                    blocked_share=blocked_share)
         except WorldGenerationError:
             # e.g. a left arm reaching over the right shoulder leaves the right arm no free state: another state
             refused += 1
