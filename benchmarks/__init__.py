@@ -13,6 +13,10 @@ End to end over HTTP, judged by the independent truth (not part of ``run``; they
     perception_truth  perception alone on the same problems: missed states, refusals, moves from the start
     table1       the paper's Table I on held-out hard problems (success with CIs, time, length, exemplars, peer, oracle)
 
+In process on the same held-out problems, judged by the truth (not part of ``run``):
+
+    exemplars    generated exemplars free in truth, per ONNX generator (Table I's column without the planning)
+
 Reliability (not part of ``run``; they start their own local servers):
 
     fuzz         schemathesis, every check, against the published OpenAPI (schema and deep passes)

@@ -6,6 +6,7 @@
     ganplan bench planner     plans/s and success at 0.1 s, share of planning time in collision checks
     ganplan bench oracle      Algorithm 1 with ground-truth exemplars vs uniform RRT / RRT-Connect
     ganplan bench table1      the paper's Table I on held-out hard problems over HTTP, judged by the truth
+    ganplan bench exemplars   generated exemplars free in truth on Table I's held-out problems, per model
     ganplan bench e2e_safety  held-out hard problems over HTTP: true success, claimed-but-colliding, refusals
     ganplan bench perception_truth  perception vs the independent truth: missed states, refusals, mobility
     ganplan bench fuzz / load / faults  reliability: schema fuzzing, overload, injected faults
@@ -27,8 +28,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-NAMES = ("collision", "perception", "request", "planner", "oracle", "table1", "e2e_safety", "perception_truth",
-         "fuzz", "load", "faults")
+NAMES = ("collision", "perception", "request", "planner", "oracle", "table1", "exemplars", "e2e_safety",
+         "perception_truth", "fuzz", "load", "faults")
 
 
 def _usage() -> str:

@@ -151,7 +151,8 @@ def cmd_export(args) -> int:
                    "rrtstar_time": m["config"]["rrtstar_time"], "camera": m.get("camera"),
                    "encoding": m.get("encoding"), "canonical_camera": m.get("canonical_camera"),
                    "pairs_per_state": m["config"].get("pairs_per_state"),
-                   "random_mounts": m["config"].get("random_mounts", False)}
+                   "random_mounts": m["config"].get("random_mounts", False),
+                   "blocked_share": m["config"].get("blocked_share", 0.0)}
     history = state.get("history", [])
     best = next((r for r in history if r.get("epoch") == state.get("best_epoch")), history[-1] if history else {})
     metrics = {k: float(v) for k, v in best.items() if k.startswith("val_") and isinstance(v, (int, float))}

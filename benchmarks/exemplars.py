@@ -1,0 +1,147 @@
+"""Generated exemplars free in truth on held-out hard problems, for one or more ONNX generators.
+
+Table I's "exemplars free in truth" column without its 57 minutes of planning: each held-out hard problem
+(``benchmarks.hard_worlds``, the same seed stream and indices as Table I) goes through the service's own
+pipeline in process (``Pipeline.plan``: decode, perception, re-projection into the card's camera, ONNX
+Runtime at the card's diffusion step, the request's seed for the proposals' noise) with a 0.05 s learned
+RRT-Connect request, and every row of the response's ``exemplar_states`` (what the generator proposed,
+before the service's repair) is judged by ``benchmarks.truth`` (yourdfpy + every raw visual mesh) at the
+problem's full joint state, whole robot. Shares with 95% Wilson intervals, also by problem kind and camera
+mount.
+
+    python -m benchmarks.exemplars --problems 200 --models service/models/ganplan.onnx runs/x/model.onnx
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from benchmarks._common import UsageError, finish, machine_info, md_table, parser, progress_bar, run_main
+
+NAME = "exemplars"
+_WORKER: dict = {}
+
+
+def _problem(task: dict) -> dict:
+    """{index, kind, camera, per model: (rows, free)} of one problem, or {index, skipped} (a worker process)."""
+    import numpy as np
+    from ganplan_client.models import PlanRequest
+
+    from benchmarks import truth
+    from benchmarks._e2e import base_body
+    from benchmarks.hard_worlds import HardWorldError, hard_problem
+    from service.pipeline import Pipeline, PipelineConfig
+
+    i = task["index"]
+    if "robot" not in _WORKER:
+        _WORKER["robot"] = truth.TruthRobot.load()
+        _WORKER["pipes"] = [Pipeline.load(PipelineConfig(model_path=m)) for m in task["models"]]
+    try:
+        problem = hard_problem(task["seed"], i, _WORKER["robot"])
+    except HardWorldError as exc:
+        return {"index": i, "skipped": str(exc)}
+    checker = truth.TruthChecker(_WORKER["robot"], list(problem.meshes), floor_z=truth.FLOOR_Z, names=problem.names)
+    body = base_body(problem, arm_only=False)
+    depth_mm = np.clip(np.rint(problem.frame.depth.astype(np.float64) * 1000.0), 0, 65535).astype(np.uint16)
+    req = PlanRequest.model_validate(dict(body, planner="rrtconnect", sampler="learned", allowed_planning_time=0.05,
+                                          seed=(task["seed"] * 1_000_003 + i * 101) % 2**32))
+    counts = []
+    for pipe in _WORKER["pipes"]:
+        resp = pipe.plan(req, problem.frame.rgb, depth_mm)
+        rows = (resp.stats.exemplar_states or []) if resp.stats is not None else []
+        free = 0
+        for q in rows:
+            state = dict(problem.start)
+            state.update(zip(truth.RIGHT_ARM_JOINTS, q))
+            free += bool(checker.state_free(state, whole_robot=True))
+        counts.append((len(rows), free))
+    return {"index": i, "kind": problem.kind, "camera": problem.camera_kind, "counts": counts}
+
+
+def summarise(results: list[dict], names: list[str]) -> list[dict]:
+    """Per model: rows, free, share and Wilson interval, overall and by problem kind and camera."""
+    from benchmarks.table1 import wilson
+
+    out = []
+    for m, name in enumerate(names):
+        groups: dict[str, list[int]] = {}
+        for r in results:
+            if "counts" not in r:
+                continue
+            n, k = r["counts"][m]
+            for key in ("all", f"kind:{r['kind']}", f"camera:{r['camera']}"):
+                g = groups.setdefault(key, [0, 0])
+                g[0] += n
+                g[1] += k
+        out.append({"model": name, "groups": {key: {"rows": n, "free": k, "share": k / n if n else float("nan"),
+                                                     "ci": wilson(k, n)} for key, (n, k) in groups.items()}})
+    return out
+
+
+def _markdown(summary: list[dict], args, problems: int, skipped: list) -> str:
+    keys = sorted({k for s in summary for k in s["groups"]}, key=lambda k: (k != "all", k))
+    rows = []
+    for key in keys:
+        row = [key]
+        for s in summary:
+            g = s["groups"].get(key)
+            row.append("-" if not g or not g["rows"] else
+                       f"{100 * g['share']:.1f}% [{100 * g['ci'][0]:.1f}, {100 * g['ci'][1]:.1f}] of {g['rows']}")
+        rows.append(row)
+    return (f"{problems} held-out hard problems (seed {args.seed}, first {args.first}; {len(skipped)} skipped: no "
+            "such problem for the draw). Generated exemplar rows (the response's `exemplar_states`, before the "
+            "service's repair) free in truth at the problem's full joint state, whole robot; 95% Wilson "
+            "intervals.\n\n" + md_table(["problems"] + [s["model"] for s in summary], rows))
+
+
+def _body(argv: list[str]) -> int:
+    p = parser(NAME, __doc__.split("\n\n")[0])
+    p.add_argument("--models", type=Path, nargs="+", default=None,
+                   help="ONNX generators to compare (default: the shipped one)")
+    p.add_argument("--names", nargs="+", default=None, help="a label per model (default: file names)")
+    p.add_argument("--problems", type=int, default=None, help="held-out hard problems (default 200; --quick 2)")
+    p.add_argument("--first", type=int, default=0, help="index of the first problem")
+    p.add_argument("--workers", type=int, default=1, help="processes that build and judge problems")
+    args = p.parse_args(argv)
+    args.problems = args.problems if args.problems is not None else (2 if args.quick else 200)
+    if args.problems < 1 or args.workers < 1 or args.first < 0:
+        raise UsageError("--problems and --workers must be >= 1, --first >= 0")
+    if args.models is None:
+        from service.pipeline import DEFAULT_MODEL
+
+        args.models = [Path(DEFAULT_MODEL)]
+    if args.names is not None and len(args.names) != len(args.models):
+        raise UsageError("--names needs one label per model")
+    for m in args.models:
+        if not m.is_file():
+            raise UsageError(f"no model file {m}")
+    names = args.names or [m.name if len(set(x.name for x in args.models)) == len(args.models) else str(m)
+                           for m in args.models]
+    import multiprocessing as mp
+
+    info = machine_info()
+    tasks = [{"index": i, "seed": args.seed, "models": [str(m) for m in args.models]}
+             for i in range(args.first, args.first + args.problems)]
+    results = []
+    bar = progress_bar(args, "problems", len(tasks))
+    with mp.get_context("spawn").Pool(args.workers) as pool:
+        for r in pool.imap_unordered(_problem, tasks):
+            results.append(r)
+            bar.update(1)
+    bar.close()
+    results.sort(key=lambda r: r["index"])
+    skipped = [{"problem": r["index"], "reason": r["skipped"]} for r in results if "skipped" in r]
+    summary = summarise(results, names)
+    done = len(results) - len(skipped)
+    return finish(NAME, args, info, {"problems": done, "skipped": skipped, "models": summary, "per_problem": results},
+                  _markdown(summary, args, done, skipped))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main(NAME, _body, argv)
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())
