@@ -45,16 +45,23 @@ def _problem(task: dict) -> dict:
     depth_mm = np.clip(np.rint(problem.frame.depth.astype(np.float64) * 1000.0), 0, 65535).astype(np.uint16)
     req = PlanRequest.model_validate(dict(body, planner="rrtconnect", sampler="learned", allowed_planning_time=0.05,
                                           seed=(task["seed"] * 1_000_003 + i * 101) % 2**32))
-    counts = []
-    for pipe in _WORKER["pipes"]:
-        resp = pipe.plan(req, problem.frame.rgb, depth_mm)
-        rows = (resp.stats.exemplar_states or []) if resp.stats is not None else []
+    def judged(rows) -> tuple[int, int]:
         free = 0
         for q in rows:
             state = dict(problem.start)
             state.update(zip(truth.RIGHT_ARM_JOINTS, q))
             free += bool(checker.state_free(state, whole_robot=True))
-        counts.append((len(rows), free))
+        return len(rows), free
+
+    counts = []
+    for pipe in _WORKER["pipes"]:
+        resp = pipe.plan(req, problem.frame.rgb, depth_mm)
+        counts.append(judged((resp.stats.exemplar_states or []) if resp.stats is not None else []))
+    if task["line"]:  # the matrix's rows on the straight line (the generator's prior; one proposal's worth)
+        from service import encoding
+
+        s = np.linspace(0.0, 1.0, encoding.EXEMPLAR_ROWS)[:, None]
+        counts.append(judged((1.0 - s) * problem.start_arm + s * problem.goal_arm))
     return {"index": i, "kind": problem.kind, "camera": problem.camera_kind, "counts": counts}
 
 
@@ -102,6 +109,8 @@ def _body(argv: list[str]) -> int:
     p.add_argument("--problems", type=int, default=None, help="held-out hard problems (default 200; --quick 2)")
     p.add_argument("--first", type=int, default=0, help="index of the first problem")
     p.add_argument("--workers", type=int, default=1, help="processes that build and judge problems")
+    p.add_argument("--line", action="store_true",
+                   help="also judge the straight line's rows start -> goal (the generator's prior)")
     args = p.parse_args(argv)
     args.problems = args.problems if args.problems is not None else (2 if args.quick else 200)
     if args.problems < 1 or args.workers < 1 or args.first < 0:
@@ -120,7 +129,8 @@ def _body(argv: list[str]) -> int:
     import multiprocessing as mp
 
     info = machine_info()
-    tasks = [{"index": i, "seed": args.seed, "models": [str(m) for m in args.models]}
+    names = names + (["straight line"] if args.line else [])
+    tasks = [{"index": i, "seed": args.seed, "models": [str(m) for m in args.models], "line": args.line}
              for i in range(args.first, args.first + args.problems)]
     results = []
     bar = progress_bar(args, "problems", len(tasks))

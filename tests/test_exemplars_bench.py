@@ -40,14 +40,18 @@ def test_quick_run_judges_the_shipped_models_rows(tmp_path):
     model = ROOT / "service" / "models" / "ganplan.onnx"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.run([sys.executable, "-m", "benchmarks.exemplars", "--quick", "--problems", "1", "--models",
-                           str(model), str(model), "--names", "one", "two", "--out", str(tmp_path), "--no-progress"],
+                           str(model), str(model), "--names", "one", "two", "--line", "--out", str(tmp_path), "--no-progress"],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     res = json.loads((tmp_path / "exemplars-quick.json").read_text())["results"]
     assert res["problems"] == 1 and not res["skipped"]
-    one, two = (m["groups"]["all"] for m in res["models"])
+    one, two, line = (m["groups"]["all"] for m in res["models"])
+    assert [m["model"] for m in res["models"]] == ["one", "two", "straight line"]
     assert one["rows"] > 0 and 0 <= one["free"] <= one["rows"]
     assert (one["rows"], one["free"]) == (two["rows"], two["free"])
+    from service import encoding
+
+    assert line["rows"] == encoding.EXEMPLAR_ROWS and 2 <= line["free"] <= line["rows"]  # start and goal are free
     assert "| all |" in (tmp_path / "exemplars-quick.md").read_text()
 
 
