@@ -30,6 +30,7 @@ def _problem(task: dict) -> dict:
     from benchmarks import truth
     from benchmarks._e2e import base_body
     from benchmarks.hard_worlds import HardWorldError, hard_problem
+    from benchmarks.table1 import rows_free_in_truth
     from service.pipeline import Pipeline, PipelineConfig
 
     i = task["index"]
@@ -46,12 +47,7 @@ def _problem(task: dict) -> dict:
     req = PlanRequest.model_validate(dict(body, planner="rrtconnect", sampler="learned", allowed_planning_time=0.05,
                                           seed=(task["seed"] * 1_000_003 + i * 101) % 2**32))
     def judged(rows) -> tuple[int, int]:
-        free = 0
-        for q in rows:
-            state = dict(problem.start)
-            state.update(zip(truth.RIGHT_ARM_JOINTS, q))
-            free += bool(checker.state_free(state, whole_robot=True))
-        return len(rows), free
+        return len(rows), rows_free_in_truth(problem, checker, rows)
 
     counts = []
     for pipe in _WORKER["pipes"]:

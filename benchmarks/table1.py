@@ -278,18 +278,23 @@ def _oracle_exemplars(problem, seed: int, gt_time: float):
 def _judge_exemplars(problem, checker, resp, field: str = "exemplar_states") -> tuple[int, int]:
     """(rows, rows free in truth at the problem's full state, the whole robot) of a response's exemplars
     (``field``: the generated ``exemplar_states`` or the ``sampled_exemplar_states`` Algorithm 1 used)."""
-    from benchmarks import truth
-
     st = getattr(resp, "stats", None)
     ex = getattr(st, field, None) if st is not None else None
     if not ex:
         return 0, 0
+    return len(ex), rows_free_in_truth(problem, checker, ex)
+
+
+def rows_free_in_truth(problem, checker, rows) -> int:
+    """How many right-arm rows (R, 7) rad are free in truth at the problem's full state, the whole robot."""
+    from benchmarks import truth
+
     free = 0
-    for q in ex:
+    for q in rows:
         state = dict(problem.start)
         state.update(zip(truth.RIGHT_ARM_JOINTS, q))
         free += bool(checker.state_free(state, whole_robot=True))
-    return len(ex), free
+    return free
 
 
 def _add_stats(row: dict, problem, checker, status: int, resp, learned: bool) -> dict:
