@@ -81,6 +81,35 @@ def summarise(results: list[dict], names: list[str]) -> list[dict]:
     return out
 
 
+def write_plot(summary: list[dict], path: Path) -> Path:
+    """Share of rows free in truth per model (bars with 95% Wilson intervals), overall and by problem kind."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    keys = ["all"] + sorted(k for k in summary[0]["groups"] if k.startswith("kind:")) if summary else ["all"]
+    fig, ax = plt.subplots(figsize=(9, 4.2))
+    width = 0.8 / max(len(summary), 1)
+    for m, s in enumerate(summary):
+        x = np.arange(len(keys)) + (m - (len(summary) - 1) / 2) * width
+        g = [s["groups"].get(k, {"rows": 0, "share": float("nan"), "ci": (0.0, 1.0)}) for k in keys]
+        y = [100 * v["share"] for v in g]
+        err = [[max(0.0, 100 * (v["share"] - v["ci"][0])) for v in g], [max(0.0, 100 * (v["ci"][1] - v["share"])) for v in g]]
+        ax.bar(x, y, width, yerr=err, capsize=3, label=s["model"])
+    ax.axhline(90, color="grey", linestyle="--", linewidth=1, label="issue 12's bar (90%)")
+    ax.set_xticks(np.arange(len(keys)), [k.split(":", 1)[-1] for k in keys])
+    ax.set_ylim(70, 103)
+    ax.set_ylabel("generated rows free in truth, % (95% CI)")
+    ax.legend(fontsize=8, loc="upper center", ncol=4, frameon=False)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _markdown(summary: list[dict], args, problems: int, skipped: list) -> str:
     keys = sorted({k for s in summary for k in s["groups"]}, key=lambda k: (k != "all", k))
     rows = []
@@ -139,8 +168,10 @@ def _body(argv: list[str]) -> int:
     skipped = [{"problem": r["index"], "reason": r["skipped"]} for r in results if "skipped" in r]
     summary = summarise(results, names)
     done = len(results) - len(skipped)
-    return finish(NAME, args, info, {"problems": done, "skipped": skipped, "models": summary, "per_problem": results},
+    code = finish(NAME, args, info, {"problems": done, "skipped": skipped, "models": summary, "per_problem": results},
                   _markdown(summary, args, done, skipped))
+    print(f"wrote {write_plot(summary, Path(args.out) / (NAME + ('-quick' if args.quick else '') + '.png'))}")
+    return code
 
 
 def main(argv: list[str] | None = None) -> int:

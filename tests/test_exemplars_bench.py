@@ -53,6 +53,8 @@ def test_quick_run_judges_the_shipped_models_rows(tmp_path):
 
     assert line["rows"] == encoding.EXEMPLAR_ROWS and 2 <= line["free"] <= line["rows"]  # start and goal are free
     assert "| all |" in (tmp_path / "exemplars-quick.md").read_text()
+    png = (tmp_path / "exemplars-quick.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5_000
 
 
 def test_bad_options_are_one_line(tmp_path):
