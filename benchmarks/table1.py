@@ -334,7 +334,7 @@ def _problem_rows(task: dict) -> dict:
     ns = _Namespace(budgets=opt["budgets"], seed=opt["seed"], resolution=opt["resolution"])
     rows = peer_rows(problem, checker, ns, i) if opt["peer"] else []
     with httpx.Client(base_url=task["url"], timeout=max(opt["budgets"]) + 120.0) as http:
-        for c, (planner, sampler, attempts) in enumerate(opt["configs"]):
+        for c, (planner, sampler, attempts) in opt["configs"]:  # c: the row's place in SERVICE_CONFIGS (its seeds)
             for b, budget in enumerate(opt["budgets"]):
                 req = dict(body, planner=planner, sampler=sampler, allowed_planning_time=budget,
                            seed=(opt["seed"] * 1_000_003 + i * 101 + c * 11 + b) % 2**32)
@@ -394,8 +394,21 @@ def _oracle_rows(problem, checker, body: dict, meta: dict, opt: dict, i: int) ->
 
 
 def _configs(args) -> list[str]:
-    out = (["peer/uniform"] if args.peer else []) + [config_name(*c) for c in SERVICE_CONFIGS]
+    out = (["peer/uniform"] if args.peer else []) + [config_name(*c) for c in args.service_configs]
     return out + ([f"{p}/oracle" for p in ORACLE_PLANNERS] if args.oracle else [])
+
+
+def _service_configs(text: str | None) -> tuple:
+    """--configs -> the chosen SERVICE_CONFIGS entries, in their order (None: all)."""
+    if text is None:
+        return SERVICE_CONFIGS
+    by_name = {config_name(*c): c for c in SERVICE_CONFIGS}
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    bad = [n for n in names if n not in by_name]
+    if bad or not names:
+        what = f"unknown row {bad[0]!r}" if bad else "name at least one row"
+        raise UsageError(f"--configs: {what}; choose from {', '.join(by_name)}")
+    return tuple(c for c in SERVICE_CONFIGS if config_name(*c) in names)
 
 
 def _requests_per_problem(args) -> int:
@@ -418,7 +431,8 @@ def _run(args, url: str) -> tuple[list[dict], list[dict], str]:
         card = http.get("/v1/model").json()
     model = f"{card.get('name', '?')} {card.get('version', '')}".strip()
     options = {"seed": args.seed, "budgets": tuple(args.budgets), "resolution": args.resolution, "peer": args.peer,
-               "oracle": args.oracle, "gt_time": args.gt_time, "configs": SERVICE_CONFIGS}
+               "oracle": args.oracle, "gt_time": args.gt_time,
+               "configs": [(SERVICE_CONFIGS.index(c), c) for c in args.service_configs]}
     todo = [i for i in range(args.first, args.first + args.problems) if i not in done]
     tasks = [{"index": i, "options": options, "url": url} for i in todo]
     bar = progress_bar(args, "requests", len(tasks) * _requests_per_problem(args))
@@ -698,6 +712,11 @@ def _body(argv: list[str]) -> int:
                    help="processes that build and judge problems, and planning workers of the local server")
     p.add_argument("--no-peer", dest="peer", action="store_false", help="skip the plain OMPL RRTConnect row")
     p.add_argument("--no-oracle", dest="oracle", action="store_false", help="skip the oracle-exemplar rows")
+    p.add_argument("--configs", default=None,
+                   help="comma-separated service rows to plan (default: all of " +
+                        ", ".join(config_name(*c) for c in SERVICE_CONFIGS) + "); each keeps the seeds it has in a "
+                        "full run with the same --budgets, so e.g. the learned rows of a new --model can be merged "
+                        "(--merge) with the others")
     p.add_argument("--gt-time", type=float, default=None, help="oracle's true-path RRT* budget, s (default 3; quick 1)")
     p.add_argument("--resolution", type=float, default=0.005, help="truth path interpolation, rad (max-norm)")
     p.add_argument("--resume", action="store_true", help="keep the rows of --out's checkpoint, plan only the rest")
@@ -710,6 +729,7 @@ def _body(argv: list[str]) -> int:
     args.problems = args.problems if args.problems is not None else (2 if args.quick else 200)
     args.budgets = floats(args.budgets) if args.budgets else (QUICK_BUDGETS if args.quick else BUDGETS)
     args.gt_time = args.gt_time if args.gt_time is not None else (1.0 if args.quick else 3.0)
+    args.service_configs = _service_configs(args.configs)
     if args.problems < 1 or args.workers < 1 or not all(0 < b <= 60 for b in args.budgets) \
             or not args.resolution > 0 or not 0.05 <= args.gt_time <= 120:
         raise UsageError("--problems and --workers must be >= 1, budgets in (0, 60], --resolution > 0, "

@@ -178,3 +178,16 @@ def test_plot_and_csv_take_all_or_nothing_rows(tmp_path):
     with open(write_csv(results, tmp_path / "t.csv")) as f:
         table = list(csv.DictReader(f))
     assert [t["true_success"] for t in table] == ["3", "0"] and float(table[0]["success_ci_hi"]) == 1.0
+
+
+def test_configs_pick_rows_in_their_full_run_order_and_refuse_unknown_ones():
+    from benchmarks._common import UsageError
+    from benchmarks.table1 import SERVICE_CONFIGS, _service_configs, config_name
+
+    assert _service_configs(None) == SERVICE_CONFIGS
+    picked = _service_configs("rrtconnect-x8/learned, rrt/learned")
+    assert [config_name(*c) for c in picked] == ["rrt/learned", "rrtconnect-x8/learned"]  # SERVICE_CONFIGS order
+    assert [SERVICE_CONFIGS.index(c) for c in picked] == [2, 5]  # the places their seeds are drawn from
+    for bad in ("rrt/bogus", " , ", "rrt"):
+        with pytest.raises(UsageError, match="choose from rrt/uniform"):
+            _service_configs(bad)
