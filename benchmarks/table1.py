@@ -398,6 +398,18 @@ def _configs(args) -> list[str]:
     return out + ([f"{p}/oracle" for p in ORACLE_PLANNERS] if args.oracle else [])
 
 
+def merge_rows(parts: list[list[dict]]) -> list[dict]:
+    """The rows of several runs as one: shards of disjoint problems are simply joined; where a later part holds
+    the same (problem, configuration/budget) as an earlier one, the later part's row replaces it (a re-run of
+    some rows, e.g. a new model's learned rows, over a full run)."""
+    out: dict[tuple, dict] = {}
+    for part in parts:
+        for r in part:
+            out.pop((r["problem"], r["config"]), None)  # re-inserted last: the later part's row, in its order
+            out[(r["problem"], r["config"])] = r
+    return list(out.values())
+
+
 def _service_configs(text: str | None) -> tuple:
     """--configs -> the chosen SERVICE_CONFIGS entries, in their order (None: all)."""
     if text is None:
@@ -721,7 +733,8 @@ def _body(argv: list[str]) -> int:
     p.add_argument("--resolution", type=float, default=0.005, help="truth path interpolation, rad (max-norm)")
     p.add_argument("--resume", action="store_true", help="keep the rows of --out's checkpoint, plan only the rest")
     p.add_argument("--merge", nargs="+", type=Path, default=None, metavar="JSON",
-                   help="no planning: merge rows of shard checkpoints / result files into one report")
+                   help="no planning: merge rows of shard checkpoints / result files into one report (a later "
+                        "file's row replaces an earlier one's for the same problem and row)")
     p.add_argument("--url", default=None, help="use a running service at this URL instead of starting one")
     p.add_argument("--model", default=None, help="ONNX model for the local server (default: the shipped one)")
     p.add_argument("--ready-timeout", type=float, default=300.0, help="seconds to wait for the local server")
@@ -738,8 +751,9 @@ def _body(argv: list[str]) -> int:
     info = machine_info()
     if args.merge:
         shards = [json.loads(f.read_text()) for f in args.merge]
-        rows = [r for sh in shards for r in sh["results"]["rows"]]
-        model = next((sh["results"].get("model") for sh in shards if sh["results"].get("model", "?") != "?"), "?")
+        rows = merge_rows([sh["results"]["rows"] for sh in shards])
+        models = list(dict.fromkeys(sh["results"].get("model", "?") for sh in shards if sh["results"].get("model", "?") != "?"))
+        model = " + ".join(models) or "?"
         skipped = [s for sh in shards for s in sh["results"].get("skipped", [])]
         args.merge = [f.name for f in args.merge]  # the report names its inputs, not this machine's paths
         # The machine (and its load) the rows were measured on, not the one merging them.

@@ -191,3 +191,17 @@ def test_configs_pick_rows_in_their_full_run_order_and_refuse_unknown_ones():
     for bad in ("rrt/bogus", " , ", "rrt"):
         with pytest.raises(UsageError, match="choose from rrt/uniform"):
             _service_configs(bad)
+
+
+def test_merge_joins_shards_and_a_later_run_replaces_its_rows():
+    from benchmarks.table1 import merge_rows
+
+    full = [{"problem": 0, "config": "rrt/learned/0.1", "v": "old"}, {"problem": 0, "config": "rrt/uniform/0.1", "v": "old"},
+            {"problem": 1, "config": "rrt/learned/0.1", "v": "old"}]
+    shard = [{"problem": 2, "config": "rrt/learned/0.1", "v": "shard"}]
+    rerun = [{"problem": 0, "config": "rrt/learned/0.1", "v": "new"}]
+    rows = merge_rows([full, shard, rerun])
+    assert len(rows) == 4
+    got = {(r["problem"], r["config"]): r["v"] for r in rows}
+    assert got == {(0, "rrt/learned/0.1"): "new", (0, "rrt/uniform/0.1"): "old", (1, "rrt/learned/0.1"): "old",
+                   (2, "rrt/learned/0.1"): "shard"}
