@@ -49,17 +49,22 @@ def _state(state: dict[str, float], arm_only: bool) -> dict:
     return {"name": names, "position": [float(state[n]) for n in names]}
 
 
+def depth_mm(problem):
+    """The problem's rendered depth (metres, 0 = no reading) as the uint16 millimetres a png16_mm frame carries."""
+    import numpy as np
+
+    return np.clip(np.rint(problem.frame.depth.astype(np.float64) * 1000.0), 0, 65535).astype(np.uint16)
+
+
 def base_body(problem, arm_only: bool) -> dict:
     """The request fields shared by every configuration: states, frame (PNG + png16_mm), camera."""
-    import numpy as np
     from ganplan_client import encode_depth, encode_rgb
 
-    depth_mm = np.clip(np.rint(problem.frame.depth.astype(np.float64) * 1000.0), 0, 65535).astype(np.uint16)
     return {
         "start_state": _state(problem.start, arm_only),
         "goal_state": _state(problem.goal, arm_only),
         "rgb": encode_rgb(problem.frame.rgb).model_dump(),
-        "depth": encode_depth(depth_mm).model_dump(),
+        "depth": encode_depth(depth_mm(problem)).model_dump(),
         "camera": problem.camera.to_dict(),
     }
 

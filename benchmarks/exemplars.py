@@ -28,7 +28,7 @@ def _problem(task: dict) -> dict:
     from ganplan_client.models import PlanRequest
 
     from benchmarks import truth
-    from benchmarks._e2e import base_body
+    from benchmarks._e2e import base_body, depth_mm
     from benchmarks.hard_worlds import HardWorldError, hard_problem
     from benchmarks.table1 import rows_free_in_truth
     from service.pipeline import Pipeline, PipelineConfig
@@ -43,15 +43,16 @@ def _problem(task: dict) -> dict:
         return {"index": i, "skipped": str(exc)}
     checker = truth.TruthChecker(_WORKER["robot"], list(problem.meshes), floor_z=truth.FLOOR_Z, names=problem.names)
     body = base_body(problem, arm_only=False)
-    depth_mm = np.clip(np.rint(problem.frame.depth.astype(np.float64) * 1000.0), 0, 65535).astype(np.uint16)
+    depth = depth_mm(problem)
     req = PlanRequest.model_validate(dict(body, planner="rrtconnect", sampler="learned", allowed_planning_time=0.05,
                                           seed=(task["seed"] * 1_000_003 + i * 101) % 2**32))
+
     def judged(rows) -> tuple[int, int]:
         return len(rows), rows_free_in_truth(problem, checker, rows)
 
     counts = []
     for pipe in _WORKER["pipes"]:
-        resp = pipe.plan(req, problem.frame.rgb, depth_mm)
+        resp = pipe.plan(req, problem.frame.rgb, depth)
         counts.append(judged((resp.stats.exemplar_states or []) if resp.stats is not None else []))
     if task["line"]:  # the matrix's rows on the straight line (the generator's prior; one proposal's worth)
         from service import encoding
@@ -149,12 +150,11 @@ def _body(argv: list[str]) -> int:
     for m in args.models:
         if not m.is_file():
             raise UsageError(f"no model file {m}")
-    names = args.names or [m.name if len(set(x.name for x in args.models)) == len(args.models) else str(m)
-                           for m in args.models]
+    unique = len({m.name for m in args.models}) == len(args.models)  # file names tell them apart, else paths
+    names = (args.names or [m.name if unique else str(m) for m in args.models]) + (["straight line"] if args.line else [])
     import multiprocessing as mp
 
     info = machine_info()
-    names = names + (["straight line"] if args.line else [])
     tasks = [{"index": i, "seed": args.seed, "models": [str(m) for m in args.models], "line": args.line}
              for i in range(args.first, args.first + args.problems)]
     results = []

@@ -43,7 +43,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from benchmarks._common import UsageError, finish, machine_info, md_table, parser, progress_bar, run_main
-from benchmarks._e2e import base_body, checkpoint, floats, judge, local_server, over_budget, peer_rows, post
+from benchmarks._e2e import base_body, checkpoint, depth_mm, floats, judge, local_server, over_budget, peer_rows, post
 
 NAME = "table1"
 BUDGETS = (0.1, 0.2, 0.5, 1.0)
@@ -364,13 +364,12 @@ def _oracle_rows(problem, checker, body: dict, meta: dict, opt: dict, i: int) ->
     exemplars in place of the generator's; rows with code ORACLE_NO_GROUND_TRUTH when RRT* found none."""
     import dataclasses
 
-    import numpy as np
     from ganplan_client.models import PlanRequest
 
     pipe = _WORKER["pipeline"]
     ex = _oracle_exemplars(problem, opt["seed"] * 100_003 + i, opt["gt_time"])
     rows = []
-    depth_mm = np.clip(np.rint(problem.frame.depth.astype(np.float64) * 1000.0), 0, 65535).astype(np.uint16)
+    depth = depth_mm(problem)
     oracle = None if ex is None else dataclasses.replace(pipe, generator=_OracleGenerator(ex))
     for planner in ORACLE_PLANNERS:
         for b, budget in enumerate(opt["budgets"]):
@@ -382,7 +381,7 @@ def _oracle_rows(problem, checker, body: dict, meta: dict, opt: dict, i: int) ->
             req = PlanRequest.model_validate(dict(body, planner=planner, sampler="learned",
                                                   allowed_planning_time=budget,
                                                   seed=(opt["seed"] * 1_000_003 + i * 101 + 97 + b) % 2**32))
-            resp = oracle.plan(req, problem.frame.rgb, depth_mm)
+            resp = oracle.plan(req, problem.frame.rgb, depth)
             row = judge(problem, checker, 200, resp, opt["resolution"])
             _add_stats(row, problem, checker, 200, resp, True)
             row.update(meta, config=config)

@@ -148,7 +148,7 @@ def test_the_service_plans_a_table_under_gripper_problem_it_used_to_refuse():
     from ganplan_client.models import PlanRequest
 
     from benchmarks import truth
-    from benchmarks._e2e import base_body, judge
+    from benchmarks._e2e import base_body, depth_mm, judge
     from benchmarks.hard_worlds import hard_problem
     from service.pipeline import Pipeline
 
@@ -158,10 +158,9 @@ def test_the_service_plans_a_table_under_gripper_problem_it_used_to_refuse():
     checker = truth.TruthChecker(trobot, list(problem.meshes), floor_z=truth.FLOOR_Z, names=problem.names)
     body = base_body(problem, arm_only=False)
     pipeline = Pipeline.load()
-    depth_mm = np.clip(np.rint(problem.frame.depth.astype(np.float64) * 1000.0), 0, 65535).astype(np.uint16)
     req = PlanRequest.model_validate(dict(body, planner="rrtconnect", sampler="uniform", allowed_planning_time=1.0,
                                           seed=7))
-    resp = pipeline.plan(req, problem.frame.rgb, depth_mm)
+    resp = pipeline.plan(req, problem.frame.rgb, depth_mm(problem))
     assert resp.error_code.name == "SUCCESS", resp.stats
     assert resp.stats.start_escape > 0
     row = judge(problem, checker, 200, resp, 0.005)
