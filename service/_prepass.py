@@ -96,6 +96,96 @@ def _box_has_voxels(occ_sum, occ_lo, occ_v, x, y, z, r):
     return _voxel_box(occ_sum, occ_lo, occ_v, x, y, z, r)[6] > 0
 
 
+# Chebyshev radii (in cells) up to which ``near_planes`` answers "is some occupied voxel this close?" with one
+# lookup; a sphere wider than NEAR_CAP cells takes the summed-volume count.
+NEAR_CAP = 7
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def _voxels_within(near, occ_lo, inv_v, x, y, z, r):
+    """False only when no occupied voxel lies among the cells the cube [x-r, x+r] x ... meets (those
+    ``_voxel_box`` counts): one word of ``near_planes``. True proves nothing (the caller counts).
+
+    The cube's cells lie within Chebyshev distance D = ceil(r / v) of the cell holding (x, y, z); a centre
+    within 1e-6 cells of a cell face, or r within 1e-6 of a whole number of cells, widens D by one so that
+    no rounding of ``_cell_range`` can reach a cell beyond D."""
+    fx = (x - occ_lo[0]) * inv_v
+    fy = (y - occ_lo[1]) * inv_v
+    fz = (z - occ_lo[2]) * inv_v
+    i = int(np.floor(fx))
+    j = int(np.floor(fy))
+    k = int(np.floor(fz))
+    if i < 0 or j < 0 or k < 0 or i >= near.shape[1] or j >= near.shape[2] or k >= near.shape[3] * 64:
+        return True  # outside the grid: counted the long way
+    d = int(np.ceil(r * inv_v + 1e-6))
+    if (fx - i < 1e-6 or fx - i > 1.0 - 1e-6 or fy - j < 1e-6 or fy - j > 1.0 - 1e-6
+            or fz - k < 1e-6 or fz - k > 1.0 - 1e-6):
+        d += 1
+    if d >= near.shape[0]:
+        return True
+    return (near[d, i, j, k >> 6] >> np.uint64(k & 63)) & np.uint64(1) != 0
+
+
+def near_planes(grid: np.ndarray, cap: int = NEAR_CAP) -> np.ndarray:
+    """Bit planes (cap + 1, nx, ny, ceil(nz / 64)) uint64 of a voxel grid (nx, ny, nz) (nonzero = occupied):
+    bit k of word [d, i, j, k // 64] is set when an occupied cell lies within Chebyshev distance d of cell
+    (i, j, k) (plane 0: the occupancy itself). Built by d dilations of one cell each, 64 cells a word."""
+    nx, ny, nz = grid.shape
+    out = np.zeros((cap + 1, nx, ny, (nz + 63) // 64), np.uint64)
+    _pack_bits(grid, out[0])
+    tmp = np.empty(out.shape[1:], np.uint64)
+    for d in range(1, cap + 1):
+        _dilate(out[d - 1], out[d], tmp)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _pack_bits(grid, out):
+    nx, ny, nz = grid.shape
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                if grid[i, j, k] != 0:
+                    out[i, j, k >> 6] |= np.uint64(1) << np.uint64(k & 63)
+
+
+@njit(cache=True, nogil=True)
+def _dilate(src, out, tmp):
+    """out = src grown by one cell along every axis (a 3 x 3 x 3 cube); tmp: scratch of src's shape. Bits past
+    the grid's last cell in its last word of a row hold the distances of those (empty) cells, true all the same."""
+    nx, ny, nw = src.shape
+    one = np.uint64(1)
+    top = np.uint64(63)
+    for i in range(nx):  # along z: shifts, with the carry across words
+        for j in range(ny):
+            for w in range(nw):
+                v = src[i, j, w]
+                g = v | (v << one) | (v >> one)
+                if w > 0:
+                    g |= src[i, j, w - 1] >> top
+                if w + 1 < nw:
+                    g |= src[i, j, w + 1] << top
+                out[i, j, w] = g
+    for i in range(nx):  # along x
+        for j in range(ny):
+            for w in range(nw):
+                g = out[i, j, w]
+                if i > 0:
+                    g |= out[i - 1, j, w]
+                if i + 1 < nx:
+                    g |= out[i + 1, j, w]
+                tmp[i, j, w] = g
+    for i in range(nx):  # along y
+        for j in range(ny):
+            for w in range(nw):
+                g = tmp[i, j, w]
+                if j > 0:
+                    g |= tmp[i, j - 1, w]
+                if j + 1 < ny:
+                    g |= tmp[i, j + 1, w]
+                out[i, j, w] = g
+
+
 # A voxel's value in the occupancy grid: 0 empty, FULL_CELL the whole cube, otherwise a bit mask of which of
 # its 3 x 3 x 3 sub-cells (edge voxel_size / 3) are occupied, bit (a * 3 + b) * 3 + c for sub-cell (a, b, c)
 # along x, y, z (perception trims the part of a seen surface voxel the camera saw to be free).
@@ -121,15 +211,20 @@ def _sphere_hits_subcells(cell, bx, by, bz, v, x, y, z, r2):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def _sphere_hits_voxels(occ_sum, occ_grid, occ_lo, occ_v, x, y, z, r):
+def _sphere_hits_voxels(occ_sum, occ_grid, occ_near, occ_lo, occ_v, x, y, z, r):
     """True when a sphere intersects an occupied voxel (summed-volume count, then exact sphere-vs-cube, or
-    vs the occupied sub-cells of a trimmed voxel)."""
+    vs the occupied sub-cells of a trimmed voxel). occ_near: ``near_planes`` of occ_grid; its plane 0 (the
+    occupancy, 64 cells a word) skips the box's empty rows without reading their cells."""
     i0, i1, j0, j1, k0, k1, cnt = _voxel_box(occ_sum, occ_lo, occ_v, x, y, z, r)
     if cnt == 0:
         return False
     if _inner_cells(occ_sum, occ_lo, occ_v, x, y, z, r) > 0:
         return True  # an occupied voxel lies wholly inside the sphere
     r2 = r * r
+    w0 = k0 >> 6
+    one_word = w0 == (k1 - 1) >> 6
+    full = ~np.uint64(0)
+    row_mask = (full >> np.uint64(63 - ((k1 - 1) & 63))) & (full << np.uint64(k0 & 63))
     for ii in range(i0, i1):
         dx = max(occ_lo[0] + ii * occ_v - x, 0.0, x - (occ_lo[0] + (ii + 1) * occ_v))
         if dx * dx > r2:
@@ -138,6 +233,8 @@ def _sphere_hits_voxels(occ_sum, occ_grid, occ_lo, occ_v, x, y, z, r):
             dy = max(occ_lo[1] + jj * occ_v - y, 0.0, y - (occ_lo[1] + (jj + 1) * occ_v))
             if dx * dx + dy * dy > r2:
                 continue
+            if one_word and occ_near[0, ii, jj, w0] & row_mask == 0:
+                continue  # no occupied cell in this row of the box
             for kk in range(k0, k1):
                 cell = occ_grid[ii, jj, kk]
                 if cell == 0:
@@ -283,7 +380,7 @@ def _arm_lower(adata, ameta, ageo, b, x, y, z):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def _child_hits_cubes(p, m, b, j, cc, cr, runs, run_off, tris, tidx, occ_sum, occ_grid, occ_lo, occ_v,
+def _child_hits_cubes(p, m, b, j, cc, cr, runs, run_off, tris, tidx, occ_sum, occ_grid, occ_near, occ_lo, occ_v,
                       adata, ameta, ageo, run_w, d):
     """Exact: does body b (posed by p, link frame -> base) touch an occupied voxel or sub-cell that meets
     its child sphere j? Decided from the voxel's side: a (sub-)cube whose centre's distance to the mesh
@@ -310,6 +407,10 @@ def _child_hits_cubes(p, m, b, j, cc, cr, runs, run_off, tris, tidx, occ_sum, oc
     runs_posed = False
     u0 = run_off[j]
     nu = run_off[j + 1] - u0
+    w0 = k0 >> 6
+    one_word = w0 == (k1 - 1) >> 6
+    full = ~np.uint64(0)
+    row_mask = (full >> np.uint64(63 - ((k1 - 1) & 63))) & (full << np.uint64(k0 & 63))
     for ii in range(i0, i1):
         bx = occ_lo[0] + ii * occ_v
         dx = max(bx - x, 0.0, x - (bx + occ_v))
@@ -320,6 +421,8 @@ def _child_hits_cubes(p, m, b, j, cc, cr, runs, run_off, tris, tidx, occ_sum, oc
             dy = max(by - y, 0.0, y - (by + occ_v))
             if dx * dx + dy * dy > r2:
                 continue
+            if one_word and occ_near[0, ii, jj, w0] & row_mask == 0:
+                continue  # no occupied cell in this row of the box
             for kk in range(k0, k1):
                 cell = occ_grid[ii, jj, kk]
                 if cell == 0:
@@ -400,7 +503,7 @@ PROBES = 4  # mesh vertices per child sphere tried before its exact test
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def _probes_hit(p, probes, a, b, floor_z, occ_grid, occ_lo, occ_v):
+def _probes_hit(p, probes, a, b, floor_z, occ_grid, occ_near, occ_lo, occ_v):
     """True when one of the mesh vertices probes[a:b] (link frame, posed by p) lies on or below the floor or
     inside an occupied voxel (sub-cell): proof of a contact (the vertex's triangles meet that cube), found
     without a triangle test. False proves nothing."""
@@ -421,6 +524,8 @@ def _probes_hit(p, probes, a, b, floor_z, occ_grid, occ_lo, occ_v):
         k = int(np.floor(fz))
         if i < 0 or j < 0 or k < 0 or i >= nx or j >= ny or k >= nz:
             continue
+        if (occ_near[0, i, j, k >> 6] >> np.uint64(k & 63)) & np.uint64(1) == 0:
+            continue  # an empty cell, from the occupancy's bits (a small array: in cache)
         cell = occ_grid[i, j, k]
         if cell == 0:
             continue
@@ -463,7 +568,7 @@ def _matmul(a, b, out):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def _children_hit(p, mB, B, k, d, cc, cr, coff, runs, run_off, tris, tidx, floor_z, occ_sum, occ_grid, occ_lo, occ_v,
+def _children_hit(p, mB, B, k, d, cc, cr, coff, runs, run_off, tris, tidx, floor_z, occ_sum, occ_grid, occ_near, occ_lo, occ_v,
                   adata, ameta, ageo, run_w, cubes):
     """Exact: does body B (posed by p; mB base -> its grid frame) touch the floor or an occupied voxel within
     sphere k (margin d)? Each child of k that meets a voxel tests its own triangles: from the voxels' side with
@@ -476,12 +581,12 @@ def _children_hit(p, mB, B, k, d, cc, cr, coff, runs, run_off, tris, tidx, floor
             # voxels only: decided from the voxels' side with the body's own distance grid
             if occ_v <= 0.0:
                 continue
-            if _child_hits_cubes(p, mB, B, j, cc, cr, runs, run_off, tris, tidx, occ_sum, occ_grid, occ_lo, occ_v,
+            if _child_hits_cubes(p, mB, B, j, cc, cr, runs, run_off, tris, tidx, occ_sum, occ_grid, occ_near, occ_lo, occ_v,
                                  adata, ameta, ageo, run_w, d):
                 return True
             continue
         if jz - cr[j] - d > floor_z and not (occ_v > 0.0 and _sphere_hits_voxels(
-                occ_sum, occ_grid, occ_lo, occ_v, jx, jy, jz, cr[j] + d)):
+                occ_sum, occ_grid, occ_near, occ_lo, occ_v, jx, jy, jz, cr[j] + d)):
             continue
         # the child's runs: only those whose sphere meets the floor or a voxel test triangles
         for u in range(run_off[j], run_off[j + 1]):
@@ -489,7 +594,7 @@ def _children_hit(p, mB, B, k, d, cc, cr, coff, runs, run_off, tris, tidx, floor
             uy = p[1, 0] * runs[u, 0] + p[1, 1] * runs[u, 1] + p[1, 2] * runs[u, 2] + p[1, 3]
             uz = p[2, 0] * runs[u, 0] + p[2, 1] * runs[u, 1] + p[2, 2] * runs[u, 2] + p[2, 3]
             if uz - runs[u, 3] - d > floor_z and not (occ_v > 0.0 and _sphere_hits_voxels(
-                    occ_sum, occ_grid, occ_lo, occ_v, ux, uy, uz, runs[u, 3] + d)):
+                    occ_sum, occ_grid, occ_near, occ_lo, occ_v, ux, uy, uz, runs[u, 3] + d)):
                 continue
             if _triangles_hit(p, tris, tidx, int(runs[u, 4]), int(runs[u, 5]), floor_z, occ_grid, occ_lo, occ_v, d):
                 return True
@@ -506,7 +611,7 @@ def prepass(
     ptab_data, ptab_meta, ptab_geo,
     fixed_pairs, self_pairs,
     floor_z,
-    occ_sum, occ_grid, occ_lo, occ_v,
+    occ_sum, occ_grid, occ_lo, occ_v, occ_near,
     adata, ameta, ageo, gframe, probes, margin,
     need, poses, stop_on_hit=False,
 ):
@@ -526,7 +631,8 @@ def prepass(
     World bodies g: distance grid in the body's frame, winv[g] (4, 4) base->body,
     wbound[g] = bounding sphere (x, y, z, R) in the base frame. need (N, NB + F + P):
     body vs scene, fixed_pairs (body, world body), self_pairs (body, body).
-    poses (N, 7, 4, 4) receives the FK.
+    poses (N, 7, 4, 4) receives the FK. occ_near: ``near_planes`` of occ_grid, which clears most spheres near
+    the occupancy's box with one lookup before the summed-volume count.
     margin (N or 1, NB) metres: with a margin m_b > 0 every test of body b asks "within m_b of" rather than
     "touching" (two arm bodies: within m_a + m_b), so a state passes only when each body clears everything
     by its margin: the certified motion check (CollisionChecker.clear). Zeros: the plain verdict.
@@ -543,7 +649,7 @@ def prepass(
     ntab = tab_meta.shape[0]
     wc = np.empty((ns, 3))
     bcw = np.empty((nb, 3))
-    near_body = np.zeros(nfix, np.bool_)
+    near_list = np.empty(nfix, np.int64)
     near_fixed = np.zeros((nfix, nb), np.bool_)
     tab_clear = np.zeros((nfix, nb), np.bool_)
     checked = np.zeros((nfix, nb), np.bool_)
@@ -554,6 +660,7 @@ def prepass(
     flagged = 0
     tmp = np.empty((4, 4))
     cubes = ameta.shape[0] == nb  # every arm body has a distance grid: the voxel-side test
+    inv_v = 1.0 / occ_v if occ_v > 0.0 else 0.0
     mB_inv = np.empty((4, 4))
     max_runs = 1
     for j in range(run_off.shape[0] - 1):
@@ -626,18 +733,30 @@ def prepass(
             R = bsr[B] + d
             scene_clear = bz - R > floor_z
             if scene_clear and occ_v > 0.0:
-                scene_clear = not _box_has_voxels(occ_sum, occ_lo, occ_v, bx, by, bz, R)
+                scene_clear = not (_voxels_within(occ_near, occ_lo, inv_v, bx, by, bz, R)
+                                   and _box_has_voxels(occ_sum, occ_lo, occ_v, bx, by, bz, R))
             if scene_clear:
                 for g in range(nscene):
                     if _may_touch(scene_data, scene_meta, scene_geo, scene_pad, g, bx, by, bz, R):
                         scene_clear = False
                         break
+            n_near = 0
             for g in range(nfix):
                 dx = bx - wbound[g, 0]
                 dy = by - wbound[g, 1]
                 dz = bz - wbound[g, 2]
                 rr = R + wbound[g, 3]
-                near_body[g] = rr > 0.0 and checked[g, B] and not tab_clear[g, B] and dx * dx + dy * dy + dz * dz <= rr * rr
+                near = rr > 0.0 and checked[g, B] and not tab_clear[g, B] and dx * dx + dy * dy + dz * dz <= rr * rr
+                if near:
+                    # g's distance grid at the body's bounding sphere: one lookup clears all of the body's spheres
+                    m = winv[g]
+                    gx = m[0, 0] * bx + m[0, 1] * by + m[0, 2] * bz + m[0, 3]
+                    gy = m[1, 0] * bx + m[1, 1] * by + m[1, 2] * bz + m[1, 3]
+                    gz = m[2, 0] * bx + m[2, 1] * by + m[2, 2] * bz + m[2, 3]
+                    near = _may_touch(fixed_data, fixed_meta, fixed_geo, fixed_pad, g, gx, gy, gz, R)
+                if near:  # the world bodies this body's spheres test, in a list: most bodies have none
+                    near_list[n_near] = g
+                    n_near += 1
             for k in range(boff[B], boff[B + 1]):
                 x = p[0, 0] * sc[k, 0] + p[0, 1] * sc[k, 1] + p[0, 2] * sc[k, 2] + p[0, 3]
                 y = p[1, 0] * sc[k, 0] + p[1, 1] * sc[k, 1] + p[1, 2] * sc[k, 2] + p[1, 3]
@@ -650,9 +769,10 @@ def prepass(
                 if not scene_clear and not need[s_i, B] and not hit_scene[s_i]:
                     near = z - r <= floor_z
                     if not near and occ_v > 0.0:
-                        near = _sphere_hits_voxels(occ_sum, occ_grid, occ_lo, occ_v, x, y, z, r)
+                        near = (_voxels_within(occ_near, occ_lo, inv_v, x, y, z, r)
+                                and _sphere_hits_voxels(occ_sum, occ_grid, occ_near, occ_lo, occ_v, x, y, z, r))
                     if near and nscene == 0 and occ_v > 0.0 and _probes_hit(
-                            p, probes, coff[k] * PROBES, coff[k + 1] * PROBES, floor_z, occ_grid, occ_lo, occ_v):
+                            p, probes, coff[k] * PROBES, coff[k + 1] * PROBES, floor_z, occ_grid, occ_near, occ_lo, occ_v):
                         hit_scene[s_i] = True  # a point of the mesh inside an occupied cube: a contact
                     elif near and nscene == 0:
                         # floor and voxels only: the sphere's children test their own triangles exactly, but
@@ -670,8 +790,9 @@ def prepass(
                 if hit_scene[s_i]:
                     break
                 # the robot's other bodies, each in its own frame
-                for g in range(nfix):
-                    if not near_body[g] or near_fixed[g, B]:
+                for t_g in range(n_near):
+                    g = near_list[t_g]
+                    if near_fixed[g, B]:
                         continue
                     dx = x - wbound[g, 0]
                     dy = y - wbound[g, 1]
@@ -696,7 +817,7 @@ def prepass(
                     _grid_frame(p, gframe[B], mB_inv, mB_all[B])
                     frame_ready[B] = True
                 if _children_hit(p, mB_all[B], B, k, margin[mrow, B], cc, cr, coff, runs, run_off, tris, tidx,
-                                 floor_z, occ_sum, occ_grid, occ_lo, occ_v, adata, ameta, ageo, run_w, cubes):
+                                 floor_z, occ_sum, occ_grid, occ_near, occ_lo, occ_v, adata, ameta, ageo, run_w, cubes):
                     hit_scene[s_i] = True
                     break
         if hit_scene[s_i]:

@@ -31,7 +31,7 @@ import numpy as np
 import trimesh
 
 from ._pairs import chunk_runs, pack_triangle_grids, resolve_pairs
-from ._prepass import occupancy_table, pack_grids, pack_pair_tables, pack_tables, prepass
+from ._prepass import near_planes, occupancy_table, pack_grids, pack_pair_tables, pack_tables, prepass
 from ._primitives import body_near, pack_primitives
 from .robot import ARM_BODIES, ENVELOPE, WORLD_BODIES, Robot, RobotState
 from .scene import Scene, VoxelOccupancy, bvh_model
@@ -790,12 +790,13 @@ class CollisionChecker:
         # Conservative distance grids of the scene for the pre-pass.
         grids = []
         prim_meshes, analytic = [], []
-        self._occ = (np.zeros((1, 1, 1), np.int32), np.zeros((1, 1, 1), np.uint32), np.zeros(3), 0.0)
+        self._occ = (np.zeros((1, 1, 1), np.int32), np.zeros((1, 1, 1), np.uint32), np.zeros(3), 0.0,
+                     np.zeros((1, 1, 1, 1), np.uint64))
         voxels = [ob for ob in self.scene.obstacles if isinstance(ob, VoxelOccupancy) and len(ob)]
         if len(voxels) == 1:
             # exact sphere-box vs voxel test, no distance transform to build
             table, grid, lo = occupancy_table(voxels[0].centers, voxels[0].voxel_size, voxels[0].cells)
-            self._occ = (table, grid, lo, float(voxels[0].voxel_size))
+            self._occ = (table, grid, lo, float(voxels[0].voxel_size), near_planes(grid))
         for ob in self.scene.obstacles:
             if isinstance(ob, VoxelOccupancy):
                 if len(ob) and len(voxels) > 1:

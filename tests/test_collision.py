@@ -557,6 +557,49 @@ def test_occupancy_table_is_the_summed_volume_of_the_voxels():
     expect[tuple(idx.T)] = cells
     np.testing.assert_array_equal(grid, expect)
 
+def test_near_planes_hold_the_chebyshev_distance_to_the_nearest_occupied_voxel():
+    """Plane d of ``near_planes`` marks exactly the cells within Chebyshev distance d of an occupied cell
+    (brute force), on grids whose z size is below, at and above one 64-bit word, and past the last cell of
+    a word's row (the cells the grid's top face query lands in)."""
+    from service._prepass import near_planes
+
+    rng = np.random.default_rng(21)
+    for shape in [(20, 17, 70), (9, 11, 64), (13, 5, 130), (6, 7, 3)]:
+        grid = (rng.random(shape) < 0.004).astype(np.uint32)
+        grid[rng.integers(shape[0]), rng.integers(shape[1]), shape[2] - 1] = 7  # a sub-cell mask counts too
+        planes = near_planes(grid, cap=5)
+        occ = np.argwhere(grid)
+        nw = planes.shape[3]
+        cells = np.stack([rng.integers(0, n, 4000) for n in shape[:2]] + [rng.integers(0, nw * 64, 4000)], 1)
+        dist = np.abs(cells[:, None, :] - occ[None]).max(2).min(1)
+        for d in range(planes.shape[0]):
+            bit = (planes[d, cells[:, 0], cells[:, 1], cells[:, 2] >> 6] >> (cells[:, 2] & 63).astype(np.uint64)) & np.uint64(1)
+            np.testing.assert_array_equal(bit.astype(bool), dist <= d, err_msg=f"{shape} plane {d}")
+
+
+def test_near_planes_never_clear_a_sphere_whose_box_holds_a_voxel():
+    """``_voxels_within`` may say "no voxel near" only where the summed-volume count of the sphere's box is 0:
+    random spheres, centres on cell faces and on the grid's border, radii at whole numbers of cells."""
+    from service._prepass import _voxel_box, _voxels_within, near_planes, occupancy_table
+
+    rng = np.random.default_rng(22)
+    vs = 0.03
+    idx = np.argwhere(rng.random((40, 30, 70)) < 0.01)
+    table, grid, lo = occupancy_table((idx + 0.5) * vs + 0.1, vs)
+    planes = near_planes(grid)
+    extent = np.array(grid.shape) * vs
+    pts = lo - 0.1 + rng.random((60000, 3)) * (extent + 0.2)
+    pts[:3000] = lo + np.round((pts[:3000] - lo) / vs) * vs  # on cell faces
+    rad = rng.choice([0.01, 0.03, 0.045, 0.06, 0.0899999999, 0.09, 0.12, 0.2, 0.3], len(pts))
+    cleared = empty = 0
+    for p, r in zip(pts, rad):
+        count = _voxel_box(table, lo, vs, p[0], p[1], p[2], r)[6]
+        empty += count == 0
+        if not _voxels_within(planes, lo, 1.0 / vs, p[0], p[1], p[2], r):
+            cleared += 1
+            assert count == 0, (p, r)
+    assert cleared > 0.2 * empty  # and it does clear a good part of the empty boxes (scattered voxels: few)
+
 
 def test_a_voxel_scene_is_decided_without_building_fcls_scene_and_agrees_with_fcl(forearm_box):
     """A perceived scene (one voxel occupancy and the floor) never reaches FCL's scene broadphase: it is not
