@@ -85,7 +85,8 @@ def _body(argv: list[str]) -> int:
         row = {"parse": parse, "decode": decode, **{k: resp.timings.get(k, 0.0) for k in STAGES[2:]}}
         for k, v in row.items():
             samples.setdefault(enc, {}).setdefault(k, []).append(v)
-        samples[enc].setdefault("overhead", []).append(sum(row[k] for k in STAGES[:-1]))
+        # wall time before planning (encoding and inference may run beside perception: not their sum)
+        samples[enc].setdefault("overhead", []).append(parse + decode + resp.timings["total"] - resp.timings["planning"])
         name = resp.error_code.name
         outcomes.setdefault(enc, {})[name] = outcomes.setdefault(enc, {}).get(name, 0) + 1
 
@@ -109,7 +110,7 @@ def _body(argv: list[str]) -> int:
                "stages": {enc: {k: stats(v) for k, v in s.items()} for enc, s in samples.items()},
                "outcomes": outcomes, "body_bytes": {k: stats(v) for k, v in body_bytes.items()}, "onnx": onnx}
     md = [f"Frames: {source}; {args.planner} / {args.sampler}, {args.time:g} s budget; model {results['model']} "
-          f"(ONNX Runtime, 1 thread). Times in ms; overhead = everything but planning.", ""]
+          f"(ONNX Runtime, 1 thread). Times in ms; overhead = the wall time of everything but planning (encoding and inference run beside perception when the pipeline overlaps them).", ""]
     rows = []
     for enc, st in results["stages"].items():
         for k in (*STAGES, "overhead"):

@@ -133,10 +133,15 @@ def near_planes(grid: np.ndarray, cap: int = NEAR_CAP) -> np.ndarray:
     nx, ny, nz = grid.shape
     out = np.zeros((cap + 1, nx, ny, (nz + 63) // 64), np.uint64)
     _pack_bits(grid, out[0])
-    tmp = np.empty(out.shape[1:], np.uint64)
-    for d in range(1, cap + 1):
-        _dilate(out[d - 1], out[d], tmp)
+    _grow(out)
     return out
+
+
+def _grow(planes: np.ndarray) -> None:
+    """planes[d] = planes[d - 1] grown by one cell, d = 1, 2, ... (plane 0 given)."""
+    tmp = np.empty(planes.shape[1:], np.uint64)
+    for d in range(1, planes.shape[0]):
+        _dilate(planes[d - 1], planes[d], tmp)
 
 
 @njit(cache=True, nogil=True)
@@ -880,9 +885,10 @@ def prepass(
     return n, hits, flagged
 
 
-def occupancy_table(centers: np.ndarray, voxel_size: float,
-                    cells: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Voxel occupancy as (S (nx+1, ny+1, nz+1) int32 summed-volume table, grid (nx, ny, nz) uint32, lo (3,)).
+def occupancy_table(centers: np.ndarray, voxel_size: float, cells: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Voxel occupancy as (S (nx+1, ny+1, nz+1) int32 summed-volume table, grid (nx, ny, nz) uint32, lo (3,),
+    ``near_planes`` of the grid).
 
     Cell (i, j, k) spans lo + [i, i+1) * voxel_size...; S[i, j, k] counts the
     occupied cells with indices < (i, j, k), so any box of cells is counted
@@ -895,10 +901,13 @@ def occupancy_table(centers: np.ndarray, voxel_size: float,
     shape = _lattice_indices(c, lo, float(voxel_size), idx) + 1
     grid = np.zeros(shape, np.uint32)
     occ = np.zeros(shape, np.uint8)  # a voxel with an empty sub-cell mask still counts: the table only prunes
-    _mark(idx, np.full(len(c), FULL_CELL, np.uint32) if cells is None else np.asarray(cells, np.uint32), grid, occ)
+    near = np.zeros((NEAR_CAP + 1, shape[0], shape[1], (shape[2] + 63) // 64), np.uint64)
+    _mark(idx, np.full(len(c), FULL_CELL, np.uint32) if cells is None else np.asarray(cells, np.uint32), grid, occ,
+          near[0])
+    _grow(near)
     s = np.zeros(tuple(shape + 1), np.int32)
     _summed_volume(occ, s)
-    return s, grid, lo
+    return s, grid, lo, near
 
 
 @njit(cache=True, nogil=True)
@@ -914,11 +923,14 @@ def _lattice_indices(c, lo, vs, idx):
 
 
 @njit(cache=True, nogil=True)
-def _mark(idx, cells, grid, occ):
-    """grid[idx[n]] = cells[n] (the last one wins, as numpy's fancy assignment) and occ[idx[n]] = 1."""
+def _mark(idx, cells, grid, occ, bits):
+    """grid[idx[n]] = cells[n] (the last one wins, as numpy's fancy assignment), occ[idx[n]] = 1 and its bit in
+    ``bits`` (nx, ny, ceil(nz / 64)) set."""
     for n in range(idx.shape[0]):
-        grid[idx[n, 0], idx[n, 1], idx[n, 2]] = cells[n]
-        occ[idx[n, 0], idx[n, 1], idx[n, 2]] = 1
+        i, j, k = idx[n, 0], idx[n, 1], idx[n, 2]
+        grid[i, j, k] = cells[n]
+        occ[i, j, k] = 1
+        bits[i, j, k >> 6] |= np.uint64(1) << np.uint64(k & 63)
 
 
 @njit(cache=True, nogil=True)

@@ -47,6 +47,8 @@ _SERVE_OPTIONS: list[tuple[str, str, type, str]] = [
                                               "the arm's whole workspace)"),
     ("--escape-start", "escape_start", str, "true | false: a start that touches perceived voxels (not the robot's own "
                                             "bodies) is left by a short certified step instead of refused"),
+    ("--overlap", "overlap", str, "true | false: a worker runs the generator and perception's trim on a second thread "
+                                  "while perception works out the hidden space (less time before planning)"),
     ("--log-level", "log_level", str, "critical | error | warning | info | debug"),
     ("--camera", "camera", str, "the installed (calibrated) camera: a JSON file or inline JSON with the wire's camera "
                                 "fields (width, height, k, pose); requests without `camera` use it, and without it "

@@ -31,7 +31,7 @@ import numpy as np
 import trimesh
 
 from ._pairs import chunk_runs, pack_triangle_grids, resolve_pairs
-from ._prepass import near_planes, occupancy_table, pack_grids, pack_pair_tables, pack_tables, prepass
+from ._prepass import occupancy_table, pack_grids, pack_pair_tables, pack_tables, prepass
 from ._primitives import body_near, pack_primitives
 from .robot import ARM_BODIES, ENVELOPE, WORLD_BODIES, Robot, RobotState
 from .scene import Scene, VoxelOccupancy, bvh_model
@@ -795,8 +795,8 @@ class CollisionChecker:
         voxels = [ob for ob in self.scene.obstacles if isinstance(ob, VoxelOccupancy) and len(ob)]
         if len(voxels) == 1:
             # exact sphere-box vs voxel test, no distance transform to build
-            table, grid, lo = occupancy_table(voxels[0].centers, voxels[0].voxel_size, voxels[0].cells)
-            self._occ = (table, grid, lo, float(voxels[0].voxel_size), near_planes(grid))
+            table, grid, lo, near = occupancy_table(voxels[0].centers, voxels[0].voxel_size, voxels[0].cells)
+            self._occ = (table, grid, lo, float(voxels[0].voxel_size), near)
         for ob in self.scene.obstacles:
             if isinstance(ob, VoxelOccupancy):
                 if len(ob) and len(voxels) > 1:

@@ -136,6 +136,7 @@ from __future__ import annotations
 import functools
 import time
 import weakref
+from concurrent.futures import Executor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -716,6 +717,7 @@ def perceive(
     robot: Robot,
     q_start,
     settings: PerceptionSettings = PerceptionSettings(),
+    pool: Executor | None = None,
 ) -> PerceptionResult:
     """One depth frame -> conservative occupancy in the base frame.
 
@@ -724,7 +726,8 @@ def perceive(
     radians with the model's defaults for the left arm, head and grippers.
     ``stats``: self_filter, seconds_image_filter (render + pixel test), static_cache_hit,
     pixels_silhouette, voxels_robot_shadow (voxels hidden by the robot itself, before the carve),
-    voxels_carved.
+    voxels_carved. ``pool``: an executor that trims the seen voxels (rule 8) while this thread works out the
+    hidden space (they need only the readings); None: one after the other. The result is the same.
     """
     t0 = time.perf_counter()
     _, bodies = _robot_bodies(robot, q_start)
@@ -771,6 +774,15 @@ def perceive(
     kept_row, kept_col = np.divmod(kept_pix, -(-camera.width // stride))  # in the strided pixel grid
     counts = np.bincount(key, minlength=int(np.prod(dims))).reshape(tuple(dims))
     surface = counts >= settings.min_points
+    seen_idx = _lattice(surface)
+    trimmed = None
+    if settings.trim.enabled and settings.self_filter == "image" and len(seen_idx):
+        # Rule 8 needs only the readings and the robot's pixels: started now, on the pool when there is one
+        arm_px = None
+        if stride == 1:
+            arm_px = _arm_pixels(is_robot, z_all, zsurf, zstatic).reshape(camera.height, camera.width)
+        trim_args = (seen_idx, pts, key, dims, depth_m, camera, settings, arm_px)
+        trimmed = pool.submit(_trim, *trim_args) if pool is not None else _Done(_trim(*trim_args))
     robot_fixed = robot_seen = None  # space hidden by the robot: behind the static bodies; continued obstacles
     if settings.self_filter == "image" and settings.robot_shadow != "off":
         # Only readings that make an obstacle (their voxel passes min_points, like any surface) are continued
@@ -838,15 +850,11 @@ def perceive(
         n_carved += int(np.count_nonzero(inside_assumed))
         assumed = assumed[~inside_assumed]
     stats["voxels_carved"] = n_carved
-    seen_idx = _lattice(surface)
     seen = lo + (seen_idx + 0.5) * vs
     cells = None
-    if settings.trim.enabled and settings.self_filter == "image" and len(seen):
+    if trimmed is not None:
         # Rule 8: a seen voxel that nothing hides keeps only what is at or behind its surface.
-        arm_px = None
-        if stride == 1:
-            arm_px = _arm_pixels(is_robot, z_all, zsurf, zstatic).reshape(camera.height, camera.width)
-        cells = _trim(seen_idx, pts, key, dims, depth_m, camera, settings, arm_px)
+        cells = trimmed.result()
         stats["voxels_trimmed"] = int(np.count_nonzero(cells != trim.FULL_CELL))
         noise = cells == 0  # wholly in front of the surface: its noise (service.trim)
         stats["voxels_surface_noise"] = int(np.count_nonzero(noise))
@@ -869,6 +877,16 @@ def perceive(
         seconds=time.perf_counter() - t0,
         stats=stats,
     )
+
+
+class _Done:
+    """A result computed in place, with a future's ``result()`` (``perceive`` without a pool)."""
+
+    def __init__(self, value):
+        self._value = value
+
+    def result(self):
+        return self._value
 
 
 def _cut_by_border(row: np.ndarray, col: np.ndarray, key: np.ndarray, surface: np.ndarray, camera: Camera,

@@ -15,6 +15,7 @@ MoveIt error code, not an error.
 from __future__ import annotations
 
 import time
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -60,6 +61,10 @@ class PipelineConfig:
     # A start in contact with perceived voxels (never with the robot's own bodies) is left by a short certified
     # step through what the robot fills there (service.escape) instead of being refused.
     escape_start: bool = True
+    # A second thread per pipeline runs the generator's encoding and inference, and perception's trim of the
+    # seen voxels, while perception works out the hidden space: less time before planning on a machine with a
+    # core to spare; the same answer (nothing it runs draws from the request's rng while the planner does).
+    overlap: bool = True
     perception: PerceptionSettings = PerceptionSettings()
     sampler: SamplerSettings = SamplerSettings()
     # The installed camera (GANPLAN_CAMERA) as on the wire, for requests without `camera`;
@@ -136,6 +141,8 @@ class Pipeline:
     generator: Generator
     card: ModelCard
     config: PipelineConfig = field(default_factory=PipelineConfig)
+    # the overlap's thread (PipelineConfig.overlap), made by ``load``; None: every stage on the caller's thread
+    pool: Executor | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def load(cls, config: PipelineConfig = PipelineConfig()) -> "Pipeline":
@@ -145,7 +152,8 @@ class Pipeline:
                         intra_op_threads=config.ort_threads)
         check_card(gen.card, robot.joint_names, robot.joint_limits)
         gen.warm_up()
-        pipe = cls(robot=robot, generator=gen, card=gen.card, config=config)
+        pool = ThreadPoolExecutor(1, thread_name_prefix="ganplan-overlap") if config.overlap else None
+        pipe = cls(robot=robot, generator=gen, card=gen.card, config=config, pool=pool)
         pipe.warm_up()
         return pipe
 
@@ -154,7 +162,7 @@ class Pipeline:
         q = np.zeros(self.robot.dof)
         cam = Camera.from_dict(self.config.camera) if self.config.camera is not None else DEFAULT_CAMERA
         depth = np.full((cam.height, cam.width), 2.5, np.float32)  # a wall 2.5 m in front of the camera
-        seen = perceive(depth, cam, self.robot, q, self.config.perception)
+        seen = perceive(depth, cam, self.robot, q, self.config.perception, pool=self.pool)
         # A gripper whose opening the request gives is its finger meshes, one not given their envelope: every
         # combination has its own robot render and body volumes (~0.9 s to build), paid here rather than by
         # the first request that sends openings
@@ -211,30 +219,27 @@ class Pipeline:
             frame = make_frame(rgb, depth, camera)
         rng = np.random.default_rng(request.seed)
 
+        learned = request.sampler == "learned"
+        generated = None
+        if learned:  # the generator looks at the frame, not at the occupancy: on the pool while perception runs
+            args = (frame, start, goal, rng)
+            generated = self.pool.submit(self._exemplars, *args) if self.pool is not None else self._exemplars(*args)
         seen = None
         if scene is None:
             t = time.perf_counter()
             # the whole robot as the request gives it (left arm, head, grippers): its silhouette is what the
             # self-filter removes and its volume what the carve releases
-            seen = perceive(frame.depth_m, frame.camera, robot, start_state, self.config.perception)
+            seen = perceive(frame.depth_m, frame.camera, robot, start_state, self.config.perception, pool=self.pool)
             if self.config.carve_goal:
                 seen = carve_state(seen, robot, goal_state)
             timings["perception"] = time.perf_counter() - t
             scene, scene_stats = seen.scene(), {"occupied_voxels": int(len(seen.occupancy))}
         else:
             scene_stats = {"obstacles": len(scene)}
-        learned = request.sampler == "learned"
         exemplars = None
         if learned:
-            t = time.perf_counter()
-            depth_range = tuple(self.card.depth_range) if self.card.depth_range else DEFAULT_DEPTH_RANGE
-            canonical = Camera.from_dict(self.card.camera) if self.card.camera else None  # the training camera
-            y0 = encoding.encode_frame(frame.rgb, np.nan_to_num(frame.depth_m, nan=0.0), frame.camera, canonical,
-                                       start, goal, robot.joint_limits, depth_range)
-            timings["encoding"] = time.perf_counter() - t
-            t = time.perf_counter()
-            exemplars = self.generator.exemplars(y0, self.config.proposals, rng)
-            timings["inference"] = time.perf_counter() - t
+            exemplars, timings["encoding"], timings["inference"] = (
+                generated.result() if self.pool is not None else generated)
         t = time.perf_counter()
         checker = CollisionChecker(robot, scene, state=start_state)
         release = None
@@ -261,6 +266,19 @@ class Pipeline:
         timings["planning"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t0
         return self._response(result, exemplars, request_id, timings, scene_stats)
+
+    def _exemplars(self, frame: Frame, start: np.ndarray, goal: np.ndarray, rng: np.random.Generator
+                   ) -> tuple[np.ndarray, float, float]:
+        """The generator's exemplars for a frame (RGB-D+ encoding, then ONNX inference) and the seconds of each."""
+        t = time.perf_counter()
+        depth_range = tuple(self.card.depth_range) if self.card.depth_range else DEFAULT_DEPTH_RANGE
+        canonical = Camera.from_dict(self.card.camera) if self.card.camera else None  # the training camera
+        y0 = encoding.encode_frame(frame.rgb, np.nan_to_num(frame.depth_m, nan=0.0), frame.camera, canonical,
+                                   start, goal, self.robot.joint_limits, depth_range)
+        t_enc = time.perf_counter() - t
+        t = time.perf_counter()
+        exemplars = self.generator.exemplars(y0, self.config.proposals, rng)
+        return exemplars, t_enc, time.perf_counter() - t
 
     def _response(self, result: PlanResult, exemplars, request_id, timings, scene_stats: dict) -> wire.PlanResponse:
         status = result.status

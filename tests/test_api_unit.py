@@ -88,6 +88,20 @@ def test_escape_start_setting_reaches_the_planning_workers(monkeypatch):
         Settings(workers=1, escape_start="sometimes")
 
 
+def test_overlap_setting_reaches_the_planning_workers(monkeypatch):
+    """GANPLAN_OVERLAP (PipelineConfig.overlap) is on by default and handed to every worker's pipeline."""
+    from service.api.metrics import Metrics
+    from service.api.pool import PlannerPool
+
+    assert Settings(workers=1).overlap is True
+    monkeypatch.setenv("GANPLAN_OVERLAP", "false")
+    s = Settings(workers=1)
+    assert s.overlap is False
+    assert PlannerPool(s, Metrics(), s.resolved_model_path()).config.overlap is False
+    with pytest.raises(ValidationError):
+        Settings(workers=1, overlap="sometimes")
+
+
 def _camera() -> dict:
     from service.camera import DEFAULT_CAMERA
 

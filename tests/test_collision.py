@@ -539,13 +539,13 @@ def test_free_prefix_is_the_index_of_the_first_state_in_collision_in_order(forea
 
 
 def test_occupancy_table_is_the_summed_volume_of_the_voxels():
-    from service._prepass import occupancy_table
+    from service._prepass import near_planes, occupancy_table
 
     rng = np.random.default_rng(11)
     centres = rng.integers(0, 40, (3000, 3)) * 0.03 + 0.015 - 0.9
     cells = rng.integers(0, 2**27, len(centres)).astype(np.uint32)
     cells[:10] = 0  # an empty sub-cell mask still counts in the table (it only prunes)
-    table, grid, lo = occupancy_table(centres, 0.03, cells)
+    table, grid, lo, near = occupancy_table(centres, 0.03, cells)
     np.testing.assert_array_equal(lo, centres.min(0) - 0.015)
     idx = np.floor((centres - lo) / 0.03 + 1e-6).astype(np.int64)
     occ = np.zeros(idx.max(0) + 1, np.int64)
@@ -556,6 +556,8 @@ def test_occupancy_table_is_the_summed_volume_of_the_voxels():
     expect = np.zeros(occ.shape, np.uint32)
     expect[tuple(idx.T)] = cells
     np.testing.assert_array_equal(grid, expect)
+    # the bit planes count every voxel as the table does, an empty sub-cell mask too
+    np.testing.assert_array_equal(near, near_planes(occ))
 
 def test_near_planes_hold_the_chebyshev_distance_to_the_nearest_occupied_voxel():
     """Plane d of ``near_planes`` marks exactly the cells within Chebyshev distance d of an occupied cell
@@ -585,8 +587,7 @@ def test_near_planes_never_clear_a_sphere_whose_box_holds_a_voxel():
     rng = np.random.default_rng(22)
     vs = 0.03
     idx = np.argwhere(rng.random((40, 30, 70)) < 0.01)
-    table, grid, lo = occupancy_table((idx + 0.5) * vs + 0.1, vs)
-    planes = near_planes(grid)
+    table, grid, lo, planes = occupancy_table((idx + 0.5) * vs + 0.1, vs)
     extent = np.array(grid.shape) * vs
     pts = lo - 0.1 + rng.random((60000, 3)) * (extent + 0.2)
     pts[:3000] = lo + np.round((pts[:3000] - lo) / vs) * vs  # on cell faces

@@ -825,3 +825,29 @@ def test_within_reach_of_what_is_seen_is_never_less_than_the_reach():
     assert flat[dist <= 0.6].all()
     assert not flat[dist > 0.6 + 2 * 0.12 * np.sqrt(3)].any()
     assert not frustum.within(np.zeros_like(grid), 0.6, 0.03).any()
+
+
+def test_perception_with_a_pool_gives_the_same_occupancy():
+    """The trim of the seen voxels on an executor's thread (the pipeline's overlap) changes nothing: the same
+    voxels, sub-cell masks, hidden and assumed flags and counts, on rendered worlds with a person."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from service.perception import perceive
+    from trainer.worlds import random_world
+
+    r = robot()
+    with ThreadPoolExecutor(1) as pool:
+        for seed in (0, 3, 7):
+            rng = np.random.default_rng(seed)
+            depth = render_depth_only(random_world(rng, robot=r), r, FOLDED, DEFAULT_CAMERA, rng)
+            alone = perceive(depth, DEFAULT_CAMERA, r, FOLDED)
+            beside = perceive(depth, DEFAULT_CAMERA, r, FOLDED, pool=pool)
+            assert alone.stats["voxels_trimmed"] > 0  # the trim ran, so the thread had work
+            np.testing.assert_array_equal(alone.occupancy.centers, beside.occupancy.centers)
+            np.testing.assert_array_equal(alone.occupancy.cells, beside.occupancy.cells)
+            np.testing.assert_array_equal(alone.hidden, beside.hidden)
+            np.testing.assert_array_equal(alone.assumed, beside.assumed)
+            def counts(result):  # the render cache's hit flag and the seconds differ between two calls
+                return {k: v for k, v in result.stats.items() if not k.startswith("seconds") and k != "static_cache_hit"}
+
+            assert counts(alone) == counts(beside)

@@ -89,6 +89,7 @@ class PlannerPool:
             camera=dict(settings.camera.camera) if settings.camera is not None else None,
             border_reach=settings.border_reach,
             escape_start=settings.escape_start,
+            overlap=settings.overlap,
         )
         self._ctx = multiprocessing.get_context("spawn")
         self._slots = [_Slot(i) for i in range(self.workers)]

@@ -82,6 +82,12 @@ class Settings(BaseSettings):
         "the robot's own bodies, is left by a short certified step through what the robot fills there instead "
         "of answered START_STATE_IN_COLLISION; false refuses such starts"
     )
+    overlap: bool = Field(
+        True, description="each worker runs the generator and perception's trim of the seen voxels on a second "
+        "thread while perception works out the hidden space (~10 ms less before planning when a core is free; "
+        "the same answers); false keeps a worker to one thread, for a machine whose every core has a worker "
+        "under sustained load"
+    )
     log_level: LogLevel = Field("info", description="log level")
 
     @field_validator("queue_size", "model_path", "request_timeout", "token", mode="before")

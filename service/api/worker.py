@@ -35,6 +35,7 @@ class WorkerConfig:
     camera: dict | None = None  # the installed camera (GANPLAN_CAMERA) as on the wire; None = none installed
     border_reach: float = 0.9  # perception rule 6c (GANPLAN_BORDER_REACH)
     escape_start: bool = True  # service.escape (GANPLAN_ESCAPE_START)
+    overlap: bool = True  # PipelineConfig.overlap (GANPLAN_OVERLAP)
 
 
 @dataclass(frozen=True)
@@ -91,6 +92,7 @@ def initialize(config: WorkerConfig) -> None:
                 camera=config.camera,
                 perception=PerceptionSettings(border_reach=config.border_reach),
                 escape_start=config.escape_start,
+                overlap=config.overlap,
             )
         )
     except BaseException as exc:  # reported by ping(); the parent decides what to do

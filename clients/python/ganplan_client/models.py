@@ -300,7 +300,9 @@ class PlanResponse(_Response):
     """Body of a 200 answer to ``POST /v1/plan``.
 
     ``timings`` keys (seconds): decode, perception, encoding, inference,
-    collision_setup (the checker's structures for this scene), planning, total. ``path_length`` is in radians (sum of joint-space segment norms).
+    collision_setup (the checker's structures for this scene), planning, total. Encoding and inference may
+    run beside perception (the service's overlap), so the stages can add up to more than ``total``.
+    ``path_length`` is in radians (sum of joint-space segment norms).
     """
 
     error_code: ErrorCode
