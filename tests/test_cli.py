@@ -407,3 +407,43 @@ def test_request_bench_on_hard_problems_times_every_stage_with_a_cold_camera(tmp
     for k in ("decode", "perception", "collision_setup", "planning", "overhead"):
         assert stages[k]["n"] == 1 and stages[k]["p50"] > 0, k
     assert stages["overhead"]["p50"] >= stages["perception"]["p50"] + stages["decode"]["p50"]
+
+
+def test_the_pipelines_overlap_gives_the_same_answer(model_path):
+    """PipelineConfig.overlap: the generator and perception's trim run on the pipeline's second thread; the
+    exemplars (drawn from the request's rng there), the occupancy and the answer are those of the same request
+    on one thread."""
+    import dataclasses
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    from ganplan_client import build_plan_request
+
+    from service.camera import Camera
+    from service.inference import Generator
+    from service.pipeline import Pipeline
+    from service.robot import load_robot
+
+    robot = load_robot()
+    gen = Generator(model_path, joint_names=robot.joint_names, joint_limits=robot.joint_limits)
+    alone = Pipeline(robot=robot, generator=gen, card=gen.card)
+    alone.warm_up()  # what Pipeline.load does: compiles and caches, so no answer below waits for them
+    with ThreadPoolExecutor(1) as pool:
+        beside = dataclasses.replace(alone, pool=pool)
+        with np.load(ROOT / "examples" / "sample_frame.npz", allow_pickle=False) as f:
+            rgb, depth, start, goal = f["rgb"], f["depth"], f["start"], f["goal"]
+            camera = Camera.from_dict(json.loads(str(f["camera"])))
+        request = build_plan_request(rgb, depth, start, goal, camera=camera.to_dict(), planner="rrtconnect",
+                                     sampler="learned", time=5.0, seed=3)
+        answers = []
+        for pipe in (alone, beside, alone):
+            t = time.perf_counter()
+            answers.append(pipe.plan(request, rgb, depth))
+            assert time.perf_counter() - t < 4.0  # far from the budget: no answer was cut by the clock
+    first, overlapped, again = answers
+    assert first.error_code.name == "SUCCESS"
+    for a in (overlapped, again):
+        assert a.error_code == first.error_code
+        assert a.stats.exemplar_states == first.stats.exemplar_states
+        assert a.stats.model_extra["occupied_voxels"] == first.stats.model_extra["occupied_voxels"]
+        assert [p.positions for p in a.trajectory.points] == [p.positions for p in first.trajectory.points]
