@@ -146,6 +146,7 @@ def _grow(planes: np.ndarray) -> None:
 
 @njit(cache=True, nogil=True)
 def _pack_bits(grid, out):
+    """out (nx, ny, ceil(nz / 64)) uint64 |= bit k % 64 of word k // 64 for every nonzero grid[i, j, k]."""
     nx, ny, nz = grid.shape
     for i in range(nx):
         for j in range(ny):
@@ -171,23 +172,22 @@ def _dilate(src, out, tmp):
                 if w + 1 < nw:
                     g |= src[i, j, w + 1] << top
                 out[i, j, w] = g
-    for i in range(nx):  # along x
-        for j in range(ny):
-            for w in range(nw):
-                g = out[i, j, w]
+    _grow_first_axis(out, tmp)  # along x
+    _grow_first_axis(tmp.transpose(1, 0, 2), out.transpose(1, 0, 2))  # along y
+
+
+@njit(cache=True, nogil=True)
+def _grow_first_axis(src, out):
+    """out[i] = src[i - 1] | src[i] | src[i + 1] (rows past the ends count as empty)."""
+    n0, n1, n2 = src.shape
+    for i in range(n0):
+        for j in range(n1):
+            for w in range(n2):
+                g = src[i, j, w]
                 if i > 0:
-                    g |= out[i - 1, j, w]
-                if i + 1 < nx:
-                    g |= out[i + 1, j, w]
-                tmp[i, j, w] = g
-    for i in range(nx):  # along y
-        for j in range(ny):
-            for w in range(nw):
-                g = tmp[i, j, w]
-                if j > 0:
-                    g |= tmp[i, j - 1, w]
-                if j + 1 < ny:
-                    g |= tmp[i, j + 1, w]
+                    g |= src[i - 1, j, w]
+                if i + 1 < n0:
+                    g |= src[i + 1, j, w]
                 out[i, j, w] = g
 
 

@@ -74,32 +74,20 @@ def test_border_reach_setting_reaches_the_planning_workers():
     assert Settings(workers=1).border_reach == 0.9  # on by default
 
 
-def test_escape_start_setting_reaches_the_planning_workers(monkeypatch):
-    """GANPLAN_ESCAPE_START (service.escape) is on by default and handed to every worker's pipeline."""
+@pytest.mark.parametrize("field", ["escape_start", "overlap"])
+def test_boolean_settings_reach_the_planning_workers(monkeypatch, field):
+    """GANPLAN_ESCAPE_START (service.escape) and GANPLAN_OVERLAP (PipelineConfig.overlap) are on by default and
+    handed to every worker's pipeline; a value that is not a boolean is refused."""
     from service.api.metrics import Metrics
     from service.api.pool import PlannerPool
 
-    assert Settings(workers=1).escape_start is True
-    monkeypatch.setenv("GANPLAN_ESCAPE_START", "false")
+    assert getattr(Settings(workers=1), field) is True
+    monkeypatch.setenv(f"GANPLAN_{field.upper()}", "false")
     s = Settings(workers=1)
-    assert s.escape_start is False
-    assert PlannerPool(s, Metrics(), s.resolved_model_path()).config.escape_start is False
+    assert getattr(s, field) is False
+    assert getattr(PlannerPool(s, Metrics(), s.resolved_model_path()).config, field) is False
     with pytest.raises(ValidationError):
-        Settings(workers=1, escape_start="sometimes")
-
-
-def test_overlap_setting_reaches_the_planning_workers(monkeypatch):
-    """GANPLAN_OVERLAP (PipelineConfig.overlap) is on by default and handed to every worker's pipeline."""
-    from service.api.metrics import Metrics
-    from service.api.pool import PlannerPool
-
-    assert Settings(workers=1).overlap is True
-    monkeypatch.setenv("GANPLAN_OVERLAP", "false")
-    s = Settings(workers=1)
-    assert s.overlap is False
-    assert PlannerPool(s, Metrics(), s.resolved_model_path()).config.overlap is False
-    with pytest.raises(ValidationError):
-        Settings(workers=1, overlap="sometimes")
+        Settings(workers=1, **{field: "sometimes"})
 
 
 def _camera() -> dict:
