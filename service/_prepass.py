@@ -191,6 +191,16 @@ def _grow_first_axis(src, out):
                 out[i, j, w] = g
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _row_bits(k0, k1):
+    """Where cells [k0, k1) of a grid row lie in ``near_planes``' words: (first word, whether it holds them all,
+    the mask of their bits in it). A box scan skips a row whose word has none of those bits set."""
+    w0 = k0 >> 6
+    full = ~np.uint64(0)
+    mask = (full >> np.uint64(63 - ((k1 - 1) & 63))) & (full << np.uint64(k0 & 63))
+    return w0, w0 == (k1 - 1) >> 6, mask
+
+
 # A voxel's value in the occupancy grid: 0 empty, FULL_CELL the whole cube, otherwise a bit mask of which of
 # its 3 x 3 x 3 sub-cells (edge voxel_size / 3) are occupied, bit (a * 3 + b) * 3 + c for sub-cell (a, b, c)
 # along x, y, z (perception trims the part of a seen surface voxel the camera saw to be free).
@@ -226,10 +236,7 @@ def _sphere_hits_voxels(occ_sum, occ_grid, occ_near, occ_lo, occ_v, x, y, z, r):
     if _inner_cells(occ_sum, occ_lo, occ_v, x, y, z, r) > 0:
         return True  # an occupied voxel lies wholly inside the sphere
     r2 = r * r
-    w0 = k0 >> 6
-    one_word = w0 == (k1 - 1) >> 6
-    full = ~np.uint64(0)
-    row_mask = (full >> np.uint64(63 - ((k1 - 1) & 63))) & (full << np.uint64(k0 & 63))
+    w0, one_word, row_mask = _row_bits(k0, k1)
     for ii in range(i0, i1):
         dx = max(occ_lo[0] + ii * occ_v - x, 0.0, x - (occ_lo[0] + (ii + 1) * occ_v))
         if dx * dx > r2:
@@ -412,10 +419,7 @@ def _child_hits_cubes(p, m, b, j, cc, cr, runs, run_off, tris, tidx, occ_sum, oc
     runs_posed = False
     u0 = run_off[j]
     nu = run_off[j + 1] - u0
-    w0 = k0 >> 6
-    one_word = w0 == (k1 - 1) >> 6
-    full = ~np.uint64(0)
-    row_mask = (full >> np.uint64(63 - ((k1 - 1) & 63))) & (full << np.uint64(k0 & 63))
+    w0, one_word, row_mask = _row_bits(k0, k1)
     for ii in range(i0, i1):
         bx = occ_lo[0] + ii * occ_v
         dx = max(bx - x, 0.0, x - (bx + occ_v))

@@ -21,7 +21,6 @@ All functions take batches: q (N, 7) radians -> (N,) bool.
 from __future__ import annotations
 
 import functools
-import math
 import threading
 import time
 from collections.abc import Mapping
@@ -70,12 +69,6 @@ COMPILED_PAIRS = frozenset(frozenset(p) for p in (
     ("right_lower_elbow", "left_lower_forearm"), ("right_lower_forearm", "l_gripper_r_finger"),
     ("right_wrist", "l_gripper_r_finger"),
 ))
-
-
-def _all_finite(a: np.ndarray) -> bool:
-    """np.isfinite(a).all(): one ufunc and one method call (np.all's dispatch costs as much again on the
-    planners' small arrays)."""
-    return bool(np.isfinite(a).all())
 
 
 class CollisionInputError(ValueError):
@@ -984,7 +977,7 @@ class CollisionChecker:
             qs = qs[None]
         if qs.ndim != 2 or qs.shape[1] != self.robot.dof:
             raise CollisionInputError(f"states must be (N, {self.robot.dof}), got {qs.shape}")
-        if not _all_finite(qs):
+        if not np.isfinite(qs).all():
             raise CollisionInputError("states contain NaN or inf")
         return self._check(np.ascontiguousarray(qs))
 
@@ -1209,7 +1202,7 @@ class CollisionChecker:
         """How many of the states qs (N, 7), taken in order, are free before the first one in collision (N when
         all are): one compiled pass that stops at the first contact (a CONNECT's whole line in one call)."""
         qs = np.asarray(qs, dtype=np.float64)
-        if qs.ndim != 2 or qs.shape[1] != self.robot.dof or not _all_finite(qs):
+        if qs.ndim != 2 or qs.shape[1] != self.robot.dof or not np.isfinite(qs).all():
             raise CollisionInputError(f"states must be finite (N, {self.robot.dof}), got {qs.shape}")
         valid = self._check(np.ascontiguousarray(qs), first_hit=True, prefix=True)
         return len(qs) if len(valid) == len(qs) and valid.all() else len(valid) - 1
@@ -1228,9 +1221,9 @@ class CollisionChecker:
             raise CollisionInputError("segment end points and resolution must be numbers") from exc
         if q0.shape != (dof,) or q1.shape != (dof,):
             raise CollisionInputError(f"segment end points must be ({dof},), got {q0.shape} and {q1.shape}")
-        if not (_all_finite(q0) and _all_finite(q1)):
+        if not (np.isfinite(q0).all() and np.isfinite(q1).all()):
             raise CollisionInputError("segment end points contain NaN or inf")
-        if not (math.isfinite(resolution) and resolution > 0):
+        if not (np.isfinite(resolution) and resolution > 0):
             raise CollisionInputError(f"resolution must be a positive number of radians, got {resolution}")
         return q0, q1
 
@@ -1253,7 +1246,7 @@ class CollisionChecker:
             raise CollisionInputError("path must be an (M, 7) array of numbers, resolution a number") from exc
         if path.ndim != 2 or path.shape[1] != self.robot.dof or len(path) == 0:
             raise CollisionInputError(f"path must be (M>=1, {self.robot.dof}), got {path.shape}")
-        if not _all_finite(path):
+        if not np.isfinite(path).all():
             raise CollisionInputError("path contains NaN or inf")
         if not (np.isfinite(resolution) and resolution > 0):
             raise CollisionInputError(f"resolution must be a positive number of radians, got {resolution}")

@@ -147,6 +147,7 @@ from scipy.spatial import cKDTree
 
 from . import carve, edt, frustum, selfmask, trim
 from .camera import Camera
+from .overlap import beside
 from .robot import ARM_BODIES, FLOOR_Z, Robot, RobotState
 from .scene import Scene, VoxelOccupancy
 from .trim import TrimSettings
@@ -782,7 +783,7 @@ def perceive(
         if stride == 1:
             arm_px = _arm_pixels(is_robot, z_all, zsurf, zstatic).reshape(camera.height, camera.width)
         trim_args = (seen_idx, pts, key, dims, depth_m, camera, settings, arm_px)
-        trimmed = pool.submit(_trim, *trim_args) if pool is not None else _Done(_trim(*trim_args))
+        trimmed = beside(pool, _trim, *trim_args)
     robot_fixed = robot_seen = None  # space hidden by the robot: behind the static bodies; continued obstacles
     if settings.self_filter == "image" and settings.robot_shadow != "off":
         # Only readings that make an obstacle (their voxel passes min_points, like any surface) are continued
@@ -877,16 +878,6 @@ def perceive(
         seconds=time.perf_counter() - t0,
         stats=stats,
     )
-
-
-class _Done:
-    """A result computed in place, with a future's ``result()`` (``perceive`` without a pool)."""
-
-    def __init__(self, value):
-        self._value = value
-
-    def result(self):
-        return self._value
 
 
 def _cut_by_border(row: np.ndarray, col: np.ndarray, key: np.ndarray, surface: np.ndarray, camera: Camera,

@@ -27,6 +27,7 @@ from .camera import (DEFAULT_CAMERA, DEFAULT_DEPTH_RANGE, NO_CAMERA, Camera, Cam
                      NoCameraError)
 from .collision import CollisionChecker, compile_primitive_test
 from .inference import Generator, ModelCard, check_card
+from .overlap import beside
 from .perception import BadFrame, PerceptionSettings, carve_state, depth_to_metres, perceive, release_start
 from .planner import PlannerKind, PlanResult, PlanSettings, PlanningProblem, PlanStatus, SamplerKind, plan
 from .robot import ALL_JOINTS, ARM_JOINTS, InvalidRobotState, Robot, RobotState, load_robot
@@ -222,8 +223,7 @@ class Pipeline:
         learned = request.sampler == "learned"
         generated = None
         if learned:  # the generator looks at the frame, not at the occupancy: on the pool while perception runs
-            args = (frame, start, goal, rng)
-            generated = self.pool.submit(self._exemplars, *args) if self.pool is not None else self._exemplars(*args)
+            generated = beside(self.pool, self._exemplars, frame, start, goal, rng)
         seen = None
         if scene is None:
             t = time.perf_counter()
@@ -238,8 +238,7 @@ class Pipeline:
             scene_stats = {"obstacles": len(scene)}
         exemplars = None
         if learned:
-            exemplars, timings["encoding"], timings["inference"] = (
-                generated.result() if self.pool is not None else generated)
+            exemplars, timings["encoding"], timings["inference"] = generated.result()
         t = time.perf_counter()
         checker = CollisionChecker(robot, scene, state=start_state)
         release = None
