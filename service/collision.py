@@ -879,6 +879,17 @@ class CollisionChecker:
                                                                   self._world_poses[name][:3, 3]))
                 for name, key in self._world_keys.items()}
 
+    def prepare_exact(self) -> None:
+        """Build now what the first exact (FCL) tests would build inside a plan: the BVHs of the arm's meshes
+        (shared by a robot's checkers; ~0.5 s the first time) and the scene's broadphase. For a scene of
+        primitives, where FCL decides a share of the states (17% of random states on the example scene); a
+        perceived scene seldom needs either. The other bodies' BVHs stay lazy: the compiled pair tests decide
+        nearly every arm-vs-body check."""
+        self._links  # noqa: B018 (a cached property: built on first access)
+        if self._has_scene and self._manager is None and any(
+                not isinstance(ob, VoxelOccupancy) for ob in self.scene.obstacles):
+            self._manager, self._scene_objs = self.scene.fcl_manager()
+
     def _set_body(self, i: int, link_poses: np.ndarray) -> fcl.CollisionObject:
         """Place arm body i (0..6 links, 7..8 fingers) from the 7 link poses of one state."""
         pose = link_poses[i] if i < 7 else link_poses[6] @ self._finger_offsets[ARM_BODIES[i]]

@@ -241,6 +241,8 @@ class Pipeline:
             exemplars, timings["encoding"], timings["inference"] = generated.result()
         t = time.perf_counter()
         checker = CollisionChecker(robot, scene, state=start_state)
+        if seen is None:  # given geometry: FCL decides some states, its BVHs are set-up, not planning time
+            checker.prepare_exact()
         release = None
         if seen is not None and self.config.escape_start and not checker.is_valid(start):
             # the start touches the occupancy: the scene less what touches it, for the step off it only

@@ -682,3 +682,25 @@ def test_a_perceived_scene_checker_makes_no_fcl_objects_and_a_mesh_scene_one_doe
     exact = CollisionChecker(r, scene, fast=False)
     np.testing.assert_array_equal(exact.check(qs[:40]), verdict[:40])  # FCL on the meshes, built on demand
     assert exact.stats.fcl_calls > 0 and "_links" in vars(exact)
+
+
+def test_prepare_exact_builds_the_arms_bvhs_and_the_scene_broadphase_before_any_check():
+    """A problem file's scene of primitives sends some states to FCL: ``prepare_exact`` builds what those
+    first FCL tests would otherwise build inside the plan's time (the CLI's 1 s plan once timed out on it), so
+    the checks that follow build no arm BVH and no broadphase, and their verdicts are FCL's."""
+    from service.collision import robot_geometry
+    from service.scene import Capsule, Sphere, translation
+
+    r = robot()
+    scene = Scene((Capsule(0.2, 1.15, translation((0.8, -0.85, -0.1))), Sphere(0.12, translation((0.8, -0.85, 0.6)))),
+                  floor_z=-0.9)
+    checker = CollisionChecker(r, scene)
+    checker.prepare_exact()
+    assert "_links" in vars(checker) and checker._manager is not None  # its FCL bodies and the broadphase
+    assert set(checker._arm_keys) <= set(robot_geometry(r).bvh._built)  # on the robot's BVHs, built
+    links, manager = checker._links, checker._manager
+    qs = r.sample_uniform(np.random.default_rng(21), 300)
+    got = checker.check(qs)
+    assert checker.stats.exact_states > 0  # FCL did decide some of them, with what was built before
+    assert checker._links is links and checker._manager is manager
+    np.testing.assert_array_equal(got, CollisionChecker(r, scene, fast=False).check(qs))
