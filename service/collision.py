@@ -739,6 +739,20 @@ def _robot_part(robot: Robot, fixed: tuple, compiled_pairs: frozenset | str, vox
                       link_grid, pair_grids, arm.arm_grid_args, arm.sweep)
 
 
+@dataclass(frozen=True)
+class CompiledTests:
+    """What ``_prepass.prepass`` and ``_pairs.resolve_pairs`` take besides the states and scratch (see
+    ``CollisionChecker._flags`` for the call): ``resolve`` None when no pair goes to the compiled pair test;
+    ``has_scene`` False when the scene is empty (body-vs-scene flags mean nothing); ``margin`` (1, NB) zeros;
+    ``checks``: the number of exact tests (need's columns)."""
+    head: tuple
+    tail: tuple
+    resolve: tuple | None
+    has_scene: bool
+    margin: np.ndarray
+    checks: int
+
+
 class CollisionChecker:
     """Validity of right-arm states against one scene, the rest of the robot posed at ``state``.
 
@@ -846,6 +860,16 @@ class CollisionChecker:
         m = 64
         self._scratch = (np.empty((m, len(self._checks)), np.bool_), np.zeros(m, np.bool_),
                          np.empty((m, self.robot.dof, 4, 4)))
+
+    def compiled_tests(self) -> "CompiledTests | None":
+        """The compiled tests' packed arguments, for kernels that check states without coming back to Python
+        (``service._grow``: RRT-Connect's inner loop); read-only. None for a checker with ``fast=False``
+        (every state goes to FCL)."""
+        if not self.fast:
+            return None
+        head, tail = self._prepass_args
+        return CompiledTests(head=head, tail=tail, resolve=self._resolve_args, has_scene=self._has_scene,
+                             margin=self._no_margin, checks=len(self._checks))
 
     def _resolve_pack(self, fixed_exact, self_exact, fixed_grid, link_grid, tg: dict, scratch: tuple) -> tuple:
         """resolve_pairs' arguments after (poses, need, hit, margin) for one pair routing (``_pair_routing``)."""
@@ -1282,15 +1306,17 @@ class CollisionChecker:
         return True
 
 
-def compile_primitive_test(robot: Robot) -> None:
+def compile_primitive_test(robot: Robot) -> "CollisionChecker":
     """Compile (or load from numba's cache) the margin test against primitives (``_primitives.body_near``,
     ~4 s to compile) by one call on a small scene: a checker built later finds it ready, and the first
-    certificate of a problem file's scene does not pay for it inside its planning time."""
+    certificate of a problem file's scene does not pay for it inside its planning time. Returns the small
+    scene's checker (for warming other kernels on a scene of primitives)."""
     from .scene import Sphere, translation
 
     checker = CollisionChecker(robot, Scene((Sphere(0.1, translation((0.7, -0.4, 0.3))),), floor_z=-0.9))
     poses = robot.fk(np.zeros((1, robot.dof)))[0]
     body_near(poses[robot.dof - 1], len(ARM_BODIES) - 1, 0.002, *checker._primitive_args)
+    return checker
 
 
 def sweep_radii(robot: Robot, vertices: list[np.ndarray], finger_offsets: dict[str, np.ndarray]) -> np.ndarray:

@@ -31,6 +31,7 @@ from .overlap import beside
 from .perception import BadFrame, PerceptionSettings, carve_state, depth_to_metres, perceive, release_start
 from .planner import PlannerKind, PlanResult, PlanSettings, PlanningProblem, PlanStatus, SamplerKind, plan
 from .robot import ALL_JOINTS, ARM_JOINTS, InvalidRobotState, Robot, RobotState, load_robot
+from .rrt_connect import warm_rrt_connect
 from .sampler import SamplerSettings
 from .scene import Scene
 
@@ -176,7 +177,9 @@ class Pipeline:
         # flagged states, so without them its first compile (seconds) would fall into a request
         checker.check(self.robot.sample_uniform(np.random.default_rng(0), 256))
         checker.motion_valid(q, q + 0.05, 0.01)
-        compile_primitive_test(self.robot)  # problem files' scenes of primitives (the CLI, plan_scene)
+        warm_rrt_connect(checker)  # RRT-Connect's compiled loop (~20 s to compile without numba's cache)
+        # problem files' scenes of primitives (the CLI, plan_scene): their margin test and compiled loop
+        warm_rrt_connect(compile_primitive_test(self.robot))
         reproject.warm_up()  # the encoding's re-projection kernels
         png.warm_up()  # the PNG row filters (codec)
 

@@ -41,10 +41,11 @@ from ompl import base as ob
 from ompl import geometric as og
 from ompl import util as ou
 
-from .collision import CollisionChecker, bisection_order
+from .collision import CollisionChecker
 from .escape import escape_start
 from .robot import InvalidRobotState, JointLimitError
 from .repair import repair_exemplars
+from .rrt_connect import rrt_connect
 from .sampler import ExemplarSampler, SamplerSettings, SamplerStats, unique_exemplars
 
 ou.setLogLevel(ou.LOG_WARN)
@@ -393,7 +394,7 @@ def _attempt(start, goal, checker: CollisionChecker, sampler: ExemplarSampler, c
             if chain is not None and chain.complete:
                 raw = np.array(chain.prefix + chain.suffix[::-1])
             else:
-                raw = _rrt_connect(start, goal, checker, sampler, settings, solve_budget, resolution, seeds)
+                raw = rrt_connect(start, goal, checker, sampler, settings.range, solve_budget, resolution, seeds)
         else:
             raw = _solve_ompl(start, goal, checker, sampler, settings, solve_budget, resolution)
         timings["solve"] += time.perf_counter() - t_solve
@@ -644,94 +645,3 @@ def exemplar_chain(start: np.ndarray, goal: np.ndarray, exemplars: np.ndarray, c
     else:
         gap = None
     return ExemplarChain(prefix=prefix, suffix=suffix, gap=gap, complete=bool(complete))
-
-
-def _rrt_connect(start, goal, checker, sampler: ExemplarSampler, settings: PlanSettings, budget: float,
-                 resolution: float, seeds: tuple[list, list] | None = None):
-    """RRT-Connect (Kuffner & LaValle 2000) drawing from Algorithm 1; returns (M, 7) or None.
-
-    ``seeds``: (start tree's chain, goal tree's chain), each rooted at its end and already
-    motion-checked; the trees start as these chains instead of single roots.
-    """
-    deadline = time.perf_counter() + budget
-    dof = len(start)
-    cap = 4096
-    trees = []
-    for chain in seeds or ([start], [goal]):
-        nodes = np.empty((max(cap, 2 * len(chain)), dof))
-        nodes[: len(chain)] = chain
-        trees.append({"nodes": nodes, "parent": list(range(-1, len(chain) - 1)), "n": len(chain)})
-    step = settings.range
-    res = resolution
-
-    def add(tree, q, parent):
-        if tree["n"] == len(tree["nodes"]):
-            tree["nodes"] = np.concatenate([tree["nodes"], np.empty_like(tree["nodes"])])
-        tree["nodes"][tree["n"]] = q
-        tree["parent"].append(parent)
-        tree["n"] += 1
-        return tree["n"] - 1
-
-    def nearest(tree, q):
-        d = np.linalg.norm(tree["nodes"][: tree["n"]] - q, axis=1)
-        i = int(np.argmin(d))
-        return i, d[i]
-
-    def extend(tree, q):
-        """One step towards q: returns (index of new node or None, reached)."""
-        i, d = nearest(tree, q)
-        near = tree["nodes"][i]
-        new = q if d <= step else near + (q - near) * (step / d)
-        if checker.motion_valid(near, new, res):
-            return add(tree, new, i), d <= step
-        return None, False
-
-    def connect(tree, q):
-        """CONNECT: EXTEND towards q until q is reached or a step is blocked, with the whole line checked in
-        one compiled call (each step's states as its own motion check would take them, the steps in order from
-        the tree, stopping at the first contact). Returns (index of the last node added or None, reached)."""
-        i, d = nearest(tree, q)
-        near = tree["nodes"][i]
-        if d <= step:
-            return extend(tree, q)
-        ts = np.minimum(np.arange(1, int(np.ceil(d / step)) + 1) * (step / d), 1.0)
-        ts[-1] = 1.0
-        ends = near + ts[:, None] * (q - near)
-        starts = np.vstack([near[None], ends[:-1]])
-        counts = np.maximum(1, np.ceil(np.max(np.abs(ends - starts), axis=1) / res).astype(np.int64))
-        # each step in the order its own motion check would take (end first, then bisection), steps in order
-        qs = np.concatenate([a + (b - a) * bisection_order(int(n))[:, None] for a, b, n in zip(starts, ends, counts)])
-        free = checker.free_prefix(qs)
-        done = int(np.searchsorted(np.cumsum(counts), free, side="right"))  # steps whose every state is free
-        last = None
-        parent = i
-        for k in range(done):
-            parent = last = add(tree, ends[k], parent)
-        return last, done == len(ends)
-
-    def trace(tree, i):
-        out = []
-        while i != -1:
-            out.append(tree["nodes"][i].copy())
-            i = tree["parent"][i]
-        return out
-
-    a, b = 0, 1
-    while time.perf_counter() < deadline:
-        q_rand, _ = sampler.sample()
-        new_a, _ = extend(trees[a], q_rand)
-        if new_a is None:
-            a, b = b, a
-            continue
-        target = trees[a]["nodes"][new_a]
-        if time.perf_counter() < deadline:
-            new_b, reached = connect(trees[b], target)
-            if new_b is not None and reached:
-                pa, pb = trace(trees[a], new_a), trace(trees[b], new_b)
-                if a == 0:
-                    path = pa[::-1] + pb[1:]
-                else:
-                    path = pb[::-1] + pa[1:]
-                return np.array(path)
-        a, b = b, a
-    return None
