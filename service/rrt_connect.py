@@ -30,6 +30,7 @@ _CALL_SECONDS = 0.002
 # of the plan runs in Python: each hand-back repeats the compiled pass that found it needs FCL.
 _HAND_BACK_MIN = 3
 _HAND_BACK_SHARE = 0.1
+_TREE_CAP = 4096  # nodes per tree before the arrays double
 
 
 @functools.lru_cache(maxsize=64)
@@ -44,7 +45,7 @@ def _orders(most: int) -> tuple[np.ndarray, np.ndarray]:
 class _Trees:
     """The two trees: nodes (2, cap, dof), parent (2, cap) int64 (-1 at a root), counts (2,)."""
 
-    def __init__(self, chains: tuple[list, list], dof: int, cap: int = 4096):
+    def __init__(self, chains: tuple[list, list], dof: int, cap: int):
         cap = max(cap, 2 * max(len(c) for c in chains))
         self.nodes = np.empty((2, cap, dof))
         self.parent = np.full((2, cap), -1, np.int64)
@@ -156,7 +157,7 @@ def rrt_connect(start: np.ndarray, goal: np.ndarray, checker: CollisionChecker, 
     these chains instead of single roots. ``compiled=False``: every iteration in Python (the reference)."""
     deadline = time.perf_counter() + budget
     dof = len(start)
-    trees = _Trees(seeds or ([np.asarray(start, float)], [np.asarray(goal, float)]), dof)
+    trees = _Trees(seeds or ([np.asarray(start, float)], [np.asarray(goal, float)]), dof, _TREE_CAP)
     steps = _Steps(trees, checker, step, resolution)
     tests = checker.compiled_tests() if compiled else None
     a = 0
