@@ -52,8 +52,8 @@ class SamplerSettings:
     choice: ExemplarChoice = ExemplarChoice.ROUND_ROBIN
     goal_bias: float = 0.05
     uniform_tries: int = 20  # SampleFree(U): give up after this many invalid draws and return the last one
-    # SampleFree(U) with a batch checker: draws checked per call (the valid ones are handed out in order); one
-    # compiled call for 8 states costs little more than one for a single state.
+    # SampleFree(U) with a batch checker: draws checked per call (handed out in order, as draws one at a time
+    # would be); one compiled call for 8 states costs little more than one for a single state.
     uniform_batch: int = 8
     # service.repair: an exemplar in collision becomes the nearest valid of repair_draws draws around it at
     # each of these sigmas (rad), smallest first; () leaves the generator's rows as they are (the paper).
@@ -172,7 +172,11 @@ class ExemplarSampler:
             raise SamplerError(f"exemplars have {self.ex.shape[1]} columns but the robot has {len(self.limits)} joints")
         self.is_valid = is_valid
         self.check_many = check_many
-        self._free: list[np.ndarray] = []  # checked valid uniform draws not yet handed out
+        # SampleFree(U)'s stream with check_many: draws checked ahead, the next to look at, invalid draws in a row
+        self._draws_ahead = np.empty((0, len(self.limits)))
+        self._valid_ahead = np.empty(0, bool)
+        self._next_draw = 0
+        self._misses = 0
         self.settings = settings
         self.rng = rng
         self.goal = None if goal is None else np.asarray(goal, float)
@@ -209,20 +213,25 @@ class ExemplarSampler:
         return q
 
     def _uniform_batched(self) -> np.ndarray:
-        """_uniform with draws checked ``uniform_batch`` at a time (still at most ``uniform_tries`` draws
-        since the last valid one)."""
-        if self._free:
-            return self._free.pop(0)
+        """_uniform over a stream of draws checked ``uniform_batch`` at a time: the stream's next valid draw, or
+        the ``uniform_tries``-th invalid draw in a row (as one draw after another would give, on the same
+        stream; the draws checked but not yet reached wait for the next sample)."""
         tries = self.settings.uniform_tries
-        while tries > 0:
-            k = min(self.settings.uniform_batch, tries)
-            qs = self.rng.uniform(self.limits[:, 0], self.limits[:, 1], size=(k, len(self.limits)))
-            valid = np.asarray(self.check_many(qs), bool)
-            if valid.any():
-                self._free = list(qs[valid])
-                return self._free.pop(0)
-            tries -= k
-        return qs[-1]
+        while True:
+            if self._next_draw >= len(self._draws_ahead):
+                n = self.settings.uniform_batch
+                qs = self.rng.uniform(self.limits[:, 0], self.limits[:, 1], size=(n, len(self.limits)))
+                self._draws_ahead, self._valid_ahead = qs, np.asarray(self.check_many(qs), bool)
+                self._next_draw = 0
+            i = self._next_draw
+            self._next_draw += 1
+            if self._valid_ahead[i]:
+                self._misses = 0
+                return self._draws_ahead[i]
+            self._misses += 1
+            if self._misses >= tries:
+                self._misses = 0
+                return self._draws_ahead[i]
 
     def sample(self) -> tuple[np.ndarray, SampleKind]:
         """One state for the planner and what it is."""

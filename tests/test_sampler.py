@@ -361,6 +361,34 @@ def test_batched_uniform_gives_up_after_uniform_tries_draws():
                         np.random.default_rng(0), check_many=check_many)
     q, kind = s.sample()
     assert kind is SampleKind.UNIFORM and q.shape == (7,)
-    assert calls == [8, 8, 4]  # 20 draws, then the last one is returned for the planner to reject
+    assert calls == [8, 8, 8]  # 20 draws, then the last one is returned for the planner to reject
+    # it is the stream's 20th draw, and the next sample goes on from the 21st (4 of them already checked)
+    stream = np.random.default_rng(0).uniform(LIMITS[:, 0], LIMITS[:, 1], size=(48, 7))
+    np.testing.assert_array_equal(q, stream[19])
+    np.testing.assert_array_equal(s.sample()[0], stream[39])
+    assert calls == [8, 8, 8, 8, 8]
+
+
+def test_batched_uniform_hands_out_the_states_draws_one_at_a_time_would():
+    """SampleFree(U) over batches gives the samples of the same stream checked draw by draw: each valid draw in
+    order, and after uniform_tries invalid draws in a row the last of them."""
+    blocked = lambda q: q[0] > -1.0  # noqa: E731 - most of C is blocked: runs of 3 invalid draws are common
+    stream = np.random.default_rng(5).uniform(LIMITS[:, 0], LIMITS[:, 1], size=(4000, 7))
+    expected, misses = [], 0
+    for q in stream:
+        if not blocked(q):
+            misses = 0
+            expected.append(q)
+        else:
+            misses += 1
+            if misses == 3:
+                misses = 0
+                expected.append(q)
+    for batch in (1, 5, 64):
+        s = ExemplarSampler(None, LIMITS, CountingValidity(blocked),
+                            SamplerSettings(goal_bias=0.0, uniform_tries=3, uniform_batch=batch),
+                            np.random.default_rng(5), check_many=lambda qs: np.array([not blocked(q) for q in qs]))
+        got = [s.sample()[0] for _ in range(300)]
+        np.testing.assert_array_equal(np.array(got), np.array(expected[:300]))
     with pytest.raises(SamplerError):
         SamplerSettings(uniform_batch=0)
