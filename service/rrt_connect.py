@@ -21,9 +21,10 @@ from . import _grow
 from .collision import CollisionChecker, bisection_order
 from .sampler import ExemplarSampler, SamplerSettings
 
-# Samples drawn per batch (grown while a batch is used up within one compiled call); a compiled call aims to
-# return within this many seconds so that the deadline is looked at often enough.
-_FIRST_BATCH = 16
+# Samples drawn per batch, doubled while a batch is used up within one compiled call: a sample costs 5-150 us
+# to draw (SampleFree checks its draws), a compiled call ~13 us to enter, and the draws past the path are lost.
+# A compiled call aims to return within _CALL_SECONDS so that the deadline is looked at often enough.
+_FIRST_BATCH = 4
 _MAX_BATCH = 256
 _CALL_SECONDS = 0.002
 # When at least this many steps, and more than this share of the iterations, were handed back for FCL, the rest
