@@ -149,6 +149,25 @@ class _Steps:
         return None, 1 - a
 
 
+class _Scratch:
+    """The compiled loop's buffers for one plan: a CONNECT line is at most the joint box's diagonal long,
+    ``line`` steps of at most ``most`` states each (a step's max-norm is at most its L2 length ``step``)."""
+
+    def __init__(self, joint_limits: np.ndarray, checks: int, step: float, resolution: float):
+        dof = len(joint_limits)
+        line = int(math.ceil(float(np.linalg.norm(np.ptp(joint_limits, axis=1))) / step)) + 1
+        most = int(math.ceil(step / resolution)) + 2
+        self.orders, self.order_off = _orders(most)
+        self.room = line + 1  # the most nodes one iteration adds to a tree
+        n = line * most
+        self.qs = np.empty((n, dof))
+        self.need = np.empty((n, checks), np.bool_)
+        self.hit = np.zeros(n, np.bool_)
+        self.poses = np.empty((n, dof, 4, 4))
+        self.line_ends = np.empty((line, dof))
+        self.line_counts = np.empty(line, np.int64)
+
+
 def rrt_connect(start: np.ndarray, goal: np.ndarray, checker: CollisionChecker, sampler: ExemplarSampler,
                 step: float, budget: float, resolution: float, seeds: tuple[list, list] | None = None,
                 compiled: bool = True) -> np.ndarray | None:
@@ -164,18 +183,7 @@ def rrt_connect(start: np.ndarray, goal: np.ndarray, checker: CollisionChecker, 
     a = 0
     if tests is None:
         return _python_loop(steps, sampler, a, deadline, iter(()))
-    # scratch for the compiled loop: the longest CONNECT line (the joint box's diagonal) in steps and states
-    span = np.ptp(checker.robot.joint_limits, axis=1)
-    line = int(math.ceil(float(np.linalg.norm(span)) / step)) + 1
-    most = int(math.ceil(step / resolution)) + 2  # one step's states at most (its max-norm is <= its L2 length)
-    orders, order_off = _orders(most)
-    nq = line * most
-    qs = np.empty((nq, dof))
-    need = np.empty((nq, tests.checks), np.bool_)
-    hit = np.zeros(nq, np.bool_)
-    poses = np.empty((nq, dof, 4, 4))
-    line_ends = np.empty((line, dof))
-    line_counts = np.empty(line, np.int64)
+    scratch = _Scratch(checker.robot.joint_limits, tests.checks, step, resolution)
     samples = np.empty((0, dof))
     k = 0
     batch = _FIRST_BATCH
@@ -196,9 +204,9 @@ def rrt_connect(start: np.ndarray, goal: np.ndarray, checker: CollisionChecker, 
         t = time.perf_counter()
         k0 = k
         outcome, k, a, new_a, new_b, n = _grow.grow(
-            trees.nodes, trees.parent, trees.counts, a, samples, k, step, resolution, orders, order_off, line + 1,
-            max_states, tests.head, tests.tail, tests.resolve, tests.has_scene, tests.margin, qs, need, hit, poses,
-            line_ends, line_counts)
+            trees.nodes, trees.parent, trees.counts, a, samples, k, step, resolution, scratch.orders,
+            scratch.order_off, scratch.room, max_states, tests.head, tests.tail, tests.resolve, tests.has_scene,
+            tests.margin, scratch.qs, scratch.need, scratch.hit, scratch.poses, scratch.line_ends, scratch.line_counts)
         dt = time.perf_counter() - t
         checker.stats.states += n
         checker.stats.seconds += dt  # the compiled loop's tree work (nearest neighbour) counts as checking
@@ -212,7 +220,7 @@ def rrt_connect(start: np.ndarray, goal: np.ndarray, checker: CollisionChecker, 
         if outcome == _grow.SAMPLES_USED:
             batch = min(2 * batch, _MAX_BATCH)
         elif outcome == _grow.ROOM:
-            trees.reserve(2 * (line + 1))
+            trees.reserve(2 * scratch.room)
         elif outcome in (_grow.EXTEND_TO_FCL, _grow.CONNECT_TO_FCL):
             handed_back += 1
             if outcome == _grow.EXTEND_TO_FCL:
@@ -233,6 +241,7 @@ def _python_loop(steps: _Steps, sampler: ExemplarSampler, a: int, deadline: floa
         if path is not None:
             return path
     return None
+
 
 def warm_rrt_connect(checker: CollisionChecker) -> None:
     """Compile (or load from numba's cache) the compiled loop for this checker's kind of arguments: one short
