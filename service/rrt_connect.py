@@ -21,10 +21,11 @@ from . import _grow
 from .collision import CollisionChecker, bisection_order
 from .sampler import ExemplarSampler, SamplerSettings
 
-# Samples drawn per batch, doubled while a batch is used up within one compiled call: a sample costs 5-150 us
-# to draw (SampleFree checks its draws), a compiled call ~13 us to enter, and the draws past the path are lost.
+# Samples drawn per batch, doubled while a batch is used up within one compiled call: a compiled call costs
+# ~13 us to enter, a sample 5-150 us to draw (SampleFree checks its draws; the dear ones are on hard problems,
+# whose plans are long), and the draws past the path are lost. 4 instead of 16 measured no faster over HTTP.
 # A compiled call aims to return within _CALL_SECONDS so that the deadline is looked at often enough.
-_FIRST_BATCH = 4
+_FIRST_BATCH = 16
 _MAX_BATCH = 256
 _CALL_SECONDS = 0.002
 # When at least this many steps, and more than this share of the iterations, were handed back for FCL, the rest
