@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ._numba_cache import drop_stale_of
 from ._pairs import resolve_pairs
 from ._prepass import prepass
 
@@ -230,3 +231,7 @@ def grow(nodes, parent, counts, a, samples, k, step, res, orders, order_off, roo
         a = b
         k += 1
     return SAMPLES_USED, k, a, -1, -1, checked
+
+
+# grow and the helpers above carry prepass and resolve_pairs compiled into them: recompile after those change
+drop_stale_of(grow, __file__, ["_prepass.py", "_pairs.py"])

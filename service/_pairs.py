@@ -29,6 +29,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ._numba_cache import drop_stale_of
 from ._prepass import _lookup, _matmul, _may_touch, _rigid_inverse, _tri_cube
 
 TOUCH = 1e-5  # metres: gaps below this count as contact (conservative, well above float error)
@@ -557,3 +558,7 @@ def resolve_pairs(poses, need, hit, margin, nb, fixed_pairs, fixed_exact, self_p
                 else:
                     need[s, col] = False
             col += 1
+
+
+# the kernels above carry _prepass's helpers compiled into them: recompile after _prepass.py changes
+drop_stale_of(resolve_pairs, __file__, ["_prepass.py"])

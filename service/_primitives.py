@@ -26,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ._numba_cache import drop_stale_of
 from ._prepass import _tri_cube
 
 SPHERE, CAPSULE, BOX = 0, 1, 2
@@ -271,3 +272,7 @@ def body_near(p, b, d, boff, coff, cc, cr, runs, run_off, tris, tidx, floor_z, k
                         if _local(p, tris[tt, a, 0], tris[tt, a, 1], tris[tt, a, 2])[2] <= floor_z + d:
                             return True
     return False
+
+
+# the kernels above carry _prepass's helpers compiled into them: recompile after _prepass.py changes
+drop_stale_of(body_near, __file__, ["_prepass.py"])
