@@ -1,8 +1,9 @@
 """service.rrt_connect: the compiled inner loop grows the same trees as the Python loop, on real checkers.
 
 The compiled loop (``service._grow``) and the Python reference (``compiled=False``) are run from the same seed
-on a perceived-style scene (a voxel occupancy, decided by the compiled tests alone) and on a scene of a mesh
-box (FCL decides states near it: the compiled loop hands those steps back to Python). Same samples, same
+on a perceived-style scene (a voxel occupancy, decided by the compiled tests alone) and on scenes of a mesh
+box (FCL decides states near it: the compiled loop hands those steps back to Python; on the big box a loop that
+took a handed-back state as free would grow through it). Same samples, same
 verdicts: the same path, node for node. Every returned path is judged again segment by segment.
 """
 
@@ -32,9 +33,17 @@ def _voxel_scene() -> Scene:
     return Scene((VoxelOccupancy(centres, vs),), floor_z=-0.9)
 
 
-@pytest.fixture(scope="module", params=["voxels", "mesh_box"])
+SCENES = {
+    "voxels": _voxel_scene,
+    "mesh_box": lambda: Scene((blocked_box((0.12, 0.12, 0.12)),)),
+    # a box most EXTENDs towards the goal side run into: FCL decides contacts the compiled tests only flag
+    "big_mesh_box": lambda: Scene((blocked_box((0.24, 0.24, 0.24)),)),
+}
+
+
+@pytest.fixture(scope="module", params=list(SCENES))
 def checker(request):
-    scene = _voxel_scene() if request.param == "voxels" else Scene((blocked_box((0.12, 0.12, 0.12)),))
+    scene = SCENES[request.param]()
     c = CollisionChecker(robot(), scene)
     assert c.is_valid(BLOCKED_START) and c.is_valid(BLOCKED_GOAL)
     assert not c.motion_valid(BLOCKED_START, BLOCKED_GOAL, RES)  # the straight line is blocked: trees must grow
