@@ -85,19 +85,29 @@ def _any_need(need, lo, hi):
 
 
 @njit(cache=True, nogil=True)
-def _motion(q0, q1, res, orders, order_off, qs, head, tail, resolve, has_scene, margin, need, hit, poses):
-    """``CollisionChecker.motion_valid(q0, q1, res)``: (verdict, states checked)."""
+def _segment(q0, q1, res, orders, order_off, qs, at):
+    """The states a motion check of q0 -> q1 at ``res`` takes (max-norm steps, the end first, then bisection
+    order), written to qs[at:]: returns how many, or -1 when they do not fit the buffers."""
     m = 0.0
     for j in range(q0.shape[0]):
         m = max(m, abs(q1[j] - q0[j]))
     steps = max(1, int(np.ceil(m / res)))
-    if steps > order_off.shape[0] - 1 or steps > qs.shape[0]:
-        return UNDECIDED, 0
+    if steps > order_off.shape[0] - 1 or at + steps > qs.shape[0]:
+        return -1
     o = order_off[steps - 1]
     for k in range(steps):
         t = orders[o + k]
         for j in range(q0.shape[0]):
-            qs[k, j] = q0[j] + t * (q1[j] - q0[j])
+            qs[at + k, j] = q0[j] + t * (q1[j] - q0[j])
+    return steps
+
+
+@njit(cache=True, nogil=True)
+def _motion(q0, q1, res, orders, order_off, qs, head, tail, resolve, has_scene, margin, need, hit, poses):
+    """``CollisionChecker.motion_valid(q0, q1, res)``: (verdict, states checked)."""
+    steps = _segment(q0, q1, res, orders, order_off, qs, 0)
+    if steps < 0:
+        return UNDECIDED, 0
     done, flagged = _check(qs[:steps], head, tail, resolve, has_scene, margin, need, hit, poses)
     if _first_hit(hit, done) >= 0:  # one contact decides an all-free test
         return BLOCKED, done
@@ -181,28 +191,15 @@ def grow(nodes, parent, counts, a, samples, k, step, res, orders, order_off, roo
             if nsteps > line_ends.shape[0]:
                 return CONNECT_TO_FCL, k, a, new_a, -1, checked
             total = 0
-            fits = True
             for s in range(nsteps):
                 ts = min((s + 1) * (step / d), 1.0) if s < nsteps - 1 else 1.0
-                m = 0.0
                 for j in range(dof):
                     line_ends[s, j] = near[j] + ts * (target[j] - near[j])
-                    lo = near[j] if s == 0 else line_ends[s - 1, j]
-                    m = max(m, abs(line_ends[s, j] - lo))
-                cnt = max(1, int(np.ceil(m / res)))
+                cnt = _segment(near if s == 0 else line_ends[s - 1], line_ends[s], res, orders, order_off, qs, total)
+                if cnt < 0:
+                    return CONNECT_TO_FCL, k, a, new_a, -1, checked
                 line_counts[s] = cnt
-                if cnt > order_off.shape[0] - 1 or total + cnt > qs.shape[0]:
-                    fits = False
-                    break
-                o = order_off[cnt - 1]
-                for u in range(cnt):
-                    t = orders[o + u]
-                    for j in range(dof):
-                        lo = near[j] if s == 0 else line_ends[s - 1, j]
-                        qs[total + u, j] = lo + t * (line_ends[s, j] - lo)
                 total += cnt
-            if not fits:
-                return CONNECT_TO_FCL, k, a, new_a, -1, checked
             done, flagged = _check(qs[:total], head, tail, resolve, has_scene, margin, need, hit, poses)
             checked += done
             first = _first_hit(hit, done)

@@ -14,7 +14,7 @@ def drop_stale(cache_dir: str | os.PathLike, module: str, deps: list[str | os.Pa
     an installed package's sources do not change under its cache)."""
     try:
         newest = max(os.stat(d).st_mtime for d in deps)
-        index = [p for p in Path(cache_dir).glob(f"{module}.*.nbi")]
+        index = list(Path(cache_dir).glob(f"{module}.*.nbi"))
     except (OSError, ValueError):
         return 0
     dropped = 0

@@ -910,9 +910,14 @@ class CollisionChecker:
         perceived scene seldom needs either. The other bodies' BVHs stay lazy: the compiled pair tests decide
         nearly every arm-vs-body check."""
         self._links  # noqa: B018 (a cached property: built on first access)
-        if self._has_scene and self._manager is None and any(
-                not isinstance(ob, VoxelOccupancy) for ob in self.scene.obstacles):
+        if self._has_scene and any(not isinstance(ob, VoxelOccupancy) for ob in self.scene.obstacles):
+            self._broadphase()
+
+    def _broadphase(self) -> fcl.DynamicAABBTreeCollisionManager:
+        """FCL's broadphase over the scene, built on first use (see ``__init__``)."""
+        if self._manager is None:
             self._manager, self._scene_objs = self.scene.fcl_manager()
+        return self._manager
 
     def _set_body(self, i: int, link_poses: np.ndarray) -> fcl.CollisionObject:
         """Place arm body i (0..6 links, 7..8 fingers) from the 7 link poses of one state."""
@@ -945,21 +950,19 @@ class CollisionChecker:
     def _distance_scene(self, obj: fcl.CollisionObject) -> float:
         if not self._has_scene:
             return np.inf
-        if self._manager is None:
-            self._manager, self._scene_objs = self.scene.fcl_manager()
+        manager = self._broadphase()
         self.stats.fcl_calls += 1
         data = fcl.DistanceData()
-        self._manager.distance(obj, data, fcl.defaultDistanceCallback)
+        manager.distance(obj, data, fcl.defaultDistanceCallback)
         return float(data.result.min_distance)
 
     def _collide_scene(self, obj: fcl.CollisionObject) -> bool:
         if not self._has_scene:
             return False
-        if self._manager is None:
-            self._manager, self._scene_objs = self.scene.fcl_manager()
+        manager = self._broadphase()
         self.stats.fcl_calls += 1
         data = fcl.CollisionData(request=self._request)
-        self._manager.collide(obj, data, fcl.defaultCollisionCallback)
+        manager.collide(obj, data, fcl.defaultCollisionCallback)
         return bool(data.result.is_collision)
 
     # ------------------------------------------------------------------ batch

@@ -172,11 +172,10 @@ class ExemplarSampler:
             raise SamplerError(f"exemplars have {self.ex.shape[1]} columns but the robot has {len(self.limits)} joints")
         self.is_valid = is_valid
         self.check_many = check_many
-        # SampleFree(U)'s stream with check_many: draws checked ahead, the next to look at, invalid draws in a row
+        # SampleFree(U)'s stream with check_many: draws checked ahead and the next one to look at
         self._draws_ahead = np.empty((0, len(self.limits)))
         self._valid_ahead = np.empty(0, bool)
         self._next_draw = 0
-        self._misses = 0
         self.settings = settings
         self.rng = rng
         self.goal = None if goal is None else np.asarray(goal, float)
@@ -216,7 +215,7 @@ class ExemplarSampler:
         """_uniform over a stream of draws checked ``uniform_batch`` at a time: the stream's next valid draw, or
         the ``uniform_tries``-th invalid draw in a row (as one draw after another would give, on the same
         stream; the draws checked but not yet reached wait for the next sample)."""
-        tries = self.settings.uniform_tries
+        drawn = 0  # the first valid draw, or the uniform_tries-th draw of this sample whatever it is
         while True:
             if self._next_draw >= len(self._draws_ahead):
                 n = self.settings.uniform_batch
@@ -225,12 +224,8 @@ class ExemplarSampler:
                 self._next_draw = 0
             i = self._next_draw
             self._next_draw += 1
-            if self._valid_ahead[i]:
-                self._misses = 0
-                return self._draws_ahead[i]
-            self._misses += 1
-            if self._misses >= tries:
-                self._misses = 0
+            drawn += 1
+            if self._valid_ahead[i] or drawn >= self.settings.uniform_tries:
                 return self._draws_ahead[i]
 
     def sample(self) -> tuple[np.ndarray, SampleKind]:
