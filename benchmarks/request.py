@@ -79,7 +79,7 @@ def _body(argv: list[str]) -> int:
         parse = time.perf_counter() - t
         t = time.perf_counter()
         rgb_img, depth_img = codec.decode_frame(req.rgb.data, req.rgb.encoding, req.depth.data, req.depth.encoding,
-                                                camera_size=(req.camera.width, req.camera.height))
+                                                camera_size=(req.camera.width, req.camera.height), pool=pipeline.pool)
         decode = time.perf_counter() - t
         resp = pipeline.plan(req, rgb_img, depth_img, request_id=f"bench-{i}")
         row = {"parse": parse, "decode": decode, **{k: resp.timings.get(k, 0.0) for k in STAGES[2:]}}

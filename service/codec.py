@@ -23,12 +23,14 @@ from __future__ import annotations
 import binascii
 import io
 import warnings
+from concurrent.futures import Executor
 from typing import Final
 
 import numpy as np
 import pybase64
 
 from . import png
+from .overlap import beside
 
 PNG_MAGIC: Final = b"\x89PNG\r\n\x1a\n"
 JPEG_MAGIC: Final = b"\xff\xd8\xff"
@@ -125,7 +127,10 @@ def _open_image(raw: bytes, fmt: str, field: str, max_pixels: int):
         raise
     except (Image.DecompressionBombError, Image.DecompressionBombWarning):
         raise ImageTooLarge(f"{field}: image is too large to decode", field) from None
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, EOFError) as exc:
+    except UnidentifiedImageError:  # its message names a Python object, not the problem
+        raise CodecError(f"{field} is a corrupt or truncated {fmt}: its header cannot be read", field,
+                         "bad_image") from None
+    except (OSError, SyntaxError, ValueError, EOFError) as exc:
         raise CodecError(f"{field} is a corrupt or truncated {fmt}: {exc}", field, "bad_image") from None
     return img
 
@@ -210,6 +215,20 @@ def decode_depth(raw: bytes, encoding: str, max_pixels: int = DEFAULT_MAX_PIXELS
     )
 
 
+class _Failed:
+    """An exception kept to be raised later (which of two decodes fails first is decided by order, not time)."""
+
+    def __init__(self, error: Exception):
+        self.error = error
+
+
+def _attempt(fn, *args):
+    try:
+        return fn(*args)
+    except Exception as exc:  # noqa: BLE001 - raised again by the caller, in the images' order
+        return _Failed(exc)
+
+
 def decode_frame(
     rgb: bytes | str,
     rgb_encoding: str,
@@ -218,17 +237,24 @@ def decode_frame(
     *,
     camera_size: tuple[int, int] | None = None,
     max_pixels: int = DEFAULT_MAX_PIXELS,
+    pool: Executor | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One RGB-D frame from the wire.
 
     rgb, depth: raw file bytes, or a base64 ``str`` (the JSON form).
     camera_size: (width, height) the camera says, checked when given.
+    pool: an executor that decodes the colour image while this thread decodes the depth (inflate and the
+    row filters release the GIL); the same images and the same first error (the colour image's) either way.
     Returns rgb (H, W, 3) uint8 and depth (H, W) uint16 mm or float32 m.
     """
     rgb_raw = b64decode(rgb, "rgb.data") if isinstance(rgb, str) else bytes(rgb)
     depth_raw = b64decode(depth, "depth.data") if isinstance(depth, str) else bytes(depth)
-    rgb_img = decode_rgb(rgb_raw, rgb_encoding, max_pixels)
-    depth_img = decode_depth(depth_raw, depth_encoding, max_pixels)
+    decoding = beside(pool, _attempt, decode_rgb, rgb_raw, rgb_encoding, max_pixels)
+    depth_img = _attempt(decode_depth, depth_raw, depth_encoding, max_pixels)
+    rgb_img = decoding.result()
+    for got in (rgb_img, depth_img):  # the colour image's error first, as when decoded one after the other
+        if isinstance(got, _Failed):
+            raise got.error
     (h, w), (dh, dw) = rgb_img.shape[:2], depth_img.shape
     if (dh, dw) != (h, w):
         raise CodecError(

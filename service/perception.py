@@ -719,6 +719,7 @@ def perceive(
     q_start,
     settings: PerceptionSettings = PerceptionSettings(),
     pool: Executor | None = None,
+    free_states: tuple = (),
 ) -> PerceptionResult:
     """One depth frame -> conservative occupancy in the base frame.
 
@@ -729,9 +730,27 @@ def perceive(
     pixels_silhouette, voxels_robot_shadow (voxels hidden by the robot itself, before the carve),
     voxels_carved. ``pool``: an executor that trims the seen voxels (rule 8) while this thread works out the
     hidden space (they need only the readings); None: one after the other. The result is the same.
+    With the image filter, the pool also renders the robot while this thread reads the depth, and works out
+    the cells the robot fills (the carve) while this thread works out the shadows.
+    ``free_states``: states the caller asserts free (the goal): the hidden voxels their planned arm fills are
+    carved too, by carve_state's rules (the same voxels as ``carve_state`` on the result, state by state;
+    ``stats["voxels_goal_carved"]`` counts them), without building the occupancy twice.
     """
     t0 = time.perf_counter()
     _, bodies = _robot_bodies(robot, q_start)
+    # only the planned arm carves at a free state, as in carve_state (the rest stays as at the start)
+    free_bodies = [[b for b in _robot_bodies(robot, q, what="goal")[1] if b.moving] for q in free_states]
+    lo = np.asarray(settings.workspace[0], float)
+    hi = np.asarray(settings.workspace[1], float)
+    vs = settings.voxel_size
+    dims = np.ceil((hi - lo) / vs).astype(np.int64)
+    image_filter = settings.self_filter == "image"
+    rendering = carving = None
+    if image_filter and pool is not None:
+        # Neither needs the depth: the render is wanted first (after the readings), the start's carve near the
+        # end (every body's cells: which of them the hidden space needs is known only then)
+        rendering = pool.submit(_render_bodies, robot, bodies, camera, settings)
+        carving = pool.submit(carve.robot_cells, bodies, lo, vs, dims)
     depth_m = depth_to_metres(depth)
     _check_size(depth_m, camera)
     stride = settings.pixel_stride
@@ -740,20 +759,16 @@ def perceive(
     z_grid = depth_m[::stride, ::stride]
     z_all = z_grid.reshape(-1).astype(np.float64)
     total = len(z_all)
-    lo = np.asarray(settings.workspace[0], float)
-    hi = np.asarray(settings.workspace[1], float)
     floor_z = np.nan if settings.floor_z is None else float(settings.floor_z)
     pix, z, pts, keep, n_valid = _readings(z_all, rays, eye, lo, hi, settings.min_range, settings.max_range, floor_z,
                                            settings.floor_band, settings.self_filter_sigmas, settings.depth_noise_coeff)
     if n_valid == 0:
         raise BadFrame("the depth image has no valid reading within range")
 
-    vs = settings.voxel_size
-    dims = np.ceil((hi - lo) / vs).astype(np.int64)
     stats: dict = {"self_filter": settings.self_filter}
-    if settings.self_filter == "image":
+    if image_filter:
         t = time.perf_counter()
-        img = _render_bodies(robot, bodies, camera, settings)
+        img = rendering.result() if rendering is not None else _render_bodies(robot, bodies, camera, settings)
         is_robot, own, zsurf = selfmask.classify(
             img.near, img.far, settings.image_filter_scale, settings.image_filter_dilate_px, z_grid, stride,
             settings.image_band_base, settings.self_filter_sigmas, settings.depth_noise_coeff)
@@ -776,6 +791,15 @@ def perceive(
     counts = np.bincount(key, minlength=int(np.prod(dims))).reshape(tuple(dims))
     surface = counts >= settings.min_points
     seen_idx = _lattice(surface)
+    clusters = _clusters(surface, seen_idx, lo, vs, settings)
+    person_shadow = None
+    if clusters is not None and clusters.is_tall.any():
+        # A person's deep shadow needs only what is seen (its pixel rays from every second pixel each way, as
+        # pixel rays closer than a voxel; pts, border_key and kept_pix are the kept readings in both
+        # self-filter branches): on the pool first, it is wanted before the trim
+        every = (kept_col % 2 == 0) & (kept_row % 2 == 0) if stride == 1 else np.ones(len(kept_pix), bool)
+        person_shadow = beside(pool, _person_shadow, clusters, surface.shape, lo, vs, eye, settings, pts[every],
+                               border_key[every])
     trimmed = None
     if settings.trim.enabled and settings.self_filter == "image" and len(seen_idx):
         # Rule 8 needs only the readings and the robot's pixels: started now, on the pool when there is one
@@ -799,10 +823,7 @@ def perceive(
     # Hidden space comes in two kinds (module doc, rule 7): behind something seen (an obstacle's shadow, an
     # obstacle continued behind the arm) and with nothing seen near it (behind the static bodies, out of view).
     if n_surface or (robot_seen is not None and robot_seen.any()):
-        # every second pixel each way casts a person-sized cluster's deep shadow (rays closer than a voxel;
-        # pts, border_key and kept_pix are the kept readings in both self-filter branches)
-        every = (kept_col % 2 == 0) & (kept_row % 2 == 0) if stride == 1 else np.ones(len(kept_pix), bool)
-        behind_seen = _shadow(surface, robot_seen, lo, vs, eye, settings, pts[every], border_key[every])
+        behind_seen = _shadow(surface, clusters, robot_seen, lo, vs, eye, settings, person_shadow)
     else:
         behind_seen = np.zeros_like(surface)
     behind_seen &= ~surface
@@ -828,27 +849,43 @@ def perceive(
     unseen &= ~(surface | behind_seen)
     # The robot itself fills part of the hidden space at the start state, so no obstacle can be there:
     # carve those hidden voxels. Seen surface voxels stay: their points already passed the self-filter.
-    n_carved = 0
-    if settings.self_filter == "image" and behind_seen.any():
+    n_carved = n_free_carved = 0
+    if image_filter:
         # on the grid, before the voxels become points: carve.release's verdict without the round trip
-        filled = carve.robot_cells(bodies, lo, vs, dims, behind_seen)
-        filled &= behind_seen
-        n_carved = int(np.count_nonzero(filled))
-        behind_seen &= ~filled
+        if carving is not None:
+            start_filled = carving.result()
+        else:
+            start_filled = carve.robot_cells(bodies, lo, vs, dims, behind_seen) if behind_seen.any() else None
+        if start_filled is not None:
+            start_filled &= behind_seen
+            n_carved = int(np.count_nonzero(start_filled))
+            behind_seen &= ~start_filled
+        for fb in free_bodies:  # what the start's carve left hidden (carve_state on the result)
+            if behind_seen.any():
+                filled = carve.robot_cells(fb, lo, vs, dims, behind_seen)
+                filled &= behind_seen
+                n_free_carved += int(np.count_nonzero(filled))
+                behind_seen &= ~filled
     hidden = _centres(behind_seen, lo, float(vs))
     assumed = _centres(unseen, lo, float(vs))
     if len(hidden) or len(assumed):
-        if settings.self_filter == "image":  # the hidden voxels were carved on the grid above
-            inside_assumed = _inside_volume(bodies, assumed, vs * np.sqrt(3.0) / 2.0)
+        if image_filter:  # the hidden voxels were carved on the grid above
+            margin = vs * np.sqrt(3.0) / 2.0
+            inside_assumed = _inside_volume(bodies, assumed, margin)
+            n_carved += int(np.count_nonzero(inside_assumed))
+            for fb in free_bodies:  # what the start left (carve_state on the result)
+                left = np.flatnonzero(~inside_assumed)
+                freed = left[_inside_volume(fb, assumed[left], margin)]
+                n_free_carved += len(freed)
+                inside_assumed[freed] = True
         else:
             both = np.concatenate([hidden, assumed])
             zc = (both - eye) @ camera.pose[:3, 2]
             margin = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(zc) + SAMPLE_ERR
             released = _distance_to_bodies(bodies, both, float(margin.max())) <= margin
             inside, inside_assumed = released[:len(hidden)], released[len(hidden):]
-            n_carved += int(np.count_nonzero(inside))
+            n_carved += int(np.count_nonzero(inside)) + int(np.count_nonzero(inside_assumed))
             hidden = hidden[~inside]
-        n_carved += int(np.count_nonzero(inside_assumed))
         assumed = assumed[~inside_assumed]
     stats["voxels_carved"] = n_carved
     seen = lo + (seen_idx + 0.5) * vs
@@ -865,7 +902,9 @@ def perceive(
     if cells is not None:
         cells = np.concatenate([cells, np.full(len(hidden) + len(assumed), trim.FULL_CELL, np.uint32)])
     occ = VoxelOccupancy(centres, vs, cells=cells)
-    return PerceptionResult(
+    if free_states and image_filter:
+        stats["voxels_goal_carved"] = n_free_carved
+    result = PerceptionResult(
         hidden=np.concatenate([np.zeros(len(seen), bool), np.ones(len(hidden) + len(assumed), bool)]),
         assumed=np.concatenate([np.zeros(len(seen) + len(hidden), bool), np.ones(len(assumed), bool)]),
         floor_z=settings.floor_z,
@@ -875,9 +914,13 @@ def perceive(
         points_self=n_self,
         voxels_surface=n_surface,
         voxels_shadow=len(hidden) + len(assumed),
-        seconds=time.perf_counter() - t0,
+        seconds=0.0,
         stats=stats,
     )
+    if not image_filter:  # the radius filter's hidden voxels are points already: carve_state's own rule
+        for q in free_states:
+            result = carve_state(result, robot, q)
+    return replace(result, seconds=time.perf_counter() - t0)
 
 
 def _cut_by_border(row: np.ndarray, col: np.ndarray, key: np.ndarray, surface: np.ndarray, camera: Camera,
@@ -1215,62 +1258,99 @@ def _bounding_box(mask: np.ndarray) -> tuple[slice, slice, slice] | None:
     return tuple(slice(int(x[0]), int(x[-1]) + 1) for x in (xs, ys, zs))
 
 
-def _shadow(surface: np.ndarray, robot_hidden: np.ndarray | None, lo: np.ndarray, vs: float, eye: np.ndarray,
-            settings: PerceptionSettings, rays_from: np.ndarray | None = None,
-            rays_key: np.ndarray | None = None) -> np.ndarray:
-    """Voxels behind each surface voxel (seen from ``eye``) up to its cluster's shadow depth, joined with
-    ``robot_hidden`` (a grid of the voxels hidden by the robot itself, or None), gaps closed; surface voxels
-    that lie in such a shadow are included (they are partly hidden).
+@dataclass(frozen=True)
+class _Clusters:
+    """The seen surface's 26-connected clusters: ``idx`` (N, 3) its voxels (C order), ``labels`` the label grid
+    over their box [b0, b1), ``lab`` (N,) each voxel's label (1-based), ``is_tall`` (n,) per label: person-sized."""
+
+    idx: np.ndarray
+    labels: np.ndarray
+    b0: np.ndarray
+    b1: np.ndarray
+    lab: np.ndarray
+    is_tall: np.ndarray
+
+    @property
+    def tall_voxels(self) -> np.ndarray:
+        return self.is_tall[self.lab - 1]
+
+
+def _clusters(surface: np.ndarray, occ_idx: np.ndarray, lo: np.ndarray, vs: float,
+              settings: PerceptionSettings) -> _Clusters | None:
+    """The clusters of ``surface`` (nx, ny, nz) (occ_idx: ``_lattice(surface)``) and which are person-sized
+    (None: nothing seen)."""
+    if not len(occ_idx):
+        return None
+    b0 = occ_idx.min(0)
+    b1 = occ_idx.max(0) + 1
+    labels, n = ndimage.label(surface[b0[0] : b1[0], b0[1] : b1[1], b0[2] : b1[2]], structure=np.ones((3, 3, 3)))
+    lab = labels[tuple((occ_idx - b0).T)]
+    # Cluster heights decide which prior applies.
+    zmin = ndimage.minimum(occ_idx[:, 2], lab, index=np.arange(1, n + 1))
+    zmax = ndimage.maximum(occ_idx[:, 2], lab, index=np.arange(1, n + 1))
+    height = (np.asarray(zmax) - np.asarray(zmin) + 1) * vs
+    if settings.floor_z is not None:
+        # things stand on something (rule 5b): a cluster whose top is that high above the floor is that
+        # tall, however little of it is seen (a person seen from above shows her head and shoulders)
+        height = np.maximum(height, lo[2] + (np.asarray(zmax) + 1) * vs - settings.floor_z)
+    return _Clusters(occ_idx, labels, b0, b1, lab, height >= settings.tall_cluster_height)
+
+
+def _march_from(clusters: _Clusters, which: np.ndarray, length: float, lo: np.ndarray, vs: float, eye: np.ndarray,
+                out: np.ndarray) -> None:
+    """Mark in ``out`` the voxels up to ``length`` behind each of the clusters' voxels where ``which`` (N,) (seen
+    from ``eye``: along the ray through its centre, every half voxel)."""
+    centres = lo + (clusters.idx[which] + 0.5) * vs
+    ray = centres - eye
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    _march(centres, ray, np.full(len(centres), float(length)), vs * 0.5, lo, float(vs), np.asarray(out.shape), out)
+
+
+def _person_shadow(clusters: _Clusters, shape: tuple[int, ...], lo: np.ndarray, vs: float, eye: np.ndarray,
+                   settings: PerceptionSettings, rays_from: np.ndarray | None = None,
+                   rays_key: np.ndarray | None = None) -> np.ndarray:
+    """(nx, ny, nz) bool: the deep shadow behind the person-sized clusters, cut to the body model's reach.
 
     Rays from voxel centres fan out: a shadow a metre deep behind a head 2 m from the camera has holes
     between them. So person-sized clusters also cast their shadow along pixel rays: from readings
     ``rays_from`` (R, 3) (base frame; rays_key (R,): their voxels' flat indices), every voxel each ray passes
     within the cluster's depth (the readings should be dense enough that rays lie closer than a voxel at
-    that depth: every second pixel each way)."""
+    that depth: every second pixel each way). Needs only the clusters: it runs beside the rest of the shadows."""
+    deep = np.zeros(shape, np.bool_)
+    tall_vox = clusters.tall_voxels
+    _march_from(clusters, tall_vox, settings.tall_shadow_depth, lo, vs, eye, deep)
+    if rays_from is not None and len(rays_from) and settings.tall_shadow_depth > settings.shadow_depth:
+        b0, b1 = clusters.b0, clusters.b1
+        vox = np.stack(np.unravel_index(rays_key, shape), axis=1)
+        inside = np.all((vox >= b0) & (vox < b1), axis=1)
+        vox, start = vox[inside], rays_from[inside]
+        ray_lab = clusters.labels[tuple((vox - b0).T)]
+        tall = ray_lab > 0
+        tall[tall] = clusters.is_tall[ray_lab[tall] - 1]
+        if tall.any():
+            start = np.ascontiguousarray(start[tall])
+            unit = start - eye
+            unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+            _mark_segments(start, np.ascontiguousarray(start + unit * settings.tall_shadow_depth), lo, float(vs),
+                           np.asarray(shape), deep)
+    # the body model: a person's arms reach tall_shadow_reach from what is seen of her
+    person = np.zeros(shape, np.bool_)
+    person[tuple(clusters.idx[tall_vox].T)] = True
+    return _within_reach(person, deep, settings.tall_shadow_reach + vs * np.sqrt(3.0) / 2.0, vs)
+
+
+def _shadow(surface: np.ndarray, clusters: _Clusters | None, robot_hidden: np.ndarray | None, lo: np.ndarray,
+            vs: float, eye: np.ndarray, settings: PerceptionSettings, person_shadow=None) -> np.ndarray:
+    """Voxels behind each surface voxel (seen from ``eye``) up to its cluster's shadow depth, joined with
+    ``robot_hidden`` (a grid of the voxels hidden by the robot itself, or None), gaps closed; surface voxels
+    that lie in such a shadow are included (they are partly hidden). ``clusters``: ``_clusters(surface)``;
+    ``person_shadow``: the person-sized clusters' ``_person_shadow`` (its ``.result()``, as ``beside`` gives it),
+    None when none is tall. Every step only adds marks, so the parts may be worked out in any order."""
     out = robot_hidden.copy() if robot_hidden is not None else np.zeros_like(surface)
-    dims = np.asarray(surface.shape)
-    occ_idx = _lattice(surface)
-    if len(occ_idx):
-        b0 = occ_idx.min(0)
-        b1 = occ_idx.max(0) + 1
-        labels, n = ndimage.label(surface[b0[0] : b1[0], b0[1] : b1[1], b0[2] : b1[2]], structure=np.ones((3, 3, 3)))
-        lab = labels[tuple((occ_idx - b0).T)]
-        # Cluster heights decide which prior applies.
-        zmin = ndimage.minimum(occ_idx[:, 2], lab, index=np.arange(1, n + 1))
-        zmax = ndimage.maximum(occ_idx[:, 2], lab, index=np.arange(1, n + 1))
-        height = (np.asarray(zmax) - np.asarray(zmin) + 1) * vs
-        if settings.floor_z is not None:
-            # things stand on something (rule 5b): a cluster whose top is that high above the floor is that
-            # tall, however little of it is seen (a person seen from above shows her head and shoulders)
-            height = np.maximum(height, lo[2] + (np.asarray(zmax) + 1) * vs - settings.floor_z)
-        is_tall = height >= settings.tall_cluster_height
-        depth_of = np.where(is_tall, settings.tall_shadow_depth, settings.shadow_depth)
-        shadow_len = depth_of[lab - 1].astype(np.float64)
-        centres = lo + (occ_idx + 0.5) * vs
-        ray = centres - eye
-        ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-        tall_vox = is_tall[lab - 1]
-        # a person's deep shadow is marked apart, then cut to the body model's reach (below)
-        deep = np.zeros_like(surface) if tall_vox.any() else out
-        _march(centres[~tall_vox], ray[~tall_vox], shadow_len[~tall_vox], vs * 0.5, lo, float(vs), dims, out)
-        _march(centres[tall_vox], ray[tall_vox], shadow_len[tall_vox], vs * 0.5, lo, float(vs), dims, deep)
-        if rays_from is not None and len(rays_from) and settings.tall_shadow_depth > settings.shadow_depth:
-            vox = np.stack(np.unravel_index(rays_key, tuple(dims)), axis=1)
-            inside = np.all((vox >= b0) & (vox < b1), axis=1)
-            vox, start = vox[inside], rays_from[inside]
-            ray_lab = labels[tuple((vox - b0).T)]
-            tall = ray_lab > 0
-            tall[tall] = is_tall[ray_lab[tall] - 1]
-            if tall.any():
-                start = np.ascontiguousarray(start[tall])
-                unit = start - eye
-                unit /= np.linalg.norm(unit, axis=1, keepdims=True)
-                _mark_segments(start, np.ascontiguousarray(start + unit * settings.tall_shadow_depth), lo, float(vs),
-                               dims, deep)
-        if deep is not out:  # the body model: a person's arms reach tall_shadow_reach from what is seen of her
-            person = np.zeros_like(surface)
-            person[tuple(occ_idx[tall_vox].T)] = True
-            out |= _within_reach(person, deep, settings.tall_shadow_reach + vs * np.sqrt(3.0) / 2.0, vs)
+    if clusters is not None:
+        _march_from(clusters, ~clusters.tall_voxels, settings.shadow_depth, lo, vs, eye, out)
+        if person_shadow is not None:
+            out |= person_shadow.result()
     # Rays from voxel centres leave isolated gaps between them: close voxels that
     # have at least 4 of their 6 neighbours in the hidden volume.
     occ = out | surface

@@ -28,7 +28,7 @@ from .camera import (DEFAULT_CAMERA, DEFAULT_DEPTH_RANGE, NO_CAMERA, Camera, Cam
 from .collision import CollisionChecker, compile_primitive_test
 from .inference import Generator, ModelCard, check_card
 from .overlap import beside
-from .perception import BadFrame, PerceptionSettings, carve_state, depth_to_metres, perceive, release_start
+from .perception import BadFrame, PerceptionSettings, depth_to_metres, perceive, release_start
 from .planner import PlannerKind, PlanResult, PlanSettings, PlanningProblem, PlanStatus, SamplerKind, plan
 from .robot import ALL_JOINTS, ARM_JOINTS, InvalidRobotState, Robot, RobotState, load_robot
 from .rrt_connect import warm_rrt_connect
@@ -170,7 +170,7 @@ class Pipeline:
         # the first request that sends openings
         for right, left in ((0.01, 0.01), (0.01, None), (None, 0.01)):
             state = RobotState(q, right_gripper=right, left_gripper=left)
-            carve_state(perceive(depth, cam, self.robot, state, self.config.perception), self.robot, state)
+            perceive(depth, cam, self.robot, state, self.config.perception, pool=self.pool, free_states=(state,))
         checker = CollisionChecker(self.robot, seen.scene())
         checker.check(np.stack([q, q]))
         # random states flag self and other-body pairs: the compiled pair test (resolve_pairs) runs only for
@@ -225,18 +225,20 @@ class Pipeline:
 
         learned = request.sampler == "learned"
         generated = None
-        if learned:  # the generator looks at the frame, not at the occupancy: on the pool while perception runs
+        if learned and scene is not None:  # the generator looks at the frame, not at the occupancy
             generated = beside(self.pool, self._exemplars, frame, start, goal, rng)
         seen = None
         if scene is None:
             t = time.perf_counter()
             # the whole robot as the request gives it (left arm, head, grippers): its silhouette is what the
             # self-filter removes and its volume what the carve releases
-            seen = perceive(frame.depth_m, frame.camera, robot, start_state, self.config.perception, pool=self.pool)
-            if self.config.carve_goal:
-                seen = carve_state(seen, robot, goal_state)
+            # the goal's carve (carve_goal) inside perception: its cells worked out beside the shadows
+            seen = perceive(frame.depth_m, frame.camera, robot, start_state, self.config.perception, pool=self.pool,
+                            free_states=(goal_state,) if self.config.carve_goal else ())
             timings["perception"] = time.perf_counter() - t
             scene, scene_stats = seen.scene(), {"occupied_voxels": int(len(seen.occupancy))}
+            if learned:  # on the pool while the collision set-up runs (during perception the pool has its own work)
+                generated = beside(self.pool, self._exemplars, frame, start, goal, rng)
         else:
             scene_stats = {"obstacles": len(scene)}
         exemplars = None

@@ -163,6 +163,35 @@ def test_decode_frame_sizes_and_base64():
     assert info.value.code == "size_mismatch" and info.value.field == "camera"
 
 
+def test_decode_frame_on_a_pool_gives_the_same_images_and_the_first_error():
+    """With a pool the colour image decodes on its thread beside the depth: the same arrays, and the error a
+    caller sees is the one decoding them in turn gives (the colour image's when both are bad)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    big = np.random.default_rng(1).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    big_depth = np.random.default_rng(2).integers(0, 5000, (480, 640)).astype(np.uint16)
+    bad_rgb, bad_depth = b"\x89PNG\r\n\x1a\n not a colour image", b"\x89PNG\r\n\x1a\n broken"
+    with ThreadPoolExecutor(1) as pool:
+        for rgb_raw, enc, depth_raw, depth_enc in ((_png(big), "png", _png(big_depth), "png16_mm"),
+                                                   (_jpeg(RGB), "jpeg", _npy(DEPTH_M), "npy_f32_m")):
+            alone = decode_frame(rgb_raw, enc, depth_raw, depth_enc)
+            beside = decode_frame(rgb_raw, enc, depth_raw, depth_enc, pool=pool)
+            for a, b in zip(alone, beside):
+                assert a.dtype == b.dtype
+                np.testing.assert_array_equal(a, b)
+        for rgb_raw, depth_raw, field in ((bad_rgb, bad_depth, "rgb.data"), (bad_rgb, _png(DEPTH_MM), "rgb.data"),
+                                          (_png(RGB), bad_depth, "depth.data")):
+            errors = []
+            for executor in (None, pool):
+                with pytest.raises(CodecError) as info:
+                    decode_frame(rgb_raw, "png", depth_raw, "png16_mm", pool=executor)
+                errors.append((info.value.field, info.value.code, str(info.value)))
+            assert errors[0] == errors[1] and errors[0][0] == field
+        with pytest.raises(CodecError) as info:  # a bad encoding name: the colour image's, before its bytes
+            decode_frame(_png(RGB), "gif", bad_depth, "png16_mm", pool=pool)
+        assert info.value.code == "bad_encoding"
+
+
 def test_codec_error_pickles():
     err = pickle.loads(pickle.dumps(ImageTooLarge("too big", "rgb.data")))
     assert isinstance(err, ImageTooLarge) and err.field == "rgb.data" and err.code == "image_too_large"

@@ -782,6 +782,43 @@ def test_carve_state_frees_only_hidden_voxels_the_arm_fills():
         carve_state(res, r, np.full(7, np.nan))
 
 
+@pytest.mark.parametrize("self_filter", ["image", "radius"])
+def test_perception_carves_free_states_as_carve_state_does(self_filter):
+    """perceive(..., free_states=(goal,)) (the pipeline's goal carve, its cells worked out on the pool beside the
+    shadows) gives the voxels, sub-cells, flags and counts of carve_state on perceive's result, with and without
+    a pool, on rendered worlds with a person; a goal that carves nothing leaves the start's result as it is."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from service.perception import perceive
+    from trainer.worlds import random_problems, random_world
+
+    r = robot()
+    settings = PerceptionSettings(self_filter=self_filter)
+    carved = 0
+    with ThreadPoolExecutor(1) as pool:
+        for seed in (0, 3, 7, 11):
+            rng = np.random.default_rng(seed)
+            world = random_world(rng, robot=r)
+            start, goal = random_problems(world, r, rng, 1)[0]
+            s, g = RobotState.default(start), RobotState.default(goal)
+            depth = render_depth_only(world, r, s, DEFAULT_CAMERA, rng)
+            ref = carve_state(perceive(depth, DEFAULT_CAMERA, r, s, settings), r, g)
+            for executor in (None, pool):
+                got = perceive(depth, DEFAULT_CAMERA, r, s, settings, pool=executor, free_states=(g,))
+                np.testing.assert_array_equal(ref.occupancy.centers, got.occupancy.centers)
+                if self_filter == "image":
+                    np.testing.assert_array_equal(ref.occupancy.cells, got.occupancy.cells)
+                np.testing.assert_array_equal(ref.hidden, got.hidden)
+                np.testing.assert_array_equal(ref.assumed, got.assumed)
+                assert got.voxels_shadow == ref.voxels_shadow
+                assert got.stats.get("voxels_goal_carved", 0) == ref.stats.get("voxels_goal_carved", 0)
+                assert got.stats["voxels_carved"] == ref.stats["voxels_carved"]
+            carved += ref.stats.get("voxels_goal_carved", 0)
+    assert carved > 0  # some goal released something, so the folded carve had work
+    with pytest.raises(InvalidRobotState):
+        perceive(depth, DEFAULT_CAMERA, r, s, settings, free_states=(np.full(7, np.nan),))
+
+
 def test_an_arm_the_image_border_cuts_is_continued_out_of_view_over_seen_free_floor():
     """Rule 6c (problem 41 of the hard set): a camera looking down sees a person's arm leave the image sideways;
     the floor under the part out of view is seen free (the frustum widens downwards), so nothing holds that part

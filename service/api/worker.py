@@ -169,6 +169,7 @@ def plan(job: PlanJob) -> Any:
             job.depth_encoding,
             camera_size=(camera.width, camera.height) if camera is not None else None,
             max_pixels=config.max_image_pixels,
+            pool=pipeline.pool,
         )
         decode = time.perf_counter() - t0
         response = pipeline.plan(job.request, rgb, depth, request_id=job.request_id, answer_by=job.answer_by)
