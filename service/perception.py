@@ -344,14 +344,20 @@ def depth_to_metres(depth: np.ndarray) -> np.ndarray:
     d = np.asarray(depth)
     if d.ndim != 2:
         raise BadFrame(f"depth must be a 2-D image, got shape {d.shape}")
-    if d.dtype == np.uint16:
-        m = d.astype(np.float32) / 1000.0
-    elif d.dtype in (np.float32, np.float64):
-        m = d.astype(np.float32)
-    else:
+    if d.dtype not in (np.uint16, np.float32, np.float64):
         raise BadFrame(f"depth must be uint16 millimetres or float32 metres, got {d.dtype}")
-    m = np.where(np.isfinite(m) & (m > 0), m, np.nan)
+    m = np.empty(d.shape, np.float32)
+    _to_metres(d, np.float32(1000.0 if d.dtype == np.uint16 else 1.0), m)  # one pass (numpy's took four)
     return m
+
+
+@njit(cache=True, nogil=True)
+def _to_metres(d, per_metre, out):
+    """out = float32(d) / per_metre where that is finite and > 0, NaN elsewhere (float32 arithmetic, as numpy's)."""
+    for r in range(d.shape[0]):
+        for c in range(d.shape[1]):
+            m = np.float32(d[r, c]) / per_metre
+            out[r, c] = m if (np.isfinite(m) and m > 0) else np.float32(np.nan)
 
 
 def back_project(depth_m: np.ndarray, camera: Camera, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -629,11 +635,24 @@ def _inside_volume(bodies: list[_Body], pts: np.ndarray, margin: float) -> np.nd
     out = np.zeros(len(pts), np.bool_)
     if len(pts) == 0 or not bodies:
         return out
+    _volume_lookup(np.ascontiguousarray(pts, np.float64), *_volume_args(bodies, margin), out)
+    return out
+
+
+def _carve_volume(bodies: list[_Body], mask: np.ndarray, lo: np.ndarray, vs: float, margin: float) -> int:
+    """Clear the cells of ``mask`` (nx, ny, nz) whose centres ``_inside_volume`` puts within ``margin`` of a body
+    (the same verdicts, cell by cell); returns how many were cleared."""
+    if not bodies:
+        return 0
+    return int(_volume_carve(mask, np.asarray(lo, np.float64), float(vs), *_volume_args(bodies, margin)))
+
+
+def _volume_args(bodies: list[_Body], margin: float) -> tuple:
+    """(rot (B, 3, 3), trans (B, 3), origins, meta, flat, cell): the bodies' poses and packed volume grids."""
     flat, meta, origins = _volume_pack(bodies[0].robot, tuple(b.key for b in bodies), float(margin))
     poses = np.stack([b.pose for b in bodies])
-    _volume_lookup(np.ascontiguousarray(pts, np.float64), np.ascontiguousarray(poses[:, :3, :3]),
-                   np.ascontiguousarray(poses[:, :3, 3]), origins, meta, flat, VOLUME_CELL, out)
-    return out
+    return (np.ascontiguousarray(poses[:, :3, :3]), np.ascontiguousarray(poses[:, :3, 3]), origins, meta, flat,
+            VOLUME_CELL)
 
 
 @functools.lru_cache(maxsize=16)
@@ -653,8 +672,42 @@ def _volume_pack(robot: Robot, keys: tuple[str, ...], margin: float):
 def _volume_lookup(pts, rot, trans, origins, meta, flat, cell, out):
     """out[i] = some body's grid holds True at point i (moved into the body's frame: R^T (p - t)). A point
     outside the base-frame box around a body's grid box is outside its grid: only the others are moved."""
+    box = _volume_boxes(rot, trans, origins, meta, cell)
+    for i in range(pts.shape[0]):
+        if _in_volume(pts[i, 0], pts[i, 1], pts[i, 2], box, rot, trans, origins, meta, flat, cell):
+            out[i] = True
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _volume_carve(mask, lo, vs, rot, trans, origins, meta, flat, cell):
+    """``_volume_lookup`` on the centres lo + (i + 0.5) vs of the True cells of ``mask`` (nx, ny, nz), which it
+    clears where a body's grid holds True; returns how many. Only the cells in the bodies' base-frame box are
+    visited (the point array of every cell, most of them far from the robot, is never built)."""
+    box = _volume_boxes(rot, trans, origins, meta, cell)
     nb = rot.shape[0]
-    box = np.empty((nb + 1, 2, 3))  # per body, then all of them: (min, max) in the base frame
+    nx, ny, nz = mask.shape
+    span = np.empty((3, 2), np.int64)
+    for a in range(3):
+        span[a, 0] = max(int(np.floor((box[nb, 0, a] - lo[a]) / vs - 0.5)) - 1, 0)
+        span[a, 1] = min(int(np.ceil((box[nb, 1, a] - lo[a]) / vs - 0.5)) + 2, mask.shape[a])
+    n = 0
+    for i in range(span[0, 0], span[0, 1]):
+        x = lo[0] + (i + 0.5) * vs
+        for j in range(span[1, 0], span[1, 1]):
+            y = lo[1] + (j + 0.5) * vs
+            for k in range(span[2, 0], span[2, 1]):
+                if mask[i, j, k] and _in_volume(x, y, lo[2] + (k + 0.5) * vs, box, rot, trans, origins, meta, flat,
+                                                cell):
+                    mask[i, j, k] = False
+                    n += 1
+    return n
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _volume_boxes(rot, trans, origins, meta, cell):
+    """(B + 1, 2, 3): per body, then all of them, the (min, max) base-frame box around its volume grid."""
+    nb = rot.shape[0]
+    box = np.empty((nb + 1, 2, 3))
     box[nb, 0, :] = np.inf
     box[nb, 1, :] = -np.inf
     for b in range(nb):
@@ -671,28 +724,34 @@ def _volume_lookup(pts, rot, trans, origins, meta, flat, cell, out):
         for a in range(3):
             box[nb, 0, a] = min(box[nb, 0, a], box[b, 0, a])
             box[nb, 1, a] = max(box[nb, 1, a], box[b, 1, a])
-    for i in range(pts.shape[0]):
-        if not (box[nb, 0, 0] <= pts[i, 0] <= box[nb, 1, 0] and box[nb, 0, 1] <= pts[i, 1] <= box[nb, 1, 1]
-                and box[nb, 0, 2] <= pts[i, 2] <= box[nb, 1, 2]):
+    return box
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _in_volume(px, py, pz, box, rot, trans, origins, meta, flat, cell):
+    """Does some body's volume grid hold True at base-frame point (px, py, pz)?"""
+    nb = rot.shape[0]
+    if not (box[nb, 0, 0] <= px <= box[nb, 1, 0] and box[nb, 0, 1] <= py <= box[nb, 1, 1]
+            and box[nb, 0, 2] <= pz <= box[nb, 1, 2]):
+        return False
+    for b in range(nb):
+        if not (box[b, 0, 0] <= px <= box[b, 1, 0] and box[b, 0, 1] <= py <= box[b, 1, 1]
+                and box[b, 0, 2] <= pz <= box[b, 1, 2]):
             continue
-        for b in range(nb):
-            if not (box[b, 0, 0] <= pts[i, 0] <= box[b, 1, 0] and box[b, 0, 1] <= pts[i, 1] <= box[b, 1, 1]
-                    and box[b, 0, 2] <= pts[i, 2] <= box[b, 1, 2]):
-                continue
-            dx = pts[i, 0] - trans[b, 0]
-            dy = pts[i, 1] - trans[b, 1]
-            dz = pts[i, 2] - trans[b, 2]
-            x = rot[b, 0, 0] * dx + rot[b, 1, 0] * dy + rot[b, 2, 0] * dz
-            y = rot[b, 0, 1] * dx + rot[b, 1, 1] * dy + rot[b, 2, 1] * dz
-            z = rot[b, 0, 2] * dx + rot[b, 1, 2] * dy + rot[b, 2, 2] * dz
-            ix = int(np.floor((x - origins[b, 0]) / cell))
-            iy = int(np.floor((y - origins[b, 1]) / cell))
-            iz = int(np.floor((z - origins[b, 2]) / cell))
-            if ix < 0 or iy < 0 or iz < 0 or ix >= meta[b, 1] or iy >= meta[b, 2] or iz >= meta[b, 3]:
-                continue
-            if flat[meta[b, 0] + (ix * meta[b, 2] + iy) * meta[b, 3] + iz]:
-                out[i] = True
-                break
+        dx = px - trans[b, 0]
+        dy = py - trans[b, 1]
+        dz = pz - trans[b, 2]
+        x = rot[b, 0, 0] * dx + rot[b, 1, 0] * dy + rot[b, 2, 0] * dz
+        y = rot[b, 0, 1] * dx + rot[b, 1, 1] * dy + rot[b, 2, 1] * dz
+        z = rot[b, 0, 2] * dx + rot[b, 1, 2] * dy + rot[b, 2, 2] * dz
+        ix = int(np.floor((x - origins[b, 0]) / cell))
+        iy = int(np.floor((y - origins[b, 1]) / cell))
+        iz = int(np.floor((z - origins[b, 2]) / cell))
+        if ix < 0 or iy < 0 or iz < 0 or ix >= meta[b, 1] or iy >= meta[b, 2] or iz >= meta[b, 3]:
+            continue
+        if flat[meta[b, 0] + (ix * meta[b, 2] + iy) * meta[b, 3] + iz]:
+            return True
+    return False
 
 
 def _distance_to_bodies(bodies: list[_Body], pts: np.ndarray, bound: float) -> np.ndarray:
@@ -866,27 +925,21 @@ def perceive(
                 filled &= behind_seen
                 n_free_carved += int(np.count_nonzero(filled))
                 behind_seen &= ~filled
+    if image_filter:  # the unseen voxels near the robot, on the grid too
+        margin = vs * np.sqrt(3.0) / 2.0
+        n_carved += _carve_volume(bodies, unseen, lo, vs, margin)
+        for fb in free_bodies:  # what the start left (carve_state on the result)
+            n_free_carved += _carve_volume(fb, unseen, lo, vs, margin)
     hidden = _centres(behind_seen, lo, float(vs))
     assumed = _centres(unseen, lo, float(vs))
-    if len(hidden) or len(assumed):
-        if image_filter:  # the hidden voxels were carved on the grid above
-            margin = vs * np.sqrt(3.0) / 2.0
-            inside_assumed = _inside_volume(bodies, assumed, margin)
-            n_carved += int(np.count_nonzero(inside_assumed))
-            for fb in free_bodies:  # what the start left (carve_state on the result)
-                left = np.flatnonzero(~inside_assumed)
-                freed = left[_inside_volume(fb, assumed[left], margin)]
-                n_free_carved += len(freed)
-                inside_assumed[freed] = True
-        else:
-            both = np.concatenate([hidden, assumed])
-            zc = (both - eye) @ camera.pose[:3, 2]
-            margin = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(zc) + SAMPLE_ERR
-            released = _distance_to_bodies(bodies, both, float(margin.max())) <= margin
-            inside, inside_assumed = released[:len(hidden)], released[len(hidden):]
-            n_carved += int(np.count_nonzero(inside)) + int(np.count_nonzero(inside_assumed))
-            hidden = hidden[~inside]
-        assumed = assumed[~inside_assumed]
+    if not image_filter and (len(hidden) or len(assumed)):  # the radius filter's own rule, on points
+        both = np.concatenate([hidden, assumed])
+        zc = (both - eye) @ camera.pose[:3, 2]
+        margin = settings.self_filter_base + settings.self_filter_sigmas * settings.noise_sigma(zc) + SAMPLE_ERR
+        released = _distance_to_bodies(bodies, both, float(margin.max())) <= margin
+        inside, inside_assumed = released[:len(hidden)], released[len(hidden):]
+        n_carved += int(np.count_nonzero(inside)) + int(np.count_nonzero(inside_assumed))
+        hidden, assumed = hidden[~inside], assumed[~inside_assumed]
     stats["voxels_carved"] = n_carved
     seen = lo + (seen_idx + 0.5) * vs
     cells = None

@@ -164,6 +164,7 @@ class Pipeline:
         q = np.zeros(self.robot.dof)
         cam = Camera.from_dict(self.config.camera) if self.config.camera is not None else DEFAULT_CAMERA
         depth = np.full((cam.height, cam.width), 2.5, np.float32)  # a wall 2.5 m in front of the camera
+        depth_to_metres(np.zeros((2, 2), np.uint16))  # png16_mm's millimetres (the wall is float32 metres)
         seen = perceive(depth, cam, self.robot, q, self.config.perception, pool=self.pool)
         # A gripper whose opening the request gives is its finger meshes, one not given their envelope: every
         # combination has its own robot render and body volumes (~0.9 s to build), paid here rather than by
@@ -241,9 +242,6 @@ class Pipeline:
                 generated = beside(self.pool, self._exemplars, frame, start, goal, rng)
         else:
             scene_stats = {"obstacles": len(scene)}
-        exemplars = None
-        if learned:
-            exemplars, timings["encoding"], timings["inference"] = generated.result()
         t = time.perf_counter()
         checker = CollisionChecker(robot, scene, state=start_state)
         if seen is None:  # given geometry: FCL decides some states, its BVHs are set-up, not planning time
@@ -253,6 +251,9 @@ class Pipeline:
             # the start touches the occupancy: the scene less what touches it, for the step off it only
             release = CollisionChecker(robot, release_start(seen, robot, start_state).scene(), state=start_state)
         timings["collision_setup"] = time.perf_counter() - t
+        exemplars = None
+        if learned:  # worked out beside the collision set-up
+            exemplars, timings["encoding"], timings["inference"] = generated.result()
         time_limit = float(request.allowed_planning_time)
         if answer_by is not None:  # a budget above what the request's hard cap leaves is cut to fit
             time_limit = min(time_limit, max(answer_by - time.monotonic(), _MIN_PLANNING_TIME))
