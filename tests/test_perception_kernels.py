@@ -15,7 +15,7 @@ from scipy import ndimage
 
 from service import carve, edt, trim
 from service.camera import DEFAULT_CAMERA, realsense_d435
-from service.perception import (PerceptionSettings, _inside_volume, _lattice, _pixel_rays, _readings, _robot_bodies,
+from service.perception import (PerceptionSettings, _carve_volume, depth_to_metres, _inside_volume, _lattice, _pixel_rays, _readings, _robot_bodies,
                                 _volume_pack, clear_render_cache, perceive)
 from trainer.render import render_depth_only
 from trainer.worlds import World
@@ -148,6 +148,48 @@ def test_volume_lookup_with_box_pruning_is_the_plain_lookup():
     ref = _volume_reference(bodies, pts, 0.026)
     np.testing.assert_array_equal(got, ref)
     assert 0 < ref.sum() < len(ref)
+
+
+@pytest.mark.parametrize("density", [0.3, 1.0])
+def test_volume_carve_on_the_grid_is_the_lookup_of_every_cells_centre(density):
+    """_carve_volume clears exactly the cells whose centres the plain volume lookup puts near a body, whatever
+    part of the grid the bodies' box covers (the grid's edge included: the lattice is cut short of the arm)."""
+    r = robot()
+    _, bodies = _robot_bodies(r, REACHING)
+    vs = 0.03
+    for lo, hi in (((-1.41, -1.7, -0.95), (1.9, 1.3, 1.5)), ((0.2, -1.0, -0.2), (0.9, 0.1, 0.5))):
+        lo = np.asarray(lo)
+        dims = np.ceil((np.asarray(hi) - lo) / vs).astype(np.int64)
+        mask = np.random.default_rng(9).random(tuple(dims)) < density
+        centres = lo + (np.argwhere(mask) + 0.5) * vs
+        near = _volume_reference(bodies, centres, 0.026)
+        ref = mask.copy()
+        ref[tuple(np.argwhere(mask)[near].T)] = False
+        got = mask.copy()
+        assert _carve_volume(bodies, got, lo, vs, 0.026) == int(near.sum()) > 0
+        np.testing.assert_array_equal(got, ref)
+
+
+def test_depth_to_metres_is_the_numpy_conversion():
+    """One compiled pass gives numpy's float32 metres: mm / 1000 in float32, NaN for 0, NaN, inf and negatives, for
+    uint16, float32, float64 and non-contiguous images."""
+    def reference(d):
+        m = d.astype(np.float32) / 1000.0 if d.dtype == np.uint16 else d.astype(np.float32)
+        return np.where(np.isfinite(m) & (m > 0), m, np.nan)
+
+    rng = np.random.default_rng(5)
+    mm = rng.integers(0, 65536, (48, 64)).astype(np.uint16)
+    mm[0, :5] = [0, 1, 65535, 999, 1000]
+    f32 = rng.normal(1.0, 2.0, (48, 64)).astype(np.float32)
+    f32[0, :6] = [np.nan, np.inf, -np.inf, 0.0, -0.0, 1e-45]
+    f64 = rng.normal(1.0, 2.0, (48, 64))
+    f64[0, :3] = [np.nan, 5e-324, 1.0000000001]
+    for d in (mm, f32, f64, np.asfortranarray(mm), f32[::2, ::3]):
+        with np.errstate(over="ignore"):
+            ref = reference(d)
+        got = depth_to_metres(d)
+        assert got.dtype == np.float32 and got.shape == d.shape
+        np.testing.assert_array_equal(got, ref)
 
 
 def test_release_skipping_far_bodies_is_the_full_carve():
