@@ -641,10 +641,36 @@ def _inside_volume(bodies: list[_Body], pts: np.ndarray, margin: float) -> np.nd
 
 def _carve_volume(bodies: list[_Body], mask: np.ndarray, lo: np.ndarray, vs: float, margin: float) -> int:
     """Clear the cells of ``mask`` (nx, ny, nz) whose centres ``_inside_volume`` puts within ``margin`` of a body
-    (the same verdicts, cell by cell); returns how many were cleared."""
-    if not bodies:
-        return 0
-    return int(_volume_carve(mask, np.asarray(lo, np.float64), float(vs), *_volume_args(bodies, margin)))
+    (the same verdicts, cell by cell); returns how many were cleared. The cells of the bodies that stay put
+    between requests (``_static_volume_cells``) are worked out once per pose."""
+    lo = np.asarray(lo, np.float64)
+    static = [b for b in bodies if not b.moving]
+    moving = [b for b in bodies if b.moving]
+    n = 0
+    if static:
+        cells = _static_volume_cells(static[0].robot, tuple(b.key for b in static),
+                                     np.stack([b.pose for b in static]).tobytes(), lo.tobytes(), float(vs),
+                                     mask.shape, float(margin))
+        flat = mask.reshape(-1)
+        n += int(np.count_nonzero(flat[cells]))
+        flat[cells] = False
+    if moving:
+        n += int(_volume_carve(mask, lo, float(vs), *_volume_args(moving, margin)))
+    return n
+
+
+@functools.lru_cache(maxsize=16)
+def _static_volume_cells(robot: Robot, keys: tuple[str, ...], poses: bytes, lo: bytes, vs: float,
+                         shape: tuple[int, ...], margin: float) -> np.ndarray:
+    """(K,) int64: the flat indices of the lattice cells (origin lo, edge vs, ``shape``) whose centres lie within
+    ``margin`` of the bodies ``keys`` at ``poses`` ((B, 4, 4) float64 bytes), by ``_volume_carve``'s verdicts."""
+    bodies = [_Body(robot, k, robot.body_meshes[k], p, False)
+              for k, p in zip(keys, np.frombuffer(poses).reshape(-1, 4, 4))]
+    mask = np.ones(shape, np.bool_)
+    _volume_carve(mask, np.frombuffer(lo), vs, *_volume_args(bodies, margin))
+    cells = np.flatnonzero(~mask)
+    cells.setflags(write=False)
+    return cells
 
 
 def _volume_args(bodies: list[_Body], margin: float) -> tuple:
