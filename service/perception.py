@@ -639,38 +639,31 @@ def _inside_volume(bodies: list[_Body], pts: np.ndarray, margin: float) -> np.nd
     return out
 
 
-def _carve_volume(bodies: list[_Body], mask: np.ndarray, lo: np.ndarray, vs: float, margin: float) -> int:
+def _carve_volume(bodies: list[_Body], mask: np.ndarray, lo: np.ndarray, vs: float, margin: float,
+                  static_memo: dict | None = None) -> int:
     """Clear the cells of ``mask`` (nx, ny, nz) whose centres ``_inside_volume`` puts within ``margin`` of a body
-    (the same verdicts, cell by cell); returns how many were cleared. The cells of the bodies that stay put
-    between requests (``_static_volume_cells``) are worked out once per pose."""
+    (the same verdicts, cell by cell); returns how many were cleared. ``static_memo``: the memo of the static
+    bodies' cached image (``RobotImage.static_memo``, given when it was a cache hit: the same static poses as an
+    earlier request): their cells are kept there, and only the moving bodies are looked up."""
     lo = np.asarray(lo, np.float64)
     static = [b for b in bodies if not b.moving]
-    moving = [b for b in bodies if b.moving]
     n = 0
-    if static:
-        cells = _static_volume_cells(static[0].robot, tuple(b.key for b in static),
-                                     np.stack([b.pose for b in static]).tobytes(), lo.tobytes(), float(vs),
-                                     mask.shape, float(margin))
+    if static and static_memo is not None:
+        key = ("static_volume", lo.tobytes(), float(vs), mask.shape, float(margin))
+        cells = static_memo.get(key)
+        if cells is None:
+            every = np.ones(mask.shape, np.bool_)
+            _volume_carve(every, lo, float(vs), *_volume_args(static, margin))
+            cells = np.flatnonzero(~every)
+            cells.setflags(write=False)
+            static_memo[key] = cells
         flat = mask.reshape(-1)
         n += int(np.count_nonzero(flat[cells]))
         flat[cells] = False
-    if moving:
-        n += int(_volume_carve(mask, lo, float(vs), *_volume_args(moving, margin)))
+        bodies = [b for b in bodies if b.moving]
+    if bodies:
+        n += int(_volume_carve(mask, lo, float(vs), *_volume_args(bodies, margin)))
     return n
-
-
-@functools.lru_cache(maxsize=16)
-def _static_volume_cells(robot: Robot, keys: tuple[str, ...], poses: bytes, lo: bytes, vs: float,
-                         shape: tuple[int, ...], margin: float) -> np.ndarray:
-    """(K,) int64: the flat indices of the lattice cells (origin lo, edge vs, ``shape``) whose centres lie within
-    ``margin`` of the bodies ``keys`` at ``poses`` ((B, 4, 4) float64 bytes), by ``_volume_carve``'s verdicts."""
-    bodies = [_Body(robot, k, robot.body_meshes[k], p, False)
-              for k, p in zip(keys, np.frombuffer(poses).reshape(-1, 4, 4))]
-    mask = np.ones(shape, np.bool_)
-    _volume_carve(mask, np.frombuffer(lo), vs, *_volume_args(bodies, margin))
-    cells = np.flatnonzero(~mask)
-    cells.setflags(write=False)
-    return cells
 
 
 def _volume_args(bodies: list[_Body], margin: float) -> tuple:
@@ -953,7 +946,7 @@ def perceive(
                 behind_seen &= ~filled
     if image_filter:  # the unseen voxels near the robot, on the grid too
         margin = vs * np.sqrt(3.0) / 2.0
-        n_carved += _carve_volume(bodies, unseen, lo, vs, margin)
+        n_carved += _carve_volume(bodies, unseen, lo, vs, margin, img.static_memo if img.static_cached else None)
         for fb in free_bodies:  # what the start left (carve_state on the result)
             n_free_carved += _carve_volume(fb, unseen, lo, vs, margin)
     hidden = _centres(behind_seen, lo, float(vs))

@@ -153,7 +153,8 @@ def test_volume_lookup_with_box_pruning_is_the_plain_lookup():
 @pytest.mark.parametrize("density", [0.3, 1.0])
 def test_volume_carve_on_the_grid_is_the_lookup_of_every_cells_centre(density):
     """_carve_volume clears exactly the cells whose centres the plain volume lookup puts near a body, whatever
-    part of the grid the bodies' box covers (the grid's edge included: the lattice is cut short of the arm)."""
+    part of the grid the bodies' box covers (the grid's edge included: the lattice is cut short of the arm), and
+    with the static bodies' cells kept in their image's memo."""
     r = robot()
     _, bodies = _robot_bodies(r, REACHING)
     vs = 0.03
@@ -165,9 +166,12 @@ def test_volume_carve_on_the_grid_is_the_lookup_of_every_cells_centre(density):
         near = _volume_reference(bodies, centres, 0.026)
         ref = mask.copy()
         ref[tuple(np.argwhere(mask)[near].T)] = False
-        got = mask.copy()
-        assert _carve_volume(bodies, got, lo, vs, 0.026) == int(near.sum()) > 0
-        np.testing.assert_array_equal(got, ref)
+        memo: dict = {}  # the static bodies' cells kept with their cached image: built, then reused
+        for static_memo in (None, memo, memo):
+            got = mask.copy()
+            assert _carve_volume(bodies, got, lo, vs, 0.026, static_memo) == int(near.sum()) > 0
+            np.testing.assert_array_equal(got, ref)
+        assert len(memo) == 1
 
 
 def test_depth_to_metres_is_the_numpy_conversion():
