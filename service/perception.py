@@ -823,17 +823,20 @@ def perceive(
     vs = settings.voxel_size
     dims = np.ceil((hi - lo) / vs).astype(np.int64)
     image_filter = settings.self_filter == "image"
-    rendering = carving = None
-    if image_filter and pool is not None:
-        # Neither needs the depth: the render is wanted first (after the readings), the start's carve near the
-        # end (every body's cells: which of them the hidden space needs is known only then)
-        rendering = pool.submit(_render_bodies, robot, bodies, camera, settings)
-        carving = pool.submit(carve.robot_cells, bodies, lo, vs, dims)
-    depth_m = depth_to_metres(depth)
-    _check_size(depth_m, camera)
     stride = settings.pixel_stride
     rays = _pixel_rays(camera.width, camera.height, camera.k.tobytes(), camera.pose.tobytes(), stride)
     eye = camera.pose[:3, 3]
+    rendering = carving = fixing = None
+    if image_filter and pool is not None:
+        # None of these needs the depth: the render is wanted first (after the readings), the start's carve
+        # near the end (every body's cells: which of them the hidden space needs is known only then), the
+        # static bodies' shadow (kept with their image: worked out only for a new camera or static pose) between
+        rendering = pool.submit(_render_bodies, robot, bodies, camera, settings)
+        carving = pool.submit(carve.robot_cells, bodies, lo, vs, dims)
+        if settings.robot_shadow != "off":
+            fixing = pool.submit(_fixed_shadow_of, rendering, camera, rays, eye, settings, lo, vs, dims)
+    depth_m = depth_to_metres(depth)
+    _check_size(depth_m, camera)
     z_grid = depth_m[::stride, ::stride]
     z_all = z_grid.reshape(-1).astype(np.float64)
     total = len(z_all)
@@ -895,7 +898,8 @@ def perceive(
         obstacle_z[kept_pix[evidence]] = z[evidence]
         seen_starts = _robot_shadow_starts(img, is_robot, own, zsurf, zstatic, obstacle_z, rays, eye, camera, settings)
         robot_seen = _segments_grid(seen_starts, eye, settings.shadow_depth, lo, vs, dims)
-        robot_fixed = _fixed_shadow(img, zstatic, rays, eye, settings, lo, vs, dims)
+        robot_fixed = (fixing.result() if fixing is not None
+                       else _fixed_shadow(img, zstatic, rays, eye, settings, lo, vs, dims))
         stats["voxels_robot_shadow"] = int(np.count_nonzero(robot_seen if robot_fixed is None else robot_fixed | robot_seen))
     n_surface = int(np.count_nonzero(surface))
     # Hidden space comes in two kinds (module doc, rule 7): behind something seen (an obstacle's shadow, an
@@ -1135,6 +1139,14 @@ def _fixed_shadow(img, zs, rays, eye, settings: PerceptionSettings, lo: np.ndarr
         got.setflags(write=False)
         img.static_memo[key] = got
     return got
+
+
+def _fixed_shadow_of(rendering, camera: Camera, rays, eye, settings: PerceptionSettings, lo: np.ndarray, vs: float,
+                     dims: np.ndarray) -> np.ndarray | None:
+    """``_fixed_shadow`` of the robot's image that ``rendering`` (a future) gives: on the pool, after the render."""
+    img = rendering.result()
+    zs = _static_depth(img, camera, settings.pixel_stride, settings.image_filter_scale)
+    return _fixed_shadow(img, zs, rays, eye, settings, lo, vs, dims)
 
 
 def _robot_shadow_starts(img, is_robot, own, zsurf, zs, obstacle_z, rays, eye, camera: Camera,

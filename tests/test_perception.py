@@ -865,20 +865,25 @@ def test_within_reach_of_what_is_seen_is_never_less_than_the_reach():
 
 
 def test_perception_with_a_pool_gives_the_same_occupancy():
-    """The trim of the seen voxels on an executor's thread (the pipeline's overlap) changes nothing: the same
-    voxels, sub-cell masks, hidden and assumed flags and counts, on rendered worlds with a person."""
+    """What runs on an executor's thread (the pipeline's overlap: the robot's render, the static bodies' shadow,
+    the start's carve, a person's deep shadow, the trim of the seen voxels) changes nothing: the same voxels,
+    sub-cell masks, hidden and assumed flags and counts, on rendered worlds with a person, with the static
+    bodies' image drawn afresh (a new camera) and found cached."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from service.perception import perceive
+    from service.perception import clear_render_cache, perceive
     from trainer.worlds import random_world
 
     r = robot()
     with ThreadPoolExecutor(1) as pool:
-        for seed in (0, 3, 7):
+        for seed, fresh in ((0, True), (3, False), (7, True)):
             rng = np.random.default_rng(seed)
             depth = render_depth_only(random_world(rng, robot=r), r, FOLDED, DEFAULT_CAMERA, rng)
             alone = perceive(depth, DEFAULT_CAMERA, r, FOLDED)
+            if fresh:  # the pool draws the static bodies and works out their shadow itself
+                clear_render_cache()
             beside = perceive(depth, DEFAULT_CAMERA, r, FOLDED, pool=pool)
+            assert beside.stats["static_cache_hit"] is not fresh
             assert alone.stats["voxels_trimmed"] > 0  # the trim ran, so the thread had work
             np.testing.assert_array_equal(alone.occupancy.centers, beside.occupancy.centers)
             np.testing.assert_array_equal(alone.occupancy.cells, beside.occupancy.cells)
