@@ -828,13 +828,14 @@ def perceive(
     eye = camera.pose[:3, 3]
     rendering = carving = fixing = None
     if image_filter and pool is not None:
-        # None of these needs the depth: the render is wanted first (after the readings), the start's carve
-        # near the end (every body's cells: which of them the hidden space needs is known only then), the
-        # static bodies' shadow (kept with their image: worked out only for a new camera or static pose) between
+        # None of these needs the depth, and they are wanted in this order: the render (after the readings),
+        # the static bodies' shadow (kept with their image: worked out only for a new camera or static pose),
+        # the planned arm's carve cells (near the end; all its bodies': which of them the hidden space needs is
+        # known only then; the static bodies' cells, cached per pose, are looked up here)
         rendering = pool.submit(_render_bodies, robot, bodies, camera, settings)
-        carving = pool.submit(carve.robot_cells, bodies, lo, vs, dims)
         if settings.robot_shadow != "off":
             fixing = pool.submit(_fixed_shadow_of, rendering, camera, rays, eye, settings, lo, vs, dims)
+        carving = pool.submit(carve.robot_cells, [b for b in bodies if b.moving], lo, vs, dims)
     depth_m = depth_to_metres(depth)
     _check_size(depth_m, camera)
     z_grid = depth_m[::stride, ::stride]
@@ -935,7 +936,7 @@ def perceive(
     if image_filter:
         # on the grid, before the voxels become points: carve.release's verdict without the round trip
         if carving is not None:
-            start_filled = carving.result()
+            start_filled = carving.result() | carve.robot_cells([b for b in bodies if not b.moving], lo, vs, dims)
         else:
             start_filled = carve.robot_cells(bodies, lo, vs, dims, behind_seen) if behind_seen.any() else None
         if start_filled is not None:
