@@ -25,6 +25,7 @@ import functools
 import numpy as np
 from numba import njit
 
+from ._numba_cache import drop_stale_of
 from ._prepass import _tri_cube
 
 SLACK = 1e-4  # m: cube growth for the touch test (round-off only)
@@ -242,3 +243,7 @@ def _flat_cells(centres, lo, vs, dims):
             f = f * dims[c] + i
         out[n] = f
     return out
+
+
+# _touch carries _prepass's triangle-cube test compiled into it: recompile after _prepass.py changes
+drop_stale_of(_touch, __file__, ["_prepass.py"])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from service import _grow, _pairs, _primitives
+from service import _grow, _pairs, _primitives, carve
 from service._numba_cache import drop_stale
 
 
@@ -36,5 +36,5 @@ def test_a_missing_cache_or_dependency_is_nothing_to_do(tmp_path):
 def test_the_kernel_modules_find_their_cache_directory():
     """The guard reads numba's own cache path for a dispatcher: on the pinned numba it exists (a numba that
     moved it would make the guard a silent no-op, so this fails instead)."""
-    for dispatcher in (_grow.grow, _pairs.resolve_pairs, _primitives.body_near):
+    for dispatcher in (_grow.grow, _pairs.resolve_pairs, _primitives.body_near, carve._touch):
         assert dispatcher._cache._cache_path
