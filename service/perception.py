@@ -808,8 +808,9 @@ def perceive(
     pixels_silhouette, voxels_robot_shadow (voxels hidden by the robot itself, before the carve),
     voxels_carved. ``pool``: an executor that trims the seen voxels (rule 8) while this thread works out the
     hidden space (they need only the readings); None: one after the other. The result is the same.
-    With the image filter, the pool also renders the robot while this thread reads the depth, and works out
-    the cells the robot fills (the carve) while this thread works out the shadows.
+    With the image filter the pool also renders the robot while this thread reads the depth, then works out
+    the static bodies' shadow, the planned arm's carve cells and a person's deep shadow (docs/architecture.md:
+    what runs beside what); ``seconds_image_filter`` is then the wait for the render and the pixel test.
     ``free_states``: states the caller asserts free (the goal): the hidden voxels their planned arm fills are
     carved too, by carve_state's rules (the same voxels as ``carve_state`` on the result, state by state;
     ``stats["voxels_goal_carved"]`` counts them), without building the occupancy twice.
