@@ -243,13 +243,15 @@ def decode_frame(
 
     rgb, depth: raw file bytes, or a base64 ``str`` (the JSON form).
     camera_size: (width, height) the camera says, checked when given.
-    pool: an executor that decodes the colour image while this thread decodes the depth (inflate and the
-    row filters release the GIL); the same images and the same first error (the colour image's) either way.
+    pool: an executor that decodes the colour image while this thread decodes a PNG depth (inflate and the
+    row filters release the GIL; a .npy depth takes ~0.5 ms, less than handing the colour image over costs);
+    the same images and the same first error (the colour image's) either way.
     Returns rgb (H, W, 3) uint8 and depth (H, W) uint16 mm or float32 m.
     """
     rgb_raw = b64decode(rgb, "rgb.data") if isinstance(rgb, str) else bytes(rgb)
     depth_raw = b64decode(depth, "depth.data") if isinstance(depth, str) else bytes(depth)
-    decoding = beside(pool, _attempt, decode_rgb, rgb_raw, rgb_encoding, max_pixels)
+    decoding = beside(pool if depth_encoding == "png16_mm" else None, _attempt, decode_rgb, rgb_raw, rgb_encoding,
+                      max_pixels)
     depth_img = _attempt(decode_depth, depth_raw, depth_encoding, max_pixels)
     rgb_img = decoding.result()
     for got in (rgb_img, depth_img):  # the colour image's error first, as when decoded one after the other
