@@ -215,20 +215,6 @@ def decode_depth(raw: bytes, encoding: str, max_pixels: int = DEFAULT_MAX_PIXELS
     )
 
 
-class _Failed:
-    """An exception kept to be raised later (which of two decodes fails first is decided by order, not time)."""
-
-    def __init__(self, error: Exception):
-        self.error = error
-
-
-def _attempt(fn, *args):
-    try:
-        return fn(*args)
-    except Exception as exc:  # noqa: BLE001 - raised again by the caller, in the images' order
-        return _Failed(exc)
-
-
 def decode_frame(
     rgb: bytes | str,
     rgb_encoding: str,
@@ -250,13 +236,13 @@ def decode_frame(
     """
     rgb_raw = b64decode(rgb, "rgb.data") if isinstance(rgb, str) else bytes(rgb)
     depth_raw = b64decode(depth, "depth.data") if isinstance(depth, str) else bytes(depth)
-    decoding = beside(pool if depth_encoding == "png16_mm" else None, _attempt, decode_rgb, rgb_raw, rgb_encoding,
-                      max_pixels)
-    depth_img = _attempt(decode_depth, depth_raw, depth_encoding, max_pixels)
+    decoding = beside(pool if depth_encoding == "png16_mm" else None, decode_rgb, rgb_raw, rgb_encoding, max_pixels)
+    try:
+        depth_img = decode_depth(depth_raw, depth_encoding, max_pixels)
+    except Exception:
+        decoding.result()  # a bad colour image is the error to report, as when it is decoded first
+        raise
     rgb_img = decoding.result()
-    for got in (rgb_img, depth_img):  # the colour image's error first, as when decoded one after the other
-        if isinstance(got, _Failed):
-            raise got.error
     (h, w), (dh, dw) = rgb_img.shape[:2], depth_img.shape
     if (dh, dw) != (h, w):
         raise CodecError(

@@ -950,7 +950,7 @@ def perceive(
                 filled &= behind_seen
                 n_free_carved += int(np.count_nonzero(filled))
                 behind_seen &= ~filled
-    if image_filter:  # the unseen voxels near the robot, on the grid too
+        # the unseen voxels near the robot, on the grid too
         margin = vs * np.sqrt(3.0) / 2.0
         n_carved += _carve_volume(bodies, unseen, lo, vs, margin, img.static_memo if img.static_cached else None)
         for fb in free_bodies:  # what the start left (carve_state on the result)

@@ -225,9 +225,6 @@ class Pipeline:
         rng = np.random.default_rng(request.seed)
 
         learned = request.sampler == "learned"
-        generated = None
-        if learned and scene is not None:  # the generator looks at the frame, not at the occupancy
-            generated = beside(self.pool, self._exemplars, frame, start, goal, rng)
         seen = None
         if scene is None:
             t = time.perf_counter()
@@ -238,10 +235,11 @@ class Pipeline:
                             free_states=(goal_state,) if self.config.carve_goal else ())
             timings["perception"] = time.perf_counter() - t
             scene, scene_stats = seen.scene(), {"occupied_voxels": int(len(seen.occupancy))}
-            if learned:  # on the pool while the collision set-up runs (during perception the pool has its own work)
-                generated = beside(self.pool, self._exemplars, frame, start, goal, rng)
         else:
             scene_stats = {"obstacles": len(scene)}
+        # the generator looks at the frame, not at the occupancy: on the pool while the collision set-up runs
+        # (during perception the pool has perception's own work)
+        generated = beside(self.pool, self._exemplars, frame, start, goal, rng) if learned else None
         t = time.perf_counter()
         checker = CollisionChecker(robot, scene, state=start_state)
         if seen is None:  # given geometry: FCL decides some states, its BVHs are set-up, not planning time
