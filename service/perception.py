@@ -904,6 +904,20 @@ def perceive(
                        else _fixed_shadow(img, zstatic, rays, eye, settings, lo, vs, dims))
         stats["voxels_robot_shadow"] = int(np.count_nonzero(robot_seen if robot_fixed is None else robot_fixed | robot_seen))
     n_surface = int(np.count_nonzero(surface))
+    # What needs only the seen surface comes before the shadows, which may wait for a person's deep shadow
+    below = cut_reach = None
+    if settings.support and n_surface:
+        # Rule 5b: hidden space under what is seen is occupied down to the floor (module doc).
+        below = frustum.hidden_below(surface, depth_m, camera, stride, lo, vs) & ~surface
+    if settings.out_of_view == "occupied":
+        outside = frustum.outside_view(camera, settings.min_range, settings.max_range, lo, vs, dims)
+        if settings.border_reach > 0 and n_surface:
+            # Rule 6c: what the image's border cuts continues out of view (a person's arm leaving the image)
+            cut = _cut_by_border(kept_row * stride, kept_col * stride, border_key, surface, camera, stride,
+                                 settings.border_px)
+            stats["voxels_cut_by_border"] = int(np.count_nonzero(cut))
+            if cut.any():
+                cut_reach = outside & frustum.within(cut, settings.border_reach, vs)
     # Hidden space comes in two kinds (module doc, rule 7): behind something seen (an obstacle's shadow, an
     # obstacle continued behind the arm) and with nothing seen near it (behind the static bodies, out of view).
     if n_surface or (robot_seen is not None and robot_seen.any()):
@@ -911,23 +925,15 @@ def perceive(
     else:
         behind_seen = np.zeros_like(surface)
     behind_seen &= ~surface
-    if settings.support and n_surface:
-        # Rule 5b: hidden space under what is seen is occupied down to the floor (module doc).
-        below = frustum.hidden_below(surface, depth_m, camera, stride, lo, vs) & ~surface
+    if below is not None:
         stats["voxels_below"] = int(np.count_nonzero(below & ~behind_seen))
         behind_seen |= below
     unseen = robot_fixed.copy() if robot_fixed is not None else np.zeros_like(surface)
     if settings.out_of_view == "occupied":
         # Rule 6b: space the camera cannot see at all is unseen space too (module doc).
-        outside = frustum.outside_view(camera, settings.min_range, settings.max_range, lo, vs, dims)
         held = frustum.supported(outside, surface | behind_seen | unseen)
-        if settings.border_reach > 0 and n_surface:
-            # Rule 6c: what the image's border cuts continues out of view (a person's arm leaving the image)
-            cut = _cut_by_border(kept_row * stride, kept_col * stride, border_key, surface, camera, stride,
-                                 settings.border_px)
-            stats["voxels_cut_by_border"] = int(np.count_nonzero(cut))
-            if cut.any():
-                held |= outside & frustum.within(cut, settings.border_reach, vs)
+        if cut_reach is not None:
+            held |= cut_reach
         stats["voxels_out_of_view"] = int(np.count_nonzero(held))
         unseen |= held
     unseen &= ~(surface | behind_seen)
@@ -1256,14 +1262,12 @@ def _trim(seen_idx: np.ndarray, pts: np.ndarray, key: np.ndarray, dims: np.ndarr
     sorted; rule 8, ``service.trim``). pts (M, 3) base frame, key (M,) their voxels; depth_m the frame's
     full-resolution depth; arm_px (H, W) where the planned arm hides what is behind it (None: nowhere)."""
     flat = (seen_idx[:, 0] * dims[1] + seen_idx[:, 1]) * dims[2] + seen_idx[:, 2]  # ascending (argwhere order)
-    pos = np.minimum(np.searchsorted(flat, key), len(flat) - 1)
-    hit = flat[pos] == key  # readings in seen voxels (the others fell under min_points)
-    rot, eye = camera.pose[:3, :3], camera.pose[:3, 3]
-    cam = (pts[hit] - eye) @ rot
+    # the readings in seen voxels (the others fell under min_points), in the camera's frame
+    x, y, z, voxel_of = trim.seen_readings(pts, key, flat, camera.pose)
     lo = np.asarray(settings.workspace[0], float)
-    return trim.trim_cells(cam, pos[hit], seen_idx, camera.pose, camera.k, lo, settings.voxel_size,
-                           settings.depth_noise_coeff, depth_m, (settings.min_range, settings.max_range),
-                           settings.trim, arm_px)
+    return trim.trim_normalised(x, y, z, voxel_of, seen_idx, camera.pose, camera.k, lo, settings.voxel_size,
+                                settings.depth_noise_coeff, depth_m, (settings.min_range, settings.max_range),
+                                settings.trim, arm_px)
 
 
 def _radius_filter(bodies, pts, z, key, lo, dims, camera, settings) -> tuple[np.ndarray, int]:

@@ -159,19 +159,26 @@ def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray
     the intrinsics. A sub-cell in front of the plane is released only if ``observed_free`` says every ray
     through it passes it (depth_m, ranges: (min, max) range; arm: as there).
     """
+    z = np.ascontiguousarray(points_cam[:, 2])
+    return trim_normalised(points_cam[:, 0] / z, points_cam[:, 1] / z, z, voxel_of, lattice, camera_pose, k_matrix,
+                           lo, voxel_size, noise_coeff, depth_m, ranges, settings, arm)
+
+
+def trim_normalised(x: np.ndarray, y: np.ndarray, z: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray,
+                    camera_pose: np.ndarray, k_matrix: np.ndarray, lo: np.ndarray, voxel_size: float,
+                    noise_coeff: float, depth_m: np.ndarray, ranges: tuple[float, float],
+                    settings: TrimSettings = TrimSettings(), arm: np.ndarray | None = None) -> np.ndarray:
+    """``trim_cells`` on readings given as normalised image coordinates x = X / Z, y = Y / Z and depth z = Z
+    (each (M,), the optical frame; ``seen_readings`` makes them from base-frame points)."""
     fx = float(k_matrix[0, 0])
     k = len(lattice)
     cells = np.full(k, FULL_CELL, np.uint32)
-    if k == 0 or len(points_cam) == 0 or not settings.enabled:
+    if k == 0 or len(z) == 0 or not settings.enabled:
         return cells
-    z = points_cam[:, 2]
-    x, y = points_cam[:, 0] / z, points_cam[:, 1] / z
     # raw moments per seen voxel, about a common origin (the readings' mean) for precision
     ox, oy, oz = x.mean(), y.mean(), z.mean()
     raw = x, y, z  # as measured, for the noise test below
-    x, y, z = x - ox, y - oy, z - oz
-    w = (np.ones_like(x), x, y, z, x * x, x * y, y * y, x * z, y * z, z * z)
-    per = np.stack([np.bincount(voxel_of, wi, minlength=k) for wi in w], axis=1)  # (S, 10)
+    per = _moments(x, y, z, ox, oy, oz, np.ascontiguousarray(voxel_of, np.int64), k)  # (S, 10)
     nb = _neighbours(np.ascontiguousarray(lattice, np.int64), _ABC)  # (S, 27): row of each neighbour, -1: none
     agg = _neighbour_sums(per, nb)  # (S, 10)
     n, sx, sy, sz, sxx, sxy, syy, sxz, syz, szz = agg.T
@@ -231,6 +238,67 @@ def trim_cells(points_cam: np.ndarray, voxel_of: np.ndarray, lattice: np.ndarray
         mask[sel[~stray]] = FULL_CELL
     cells[idx] = mask
     return cells
+
+
+@njit(cache=True, nogil=True)
+def _moments(x, y, z, ox, oy, oz, voxel_of, k):
+    """(k, 10): per voxel, the sums of 1, x, y, z, xx, xy, yy, xz, yz, zz over its readings (x, y, z (M,) less
+    the origin o; voxel_of (M,) their voxels), each added in reading order: np.bincount's sums."""
+    per = np.zeros((k, 10))
+    for i in range(x.shape[0]):
+        a = x[i] - ox
+        b = y[i] - oy
+        c = z[i] - oz
+        r = voxel_of[i]
+        per[r, 0] += 1.0
+        per[r, 1] += a
+        per[r, 2] += b
+        per[r, 3] += c
+        per[r, 4] += a * a
+        per[r, 5] += a * b
+        per[r, 6] += b * b
+        per[r, 7] += a * c
+        per[r, 8] += b * c
+        per[r, 9] += c * c
+    return per
+
+
+def seen_readings(points: np.ndarray, key: np.ndarray, seen_flat: np.ndarray, camera_pose: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The readings that fall in seen voxels, as ``trim_normalised`` takes them: (x, y, z, voxel_of), each (M',).
+    points (M, 3) base frame, key (M,) int64 their voxels' flat lattice indices, seen_flat (S,) the seen
+    voxels' flat indices, ascending (voxel_of indexes it); camera_pose (4, 4) optical frame -> base frame."""
+    rows = np.full(int(seen_flat[-1] - seen_flat[0]) + 1 if len(seen_flat) else 1, -1, np.int64)
+    return _seen_readings(np.ascontiguousarray(points, np.float64), np.ascontiguousarray(key, np.int64),
+                          np.ascontiguousarray(seen_flat, np.int64), np.ascontiguousarray(camera_pose, np.float64),
+                          rows)
+
+
+@njit(cache=True, nogil=True)
+def _seen_readings(points, key, seen_flat, pose, rows):
+    first = seen_flat[0] if seen_flat.shape[0] else 0
+    for s in range(seen_flat.shape[0]):
+        rows[seen_flat[s] - first] = s
+    m = points.shape[0]
+    x = np.empty(m)
+    y = np.empty(m)
+    z = np.empty(m)
+    voxel_of = np.empty(m, np.int64)
+    n = 0
+    for i in range(m):
+        f = key[i] - first
+        if f < 0 or f >= rows.shape[0] or rows[f] < 0:
+            continue  # its voxel fell under min_points
+        d0 = points[i, 0] - pose[0, 3]
+        d1 = points[i, 1] - pose[1, 3]
+        d2 = points[i, 2] - pose[2, 3]
+        cz = d0 * pose[0, 2] + d1 * pose[1, 2] + d2 * pose[2, 2]
+        x[n] = (d0 * pose[0, 0] + d1 * pose[1, 0] + d2 * pose[2, 0]) / cz
+        y[n] = (d0 * pose[0, 1] + d1 * pose[1, 1] + d2 * pose[2, 1]) / cz
+        z[n] = cz
+        voxel_of[n] = rows[f]
+        n += 1
+    return x[:n], y[:n], z[:n], voxel_of[:n]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
