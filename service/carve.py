@@ -185,13 +185,17 @@ def _fill_holes(cells):
                     cells[i, j, k] = True
 
 
-def robot_cells(bodies, lo: np.ndarray, vs: float, dims: np.ndarray, wanted: np.ndarray | None = None) -> np.ndarray:
+def robot_cells(bodies, lo: np.ndarray, vs: float, dims: np.ndarray, wanted: np.ndarray | None = None,
+                pool=None) -> np.ndarray:
     """(nx, ny, nz) bool: the lattice cells any of ``bodies`` fills (each with .robot, .key, .pose and
     .moving; a body that does not move with the planned arm is cached by its pose). ``wanted`` (nx, ny, nz)
     bool: only these cells are asked about; a moving body whose box holds none of them is skipped (its
-    cells are left False)."""
+    cells are left False). ``pool``: an executor that may take some of the moving bodies: each is offered
+    to it, and this thread works out, from the last, every one it has not started (so an idle pool shares
+    the work and a busy one costs nothing but the offers)."""
     out = np.zeros(tuple(int(d) for d in dims), np.bool_)
     lo = np.asarray(lo, np.float64)
+    work = []  # (body, pose, box) of the moving bodies to work out
     for b in bodies:
         pose = np.ascontiguousarray(b.pose, np.float64)
         if b.moving:
@@ -199,15 +203,27 @@ def robot_cells(bodies, lo: np.ndarray, vs: float, dims: np.ndarray, wanted: np.
             if box is None or (wanted is not None
                                and not wanted[tuple(slice(int(a), int(c)) for a, c in zip(*box))].any()):
                 continue
-            got = body_cells(b.robot, b.key, pose, lo, vs, dims, box=box)
+            work.append((b, pose, box))
         else:
-            got = _static_cells(b.robot, b.key, pose.tobytes(), lo.tobytes(), float(vs), tuple(int(d) for d in dims))
-        if got is None:
-            continue
-        i0, cells = got
-        sl = tuple(slice(int(a), int(a) + n) for a, n in zip(i0, cells.shape))
-        out[sl] |= cells
+            _mark(out, _static_cells(b.robot, b.key, pose.tobytes(), lo.tobytes(), float(vs),
+                                     tuple(int(d) for d in dims)))
+    offered = [pool.submit(body_cells, b.robot, b.key, pose, lo, vs, dims, box=box) for b, pose, box in work] \
+        if pool is not None and len(work) > 1 else None
+    got = [None] * len(work)
+    for n in range(len(work) - 1, -1, -1):
+        if offered is None or offered[n].cancel():
+            b, pose, box = work[n]
+            got[n] = body_cells(b.robot, b.key, pose, lo, vs, dims, box=box)
+    for n in range(len(work)):
+        _mark(out, got[n] if offered is None or got[n] is not None else offered[n].result())
     return out
+
+
+def _mark(out: np.ndarray, got: tuple[np.ndarray, np.ndarray] | None) -> None:
+    """out |= one body's cells (``body_cells``' result; None: outside the grid)."""
+    if got is not None:
+        i0, cells = got
+        out[tuple(slice(int(a), int(a) + n) for a, n in zip(i0, cells.shape))] |= cells
 
 
 @functools.lru_cache(maxsize=256)

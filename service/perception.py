@@ -952,7 +952,7 @@ def perceive(
             behind_seen &= ~start_filled
         for fb in free_bodies:  # what the start's carve left hidden (carve_state on the result)
             if behind_seen.any():
-                filled = carve.robot_cells(fb, lo, vs, dims, behind_seen)
+                filled = carve.robot_cells(fb, lo, vs, dims, behind_seen, pool)  # the pool may have finished
                 filled &= behind_seen
                 n_free_carved += int(np.count_nonzero(filled))
                 behind_seen &= ~filled

@@ -221,6 +221,37 @@ def test_release_skipping_far_bodies_is_the_full_carve():
     assert len(near_wrist) and got[: len(near_wrist)].all()
 
 
+def test_robot_cells_shared_with_an_idle_pool_are_the_cells_worked_out_alone(monkeypatch):
+    """carve.robot_cells(..., pool=): the moving bodies an idle pool takes and those this thread works out
+    (from the last) make the same cells as one thread alone, with and without ``wanted``."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    r = robot()
+    _, bodies = _robot_bodies(r, REACHING)
+    moving = [b for b in bodies if b.moving]
+    lo, vs = np.array([-1.41, -1.7, -0.95]), 0.03
+    dims = np.ceil((np.array([1.9, 1.3, 1.5]) - lo) / vs).astype(np.int64)
+    alone = carve.robot_cells(moving, lo, vs, dims)
+    wanted = carve.robot_cells(moving[-1:], lo, vs, dims)  # the hand's cells: bodies far from it are skipped
+    alone_wanted = carve.robot_cells(moving, lo, vs, dims, wanted)
+    body_cells, ran_on = carve.body_cells, []
+
+    def slow_here(*args, **kwargs):  # this thread is slow: the idle pool surely takes the first bodies
+        ran_on.append(threading.current_thread() is threading.main_thread())
+        if ran_on[-1]:
+            threading.Event().wait(0.05)
+        return body_cells(*args, **kwargs)
+
+    monkeypatch.setattr(carve, "body_cells", slow_here)
+    with ThreadPoolExecutor(1) as pool:
+        pool.submit(int).result()  # its thread started
+        np.testing.assert_array_equal(carve.robot_cells(moving, lo, vs, dims, pool=pool), alone)
+        assert any(ran_on) and not all(ran_on), "the work was not shared"
+        np.testing.assert_array_equal(carve.robot_cells(moving, lo, vs, dims, wanted, pool), alone_wanted)
+    assert alone.any() and alone_wanted.any() and alone_wanted.sum() < alone.sum()
+
+
 def test_the_static_bodies_shadow_kept_with_their_image_is_the_shadow_drawn_afresh():
     world = World(seed=3)
     r = robot()
