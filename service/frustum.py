@@ -145,7 +145,8 @@ def hidden_below(occupied: np.ndarray, depth_m: np.ndarray, camera: Camera, stri
     person seen from above hides her own body and legs far deeper than any fixed shadow depth, and so does
     a table's top hide its legs. depth_m: (H, W) metres, the frame's depth (the strided pixels are used)."""
     out = np.zeros(occupied.shape, np.bool_)
-    _fill_down(occupied, np.ascontiguousarray(depth_m[::stride, ::stride], np.float64),
+    # float32 as given (a float64 copy of the image cost ~0.4 ms; the comparisons are exact either way)
+    _fill_down(occupied, np.ascontiguousarray(depth_m[::stride, ::stride], np.float32),
                np.ascontiguousarray(camera.k, np.float64), np.ascontiguousarray(camera.pose, np.float64),
                float(stride), np.asarray(lo, np.float64), float(vs), float(vs) * np.sqrt(3.0) / 2.0, out)
     return out

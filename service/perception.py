@@ -388,7 +388,7 @@ def _readings(z_all, rays, eye, lo, hi, min_range, max_range, floor_z, floor_ban
     n_valid = 0
     i = 0
     for p in range(z_all.shape[0]):
-        zp = z_all[p]
+        zp = np.float64(z_all[p])
         if not np.isfinite(zp):
             continue
         pix[i] = p
@@ -840,7 +840,7 @@ def perceive(
     depth_m = depth_to_metres(depth)
     _check_size(depth_m, camera)
     z_grid = depth_m[::stride, ::stride]
-    z_all = z_grid.reshape(-1).astype(np.float64)
+    z_all = z_grid.reshape(-1)  # float32: the kernels widen each reading (a float64 copy cost ~0.4 ms)
     total = len(z_all)
     floor_z = np.nan if settings.floor_z is None else float(settings.floor_z)
     pix, z, pts, keep, n_valid = _readings(z_all, rays, eye, lo, hi, settings.min_range, settings.max_range, floor_z,

@@ -325,7 +325,7 @@ def _classify(znear, zfar, scale, radius, z, stride, rows, cols, base, sigmas, c
             d = znear[bv, (j * stride) // scale]
             own[n] = d != np.inf
             zsurf[n] = d if d != np.inf else zmin
-            zz = z[n]
+            zz = np.float64(z[n])
             if zz == zz:  # not NaN: a reading
                 m = base + sigmas * coeff * zz * zz
                 robot[n] = (zz >= zmin - m) and (zz <= zmax + m)
@@ -544,7 +544,7 @@ def classify(znear: np.ndarray, zfar: np.ndarray, scale: int, dilate_px: int, z_
     robot = np.zeros(n, np.bool_)
     own = np.zeros(n, np.bool_)
     zsurf = np.empty(n, np.float32)
-    z = np.ascontiguousarray(z_strided, np.float64).reshape(-1)
+    z = np.ascontiguousarray(z_strided).reshape(-1)  # float32 or float64 as given: each reading is widened
     _classify(np.ascontiguousarray(znear, np.float32), np.ascontiguousarray(zfar, np.float32), int(scale),
               dilation_blocks(dilate_px, scale), z, int(stride), rows, cols, float(base), float(sigmas),
               float(coeff), robot, own, zsurf)
