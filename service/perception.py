@@ -1175,21 +1175,35 @@ def _robot_shadow_starts(img, is_robot, own, zsurf, zs, obstacle_z, rays, eye, c
         return rays[o] * zsurf[o, None].astype(np.float64) + eye
     starts = [np.zeros((0, 3))]
     if settings.robot_shadow == "extend":
-        arm = own & (zsurf < zs)  # the planned arm is the nearest robot surface there
-        if arm.any():
-            rows, cols = -(-camera.height // stride), -(-camera.width // stride)
-            zfar = _at_pixels(img.far, camera, stride, settings.image_filter_scale)
-            # The arm's back there: the farthest robot surface, but no deeper than a static body's front behind
-            # the arm, nor than one link's thickness behind its front (the far surface may be another link
-            # deeper along the ray, with free space between them).
-            back = np.maximum(np.minimum(np.minimum(zfar, zs), zsurf + settings.arm_thickness), zsurf)
+        rows, cols = -(-camera.height // stride), -(-camera.width // stride)
+        zfar = _at_pixels(img.far, camera, stride, settings.image_filter_scale)
+        # Where the planned arm is the nearest robot surface, the arm's back: the farthest robot surface, but no
+        # deeper than a static body's front behind the arm, nor than one link's thickness behind its front (the
+        # far surface may be another link deeper along the ray, with free space between them).
+        arm_back = np.empty(len(zsurf))
+        if _arm_back(own, zsurf, zs, zfar, np.float32(settings.arm_thickness), arm_back):
             behind = np.full(len(zsurf), np.inf)
-            _nearest_behind(obstacle_z.reshape(rows, cols), np.where(arm, back, np.inf).astype(np.float64).reshape(
-                rows, cols), settings.robot_shadow_reach * camera.k[0, 0] / stride,
-                settings.robot_shadow_slab * camera.k[0, 0] / stride, behind.reshape(rows, cols))
+            _nearest_behind(obstacle_z.reshape(rows, cols), arm_back.reshape(rows, cols),
+                            settings.robot_shadow_reach * camera.k[0, 0] / stride,
+                            settings.robot_shadow_slab * camera.k[0, 0] / stride, behind.reshape(rows, cols))
             a = np.flatnonzero(np.isfinite(behind))
             starts.append(rays[a] * behind[a, None] + eye)
     return np.concatenate(starts)
+
+
+@njit(cache=True, nogil=True)
+def _arm_back(own, zsurf, zs, zfar, thickness, out):
+    """out (P,) float64 = max(min(zfar, zs, zsurf + thickness), zsurf) where the pixel is the arm's own and
+    the arm is nearer than the static bodies (own & zsurf < zs), inf elsewhere, as float32 arithmetic (numpy's
+    on these float32 images; ``thickness`` float32). Returns whether any pixel is the arm's."""
+    anywhere = False
+    for n in range(out.shape[0]):
+        if own[n] and zsurf[n] < zs[n]:
+            out[n] = max(min(min(zfar[n], zs[n]), zsurf[n] + thickness), zsurf[n])
+            anywhere = True
+        else:
+            out[n] = np.inf
+    return anywhere
 
 
 _BLOCK = 8  # pixels per side of the blocks _nearest_behind skips whole
