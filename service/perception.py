@@ -1390,14 +1390,25 @@ def _clusters(surface: np.ndarray, occ_idx: np.ndarray, lo: np.ndarray, vs: floa
     labels, n = ndimage.label(surface[b0[0] : b1[0], b0[1] : b1[1], b0[2] : b1[2]], structure=np.ones((3, 3, 3)))
     lab = labels[tuple((occ_idx - b0).T)]
     # Cluster heights decide which prior applies.
-    zmin = ndimage.minimum(occ_idx[:, 2], lab, index=np.arange(1, n + 1))
-    zmax = ndimage.maximum(occ_idx[:, 2], lab, index=np.arange(1, n + 1))
-    height = (np.asarray(zmax) - np.asarray(zmin) + 1) * vs
+    zmin, zmax = _label_extent(occ_idx[:, 2], lab, n)  # (ndimage.minimum and .maximum sort: ~0.8 ms)
+    height = (zmax - zmin + 1) * vs
     if settings.floor_z is not None:
         # things stand on something (rule 5b): a cluster whose top is that high above the floor is that
         # tall, however little of it is seen (a person seen from above shows her head and shoulders)
-        height = np.maximum(height, lo[2] + (np.asarray(zmax) + 1) * vs - settings.floor_z)
+        height = np.maximum(height, lo[2] + (zmax + 1) * vs - settings.floor_z)
     return _Clusters(occ_idx, labels, b0, b1, lab, height >= settings.tall_cluster_height)
+
+
+@njit(cache=True, nogil=True)
+def _label_extent(z, lab, n):
+    """(lowest (n,), highest (n,)) int64 of ``z`` (N,) int64 over the voxels of each label 1..n (``lab`` (N,))."""
+    lowest = np.full(n, np.iinfo(np.int64).max, np.int64)
+    highest = np.full(n, np.iinfo(np.int64).min, np.int64)
+    for m in range(z.shape[0]):
+        k = lab[m] - 1
+        lowest[k] = min(lowest[k], z[m])
+        highest[k] = max(highest[k], z[m])
+    return lowest, highest
 
 
 def _march_from(clusters: _Clusters, which: np.ndarray, length: float, lo: np.ndarray, vs: float, eye: np.ndarray,
