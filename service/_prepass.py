@@ -610,6 +610,15 @@ def _children_hit(p, mB, B, k, d, cc, cr, coff, runs, run_off, tris, tidx, floor
     return False
 
 
+@njit(cache=True, fastmath=False, nogil=True, inline="always")
+def _sphere_centres(p, sc, k0, k1, wc):
+    """wc[k] = spheres k0..k1-1's centres sc[k] (link frame) posed by p (4, 4)."""
+    for k in range(k0, k1):
+        wc[k, 0] = p[0, 0] * sc[k, 0] + p[0, 1] * sc[k, 1] + p[0, 2] * sc[k, 2] + p[0, 3]
+        wc[k, 1] = p[1, 0] * sc[k, 0] + p[1, 1] * sc[k, 1] + p[1, 2] * sc[k, 2] + p[1, 3]
+        wc[k, 2] = p[2, 0] * sc[k, 0] + p[2, 1] * sc[k, 1] + p[2, 2] * sc[k, 2] + p[2, 3]
+
+
 @njit(cache=True, fastmath=False, nogil=True)
 def prepass(
     qs, base, origins,
@@ -677,6 +686,7 @@ def prepass(
     run_w = np.empty((max_runs, 3))
     deferred = np.empty(ns, np.int64)  # a state's spheres near voxels whose probes found no contact
     frame_ready = np.zeros(nb, np.bool_)
+    centres_ready = np.zeros(nb, np.bool_)  # wc holds body b's sphere centres at this state
     mB_all = np.empty((nb, 4, 4))
     for s_i in range(n):
         mrow = s_i if margin.shape[0] > 1 else 0
@@ -685,16 +695,20 @@ def prepass(
             for b in range(4):
                 tf[a, b] = base[a, b]
         for i in range(nl):
+            # rigid transforms: their last row stays (0, 0, 0, 1), so only rows 0-2 are multiplied out (the
+            # terms dropped are exact zeros: the same floats as the full product)
             o = origins[i]
-            for a in range(4):
+            for a in range(3):
                 for b in range(4):
                     acc = 0.0
-                    for c in range(4):
+                    for c in range(3):
                         acc += tf[a, c] * o[c, b]
+                    if b == 3:
+                        acc += tf[a, 3]
                     tmp[a, b] = acc
             cq = np.cos(qs[s_i, i])
             sq = np.sin(qs[s_i, i])
-            for a in range(4):
+            for a in range(3):
                 c0 = tmp[a, 0]
                 c1 = tmp[a, 1]
                 tf[a, 0] = c0 * cq + c1 * sq
@@ -709,6 +723,7 @@ def prepass(
         hit_scene[s_i] = False
         n_deferred = 0
         frame_ready[:] = False
+        centres_ready[:] = False
         near_fixed[:, :] = False
         # joint-space clearance tables of the proximal links first: a clear entry skips their sphere tests
         tab_clear[:, :] = False
@@ -766,6 +781,9 @@ def prepass(
                 if near:  # the world bodies this body's spheres test, in a list: most bodies have none
                     near_list[n_near] = g
                     n_near += 1
+            if scene_clear and n_near == 0:
+                continue  # nothing for its spheres to test here: their centres only if a self pair asks
+            centres_ready[B] = True
             for k in range(boff[B], boff[B + 1]):
                 x = p[0, 0] * sc[k, 0] + p[0, 1] * sc[k, 1] + p[0, 2] * sc[k, 2] + p[0, 3]
                 y = p[1, 0] * sc[k, 0] + p[1, 1] * sc[k, 1] + p[1, 2] * sc[k, 2] + p[1, 3]
@@ -862,6 +880,10 @@ def prepass(
                 need[s_i, col] = False
                 col += 1
                 continue
+            for body in (a, b):
+                if not centres_ready[body]:
+                    _sphere_centres(poses[s_i, sl[boff[body]]], sc, boff[body], boff[body + 1], wc)
+                    centres_ready[body] = True
             for k1 in range(boff[a], boff[a + 1]):
                 # this sphere against b's bounding sphere before b's spheres
                 dx = wc[k1, 0] - bcw[b, 0]
