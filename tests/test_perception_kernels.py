@@ -122,6 +122,58 @@ def test_in_front_is_the_corner_plane_test():
     np.testing.assert_allclose(gap[whole], (plane - cz)[whole].min(axis=1), rtol=0, atol=1e-12)
 
 
+def test_seen_readings_and_their_moments_are_the_numpy_formulation():
+    """trim.seen_readings (the readings in seen voxels, in normalised image coordinates) and trim._moments
+    (the per-voxel sums) against the searchsorted / matmul / bincount formulation they replace."""
+    rng = np.random.default_rng(12)
+    pose = DEFAULT_CAMERA.pose
+    dims = np.array([40, 50, 30])
+    seen_flat = np.sort(rng.choice(int(np.prod(dims)), 300, replace=False))
+    key = np.concatenate([rng.choice(seen_flat, 4000), rng.integers(0, int(np.prod(dims)), 1000)])
+    rng.shuffle(key)
+    pts = pose[:3, 3] + (pose[:3, :3] @ np.stack([rng.normal(0, 0.4, len(key)), rng.normal(0, 0.3, len(key)),
+                                                   rng.uniform(0.5, 4.0, len(key))])).T
+    x, y, z, voxel_of = trim.seen_readings(pts, key, seen_flat, pose)
+    pos = np.minimum(np.searchsorted(seen_flat, key), len(seen_flat) - 1)
+    hit = seen_flat[pos] == key
+    cam = (pts[hit] - pose[:3, 3]) @ pose[:3, :3]
+    assert 0 < hit.sum() < len(key)
+    np.testing.assert_array_equal(voxel_of, pos[hit])
+    np.testing.assert_allclose(z, cam[:, 2], rtol=1e-14, atol=0)
+    np.testing.assert_allclose(x, cam[:, 0] / cam[:, 2], rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(y, cam[:, 1] / cam[:, 2], rtol=1e-13, atol=1e-15)
+    o = x.mean(), y.mean(), z.mean()
+    a, b, c = x - o[0], y - o[1], z - o[2]
+    ref = np.stack([np.bincount(voxel_of, w, minlength=len(seen_flat))
+                    for w in (np.ones_like(a), a, b, c, a * a, a * b, b * b, a * c, b * c, c * c)], axis=1)
+    np.testing.assert_array_equal(trim._moments(x, y, z, *o, voxel_of, len(seen_flat)), ref)
+
+
+def test_arm_back_and_label_extent_are_the_numpy_formulation():
+    """perception._arm_back (the arm's back behind its silhouette) against numpy's float32 expression, and
+    _label_extent against ndimage.minimum / maximum per label."""
+    from service.perception import _arm_back, _label_extent
+
+    rng = np.random.default_rng(13)
+    n = 5000
+    own = rng.random(n) < 0.5
+    zsurf = np.where(rng.random(n) < 0.8, rng.uniform(0.5, 3, n), np.inf).astype(np.float32)
+    zs = np.where(rng.random(n) < 0.5, rng.uniform(0.5, 3, n), np.inf).astype(np.float32)
+    zfar = np.where(np.isfinite(zsurf), zsurf + rng.uniform(0, 0.3, n), np.inf).astype(np.float32)
+    arm = own & (zsurf < zs)
+    ref = np.where(arm, np.maximum(np.minimum(np.minimum(zfar, zs), zsurf + 0.12), zsurf), np.inf).astype(np.float64)
+    out = np.empty(n)
+    assert _arm_back(own, zsurf, zs, zfar, np.float32(0.12), out) == bool(arm.any())
+    np.testing.assert_array_equal(out, ref)
+    assert not _arm_back(np.zeros(n, bool), zsurf, zs, zfar, np.float32(0.12), out) and np.isinf(out).all()
+    lab = rng.integers(1, 40, 3000).astype(np.int32)
+    z = rng.integers(0, 90, 3000)
+    lowest, highest = _label_extent(z, lab, 39)
+    idx = np.arange(1, 40)
+    np.testing.assert_array_equal(lowest, ndimage.minimum(z, lab, index=idx))
+    np.testing.assert_array_equal(highest, ndimage.maximum(z, lab, index=idx))
+
+
 def _volume_reference(bodies, pts, margin):
     """Every point moved into every body's frame, looked up in its grid: no pruning."""
     from service.perception import VOLUME_CELL
