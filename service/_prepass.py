@@ -622,7 +622,8 @@ def _sphere_centres(p, sc, k0, k1, wc):
 @njit(cache=True, fastmath=False, nogil=True)
 def prepass(
     qs, base, origins,
-    sc, sr, sl, sb, boff, bsc, bsr, cc, cr, coff, tris, toff, tidx, runs, run_off, hit_scene,
+    sc, sr, sl, sb, boff, bsc, bsr, cc, cr, coff, tris, toff, tidx, runs, run_off, gsc, gsr, gboff, gmoff, gmem,
+    hit_scene,
     fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, wbound,
     scene_data, scene_meta, scene_geo, scene_pad,
     tab_data, tab_meta, tab_geo,
@@ -643,7 +644,10 @@ def prepass(
     are also covered by its children cc[coff[k]:coff[k+1]], radii cr. tris (T, 3, 3):
     the arm bodies' mesh triangles (same frames); child j's are tidx[toff[j]:toff[j+1]]
     (every triangle that meets the child), in runs runs[run_off[j]:run_off[j+1]] (centre, radius of a
-    sphere holding the run's triangles, first and end position in tidx). With no scene grids (floor and one
+    sphere holding the run's triangles, first and end position in tidx). Groups of a body's spheres (tested
+    against the robot's other bodies before their members): body b's groups are gboff[b]:gboff[b+1], group u
+    (centre gsc[u], link frame, radius gsr[u]: it holds each member sphere) has members gmem[gmoff[u]:gmoff[u+1]]
+    (sphere indices). With no scene grids (floor and one
     voxel occupancy only) the scene is decided here exactly, triangle by voxel:
     hit_scene (N,) True = the state collides with the scene.
     World bodies g: distance grid in the body's frame, winv[g] (4, 4) base->body,
@@ -816,25 +820,49 @@ def prepass(
                                 break
                 if hit_scene[s_i]:
                     break
-                # the robot's other bodies, each in its own frame
-                for t_g in range(n_near):
-                    g = near_list[t_g]
+            if hit_scene[s_i]:
+                break
+            # the robot's other bodies, each in its own frame: a group of the body's spheres first (its bounding
+            # sphere clear of body g clears all of them), then the group's spheres one by one
+            for t_g in range(n_near):
+                g = near_list[t_g]
+                m = winv[g]
+                for u in range(gboff[B], gboff[B + 1]):
                     if near_fixed[g, B]:
-                        continue
-                    dx = x - wbound[g, 0]
-                    dy = y - wbound[g, 1]
-                    dz = z - wbound[g, 2]
+                        break
+                    ux = p[0, 0] * gsc[u, 0] + p[0, 1] * gsc[u, 1] + p[0, 2] * gsc[u, 2] + p[0, 3]
+                    uy = p[1, 0] * gsc[u, 0] + p[1, 1] * gsc[u, 1] + p[1, 2] * gsc[u, 2] + p[1, 3]
+                    uz = p[2, 0] * gsc[u, 0] + p[2, 1] * gsc[u, 1] + p[2, 2] * gsc[u, 2] + p[2, 3]
+                    r = gsr[u] + d
+                    dx = ux - wbound[g, 0]
+                    dy = uy - wbound[g, 1]
+                    dz = uz - wbound[g, 2]
                     rr = r + wbound[g, 3]
                     if dx * dx + dy * dy + dz * dz > rr * rr:
                         continue
-                    m = winv[g]
-                    gx = m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + m[0, 3]
-                    gy = m[1, 0] * x + m[1, 1] * y + m[1, 2] * z + m[1, 3]
-                    gz = m[2, 0] * x + m[2, 1] * y + m[2, 2] * z + m[2, 3]
-                    if _may_touch(fixed_data, fixed_meta, fixed_geo, fixed_pad, g, gx, gy, gz, r):
-                        near_fixed[g, B] = True
-            if hit_scene[s_i]:
-                break
+                    gx = m[0, 0] * ux + m[0, 1] * uy + m[0, 2] * uz + m[0, 3]
+                    gy = m[1, 0] * ux + m[1, 1] * uy + m[1, 2] * uz + m[1, 3]
+                    gz = m[2, 0] * ux + m[2, 1] * uy + m[2, 2] * uz + m[2, 3]
+                    if not _may_touch(fixed_data, fixed_meta, fixed_geo, fixed_pad, g, gx, gy, gz, r):
+                        continue
+                    for mm in range(gmoff[u], gmoff[u + 1]):
+                        k = gmem[mm]
+                        x = wc[k, 0]
+                        y = wc[k, 1]
+                        z = wc[k, 2]
+                        r = sr[k] + d
+                        dx = x - wbound[g, 0]
+                        dy = y - wbound[g, 1]
+                        dz = z - wbound[g, 2]
+                        rr = r + wbound[g, 3]
+                        if dx * dx + dy * dy + dz * dz > rr * rr:
+                            continue
+                        gx = m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + m[0, 3]
+                        gy = m[1, 0] * x + m[1, 1] * y + m[1, 2] * z + m[1, 3]
+                        gz = m[2, 0] * x + m[2, 1] * y + m[2, 2] * z + m[2, 3]
+                        if _may_touch(fixed_data, fixed_meta, fixed_geo, fixed_pad, g, gx, gy, gz, r):
+                            near_fixed[g, B] = True
+                            break
         if not hit_scene[s_i]:
             for t_i in range(n_deferred):
                 k = deferred[t_i]

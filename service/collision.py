@@ -620,6 +620,30 @@ class _BodyPieces:
         return out
 
 
+SPHERE_GROUPS = 3  # per arm body: the pre-pass tests each against the robot's other bodies before its spheres
+
+
+def sphere_groups(sc: np.ndarray, sr: np.ndarray, boff: np.ndarray, per_body: int = SPHERE_GROUPS) -> dict:
+    """Each body's spheres (sc (S, 3) link frame, sr (S,), body b's at boff[b]:boff[b+1]) in ``per_body`` groups of
+    neighbours along the body's longest extent, and each group's bounding sphere (it holds every member): the
+    pre-pass's arguments gsc (G, 3), gsr (G,), gboff (NB + 1,), gmoff (G + 1,), gmem (S,)."""
+    gsc, gsr, gmem, gmoff, gboff = [], [], [], [0], [0]
+    for b in range(len(boff) - 1):
+        idx = np.arange(boff[b], boff[b + 1])
+        c, r = sc[idx], sr[idx]
+        axis = int(np.argmax(np.ptp(c, axis=0))) if len(idx) else 0
+        for part in np.array_split(idx[np.argsort(c[:, axis], kind="stable")], min(per_body, len(idx))):
+            pc, pr = sc[part], sr[part]
+            centre = 0.5 * ((pc - pr[:, None]).min(0) + (pc + pr[:, None]).max(0))
+            gsc.append(centre)
+            gsr.append(float((np.linalg.norm(pc - centre, axis=1) + pr).max()))
+            gmem.extend(part.tolist())
+            gmoff.append(len(gmem))
+        gboff.append(len(gsr))
+    return dict(gsc=np.ascontiguousarray(np.reshape(gsc, (-1, 3)), np.float64), gsr=np.asarray(gsr, np.float64),
+                gboff=np.asarray(gboff, np.int64), gmoff=np.asarray(gmoff, np.int64), gmem=np.asarray(gmem, np.int64))
+
+
 @functools.lru_cache(maxsize=4)
 def _link_pieces(robot: Robot) -> _BodyPieces:
     """The 7 links' pieces: the same at every state (only the fingers ride on an opening)."""
@@ -671,6 +695,7 @@ def _arm_part(robot: Robot, right_gripper: float | None, voxel_side: bool) -> _A
         runs=np.ascontiguousarray(np.concatenate(runs)),
         probes=np.ascontiguousarray(np.concatenate(probes)),
         run_off=np.concatenate(run_offs).astype(np.int64),
+        **sphere_groups(sc_all, sr_all, np.asarray(boff, np.int64)),
     )
     # The arm bodies' own distance grids for the voxel-side scene test (none: the triangle-side test).
     arm_packed = packed_arm_grids(robot, tuple(arm_keys)) if voxel_side else None
@@ -841,7 +866,8 @@ class CollisionChecker:
         sd, sm, sg, spad = self._scene_packed
         self._prepass_args = (
             (p["base"], p["origins"], p["sc"], p["sr"], p["sl"], p["sb"], p["boff"], p["bsc"], p["bsr"],
-             p["cc"], p["cr"], p["coff"], p["tris"], p["toff"], p["tidx"], p["runs"], p["run_off"]),
+             p["cc"], p["cr"], p["coff"], p["tris"], p["toff"], p["tidx"], p["runs"], p["run_off"], p["gsc"], p["gsr"],
+             p["gboff"], p["gmoff"], p["gmem"]),
             (p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"], p["winv"], p["wbound"],
              sd, sm, sg, spad, p["tab_data"], p["tab_meta"], p["tab_geo"], p["ptab_data"], p["ptab_meta"], p["ptab_geo"],
              p["fixed_pairs"], p["self_pairs"], self._floor_z, *self._occ, *self._arm_grid_args, p["probes"]),

@@ -266,6 +266,28 @@ def test_fast_path_equals_exact_fcl_against_the_robot_itself():
     assert fast.stats.exact_states < 0.6 * len(qs)
 
 
+def test_sphere_groups_partition_each_bodys_spheres_and_hold_them():
+    """The pre-pass clears a group of a body's spheres against the robot's other bodies by the group's bounding
+    sphere: each body's spheres fall in its groups exactly once, and each group's sphere holds every member."""
+    from service.collision import sphere_groups
+
+    c = CollisionChecker(robot())
+    p = c._packed
+    sc, sr, boff = p["sc"], p["sr"], p["boff"]
+    g = sphere_groups(sc, sr, boff)
+    for key in ("gsc", "gsr", "gboff", "gmoff", "gmem"):
+        np.testing.assert_array_equal(g[key], p[key])  # what the checker packed
+    for b in range(len(boff) - 1):
+        members = g["gmem"][g["gmoff"][g["gboff"][b]]:g["gmoff"][g["gboff"][b + 1]]]
+        assert sorted(members.tolist()) == list(range(boff[b], boff[b + 1]))
+        assert g["gboff"][b + 1] - g["gboff"][b] == min(3, boff[b + 1] - boff[b])
+    for u in range(len(g["gsr"])):
+        k = g["gmem"][g["gmoff"][u]:g["gmoff"][u + 1]]
+        reach = np.linalg.norm(sc[k] - g["gsc"][u], axis=1) + sr[k]
+        assert (reach <= g["gsr"][u] + 1e-12).all()
+    assert g["gsr"].max() < 2 * max(np.ptp(sc[boff[b]:boff[b + 1]], axis=0).max() for b in range(len(boff) - 1))
+
+
 def _near_body_states(checker_none: CollisionChecker, rng, n: int, batch: int = 4000):
     """States whose self or other-body pairs the pre-pass cannot clear (their spheres overlap), drawn
     uniformly; (M, 7) with M >= n."""
