@@ -823,7 +823,8 @@ def prepass(
             if hit_scene[s_i]:
                 break
             # the robot's other bodies, each in its own frame: a group of the body's spheres first (its bounding
-            # sphere clear of body g clears all of them), then the group's spheres one by one
+            # sphere clear of body g clears all of them), then the group's spheres one by one (the two tests are
+            # written out: as one helper function the pre-pass measured 1.0-1.46x slower per state)
             for t_g in range(n_near):
                 g = near_list[t_g]
                 m = winv[g]
