@@ -209,13 +209,13 @@ def robot_cells(bodies, lo: np.ndarray, vs: float, dims: np.ndarray, wanted: np.
                                      tuple(int(d) for d in dims)))
     offered = [pool.submit(body_cells, b.robot, b.key, pose, lo, vs, dims, box=box) for b, pose, box in work] \
         if pool is not None and len(work) > 1 else None
-    got = [None] * len(work)
+    got, here = [None] * len(work), [False] * len(work)
     for n in range(len(work) - 1, -1, -1):
         if offered is None or offered[n].cancel():
             b, pose, box = work[n]
-            got[n] = body_cells(b.robot, b.key, pose, lo, vs, dims, box=box)
+            got[n], here[n] = body_cells(b.robot, b.key, pose, lo, vs, dims, box=box), True
     for n in range(len(work)):
-        _mark(out, got[n] if offered is None or got[n] is not None else offered[n].result())
+        _mark(out, got[n] if here[n] else offered[n].result())
     return out
 
 
