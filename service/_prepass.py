@@ -787,14 +787,12 @@ def prepass(
                     n_near += 1
             if scene_clear and n_near == 0:
                 continue  # nothing for its spheres to test here: their centres only if a self pair asks
+            _sphere_centres(p, sc, boff[B], boff[B + 1], wc)
             centres_ready[B] = True
             for k in range(boff[B], boff[B + 1]):
-                x = p[0, 0] * sc[k, 0] + p[0, 1] * sc[k, 1] + p[0, 2] * sc[k, 2] + p[0, 3]
-                y = p[1, 0] * sc[k, 0] + p[1, 1] * sc[k, 1] + p[1, 2] * sc[k, 2] + p[1, 3]
-                z = p[2, 0] * sc[k, 0] + p[2, 1] * sc[k, 1] + p[2, 2] * sc[k, 2] + p[2, 3]
-                wc[k, 0] = x
-                wc[k, 1] = y
-                wc[k, 2] = z
+                x = wc[k, 0]
+                y = wc[k, 1]
+                z = wc[k, 2]
                 r = sr[k] + d
                 # scene: floor, voxels, grids
                 if not scene_clear and not need[s_i, B] and not hit_scene[s_i]:
