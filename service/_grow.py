@@ -15,8 +15,8 @@ import numpy as np
 from numba import njit
 
 from ._numba_cache import drop_stale_of
-from ._pairs import resolve_pairs
-from ._prepass import prepass
+from ._pairs import resolve_pairs_threads
+from ._prepass import prepass_threads
 
 # grow's outcome (the first value it returns)
 FOUND = 0  # trees a and b joined: new_a in tree a, new_b in tree b
@@ -49,16 +49,17 @@ def _nearest(nodes, n, q):
 
 
 @njit(cache=True, nogil=True)
-def _check(qs, head, tail, resolve, has_scene, margin, need, hit, poses):
+def _check(qs, head, tail, resolve, has_scene, margin, need, hit, poses, threads):
     """The checker's compiled verdict on qs (N, 7) in order, stopping at the first scene contact
-    (``CollisionChecker._flags`` with ``stop_on_hit``): returns (done, flagged) with need[:done] and
-    hit[:done] as ``_flags`` leaves them (pairs resolved; flagged 0 means no state needs FCL)."""
+    (``CollisionChecker._flags`` with ``stop_on_hit``), the states shared among ``threads`` threads: returns
+    (done, flagged) with need[:done] and hit[:done] as ``_flags`` leaves them (pairs resolved; flagged 0 means
+    no state needs FCL)."""
     n = qs.shape[0]
     hit[:n] = False
-    done, hits, flagged = prepass(qs, *head, hit[:n], *tail, margin, need[:n], poses[:n], True)
+    done, hits, flagged = prepass_threads(qs, *head, hit[:n], *tail, margin, need[:n], poses[:n], True, threads)
     if resolve is not None:  # (a test of the argument alone: numba drops the branch it cannot type)
         if flagged > 0:
-            resolve_pairs(poses[:done], need[:done], hit[:done], margin, *resolve)
+            resolve_pairs_threads(poses[:done], need[:done], hit[:done], margin, *resolve, threads)
             flagged = -1
     if not has_scene and flagged != 0:
         nb = margin.shape[1]
@@ -103,12 +104,12 @@ def _segment(q0, q1, res, orders, order_off, qs, at):
 
 
 @njit(cache=True, nogil=True)
-def _motion(q0, q1, res, orders, order_off, qs, head, tail, resolve, has_scene, margin, need, hit, poses):
+def _motion(q0, q1, res, orders, order_off, qs, head, tail, resolve, has_scene, margin, need, hit, poses, threads):
     """``CollisionChecker.motion_valid(q0, q1, res)``: (verdict, states checked)."""
     steps = _segment(q0, q1, res, orders, order_off, qs, 0)
     if steps < 0:
         return UNDECIDED, 0
-    done, flagged = _check(qs[:steps], head, tail, resolve, has_scene, margin, need, hit, poses)
+    done, flagged = _check(qs[:steps], head, tail, resolve, has_scene, margin, need, hit, poses, threads)
     if _first_hit(hit, done) >= 0:  # one contact decides an all-free test
         return BLOCKED, done
     if flagged != 0 and _any_need(need, 0, done):
@@ -127,7 +128,7 @@ def _add(nodes, parent, counts, t, q, up):
 
 @njit(cache=True, nogil=True)
 def grow(nodes, parent, counts, a, samples, k, step, res, orders, order_off, room, max_states,
-         head, tail, resolve, has_scene, margin, qs, need, hit, poses, line_ends, line_counts):
+         head, tail, resolve, has_scene, margin, qs, need, hit, poses, line_ends, line_counts, threads=1):
     """RRT-Connect's iterations over samples[k:] (M, 7), as ``service.rrt_connect`` runs them in Python.
 
     nodes (2, cap, 7) and parent (2, cap) int64 hold the two trees, counts (2,) their sizes (updated in place);
@@ -137,7 +138,8 @@ def grow(nodes, parent, counts, a, samples, k, step, res, orders, order_off, roo
     whole line checked in one pass in order (each step's states as its own motion check takes them) and the
     free steps added; then the trees swap. ``room``: the most nodes one iteration adds to a tree.
     ``max_states``: stop once this many states are checked. Scratch: qs (Q, 7), need (Q, C), hit (Q,),
-    poses (Q, 7, 4, 4), line_ends (L, 7), line_counts (L,) int64.
+    poses (Q, 7, 4, 4), line_ends (L, 7), line_counts (L,) int64. ``threads``: each motion check's states are
+    shared among this many threads (``CollisionChecker.threads``).
 
     Returns (outcome, k, a, new_a, new_b, states checked): k the sample the outcome is about (FOUND,
     *_TO_FCL) or the next one to use.
@@ -162,7 +164,7 @@ def grow(nodes, parent, counts, a, samples, k, step, res, orders, order_off, roo
             for j in range(dof):
                 new[j] = near[j] + (q[j] - near[j]) * (step / d)
         verdict, c = _motion(near, new, res, orders, order_off, qs, head, tail, resolve, has_scene, margin,
-                             need, hit, poses)
+                             need, hit, poses, threads)
         checked += c
         if verdict == UNDECIDED:
             return EXTEND_TO_FCL, k, a, -1, -1, checked
@@ -179,7 +181,7 @@ def grow(nodes, parent, counts, a, samples, k, step, res, orders, order_off, roo
         reached = False
         if d <= step:  # one EXTEND reaches it
             verdict, c = _motion(near, target, res, orders, order_off, qs, head, tail, resolve, has_scene, margin,
-                                 need, hit, poses)
+                                 need, hit, poses, threads)
             checked += c
             if verdict == UNDECIDED:
                 return CONNECT_TO_FCL, k, a, new_a, -1, checked
@@ -200,7 +202,7 @@ def grow(nodes, parent, counts, a, samples, k, step, res, orders, order_off, roo
                     return CONNECT_TO_FCL, k, a, new_a, -1, checked
                 line_counts[s] = cnt
                 total += cnt
-            done, flagged = _check(qs[:total], head, tail, resolve, has_scene, margin, need, hit, poses)
+            done, flagged = _check(qs[:total], head, tail, resolve, has_scene, margin, need, hit, poses, threads)
             checked += done
             first = _first_hit(hit, done)
             if first >= 0:

@@ -27,7 +27,7 @@ a gap of at most 10 um; never "free" where the meshes intersect.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from ._numba_cache import drop_stale_of
 from ._prepass import _lookup, _matmul, _may_touch, _rigid_inverse, _tri_cube
@@ -451,7 +451,55 @@ def resolve_pairs(poses, need, hit, margin, nb, fixed_pairs, fixed_exact, self_p
                   sc, sr, sl, boff, cc, cr, coff, qtris, tidx, chunks, coff_chunk,
                   fixed_data, fixed_meta, fixed_geo, fixed_pad, winv,
                   gtris, gbox, gmeta, ggeo, gstart, gcells, gemask, gcmask, fixed_grid, link_grid, stamp, tick, counts):
-    """Decide the pre-pass's flagged body pairs exactly, in place.
+    """Decide the pre-pass's flagged body pairs exactly, in place, on one thread (``_resolve_states``)."""
+    rows = np.arange(poses.shape[0])
+    _resolve_states(rows, 0, 1, poses, need, hit, margin, nb, fixed_pairs, fixed_exact, self_pairs, self_exact,
+                    sc, sr, sl, boff, cc, cr, coff, qtris, tidx, chunks, coff_chunk,
+                    fixed_data, fixed_meta, fixed_geo, fixed_pad, winv,
+                    gtris, gbox, gmeta, ggeo, gstart, gcells, gemask, gcmask, fixed_grid, link_grid, stamp, tick, counts)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def resolve_pairs_threads(poses, need, hit, margin, nb, fixed_pairs, fixed_exact, self_pairs, self_exact,
+                          sc, sr, sl, boff, cc, cr, coff, qtris, tidx, chunks, coff_chunk,
+                          fixed_data, fixed_meta, fixed_geo, fixed_pad, winv,
+                          gtris, gbox, gmeta, ggeo, gstart, gcells, gemask, gcmask, fixed_grid, link_grid,
+                          stamps, ticks, counts, threads):
+    """``resolve_pairs`` with the states that flag some pair shared among ``threads`` threads (interleaved);
+    scratch per thread: stamps (T', sum T) int64, ticks (T', 1), counts (T', 4) (T' >= the threads used).
+    One flagged state, or threads <= 1: on this thread (no thread team is started)."""
+    n = poses.shape[0]
+    rows = np.empty(n, np.int64)
+    m = 0
+    for s in range(n):
+        if hit[s]:
+            continue
+        for c in range(nb, need.shape[1]):
+            if need[s, c]:
+                rows[m] = s
+                m += 1
+                break
+    T = min(threads, m, stamps.shape[0])
+    if T <= 1:
+        _resolve_states(rows[:m], 0, 1, poses, need, hit, margin, nb, fixed_pairs, fixed_exact, self_pairs,
+                        self_exact, sc, sr, sl, boff, cc, cr, coff, qtris, tidx, chunks, coff_chunk,
+                        fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, gtris, gbox, gmeta, ggeo, gstart, gcells,
+                        gemask, gcmask, fixed_grid, link_grid, stamps[0], ticks[0], counts[0])
+        return
+    for t in prange(T):
+        _resolve_states(rows[:m], t, T, poses, need, hit, margin, nb, fixed_pairs, fixed_exact, self_pairs,
+                        self_exact, sc, sr, sl, boff, cc, cr, coff, qtris, tidx, chunks, coff_chunk,
+                        fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, gtris, gbox, gmeta, ggeo, gstart, gcells,
+                        gemask, gcmask, fixed_grid, link_grid, stamps[t], ticks[t], counts[t])
+
+
+@njit(cache=True, nogil=True)
+def _resolve_states(rows, first, stride, poses, need, hit, margin, nb, fixed_pairs, fixed_exact, self_pairs,
+                    self_exact, sc, sr, sl, boff, cc, cr, coff, qtris, tidx, chunks, coff_chunk,
+                    fixed_data, fixed_meta, fixed_geo, fixed_pad, winv,
+                    gtris, gbox, gmeta, ggeo, gstart, gcells, gemask, gcmask, fixed_grid, link_grid, stamp, tick,
+                    counts):
+    """Decide the pre-pass's flagged body pairs exactly, in place, for states rows[first::stride].
 
     poses (N, 7, 4, 4) link poses; need (N, NB + F + P) from the pre-pass; hit (N,)
     set True where a pair touches. margin (N or 1, NB) metres, as in the pre-pass: with margins, "touches"
@@ -465,14 +513,14 @@ def resolve_pairs(poses, need, hit, margin, nb, fixed_pairs, fixed_exact, self_p
     per child in runs (``chunk_runs``; frames of their FK links). Scratch, kept by the
     caller between calls: stamp (sum T,) int64, tick (1,) int64.
     """
-    n = poses.shape[0]
     ptri = np.empty((3, 3))
     rel = np.empty((4, 4))
     inv = np.empty((4, 4))
     ckid = np.empty(cc.shape[0], np.int64)
     ckey = np.empty(cc.shape[0])
     wk1 = np.empty(sc.shape[0], np.bool_)
-    for s in range(n):
+    for r in range(first, rows.shape[0], stride):
+        s = rows[r]
         if hit[s]:
             continue
         mrow = s if margin.shape[0] > 1 else 0

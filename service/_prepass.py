@@ -12,7 +12,7 @@ arrays; see collision.py for how the arrays are built.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 
 # Grid bounds are stored as uint8 in units of 2 mm, floored (a smaller bound stays conservative) and
@@ -620,7 +620,7 @@ def _sphere_centres(p, sc, k0, k1, wc):
 
 
 @njit(cache=True, fastmath=False, nogil=True)
-def prepass(
+def _prepass_states(
     qs, base, origins,
     sc, sr, sl, sb, boff, bsc, bsr, cc, cr, coff, tris, toff, tidx, runs, run_off, gsc, gsr, gboff, gmoff, gmem,
     hit_scene,
@@ -632,9 +632,14 @@ def prepass(
     floor_z,
     occ_sum, occ_grid, occ_lo, occ_v, occ_near,
     adata, ameta, ageo, gframe, probes, margin,
-    need, poses, stop_on_hit=False,
+    need, poses, stop_on_hit, first, stride, stops,
 ):
-    """Per state, which exact tests might find a contact. Returns (done, hits, flagged): the number of states
+    """``prepass`` on states first, first + stride, ... of qs (one thread's share: see ``prepass_threads``).
+    With ``stop_on_hit`` this share's first scene contact is written to stops[first] and it ends there, or
+    before a state that comes after another share's contact (stops[u] < s: that one decides the motion, and
+    every state before it is done). Returns (done, hits, flagged) over the states this share did.
+
+    Per state, which exact tests might find a contact. Returns (done, hits, flagged): the number of states
     done (all of them, or with ``stop_on_hit`` (a motion check: one contact decides) up to and including the
     first scene contact), how many of them are in contact with the scene, and how many flag some exact test.
 
@@ -692,7 +697,13 @@ def prepass(
     frame_ready = np.zeros(nb, np.bool_)
     centres_ready = np.zeros(nb, np.bool_)  # wc holds body b's sphere centres at this state
     mB_all = np.empty((nb, 4, 4))
-    for s_i in range(n):
+    for s_i in range(first, n, stride):
+        if stop_on_hit:
+            later = False
+            for u in range(stops.shape[0]):
+                later = later or stops[u] < s_i
+            if later:
+                return s_i, hits, flagged
         mrow = s_i if margin.shape[0] > 1 else 0
         # forward kinematics: tf = base * prod(origin_i * Rz(q_i))
         for a in range(4):
@@ -877,6 +888,7 @@ def prepass(
         if hit_scene[s_i]:
             hits += 1
             if stop_on_hit:
+                stops[first] = s_i
                 return s_i + 1, hits, flagged
             continue  # in collision with the scene: the other tests cannot change the verdict
         col = nb
@@ -936,6 +948,118 @@ def prepass(
                 flagged += 1
                 break
     return n, hits, flagged
+
+
+@njit(cache=True, fastmath=False, nogil=True)
+def prepass(
+    qs, base, origins,
+    sc, sr, sl, sb, boff, bsc, bsr, cc, cr, coff, tris, toff, tidx, runs, run_off, gsc, gsr, gboff, gmoff, gmem,
+    hit_scene,
+    fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, wbound,
+    scene_data, scene_meta, scene_geo, scene_pad,
+    tab_data, tab_meta, tab_geo,
+    ptab_data, ptab_meta, ptab_geo,
+    fixed_pairs, self_pairs,
+    floor_z,
+    occ_sum, occ_grid, occ_lo, occ_v, occ_near,
+    adata, ameta, ageo, gframe, probes, margin,
+    need, poses, stop_on_hit=False,
+):
+    """Per state, which exact tests might find a contact, on one thread (``_prepass_states`` has the
+    arguments): (done, hits, flagged)."""
+    stops = np.full(1, qs.shape[0], np.int64)
+    return _prepass_states(
+        qs, base, origins,
+        sc, sr, sl, sb, boff, bsc, bsr, cc, cr, coff, tris, toff, tidx, runs, run_off, gsc, gsr, gboff, gmoff, gmem,
+        hit_scene,
+        fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, wbound,
+        scene_data, scene_meta, scene_geo, scene_pad,
+        tab_data, tab_meta, tab_geo,
+        ptab_data, ptab_meta, ptab_geo,
+        fixed_pairs, self_pairs,
+        floor_z,
+        occ_sum, occ_grid, occ_lo, occ_v, occ_near,
+        adata, ameta, ageo, gframe, probes, margin,
+        need, poses, stop_on_hit, 0, 1, stops)
+
+
+@njit(cache=True, fastmath=False, nogil=True, parallel=True)
+def prepass_threads(
+    qs, base, origins,
+    sc, sr, sl, sb, boff, bsc, bsr, cc, cr, coff, tris, toff, tidx, runs, run_off, gsc, gsr, gboff, gmoff, gmem,
+    hit_scene,
+    fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, wbound,
+    scene_data, scene_meta, scene_geo, scene_pad,
+    tab_data, tab_meta, tab_geo,
+    ptab_data, ptab_meta, ptab_geo,
+    fixed_pairs, self_pairs,
+    floor_z,
+    occ_sum, occ_grid, occ_lo, occ_v, occ_near,
+    adata, ameta, ageo, gframe, probes, margin,
+    need, poses, stop_on_hit, threads,
+):
+    """``prepass`` on ``threads`` threads: thread t takes states t, t + T, ... (interleaved, so a motion's
+    states in bisection order spread over all of them), and the same (done, hits, flagged), need, hit_scene and
+    poses (rows [:done]) as one thread. With ``stop_on_hit`` each share stops at its first scene contact or once
+    past another's; done is one past the earliest, and the counts are taken again over the states before it.
+    threads <= 1 (or a single state) runs ``prepass`` on this thread: no thread team is started."""
+    n = qs.shape[0]
+    T = min(threads, n)
+    if T <= 1:
+        return prepass(
+            qs, base, origins,
+            sc, sr, sl, sb, boff, bsc, bsr, cc, cr, coff, tris, toff, tidx, runs, run_off, gsc, gsr, gboff, gmoff,
+            gmem, hit_scene,
+            fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, wbound,
+            scene_data, scene_meta, scene_geo, scene_pad,
+            tab_data, tab_meta, tab_geo,
+            ptab_data, ptab_meta, ptab_geo,
+            fixed_pairs, self_pairs,
+            floor_z,
+            occ_sum, occ_grid, occ_lo, occ_v, occ_near,
+            adata, ameta, ageo, gframe, probes, margin,
+            need, poses, stop_on_hit)
+    stops = np.full(T, n, np.int64)
+    counts = np.zeros((T, 2), np.int64)
+    for t in prange(T):
+        _, h, f = _prepass_states(
+            qs, base, origins,
+            sc, sr, sl, sb, boff, bsc, bsr, cc, cr, coff, tris, toff, tidx, runs, run_off, gsc, gsr, gboff, gmoff,
+            gmem, hit_scene,
+            fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, wbound,
+            scene_data, scene_meta, scene_geo, scene_pad,
+            tab_data, tab_meta, tab_geo,
+            ptab_data, ptab_meta, ptab_geo,
+            fixed_pairs, self_pairs,
+            floor_z,
+            occ_sum, occ_grid, occ_lo, occ_v, occ_near,
+            adata, ameta, ageo, gframe, probes, margin,
+            need, poses, stop_on_hit, t, T, stops)
+        counts[t, 0] = h
+        counts[t, 1] = f
+    first = n
+    for t in range(T):
+        first = min(first, stops[t])
+    if not stop_on_hit or first >= n:
+        hits = 0
+        flagged = 0
+        for t in range(T):
+            hits += counts[t, 0]
+            flagged += counts[t, 1]
+        return n, hits, flagged
+    # a contact at `first` decides: the counts over the states before it and itself (a state in contact counts
+    # as a hit and never as flagged, as on one thread)
+    hits = 0
+    flagged = 0
+    for s in range(first + 1):
+        if hit_scene[s]:
+            hits += 1
+            continue
+        for c in range(need.shape[1]):
+            if need[s, c]:
+                flagged += 1
+                break
+    return first + 1, hits, flagged
 
 
 def occupancy_table(centers: np.ndarray, voxel_size: float, cells: np.ndarray | None = None

@@ -21,6 +21,7 @@ All functions take batches: q (N, 7) radians -> (N,) bool.
 from __future__ import annotations
 
 import functools
+import os
 import threading
 import time
 from collections.abc import Mapping
@@ -30,8 +31,8 @@ import fcl
 import numpy as np
 import trimesh
 
-from ._pairs import chunk_runs, pack_triangle_grids, resolve_pairs
-from ._prepass import occupancy_table, pack_grids, pack_pair_tables, pack_tables, prepass
+from ._pairs import chunk_runs, pack_triangle_grids, resolve_pairs_threads
+from ._prepass import occupancy_table, pack_grids, pack_pair_tables, pack_tables, prepass_threads
 from ._primitives import body_near, pack_primitives
 from .robot import ARM_BODIES, ENVELOPE, WORLD_BODIES, Robot, RobotState
 from .scene import Scene, VoxelOccupancy, bvh_model
@@ -764,18 +765,63 @@ def _robot_part(robot: Robot, fixed: tuple, compiled_pairs: frozenset | str, vox
                       link_grid, pair_grids, arm.arm_grid_args, arm.sweep)
 
 
+
+# The most threads one checker shares a batch among: a batch of a motion check is a few dozen states, and more
+# threads than that only add start-up per call.
+MAX_CHECK_THREADS = 8
+
+
+@functools.cache
+def threads_available() -> bool:
+    """Whether numba has a thread-safe threading layer here (OpenMP or TBB). Its fallback (workqueue) aborts
+    the process when two threads start parallel kernels at once, so without one every checker runs on one
+    thread; with one, numba is told never to fall back (``THREADING_LAYER = "threadsafe"``)."""
+    import importlib
+
+    import numba
+
+    for layer in ("numba.np.ufunc.omppool", "numba.np.ufunc.tbbpool"):
+        try:
+            importlib.import_module(layer)
+        except ImportError:
+            continue
+        if numba.config.THREADING_LAYER == "default":
+            numba.config.THREADING_LAYER = "threadsafe"
+        return True
+    return False
+
+
+def default_check_threads() -> int:
+    """The cores this process may run on, at most MAX_CHECK_THREADS (1 without ``threads_available``): the
+    compiled tests' threads by default."""
+    if not threads_available():
+        return 1
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, MAX_CHECK_THREADS))
+
+
+def _pair_scratch(triangles: int, threads: int) -> tuple[np.ndarray, np.ndarray]:
+    """The compiled pair test's scratch, one row per thread: stamps (T, triangles) and ticks (T, 1) int64."""
+    return np.zeros((threads, max(triangles, 1)), np.int64), np.zeros((threads, 1), np.int64)
+
+
 @dataclass(frozen=True)
 class CompiledTests:
     """What ``_prepass.prepass`` and ``_pairs.resolve_pairs`` take besides the states and scratch (see
     ``CollisionChecker._flags`` for the call): ``resolve`` None when no pair goes to the compiled pair test;
     ``has_scene`` False when the scene is empty (body-vs-scene flags mean nothing); ``margin`` (1, NB) zeros;
-    ``checks``: the number of exact tests (need's columns)."""
+    ``checks``: the number of exact tests (need's columns); ``threads``: how many threads a batch's states are
+    shared among (``CollisionChecker.threads``)."""
     head: tuple
     tail: tuple
     resolve: tuple | None
     has_scene: bool
     margin: np.ndarray
     checks: int
+    threads: int = 1
 
 
 class CollisionChecker:
@@ -791,11 +837,16 @@ class CollisionChecker:
     decided from the voxels' side (each occupied (sub-)cube against the body's own distance grid, only the
     cubes within their half-diagonal of the mesh against its triangles); False: every triangle of the child
     against the voxels (the earlier design, for comparisons). Both are exact.
+    ``threads`` (default 1): the compiled tests share each batch's states among this many threads (the same
+    verdicts; a motion check still stops at its first contact in order); 1 starts no thread team.
     """
 
     def __init__(self, robot: Robot, scene: Scene | None = None, *, state: RobotState | None = None,
                  fast: bool = True, scene_pitch: float = 0.02, compiled_pairs: frozenset | str = "all",
-                 voxel_side: bool = True):
+                 voxel_side: bool = True, threads: int = 1):
+        if not (isinstance(threads, int) and 1 <= threads <= MAX_CHECK_THREADS):
+            raise ValueError(f"threads must be an int in [1, {MAX_CHECK_THREADS}], got {threads!r}")
+        self.threads = threads if threads == 1 or threads_available() else 1
         self.robot = robot
         self.geometry = g = robot_geometry(robot)
         self.state = state if state is not None else RobotState.default()
@@ -820,12 +871,11 @@ class CollisionChecker:
         self._fixed_grid, self._link_grid, self._pair_grids = part.fixed_grid, part.link_grid, part.pair_grids
         self._arm_grid_args = part.arm_grid_args
         self._world_poses = part.world_poses
-        self._pair_scratch = (np.zeros(len(part.pair_grids["tris"]) if part.pair_grids else 1, np.int64),
-                              np.zeros(1, np.int64))
+        self._pair_scratch = _pair_scratch(len(part.pair_grids["tris"]) if part.pair_grids else 1, self.threads)
         self._no_margin = np.zeros((1, len(ARM_BODIES)))
         self._distances: dict[int, tuple[np.ndarray, float]] = {}  # check -> (state, FCL distance) last measured
         self._sweep = part.sweep
-        self.pair_counts = np.zeros(4, np.int64)  # child lookups [0] and triangle pairs tested [3] (_pairs)
+        self._pair_counts = np.zeros((self.threads, 4), np.int64)  # per thread: see ``pair_counts``
         # Conservative distance grids of the scene for the pre-pass.
         grids = []
         prim_meshes, analytic = [], []
@@ -895,7 +945,12 @@ class CollisionChecker:
             return None
         head, tail = self._prepass_args
         return CompiledTests(head=head, tail=tail, resolve=self._resolve_args, has_scene=self._has_scene,
-                             margin=self._no_margin, checks=len(self._checks))
+                             margin=self._no_margin, checks=len(self._checks), threads=self.threads)
+
+    @property
+    def pair_counts(self) -> np.ndarray:
+        """(4,) int64: the compiled pair test's child lookups [0] and triangle pairs tested [3] so far."""
+        return self._pair_counts.sum(axis=0)
 
     def _resolve_pack(self, fixed_exact, self_exact, fixed_grid, link_grid, tg: dict, scratch: tuple) -> tuple:
         """resolve_pairs' arguments after (poses, need, hit, margin) for one pair routing (``_pair_routing``)."""
@@ -904,13 +959,13 @@ class CollisionChecker:
                 self_exact, p["sc"], p["sr"], p["sl"], p["boff"], p["cc"], p["cr"], p["coff"], p["tris"],
                 p["tidx"], p["runs"], p["run_off"], p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"],
                 p["winv"], tg["tris"], tg["box"], tg["meta"], tg["geo"], tg["start"], tg["cells"], tg["emask"], tg["cmask"],
-                fixed_grid, link_grid, *scratch, self.pair_counts)
+                fixed_grid, link_grid, *scratch, self._pair_counts)
 
     def _margin_args(self) -> tuple:
         """resolve_pairs' arguments for margin tests: every pair routed to the compiled test (``_margin_routing``)."""
         if self._margin_resolve_args is None:
             fe, se, fg, lg, tg = _margin_routing(self.robot, self._fixed)
-            scratch = (np.zeros(len(tg["tris"]), np.int64), np.zeros(1, np.int64))
+            scratch = _pair_scratch(len(tg["tris"]), self.threads)
             self._margin_resolve_args = self._resolve_pack(fe, se, fg, lg, tg, scratch)
         return self._margin_resolve_args
 
@@ -1014,16 +1069,17 @@ class CollisionChecker:
             hit_scene = np.zeros(n, np.bool_)
             poses = np.empty((n, self.robot.dof, 4, 4))
         head, tail = self._prepass_args
-        done, hits, flagged = prepass(qs, *head, hit_scene, *tail, self._no_margin if margin is None else margin,
-                                      need, poses, stop_on_hit)
+        done, hits, flagged = prepass_threads(qs, *head, hit_scene, *tail,
+                                              self._no_margin if margin is None else margin, need, poses,
+                                              stop_on_hit, self.threads)
         if done < n:
             poses, need, hit_scene = poses[:done], need[:done], hit_scene[:done]
         if flagged and self.fast:  # most states flag no pair at all
             if margin is None and self._resolve_args is not None:
-                resolve_pairs(poses, need, hit_scene, self._no_margin, *self._resolve_args)
+                resolve_pairs_threads(poses, need, hit_scene, self._no_margin, *self._resolve_args, self.threads)
                 hits, flagged = -1, -1  # unknown again
             elif margin is not None:
-                resolve_pairs(poses, need, hit_scene, margin, *self._margin_args())
+                resolve_pairs_threads(poses, need, hit_scene, margin, *self._margin_args(), self.threads)
                 hits, flagged = -1, -1
         if not self.fast:
             need[:] = True

@@ -25,7 +25,7 @@ from ganplan_client import models as wire
 from . import encoding, png, reproject
 from .camera import (DEFAULT_CAMERA, DEFAULT_DEPTH_RANGE, NO_CAMERA, Camera, CameraError, CameraSizeMismatch,
                      NoCameraError)
-from .collision import CollisionChecker, compile_primitive_test
+from .collision import CollisionChecker, compile_primitive_test, default_check_threads
 from .inference import Generator, ModelCard, check_card
 from .overlap import beside
 from .perception import BadFrame, PerceptionSettings, depth_to_metres, perceive, release_start
@@ -67,6 +67,10 @@ class PipelineConfig:
     # seen voxels, while perception works out the hidden space: less time before planning on a machine with a
     # core to spare; the same answer (nothing it runs draws from the request's rng while the planner does).
     overlap: bool = True
+    # Threads the compiled collision tests share each batch of states among (CollisionChecker.threads): the
+    # same verdicts, planning's checks up to ~2x faster on two free cores. A request may ask for fewer (the
+    # service's pool gives each running request its share of the cores).
+    check_threads: int = field(default_factory=default_check_threads)
     perception: PerceptionSettings = PerceptionSettings()
     sampler: SamplerSettings = SamplerSettings()
     # The installed camera (GANPLAN_CAMERA) as on the wire, for requests without `camera`;
@@ -172,8 +176,8 @@ class Pipeline:
         for right, left in ((0.01, 0.01), (0.01, None), (None, 0.01)):
             state = RobotState(q, right_gripper=right, left_gripper=left)
             perceive(depth, cam, self.robot, state, self.config.perception, pool=self.pool, free_states=(state,))
-        checker = CollisionChecker(self.robot, seen.scene())
-        checker.check(np.stack([q, q]))
+        checker = CollisionChecker(self.robot, seen.scene(), threads=self.config.check_threads)
+        checker.check(np.stack([q, q]))  # (with threads > 1 this starts the thread team)
         # random states flag self and other-body pairs: the compiled pair test (resolve_pairs) runs only for
         # flagged states, so without them its first compile (seconds) would fall into a request
         checker.check(self.robot.sample_uniform(np.random.default_rng(0), 256))
@@ -191,11 +195,13 @@ class Pipeline:
 
     # ------------------------------------------------------------------ request
     def plan(self, request: wire.PlanRequest, rgb: np.ndarray, depth: np.ndarray, *,
-             request_id: str | None = None, answer_by: float | None = None) -> wire.PlanResponse:
+             request_id: str | None = None, answer_by: float | None = None,
+             check_threads: int | None = None) -> wire.PlanResponse:
         """An RGB-D frame (the HTTP route): rgb (H, W, 3) uint8, depth (H, W) uint16 mm or float32 m;
         perception turns it into the obstacles, the generator looks at it. ``answer_by`` (``time.monotonic()``):
-        planning gets at most what is left of it after perception and inference."""
-        return self._plan(request, rgb, depth, None, request_id, answer_by)
+        planning gets at most what is left of it after perception and inference. ``check_threads``: at most
+        this many threads for the collision tests (None: the config's ``check_threads``)."""
+        return self._plan(request, rgb, depth, None, request_id, answer_by, check_threads)
 
     def plan_scene(self, request: wire.PlanRequest, scene: Scene, rgb: np.ndarray | None = None,
                    depth: np.ndarray | None = None, *, request_id: str | None = None) -> wire.PlanResponse:
@@ -204,11 +210,13 @@ class Pipeline:
         NoImageForLearned."""
         if request.sampler == "learned" and (rgb is None or depth is None):
             raise NoImageForLearned("the learned sampler needs an RGB-D image of the scene for the generator")
-        return self._plan(request, rgb, depth, scene, request_id, None)
+        return self._plan(request, rgb, depth, scene, request_id, None, None)
 
     def _plan(self, request: wire.PlanRequest, rgb, depth, scene: Scene | None,
-              request_id: str | None, answer_by: float | None) -> wire.PlanResponse:
+              request_id: str | None, answer_by: float | None, check_threads: int | None) -> wire.PlanResponse:
         t0 = time.perf_counter()
+        threads = self.config.check_threads if check_threads is None else max(1, min(check_threads,
+                                                                                    self.config.check_threads))
         timings: dict[str, float] = {}
         robot = self.robot
         start_state, goal_state = parse_states(robot, request.start_state, request.goal_state)
@@ -241,13 +249,15 @@ class Pipeline:
         # (during perception the pool has perception's own work)
         generated = beside(self.pool, self._exemplars, frame, start, goal, rng) if learned else None
         t = time.perf_counter()
-        checker = CollisionChecker(robot, scene, state=start_state)
+        checker = CollisionChecker(robot, scene, state=start_state, threads=threads)
+        scene_stats["collision_threads"] = checker.threads  # what collision_checks / collision_time ran on
         if seen is None:  # given geometry: FCL decides some states, its BVHs are set-up, not planning time
             checker.prepare_exact()
         release = None
         if seen is not None and self.config.escape_start and not checker.is_valid(start):
             # the start touches the occupancy: the scene less what touches it, for the step off it only
-            release = CollisionChecker(robot, release_start(seen, robot, start_state).scene(), state=start_state)
+            release = CollisionChecker(robot, release_start(seen, robot, start_state).scene(), state=start_state,
+                                       threads=threads)
         timings["collision_setup"] = time.perf_counter() - t
         exemplars = None
         if learned:  # worked out beside the collision set-up

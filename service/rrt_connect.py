@@ -207,7 +207,8 @@ def rrt_connect(start: np.ndarray, goal: np.ndarray, checker: CollisionChecker, 
         outcome, k, a, new_a, new_b, n = _grow.grow(
             trees.nodes, trees.parent, trees.counts, a, samples, k, step, resolution, scratch.orders,
             scratch.order_off, scratch.room, max_states, tests.head, tests.tail, tests.resolve, tests.has_scene,
-            tests.margin, scratch.qs, scratch.need, scratch.hit, scratch.poses, scratch.line_ends, scratch.line_counts)
+            tests.margin, scratch.qs, scratch.need, scratch.hit, scratch.poses, scratch.line_ends, scratch.line_counts,
+            tests.threads)
         dt = time.perf_counter() - t
         checker.stats.states += n
         checker.stats.seconds += dt  # the compiled loop's tree work (nearest neighbour) counts as checking

@@ -77,6 +77,11 @@ def test_plan_json_success(http, plan_body):
     assert plan.trajectory.joint_names == NAMES
     assert {"decode", "total"} <= set(plan.timings) and plan.timings["decode"] > 0
     assert plan.model and plan.stats is not None
+    # a lone request's collision tests run on its worker's share of the cores: all of them (at most 8), or one
+    # thread where numba has no thread-safe layer
+    from service.collision import default_check_threads
+
+    assert plan.stats.model_extra["collision_threads"] == default_check_threads()
     assert "decode;dur=" in resp.headers.get("server-timing", "")
 
 

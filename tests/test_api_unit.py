@@ -90,6 +90,22 @@ def test_boolean_settings_reach_the_planning_workers(monkeypatch, field):
         Settings(workers=1, **{field: "sometimes"})
 
 
+def test_check_threads_setting_reaches_the_workers_and_is_shared_among_running_plans():
+    """GANPLAN_CHECK_THREADS (0: one per core) is each worker's most; a plan gets its share of it among the
+    plans running when it starts."""
+    from service.api.metrics import Metrics
+    from service.api.pool import PlannerPool, check_threads_share
+
+    assert 1 <= Settings(workers=1).check_threads <= 8
+    s = Settings(workers=2, check_threads=4)
+    assert PlannerPool(s, Metrics(), s.resolved_model_path()).config.check_threads == 4
+    assert [check_threads_share(4, n) for n in (1, 2, 3, 4, 5)] == [4, 2, 1, 1, 1]
+    assert check_threads_share(1, 1) == 1 and check_threads_share(2, 0) == 2
+    for bad in (-1, 9, "many"):
+        with pytest.raises(ValidationError):
+            Settings(workers=1, check_threads=bad)
+
+
 def _camera() -> dict:
     from service.camera import DEFAULT_CAMERA
 

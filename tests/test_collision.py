@@ -726,3 +726,86 @@ def test_prepare_exact_builds_the_arms_bvhs_and_the_scene_broadphase_before_any_
     assert checker.stats.exact_states > 0  # FCL did decide some of them, with what was built before
     assert checker._links is links and checker._manager is manager
     np.testing.assert_array_equal(got, CollisionChecker(r, scene, fast=False).check(qs))
+
+
+# ----------------------------------------------------------------------------- threads
+
+
+def _trimmed_voxels_and_floor(rng):
+    scene, dist = _trimmed_voxel_scene(rng)
+    floor = -0.35
+    return Scene(scene.obstacles, floor_z=floor), lambda p: np.minimum(dist(p), p[:, 2] - floor)
+
+
+@pytest.mark.parametrize("make", [_voxel_scene, _trimmed_voxels_and_floor], ids=["voxels", "trimmed-voxels-floor"])
+def test_threaded_checks_equal_one_threads_in_every_flag_pose_and_count(make):
+    """States near obstacles and random ones (pairs flagged and resolved), whole batches and motion checks that
+    stop at the first contact: with 2 and 3 threads sharing the states every need flag, contact, pose and
+    count is one thread's, and a motion check's prefix ends at the same state."""
+    from service.collision import threads_available
+
+    if not threads_available():
+        pytest.skip("numba has no thread-safe threading layer here")
+    rng = np.random.default_rng(7)
+    scene, dist = make(rng)
+    qs = np.ascontiguousarray(_near_states(rng, dist, n_near=1500, n_random=500))
+    one = CollisionChecker(robot(), scene)
+    many = {t: CollisionChecker(robot(), scene, threads=t) for t in (2, 3)}
+    base = one._flags(qs)
+    assert 0 < base[2].sum() < len(qs) and one.pair_counts[0] > 0  # contacts, and pairs the pair test decided
+    for t, checker in many.items():
+        got = checker._flags(qs)
+        for a, b in zip(base[:3], got[:3]):
+            assert np.array_equal(a, b), t
+        assert got[3:] == base[3:]
+        assert np.array_equal(checker.check(qs), one.check(qs))
+        assert checker.pair_counts[0] > 0
+    # motion-check batches (stop at the first contact in order), of every length up to 24
+    stops = 0
+    for s in range(0, 1200, 5):
+        chunk = qs[s : s + 1 + s % 24]
+        ref = [np.array(x, copy=True) if isinstance(x, np.ndarray) else x
+               for x in one._flags(chunk, stop_on_hit=True)]
+        stops += len(ref[1]) < len(chunk)
+        for checker in many.values():
+            got = checker._flags(chunk, stop_on_hit=True)
+            assert len(got[1]) == len(ref[1])
+            for a, b in zip(ref[:3], got[:3]):
+                assert np.array_equal(a, b)
+            assert got[3:] == tuple(ref[3:])
+    assert stops > 20  # many chunks ended early at a contact
+
+
+def test_threaded_rrt_connect_plans_collision_free_paths():
+    """The compiled RRT-Connect loop with its motion checks on two threads: each path's every state is free
+    by a one-thread checker on the same scene, densely."""
+    from service.collision import threads_available
+    from service.rrt_connect import rrt_connect
+    from service.sampler import ExemplarSampler, SamplerSettings
+
+    if not threads_available():
+        pytest.skip("numba has no thread-safe threading layer here")
+    rng = np.random.default_rng(3)
+    scene, _ = _voxel_scene(rng)
+    one = CollisionChecker(robot(), scene)
+    two = CollisionChecker(robot(), scene, threads=2)
+    ends = free_states(rng, 40)
+    ends = ends[one.check(ends)]
+    solved = 0
+    for k in range(0, 10, 2):
+        start, goal = ends[k], ends[k + 1]
+        sampler = ExemplarSampler(None, two.robot.joint_limits, two.is_valid, SamplerSettings(),
+                                  np.random.default_rng(k), goal=goal, check_many=two.check)
+        path = rrt_connect(start, goal, two, sampler, 0.6, 2.0, 0.02)
+        if path is None:
+            continue
+        solved += 1
+        assert np.allclose(path[0], start) and np.allclose(path[-1], goal)
+        assert one.path_valid(path, 0.02)
+    assert solved >= 3
+
+
+@pytest.mark.parametrize("threads", [0, 9, 1.5, "2"])
+def test_checker_threads_out_of_range_raise(threads):
+    with pytest.raises(ValueError, match="threads"):
+        CollisionChecker(robot(), Scene(), threads=threads)

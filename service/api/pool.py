@@ -67,6 +67,12 @@ class _Slot:
     task: asyncio.Task | None = field(default=None, repr=False)
 
 
+def check_threads_share(threads: int, running: int) -> int:
+    """A plan's collision-test threads when ``running`` plans (itself included) share ``threads``
+    (``Settings.check_threads``): a lone plan gets them all, and together the plans never ask for more."""
+    return max(1, threads // max(running, 1))
+
+
 def _processes(executor: ProcessPoolExecutor | None) -> list[Any]:
     return list((getattr(executor, "_processes", None) or {}).values()) if executor is not None else []
 
@@ -90,6 +96,7 @@ class PlannerPool:
             border_reach=settings.border_reach,
             escape_start=settings.escape_start,
             overlap=settings.overlap,
+            check_threads=settings.check_threads,
         )
         self._ctx = multiprocessing.get_context("spawn")
         self._slots = [_Slot(i) for i in range(self.workers)]
@@ -295,7 +302,9 @@ class PlannerPool:
                              headers={"Retry-After": str(self.retry_after())})
         # The worker plans with what is left of this after decoding and perception (it alone times those):
         # a budget above the hard cap is cut to fit and answered, not killed at the cap.
-        job = dataclasses.replace(job, answer_by=time.monotonic() + (deadline - loop.time()) - _ANSWER_MARGIN)
+        running = self.workers - self._idle.qsize()  # plans running now, this one included
+        job = dataclasses.replace(job, answer_by=time.monotonic() + (deadline - loop.time()) - _ANSWER_MARGIN,
+                                  check_threads=check_threads_share(self.config.check_threads, running))
         budget = min(float(job.request.allowed_planning_time), deadline - loop.time() - _ANSWER_MARGIN)  # at most
 
         t0 = loop.time()

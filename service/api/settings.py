@@ -88,6 +88,11 @@ class Settings(BaseSettings):
         "the same answers); false keeps a worker to one thread, for a machine whose every core has a worker "
         "under sustained load"
     )
+    check_threads: Annotated[int, Field(ge=0, le=8)] = Field(
+        0, description="threads the collision tests of one plan may share (0: one per core, at most 8); the pool "
+        "splits them among the plans running at the time (two plans on two cores: one each), so a lone request "
+        "checks its states on every core and a busy service never runs more threads than cores"
+    )
     log_level: LogLevel = Field("info", description="log level")
 
     @field_validator("queue_size", "model_path", "request_timeout", "token", mode="before")
@@ -126,6 +131,8 @@ class Settings(BaseSettings):
             self.queue_size = 2 * self.workers
         if self.request_timeout is None:
             self.request_timeout = self.max_planning_time + 5.0
+        if self.check_threads == 0:
+            self.check_threads = min(default_workers(), 8)
         return self
 
     # ------------------------------------------------------------------ helpers

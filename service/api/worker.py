@@ -36,6 +36,7 @@ class WorkerConfig:
     border_reach: float = 0.9  # perception rule 6c (GANPLAN_BORDER_REACH)
     escape_start: bool = True  # service.escape (GANPLAN_ESCAPE_START)
     overlap: bool = True  # PipelineConfig.overlap (GANPLAN_OVERLAP)
+    check_threads: int = 1  # PipelineConfig.check_threads: the most a job may use (GANPLAN_CHECK_THREADS)
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,7 @@ class PlanJob:
     depth_encoding: str
     request_id: str
     answer_by: float | None = None
+    check_threads: int | None = None  # this job's share of the cores for its collision tests (None: the config's)
 
 
 _state: dict[str, Any] = {"pipeline": None, "error": None, "config": None, "load_seconds": 0.0}
@@ -93,6 +95,7 @@ def initialize(config: WorkerConfig) -> None:
                 perception=PerceptionSettings(border_reach=config.border_reach),
                 escape_start=config.escape_start,
                 overlap=config.overlap,
+                check_threads=config.check_threads,
             )
         )
     except BaseException as exc:  # reported by ping(); the parent decides what to do
@@ -172,7 +175,8 @@ def plan(job: PlanJob) -> Any:
             pool=pipeline.pool,
         )
         decode = time.perf_counter() - t0
-        response = pipeline.plan(job.request, rgb, depth, request_id=job.request_id, answer_by=job.answer_by)
+        response = pipeline.plan(job.request, rgb, depth, request_id=job.request_id, answer_by=job.answer_by,
+                                 check_threads=job.check_threads)
     except Exception as exc:
         failure = classify_exception(exc)
         if failure.code == "internal_error":
