@@ -117,6 +117,7 @@ def judge(problem, checker, status: int, resp, resolution: float) -> dict:
     stats = resp.stats.model_dump() if resp.stats is not None else {}
     if stats.get("collision_checks") and stats.get("collision_time"):  # the in-service checking rate
         row["states_per_s"] = float(stats["collision_checks"]) / float(stats["collision_time"])
+        row["collision_threads"] = stats.get("collision_threads")  # what that rate ran on
     if code in REFUSALS:
         state = problem.start if code == REFUSALS[0] else problem.goal
         row["outcome"] = "false_refusal" if checker.state_free(state, whole_robot=True) else "true_refusal"

@@ -619,6 +619,15 @@ def _sphere_centres(p, sc, k0, k1, wc):
         wc[k, 2] = p[2, 0] * sc[k, 0] + p[2, 1] * sc[k, 1] + p[2, 2] * sc[k, 2] + p[2, 3]
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _past_a_contact(stops, s):
+    """True when some thread's first scene contact (stops, see ``_prepass_states``) comes before state s."""
+    for u in range(stops.shape[0]):
+        if stops[u] < s:
+            return True
+    return False
+
+
 @njit(cache=True, fastmath=False, nogil=True)
 def _prepass_states(
     qs, base, origins,
@@ -698,12 +707,8 @@ def _prepass_states(
     centres_ready = np.zeros(nb, np.bool_)  # wc holds body b's sphere centres at this state
     mB_all = np.empty((nb, 4, 4))
     for s_i in range(first, n, stride):
-        if stop_on_hit:
-            later = False
-            for u in range(stops.shape[0]):
-                later = later or stops[u] < s_i
-            if later:
-                return s_i, hits, flagged
+        if stop_on_hit and _past_a_contact(stops, s_i):
+            return s_i, hits, flagged
         mrow = s_i if margin.shape[0] > 1 else 0
         # forward kinematics: tf = base * prod(origin_i * Rz(q_i))
         for a in range(4):
@@ -881,6 +886,10 @@ def _prepass_states(
                 if not frame_ready[B]:
                     _grid_frame(p, gframe[B], mB_inv, mB_all[B])
                     frame_ready[B] = True
+                if stop_on_hit and _past_a_contact(stops, s_i):
+                    # another thread's contact came first: this state's verdict is never read, and its exact
+                    # tests (a pocket of hidden voxels: up to ms) would hold the motion check back
+                    return s_i, hits, flagged
                 if _children_hit(p, mB_all[B], B, k, margin[mrow, B], cc, cr, coff, runs, run_off, tris, tidx,
                                  floor_z, occ_sum, occ_grid, occ_near, occ_lo, occ_v, adata, ameta, ageo, run_w, cubes):
                     hit_scene[s_i] = True
