@@ -36,7 +36,8 @@ def _problem(task: dict) -> dict:
     i = task["index"]
     if "robot" not in _WORKER:
         _WORKER["robot"] = truth.TruthRobot.load()
-        _WORKER["pipes"] = [Pipeline.load(PipelineConfig(model_path=m)) for m in task["models"]]
+        # one thread for the collision tests of each: the benchmark runs a worker process per core
+        _WORKER["pipes"] = [Pipeline.load(PipelineConfig(model_path=m, check_threads=1)) for m in task["models"]]
     try:
         problem = hard_problem(task["seed"], i, _WORKER["robot"])
     except HardWorldError as exc:

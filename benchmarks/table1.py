@@ -320,9 +320,10 @@ def _problem_rows(task: dict) -> dict:
     if "robot" not in _WORKER:
         _WORKER["robot"] = truth.TruthRobot.load()
     if opt["oracle"] and "pipeline" not in _WORKER:
-        from service.pipeline import Pipeline
+        from service.pipeline import Pipeline, PipelineConfig
 
-        _WORKER["pipeline"] = Pipeline.load()
+        # one thread for its collision tests: the benchmark runs a worker process per core
+        _WORKER["pipeline"] = Pipeline.load(PipelineConfig(check_threads=1))
     try:
         problem = hard_problem(opt["seed"], i, _WORKER["robot"])
     except HardWorldError as exc:  # no such problem for this draw: skip it, say so

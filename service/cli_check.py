@@ -94,6 +94,8 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--exact-states", type=int, default=300,
                    help="states checked with exact FCL only (also compared with the fast path's verdicts)")
     p.add_argument("--motions", type=int, default=100, help="motion checks (segments of 0.6 rad) to time")
+    p.add_argument("--threads", type=int, default=1,
+                   help="threads the fast path shares each batch among (1-8; the service's default is one per core)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random states")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
     return p
@@ -105,6 +107,8 @@ def main(argv: list[str] | None = None) -> int:
         for name in ("states", "exact_states", "motions"):
             if getattr(args, name) < 1:
                 raise _Usage(f"--{name.replace('_', '-')} must be >= 1")
+        if not 1 <= args.threads <= 8:
+            raise _Usage("--threads must be in [1, 8]")
         return _run(args)
     except _Usage as exc:
         print(f"ganplan check: {exc}", file=sys.stderr)
@@ -154,7 +158,7 @@ def _run(args: argparse.Namespace) -> int:
     scene, described = sample_scene()
     report["scene"] = described
     say(f"sample scene: {described}")
-    fast = CollisionChecker(robot, scene, fast=True)
+    fast = CollisionChecker(robot, scene, fast=True, threads=args.threads)
     exact = CollisionChecker(robot, scene, fast=False, scene_pitch=0.2)  # its pre-pass grids are never used
     fast.check(qs[:4])
     exact.check(qs[:4])
@@ -165,10 +169,12 @@ def _run(args: argparse.Namespace) -> int:
     report["state_checks"] = {
         "exact_fcl_per_s": exact_rate, "exact_states": len(exact_qs),
         "fast_per_s": fast_rate, "fast_states": len(qs), "fast_reached_fcl_fraction": reached,
+        "fast_threads": fast.threads,
         "valid_fraction": float(fast_verdict.mean()), "verdicts_equal": agree, "verdicts_compared": len(exact_qs),
     }
     say(f"state checks: exact FCL {exact_rate:,.0f} states/s ({len(exact_qs)} states); "
-        f"fast path {fast_rate:,.0f} states/s ({len(qs)} states, {100 * reached:.0f}% reached FCL)")
+        f"fast path {fast_rate:,.0f} states/s ({len(qs)} states, {100 * reached:.0f}% reached FCL"
+        f"{f', {fast.threads} threads' if fast.threads > 1 else ''})")
     say(f"  fast path verdicts equal exact FCL on {agree}/{len(exact_qs)} states; "
         f"{100 * fast_verdict.mean():.1f}% of the states are valid in the sample scene")
     if agree != len(exact_qs):

@@ -64,6 +64,22 @@ def test_check_bad_option_is_one_line():
     with redirect_stderr(err):
         assert main(["--states", "0"]) == 2
     one_line_error(err.getvalue(), "ganplan check:")
+    err = io.StringIO()
+    with redirect_stderr(err):
+        assert main(["--threads", "0"]) == 2
+    assert "--threads" in one_line_error(err.getvalue(), "ganplan check:")
+
+
+def test_check_with_threads_reports_them_and_the_same_verdicts():
+    import json
+
+    from service.collision import threads_available
+
+    r = ganplan("check", "--states", "300", "--exact-states", "30", "--motions", "5", "--threads", "2", "--json")
+    assert r.returncode == 0, r.stdout + r.stderr
+    checks = json.loads(r.stdout)["state_checks"]
+    assert checks["fast_threads"] == (2 if threads_available() else 1)
+    assert checks["verdicts_equal"] == checks["verdicts_compared"] == 30
 
 
 # ----------------------------------------------------------------------------- plan

@@ -57,3 +57,32 @@ def test_saved_assets_load_back(tmp_path):
     assert back.h == grid.h
     # stored in whole millimetres, rounded down: never above the built bound, at most 1 mm below
     assert np.all(back.lower <= grid.lower + 1e-7) and np.all(grid.lower - back.lower < 1e-3 + 1e-6)
+
+
+def test_shipped_clearance_tables_never_exceed_fcl_distance():
+    """Every joint-space clearance table the checker loads (the shoulder links' against torso and pedestal)
+    bounds FCL's distance on the meshes from below at random states, looked up as the pre-pass does (nearest
+    node, clipped)."""
+    import fcl
+
+    from service.robot import RobotState, load_robot
+    from service.scene import bvh_model
+
+    robot = load_robot()
+    tables = collision.robot_geometry(robot).tables
+    assert {link for link, _ in tables} == {0, 1}
+    rng = np.random.default_rng(5)
+    qs = robot.sample_uniform(rng, 800)
+    poses = robot.fk(qs)
+    fixed_poses = robot.body_poses(RobotState.default())
+    for (link, name), t in tables.items():
+        body = fcl.CollisionObject(bvh_model(robot.link_meshes[link]), fcl.Transform())
+        p = fixed_poses[name]
+        other = fcl.CollisionObject(bvh_model(robot.body_meshes[name]), fcl.Transform(p[:3, :3], p[:3, 3]))
+        node = np.clip(np.floor((qs[:, : link + 1] - t.lo) / t.step + 0.5).astype(int), 0, np.array(t.lower.shape) - 1)
+        bound = t.lower[tuple(node.T)]
+        for q_pose, b in zip(poses[:, link], bound):
+            body.setTransform(fcl.Transform(q_pose[:3, :3], q_pose[:3, 3]))
+            d = fcl.distance(body, other, fcl.DistanceRequest(), fcl.DistanceResult())
+            assert b <= max(d, 0.0) + 1e-6, (link, name, b, d)  # (FCL reports a contact as <= 0)
+        assert (bound > 0).mean() > 0.3  # and it clears most states: the table does work
