@@ -479,7 +479,7 @@ def resolve_pairs_threads(poses, need, hit, margin, nb, fixed_pairs, fixed_exact
                 rows[m] = s
                 m += 1
                 break
-    T = min(threads, m, stamps.shape[0])
+    T = min(threads, m, stamps.shape[0], ticks.shape[0], counts.shape[0])  # never past a scratch row
     if T <= 1:
         _resolve_states(rows[:m], 0, 1, poses, need, hit, margin, nb, fixed_pairs, fixed_exact, self_pairs,
                         self_exact, sc, sr, sl, boff, cc, cr, coff, qtris, tidx, chunks, coff_chunk,
