@@ -846,7 +846,7 @@ class CollisionChecker:
                  voxel_side: bool = True, threads: int = 1):
         if not (isinstance(threads, int) and 1 <= threads <= MAX_CHECK_THREADS):
             raise ValueError(f"threads must be an int in [1, {MAX_CHECK_THREADS}], got {threads!r}")
-        self.threads = threads if threads == 1 or threads_available() else 1
+        self._threads = threads if threads == 1 or threads_available() else 1
         self.robot = robot
         self.geometry = g = robot_geometry(robot)
         self.state = state if state is not None else RobotState.default()
@@ -871,11 +871,11 @@ class CollisionChecker:
         self._fixed_grid, self._link_grid, self._pair_grids = part.fixed_grid, part.link_grid, part.pair_grids
         self._arm_grid_args = part.arm_grid_args
         self._world_poses = part.world_poses
-        self._pair_scratch = _pair_scratch(len(part.pair_grids["tris"]) if part.pair_grids else 1, self.threads)
+        self._pair_scratch = _pair_scratch(len(part.pair_grids["tris"]) if part.pair_grids else 1, self._threads)
         self._no_margin = np.zeros((1, len(ARM_BODIES)))
         self._distances: dict[int, tuple[np.ndarray, float]] = {}  # check -> (state, FCL distance) last measured
         self._sweep = part.sweep
-        self._pair_counts = np.zeros((self.threads, 4), np.int64)  # per thread: see ``pair_counts``
+        self._pair_counts = np.zeros((self._threads, 4), np.int64)  # per thread: see ``pair_counts``
         # Conservative distance grids of the scene for the pre-pass.
         grids = []
         prim_meshes, analytic = [], []
@@ -946,6 +946,12 @@ class CollisionChecker:
         head, tail = self._prepass_args
         return CompiledTests(head=head, tail=tail, resolve=self._resolve_args, has_scene=self._has_scene,
                              margin=self._no_margin, checks=len(self._checks), threads=self.threads)
+
+    @property
+    def threads(self) -> int:
+        """How many threads the compiled tests share a batch among (fixed at construction: the scratch is per
+        thread)."""
+        return self._threads
 
     @property
     def pair_counts(self) -> np.ndarray:

@@ -809,3 +809,9 @@ def test_threaded_rrt_connect_plans_collision_free_paths():
 def test_checker_threads_out_of_range_raise(threads):
     with pytest.raises(ValueError, match="threads"):
         CollisionChecker(robot(), Scene(), threads=threads)
+
+
+def test_checker_threads_are_fixed_at_construction():
+    checker = CollisionChecker(robot(), Scene(), threads=2)
+    with pytest.raises(AttributeError):
+        checker.threads = 4  # the pair test's scratch has a row per thread
