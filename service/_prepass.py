@@ -959,91 +959,38 @@ def _prepass_states(
     return n, hits, flagged
 
 
+# Where ``_prepass_states``' arguments after qs put the arrays the wrappers below read (they pass the rest on as
+# they come: the list is written out once, in ``_prepass_states``).
+_HIT_SCENE = 22
+
+
 @njit(cache=True, fastmath=False, nogil=True)
-def prepass(
-    qs, base, origins,
-    sc, sr, sl, sb, boff, bsc, bsr, cc, cr, coff, tris, toff, tidx, runs, run_off, gsc, gsr, gboff, gmoff, gmem,
-    hit_scene,
-    fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, wbound,
-    scene_data, scene_meta, scene_geo, scene_pad,
-    tab_data, tab_meta, tab_geo,
-    ptab_data, ptab_meta, ptab_geo,
-    fixed_pairs, self_pairs,
-    floor_z,
-    occ_sum, occ_grid, occ_lo, occ_v, occ_near,
-    adata, ameta, ageo, gframe, probes, margin,
-    need, poses, stop_on_hit=False,
-):
-    """Per state, which exact tests might find a contact, on one thread (``_prepass_states`` has the
-    arguments): (done, hits, flagged)."""
-    stops = np.full(1, qs.shape[0], np.int64)
-    return _prepass_states(
-        qs, base, origins,
-        sc, sr, sl, sb, boff, bsc, bsr, cc, cr, coff, tris, toff, tidx, runs, run_off, gsc, gsr, gboff, gmoff, gmem,
-        hit_scene,
-        fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, wbound,
-        scene_data, scene_meta, scene_geo, scene_pad,
-        tab_data, tab_meta, tab_geo,
-        ptab_data, ptab_meta, ptab_geo,
-        fixed_pairs, self_pairs,
-        floor_z,
-        occ_sum, occ_grid, occ_lo, occ_v, occ_near,
-        adata, ameta, ageo, gframe, probes, margin,
-        need, poses, stop_on_hit, 0, 1, stops)
+def prepass(qs, *args):
+    """Per state, which exact tests might find a contact, on one thread: ``_prepass_states(qs, *args, 0, 1,
+    stops)``, args everything after qs up to and including stop_on_hit. Returns (done, hits, flagged)."""
+    return _prepass_states(qs, *args, 0, 1, np.full(1, qs.shape[0], np.int64))
 
 
 @njit(cache=True, fastmath=False, nogil=True, parallel=True)
-def prepass_threads(
-    qs, base, origins,
-    sc, sr, sl, sb, boff, bsc, bsr, cc, cr, coff, tris, toff, tidx, runs, run_off, gsc, gsr, gboff, gmoff, gmem,
-    hit_scene,
-    fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, wbound,
-    scene_data, scene_meta, scene_geo, scene_pad,
-    tab_data, tab_meta, tab_geo,
-    ptab_data, ptab_meta, ptab_geo,
-    fixed_pairs, self_pairs,
-    floor_z,
-    occ_sum, occ_grid, occ_lo, occ_v, occ_near,
-    adata, ameta, ageo, gframe, probes, margin,
-    need, poses, stop_on_hit, threads,
-):
-    """``prepass`` on ``threads`` threads: thread t takes states t, t + T, ... (interleaved, so a motion's
-    states in bisection order spread over all of them), and the same (done, hits, flagged), need, hit_scene and
-    poses (rows [:done]) as one thread. With ``stop_on_hit`` each share stops at its first scene contact or once
-    past another's; done is one past the earliest, and the counts are taken again over the states before it.
-    threads <= 1 (or a single state) runs ``prepass`` on this thread: no thread team is started."""
+def prepass_threads(qs, *args):
+    """``prepass`` on ``threads`` threads (args: prepass's, then threads): thread t takes states t, t + T, ...
+    (interleaved, so a motion's states in bisection order spread over all of them), and the same (done, hits,
+    flagged), need, hit_scene and poses (rows [:done]) as one thread. With ``stop_on_hit`` each share stops at
+    its first scene contact or once past another's; done is one past the earliest, and the counts are taken
+    again over the states before it. threads <= 1 (or a single state) runs ``prepass`` on this thread: no
+    thread team is started."""
+    threads = args[-1]
+    stop_on_hit = args[-2]
+    need = args[-4]
+    hit_scene = args[_HIT_SCENE]
     n = qs.shape[0]
     T = min(threads, n)
     if T <= 1:
-        return prepass(
-            qs, base, origins,
-            sc, sr, sl, sb, boff, bsc, bsr, cc, cr, coff, tris, toff, tidx, runs, run_off, gsc, gsr, gboff, gmoff,
-            gmem, hit_scene,
-            fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, wbound,
-            scene_data, scene_meta, scene_geo, scene_pad,
-            tab_data, tab_meta, tab_geo,
-            ptab_data, ptab_meta, ptab_geo,
-            fixed_pairs, self_pairs,
-            floor_z,
-            occ_sum, occ_grid, occ_lo, occ_v, occ_near,
-            adata, ameta, ageo, gframe, probes, margin,
-            need, poses, stop_on_hit)
+        return prepass(qs, *args[:-1])
     stops = np.full(T, n, np.int64)
     counts = np.zeros((T, 2), np.int64)
     for t in prange(T):
-        _, h, f = _prepass_states(
-            qs, base, origins,
-            sc, sr, sl, sb, boff, bsc, bsr, cc, cr, coff, tris, toff, tidx, runs, run_off, gsc, gsr, gboff, gmoff,
-            gmem, hit_scene,
-            fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, wbound,
-            scene_data, scene_meta, scene_geo, scene_pad,
-            tab_data, tab_meta, tab_geo,
-            ptab_data, ptab_meta, ptab_geo,
-            fixed_pairs, self_pairs,
-            floor_z,
-            occ_sum, occ_grid, occ_lo, occ_v, occ_near,
-            adata, ameta, ageo, gframe, probes, margin,
-            need, poses, stop_on_hit, t, T, stops)
+        _, h, f = _prepass_states(qs, *args[:-1], t, T, stops)
         counts[t, 0] = h
         counts[t, 1] = f
     first = n
