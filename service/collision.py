@@ -765,7 +765,6 @@ def _robot_part(robot: Robot, fixed: tuple, compiled_pairs: frozenset | str, vox
                       link_grid, pair_grids, arm.arm_grid_args, arm.sweep)
 
 
-
 # The most threads one checker shares a batch among: a batch of a motion check is a few dozen states, and more
 # threads than that only add start-up per call.
 MAX_CHECK_THREADS = 8
@@ -844,7 +843,7 @@ class CollisionChecker:
     def __init__(self, robot: Robot, scene: Scene | None = None, *, state: RobotState | None = None,
                  fast: bool = True, scene_pitch: float = 0.02, compiled_pairs: frozenset | str = "all",
                  voxel_side: bool = True, threads: int = 1):
-        if not (isinstance(threads, int) and 1 <= threads <= MAX_CHECK_THREADS):
+        if isinstance(threads, bool) or not (isinstance(threads, int) and 1 <= threads <= MAX_CHECK_THREADS):
             raise ValueError(f"threads must be an int in [1, {MAX_CHECK_THREADS}], got {threads!r}")
         self._threads = threads if threads == 1 or threads_available() else 1
         self.robot = robot

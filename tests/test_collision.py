@@ -805,7 +805,7 @@ def test_threaded_rrt_connect_plans_collision_free_paths():
     assert solved >= 3
 
 
-@pytest.mark.parametrize("threads", [0, 9, 1.5, "2"])
+@pytest.mark.parametrize("threads", [0, 9, 1.5, "2", True])
 def test_checker_threads_out_of_range_raise(threads):
     with pytest.raises(ValueError, match="threads"):
         CollisionChecker(robot(), Scene(), threads=threads)
