@@ -23,9 +23,16 @@ _THREAD_VARS = ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", 
 def single_core(pin: bool = True) -> int | None:
     """One thread for numba / OpenMP / BLAS, and (``pin``) this process bound to one CPU.
 
-    Call before numpy and numba are imported. Returns the CPU pinned to, or None.
+    Call before numpy and numba are imported. Returns the CPU pinned to, or None. Called in a process whose
+    numba threads already run (a test calling a benchmark's main), numba keeps its pool's size: it refuses a
+    new one then, and every later compile would raise.
     """
+    parallel = sys.modules.get("numba.np.ufunc.parallel")
+    started = bool(getattr(parallel, "_is_initialized", False))
     for var in _THREAD_VARS:
+        if var == "NUMBA_NUM_THREADS" and started:
+            os.environ.setdefault(var, str(sys.modules["numba"].config.NUMBA_NUM_THREADS))
+            continue
         os.environ.setdefault(var, "1")
     if pin and hasattr(os, "sched_setaffinity"):
         cpus = sorted(os.sched_getaffinity(0))

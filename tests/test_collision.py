@@ -815,3 +815,26 @@ def test_checker_threads_are_fixed_at_construction():
     checker = CollisionChecker(robot(), Scene(), threads=2)
     with pytest.raises(AttributeError):
         checker.threads = 4  # the pair test's scratch has a row per thread
+
+
+def test_a_benchmark_run_in_process_after_threaded_checks_leaves_numba_working(monkeypatch):
+    """benchmarks._common.single_core in a process whose numba threads already run (a test calling a
+    benchmark's main): numba keeps its pool, and a kernel compiled afterwards still compiles and runs."""
+    from numba import njit
+
+    from benchmarks._common import single_core
+    from service.collision import threads_available
+
+    if not threads_available():
+        pytest.skip("numba has no thread-safe threading layer here")
+    scene, _ = _voxel_scene(np.random.default_rng(4))
+    CollisionChecker(robot(), scene, threads=2).check(robot().sample_uniform(np.random.default_rng(4), 64))
+    for var in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        monkeypatch.delenv(var, raising=False)
+    single_core(pin=False)
+
+    @njit
+    def fresh(x):  # a new compile re-reads numba's environment
+        return x + 1
+
+    assert fresh(1) == 2
