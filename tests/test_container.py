@@ -443,6 +443,7 @@ class TestKube:
         limits = kube["container"]["resources"]["limits"]
         assert env["GANPLAN_WORKERS"] == str(int(limits["cpu"]))  # resourceFieldRef limits.cpu
         assert env["GANPLAN_CHECK_THREADS"] == str(int(limits["cpu"]))  # the same: never the node's core count
+        assert env["NUMBA_NUM_THREADS"] == str(int(limits["cpu"]))  # and numba's pool likewise
         assert "GANPLAN_TOKEN" not in env or env["GANPLAN_TOKEN"] == ""  # optional Secret absent: auth off
         assert _podman("exec", kube["name"], "id", "-u").stdout.strip() == str(
             kube["pod_spec"]["securityContext"]["runAsUser"])

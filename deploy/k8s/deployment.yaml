@@ -43,6 +43,9 @@ spec:
             - name: GANPLAN_CHECK_THREADS               # a lone plan's collision tests on every CPU of the limit
               valueFrom:                                # (the node's core count would oversubscribe the quota)
                 resourceFieldRef: { resource: limits.cpu, divisor: "1" }
+            - name: NUMBA_NUM_THREADS                   # numba's thread pool: the limit, not the node's cores
+              valueFrom:
+                resourceFieldRef: { resource: limits.cpu, divisor: "1" }
             - name: GANPLAN_TOKEN                       # auth on when the Secret exists
               valueFrom:
                 secretKeyRef: { name: ganplan-token, key: token, optional: true }
