@@ -15,7 +15,7 @@ import numpy as np
 from numba import njit
 
 from ._numba_cache import drop_stale_of
-from ._pairs import resolve_pairs_threads
+from ._pairs import resolve_pairs
 from ._prepass import prepass_threads
 
 # grow's outcome (the first value it returns)
@@ -59,7 +59,7 @@ def _check(qs, head, tail, resolve, has_scene, margin, need, hit, poses, threads
     done, hits, flagged = prepass_threads(qs, *head, hit[:n], *tail, margin, need[:n], poses[:n], True, threads)
     if resolve is not None:  # (a test of the argument alone: numba drops the branch it cannot type)
         if flagged > 0:
-            resolve_pairs_threads(poses[:done], need[:done], hit[:done], margin, *resolve, threads)
+            resolve_pairs(poses[:done], need[:done], hit[:done], margin, *resolve, threads)
             flagged = -1
     if not has_scene and flagged != 0:
         nb = margin.shape[1]

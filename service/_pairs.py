@@ -446,28 +446,15 @@ def _any_child_hits(ckid, ckey, nc, rel, qtris, tidx, chunks, coff_chunk, gtris,
     return False
 
 
-@njit(cache=True, nogil=True)
-def resolve_pairs(poses, need, hit, margin, nb, fixed_pairs, fixed_exact, self_pairs, self_exact,
-                  sc, sr, sl, boff, cc, cr, coff, qtris, tidx, chunks, coff_chunk,
-                  fixed_data, fixed_meta, fixed_geo, fixed_pad, winv,
-                  gtris, gbox, gmeta, ggeo, gstart, gcells, gemask, gcmask, fixed_grid, link_grid, stamp, tick, counts):
-    """Decide the pre-pass's flagged body pairs exactly, in place, on one thread (``_resolve_states``)."""
-    rows = np.arange(poses.shape[0])
-    _resolve_states(rows, 0, 1, poses, need, hit, margin, nb, fixed_pairs, fixed_exact, self_pairs, self_exact,
-                    sc, sr, sl, boff, cc, cr, coff, qtris, tidx, chunks, coff_chunk,
-                    fixed_data, fixed_meta, fixed_geo, fixed_pad, winv,
-                    gtris, gbox, gmeta, ggeo, gstart, gcells, gemask, gcmask, fixed_grid, link_grid, stamp, tick, counts)
-
-
 @njit(cache=True, nogil=True, parallel=True)
-def resolve_pairs_threads(poses, need, hit, margin, nb, fixed_pairs, fixed_exact, self_pairs, self_exact,
-                          sc, sr, sl, boff, cc, cr, coff, qtris, tidx, chunks, coff_chunk,
-                          fixed_data, fixed_meta, fixed_geo, fixed_pad, winv,
-                          gtris, gbox, gmeta, ggeo, gstart, gcells, gemask, gcmask, fixed_grid, link_grid,
-                          stamps, ticks, counts, threads):
-    """``resolve_pairs`` with the states that flag some pair shared among ``threads`` threads (interleaved);
-    scratch per thread: stamps (T', sum T) int64, ticks (T', 1), counts (T', 4) (T' >= the threads used).
-    One flagged state, or threads <= 1: on this thread (no thread team is started)."""
+def resolve_pairs(poses, need, hit, margin, *args):
+    """Decide the pre-pass's flagged body pairs exactly, in place (``_resolve_states``), with the states that
+    flag some pair shared among ``threads`` threads (interleaved). args: ``_resolve_states``' arguments after
+    margin, but for the scratch one row per thread: stamps (T', sum T) int64, ticks (T', 1), counts (T', 4)
+    (T' >= the threads used), then ``threads``. One flagged state, or threads <= 1: on this thread (no thread
+    team is started)."""
+    nb = args[0]
+    stamps, ticks, counts, threads = args[-4], args[-3], args[-2], args[-1]
     n = poses.shape[0]
     rows = np.empty(n, np.int64)
     m = 0
@@ -481,16 +468,10 @@ def resolve_pairs_threads(poses, need, hit, margin, nb, fixed_pairs, fixed_exact
                 break
     T = min(threads, m, stamps.shape[0], ticks.shape[0], counts.shape[0])  # never past a scratch row
     if T <= 1:
-        _resolve_states(rows[:m], 0, 1, poses, need, hit, margin, nb, fixed_pairs, fixed_exact, self_pairs,
-                        self_exact, sc, sr, sl, boff, cc, cr, coff, qtris, tidx, chunks, coff_chunk,
-                        fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, gtris, gbox, gmeta, ggeo, gstart, gcells,
-                        gemask, gcmask, fixed_grid, link_grid, stamps[0], ticks[0], counts[0])
+        _resolve_states(rows[:m], 0, 1, poses, need, hit, margin, *args[:-4], stamps[0], ticks[0], counts[0])
         return
     for t in prange(T):
-        _resolve_states(rows[:m], t, T, poses, need, hit, margin, nb, fixed_pairs, fixed_exact, self_pairs,
-                        self_exact, sc, sr, sl, boff, cc, cr, coff, qtris, tidx, chunks, coff_chunk,
-                        fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, gtris, gbox, gmeta, ggeo, gstart, gcells,
-                        gemask, gcmask, fixed_grid, link_grid, stamps[t], ticks[t], counts[t])
+        _resolve_states(rows[:m], t, T, poses, need, hit, margin, *args[:-4], stamps[t], ticks[t], counts[t])
 
 
 @njit(cache=True, nogil=True)

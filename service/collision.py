@@ -31,7 +31,7 @@ import fcl
 import numpy as np
 import trimesh
 
-from ._pairs import chunk_runs, pack_triangle_grids, resolve_pairs_threads
+from ._pairs import chunk_runs, pack_triangle_grids, resolve_pairs
 from ._prepass import occupancy_table, pack_grids, pack_pair_tables, pack_tables, prepass_threads
 from ._primitives import body_near, pack_primitives
 from .robot import ARM_BODIES, ENVELOPE, WORLD_BODIES, Robot, RobotState
@@ -1081,10 +1081,10 @@ class CollisionChecker:
             poses, need, hit_scene = poses[:done], need[:done], hit_scene[:done]
         if flagged and self.fast:  # most states flag no pair at all
             if margin is None and self._resolve_args is not None:
-                resolve_pairs_threads(poses, need, hit_scene, self._no_margin, *self._resolve_args, self.threads)
+                resolve_pairs(poses, need, hit_scene, self._no_margin, *self._resolve_args, self.threads)
                 hits, flagged = -1, -1  # unknown again
             elif margin is not None:
-                resolve_pairs_threads(poses, need, hit_scene, margin, *self._margin_args(), self.threads)
+                resolve_pairs(poses, need, hit_scene, margin, *self._margin_args(), self.threads)
                 hits, flagged = -1, -1
         if not self.fast:
             need[:] = True
