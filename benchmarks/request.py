@@ -33,8 +33,14 @@ def _body(argv: list[str]) -> int:
     p.add_argument("--model", default=None, help="ONNX generator (default: the shipped model)")
     p.add_argument("--hard", action="store_true",
                    help="held-out hard problems (a new camera and robot state every request) instead of random worlds")
+    p.add_argument("--repeats", type=positive_int, default=None,
+                   help="runs of every request, in rounds over all of them (default 3, quick 1): the tables give "
+                        "the p50 over all runs and the p50 over requests of each request's fastest run (on a shared "
+                        "machine the speed moves by half within minutes; the fastest run is what the work costs "
+                        "with the machine to itself)")
     args = p.parse_args(argv)
     n = args.frames or (3 if args.quick else 20)
+    repeats = args.repeats or (1 if args.quick else 3)
     runs = args.onnx_runs or (200 if args.quick else 2000)
     if not 0 < args.time <= 60:
         raise UsageError("--time must be in (0, 60]")
@@ -63,9 +69,10 @@ def _body(argv: list[str]) -> int:
         frames, source = rendered_frames(robot, n, args.seed, args)
         jobs = [(i, enc) for i in range(len(frames)) for enc in ("npy_f32_m", "png16_mm")]
     samples: dict[str, dict[str, list[float]]] = {}
+    fastest: dict[tuple[int, str], dict[str, float]] = {}  # per request: each stage's least time over the repeats
     outcomes: dict[str, dict[str, int]] = {}
     body_bytes: dict[str, list[int]] = {}
-    for i, enc in progress(jobs, args, "requests"):
+    for rep, i, enc in progress([(r, i, enc) for r in range(repeats) for i, enc in jobs], args, "requests"):
         if args.hard:
             body = json.dumps(bodies[i])
         else:
@@ -73,7 +80,8 @@ def _body(argv: list[str]) -> int:
             d = depth if enc == "npy_f32_m" else np.clip(np.rint(np.nan_to_num(depth) * 1000.0), 0, 65535).astype(np.uint16)
             body = build_plan_request(rgb, d, start, goal, camera=camera.to_dict(), planner=args.planner,
                                       sampler=args.sampler, time=args.time, seed=args.seed + i).model_dump_json()
-        body_bytes.setdefault(enc, []).append(len(body))
+        if rep == 0:
+            body_bytes.setdefault(enc, []).append(len(body))
         t = time.perf_counter()
         req = PlanRequest.model_validate_json(body)
         parse = time.perf_counter() - t
@@ -86,9 +94,14 @@ def _body(argv: list[str]) -> int:
         for k, v in row.items():
             samples.setdefault(enc, {}).setdefault(k, []).append(v)
         # wall time before planning (encoding and inference may run beside perception: not their sum)
-        samples[enc].setdefault("overhead", []).append(parse + decode + resp.timings["total"] - resp.timings["planning"])
-        name = resp.error_code.name
-        outcomes.setdefault(enc, {})[name] = outcomes.setdefault(enc, {}).get(name, 0) + 1
+        row["overhead"] = parse + decode + resp.timings["total"] - resp.timings["planning"]
+        samples[enc].setdefault("overhead", []).append(row["overhead"])
+        best = fastest.setdefault((i, enc), {})
+        for k, v in row.items():
+            best[k] = min(best.get(k, np.inf), v)
+        if rep == 0:
+            name = resp.error_code.name
+            outcomes.setdefault(enc, {})[name] = outcomes.setdefault(enc, {}).get(name, 0) + 1
 
     gen = pipeline.generator
     encoding_shape = (encoding.CHANNELS, encoding.IMAGE_SIZE, encoding.IMAGE_SIZE)
@@ -107,23 +120,31 @@ def _body(argv: list[str]) -> int:
 
     results = {"source": source, "pipeline_load_s": load_s, "model": f"{gen.card.name}:{gen.card.version}",
                "planner": args.planner, "sampler": args.sampler, "time_budget": args.time,
+               "repeats": repeats,
                "stages": {enc: {k: stats(v) for k, v in s.items()} for enc, s in samples.items()},
+               "stages_best": {enc: {k: stats([b[k] for (_, e), b in fastest.items() if e == enc]) for k in s}
+                               for enc, s in samples.items()},
                "outcomes": outcomes, "body_bytes": {k: stats(v) for k, v in body_bytes.items()}, "onnx": onnx}
     md = [f"Frames: {source}; {args.planner} / {args.sampler}, {args.time:g} s budget; model {results['model']} "
-          f"(ONNX Runtime, 1 thread). Times in ms; overhead = the wall time of everything but planning (encoding and inference run beside perception when the pipeline overlaps them).", ""]
+          f"(ONNX Runtime, 1 thread). Times in ms; overhead = the wall time of everything but planning (encoding and inference run beside perception when the pipeline overlaps them). "
+          f"Every request ran {repeats} time(s), in rounds over all of them: p50 / p95 over all runs; best p50 = the "
+          f"p50 over requests of each one's fastest run.", ""]
     rows = []
     for enc, st in results["stages"].items():
+        best = results["stages_best"][enc]
         for k in (*STAGES, "overhead"):
-            rows.append((enc, k, st[k]["p50"] * 1e3, st[k]["p95"] * 1e3, st[k]["n"]))
-    md += [md_table(("depth encoding", "stage", "p50 ms", "p95 ms", "n"), rows), ""]
+            rows.append((enc, k, st[k]["p50"] * 1e3, st[k]["p95"] * 1e3, best[k]["p50"] * 1e3, st[k]["n"]))
+    md += [md_table(("depth encoding", "stage", "p50 ms", "p95 ms", "best p50 ms", "runs"), rows), ""]
     md += ["Outcomes: " + "; ".join(f"{enc}: " + ", ".join(f"{k} {v}" for k, v in o.items()) for enc, o in outcomes.items()),
            "", "ONNX Runtime generator alone:", "",
            md_table(("batch", "p50 ms", "p95 ms", "runs"),
                     [(k.split("_")[1], v["p50"] * 1e3, v["p95"] * 1e3, v["n"]) for k, v in onnx.items()])]
     ov = max(st["overhead"]["p50"] for st in results["stages"].values())
+    ov_best = max(st["overhead"]["p50"] for st in results["stages_best"].values())
     md += ["", f"Targets: ONNX batch 1 p50 {onnx['batch_1']['p50'] * 1e3:.3f} ms (<= 0.5 ms: "
-               f"{'met' if onnx['batch_1']['p50'] <= 5e-4 else 'NOT met'}); overhead p50 {ov * 1e3:.1f} ms "
-               f"(<= 30 ms: {'met' if ov <= 0.030 else 'NOT met'})."]
+               f"{'met' if onnx['batch_1']['p50'] <= 5e-4 else 'NOT met'}); overhead p50 {ov * 1e3:.1f} ms over all "
+               f"runs (<= 30 ms: {'met' if ov <= 0.030 else 'NOT met'}), {ov_best * 1e3:.1f} ms on each request's "
+               f"fastest run ({'met' if ov_best <= 0.030 else 'NOT met'})."]
     return finish("request-hard" if args.hard else "request", args, info, results, "\n".join(md))
 
 

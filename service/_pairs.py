@@ -30,7 +30,7 @@ import numpy as np
 from numba import njit, prange
 
 from ._numba_cache import drop_stale_of
-from ._prepass import _lookup, _matmul, _may_touch, _rigid_inverse, _tri_cube
+from ._prepass import _arm_lower, _lookup, _matmul, _may_touch, _rigid_inverse, _tri_cube
 
 TOUCH = 1e-5  # metres: gaps below this count as contact (conservative, well above float error)
 CELL = 0.0075  # metres: triangle grid cell (a query triangle's sphere meets 1-8 cells)
@@ -137,8 +137,10 @@ def chunk_runs(tris: np.ndarray, toff: np.ndarray, tidx: np.ndarray, size: int =
     """Each child's triangle list (CSR toff (C+1,), tidx into tris (T, 3, 3)) sorted along a Morton curve
     and cut into runs of ``size`` with a bounding sphere each.
 
-    Returns tidx reordered (same CSR), chunks (U, 6): centre, radius (+ TOUCH), first and end
-    position in tidx, and offsets (C+1,): child j's runs are chunks[offsets[j]:offsets[j+1]].
+    Returns tidx reordered (same CSR), chunks (U, 11): centre, radius (+ TOUCH), first and end
+    position in tidx, then a slab holding the run's triangles: unit normal n (the vertices' axis of least
+    spread) and the least and most n . x over its vertices (less / plus SLAB_PAD); and offsets (C+1,):
+    child j's runs are chunks[offsets[j]:offsets[j+1]].
     """
     child = np.repeat(np.arange(len(toff) - 1), np.diff(toff))
     cent = tris[tidx].mean(1)
@@ -165,8 +167,25 @@ def chunk_runs(tris: np.ndarray, toff: np.ndarray, tidx: np.ndarray, size: int =
     c = 0.5 * (lo + hi)
     rad = np.zeros(n_runs)
     np.maximum.at(rad, rid, np.linalg.norm(v - c[rid][:, None], axis=2).max(1))
-    chunks = np.concatenate([c, (rad + TOUCH)[:, None], first[:, None], end[:, None]], axis=1)
+    # a run is a small patch of a smooth surface: the slab along its axis of least spread is thin (a cube
+    # beside the patch but inside its sphere lies outside the slab: the collision kernel skips its triangles)
+    pts = v.reshape(-1, 3)
+    prid = np.repeat(rid, 3)
+    cov = np.zeros((n_runs, 3, 3))
+    d = pts - c[prid]
+    np.add.at(cov, prid, d[:, :, None] * d[:, None, :])
+    normal = np.linalg.eigh(cov)[1][:, :, 0]  # the eigenvector of the least eigenvalue
+    proj = np.einsum("ij,ij->i", pts, normal[prid])
+    slab_lo = np.full(n_runs, np.inf)
+    slab_hi = np.full(n_runs, -np.inf)
+    np.minimum.at(slab_lo, prid, proj)
+    np.maximum.at(slab_hi, prid, proj)
+    chunks = np.concatenate([c, (rad + TOUCH)[:, None], first[:, None], end[:, None], normal,
+                             (slab_lo - SLAB_PAD)[:, None], (slab_hi + SLAB_PAD)[:, None]], axis=1)
     return tidx, np.ascontiguousarray(chunks), run.astype(np.int64)
+
+
+SLAB_PAD = 1e-7  # metres: a run's slab is widened by this (round-off of the posed normal and projections)
 
 
 def pack_triangle_grids(meshes: list[np.ndarray], h: float = CELL) -> dict[str, np.ndarray]:
@@ -319,7 +338,8 @@ def _sub(v, i):
 
 @njit(cache=True, nogil=True)
 def child_hits_grid(rel, j, qtris, tidx, chunks, coff_chunk,
-                    gtris, gbox, gmeta, ggeo, gstart, gcells, gemask, gcmask, g, stamp, tick, ptri, counts, gap):
+                    gtris, gbox, gmeta, ggeo, gstart, gcells, gemask, gcmask, g, stamp, tick, ptri, counts, gap,
+                    ddata, dmeta, dgeo, dpad, adata, ameta, ageo, dm, dk, dg):
     """True when a triangle of child sphere j touches one of grid g's triangles (comes within ``gap`` metres
     of one: TOUCH for contact, more for a margin; every filter below is grown by it).
 
@@ -331,6 +351,11 @@ def child_hits_grid(rel, j, qtris, tidx, chunks, coff_chunk,
     a box (gbox) with it. stamp (sum T,) int64 and tick (1,) keep a grid triangle from
     being tested twice against one query triangle. counts (4,) int64 accumulates child
     lookups (counts[0]) and triangle pairs tested (counts[3]).
+
+    The grid body's own distance grid, when it has one, skips a run whose centre it bounds farther than the
+    run's radius (+ gap) from the body before the cell scan: dk 1, world body dg's (ddata, dmeta, dgeo, dpad:
+    ``_lookup_bound``; grid frame = the triangle grid's), dk 2, arm body dg's (adata, ameta, ageo:
+    ``_prepass._arm_lower``; dm (4, 4): the triangle grid's frame -> its mesh frame), dk 0: none.
     """
     off = gmeta[g, 0]
     nx, ny, nz = gmeta[g, 1], gmeta[g, 2], gmeta[g, 3]
@@ -341,6 +366,12 @@ def child_hits_grid(rel, j, qtris, tidx, chunks, coff_chunk,
     for u in range(coff_chunk[j], coff_chunk[j + 1]):
         x, y, z = _apply(rel, chunks[u, 0], chunks[u, 1], chunks[u, 2])
         r = chunks[u, 3] + gap
+        if dk == 1 and _lookup_bound(ddata, dmeta, dgeo, dpad, dg, x, y, z) > r:
+            continue  # every triangle of the run lies farther than gap from the body
+        if dk == 2:
+            ax, ay, az = _apply(dm, x, y, z)
+            if _arm_lower(adata, ameta, ageo, dg, ax, ay, az) > r:
+                continue
         fi0 = int(np.floor((x - r - lox) * f))
         fi1 = int(np.floor((x + r - lox) * f))
         fj0 = int(np.floor((y - r - loy) * f))
@@ -372,6 +403,18 @@ def child_hits_grid(rel, j, qtris, tidx, chunks, coff_chunk,
             ux = max(ptri[0, 0], ptri[1, 0], ptri[2, 0]) + gap
             uy = max(ptri[0, 1], ptri[1, 1], ptri[2, 1]) + gap
             uz = max(ptri[0, 2], ptri[1, 2], ptri[2, 2]) + gap
+            if dk != 0:
+                # the triangle's box (grown by gap) lies within half its diagonal of its centre: a centre the
+                # body's distance grid bounds farther than that needs no cell of the triangle grid
+                mx, my, mz = 0.5 * (lx + ux), 0.5 * (ly + uy), 0.5 * (lz + uz)
+                half = 0.5 * np.sqrt((ux - lx) ** 2 + (uy - ly) ** 2 + (uz - lz) ** 2)
+                if dk == 1:
+                    lb = _lookup_bound(ddata, dmeta, dgeo, dpad, dg, mx, my, mz)
+                else:
+                    ax, ay, az = _apply(dm, mx, my, mz)
+                    lb = _arm_lower(adata, ameta, ageo, dg, ax, ay, az)
+                if lb > half:
+                    continue
             fi0 = int(np.floor((lx - lox) * f))
             fi1 = int(np.floor((ux - lox) * f))
             fj0 = int(np.floor((ly - loy) * f))
@@ -434,14 +477,16 @@ def _lookup_bound(data, meta, geo, pad, g, x, y, z):
 
 @njit(cache=True, nogil=True)
 def _any_child_hits(ckid, ckey, nc, rel, qtris, tidx, chunks, coff_chunk, gtris, gbox, gmeta, ggeo,
-                    gstart, gcells, gemask, gcmask, g, stamp, tick, ptri, counts, gap):
+                    gstart, gcells, gemask, gcmask, g, stamp, tick, ptri, counts, gap, ddata, dmeta, dgeo, dpad,
+                    adata, ameta, ageo, dm, dk, dg):
     """child_hits_grid over children ckid[:nc] in ascending ckey (likeliest contact first)."""
     if nc == 0:
         return False
     order = np.argsort(ckey[:nc])
     for o in range(nc):
         if child_hits_grid(rel, ckid[order[o]], qtris, tidx, chunks, coff_chunk, gtris, gbox, gmeta, ggeo,
-                           gstart, gcells, gemask, gcmask, g, stamp, tick, ptri, counts, gap):
+                           gstart, gcells, gemask, gcmask, g, stamp, tick, ptri, counts, gap, ddata, dmeta, dgeo,
+                           dpad, adata, ameta, ageo, dm, dk, dg):
             return True
     return False
 
@@ -477,7 +522,7 @@ def resolve_pairs(poses, need, hit, margin, *args):
 @njit(cache=True, nogil=True)
 def _resolve_states(rows, first, stride, poses, need, hit, margin, nb, fixed_pairs, fixed_exact, self_pairs,
                     self_exact, sc, sr, sl, boff, cc, cr, coff, qtris, tidx, chunks, coff_chunk,
-                    fixed_data, fixed_meta, fixed_geo, fixed_pad, winv,
+                    fixed_data, fixed_meta, fixed_geo, fixed_pad, winv, adata, ameta, ageo, gframe,
                     gtris, gbox, gmeta, ggeo, gstart, gcells, gemask, gcmask, fixed_grid, link_grid, stamp, tick,
                     counts):
     """Decide the pre-pass's flagged body pairs exactly, in place, for states rows[first::stride].
@@ -489,7 +534,9 @@ def _resolve_states(rows, first, stride, poses, need, hit, margin, nb, fixed_pai
     likeliest contact first, look up triangle grid fixed_grid[g], frame winv[g].
     Self pair p = (a, b) with self_exact[p]: children of b that overlap a child of
     a look up a's triangle grid link_grid[a] (frame: inverse pose of link a).
-    A pair decided here has its need entry cleared (free) or sets hit (contact).
+    A pair decided here has its need entry cleared (free) or sets hit (contact). adata, ameta, ageo, gframe:
+    the arm bodies' own distance grids (``_prepass._arm_lower``; gframe[b]: link frame -> body b's mesh frame),
+    which skip runs of b far from a (ameta with fewer rows than bodies: none).
     Sphere arrays as in ``_prepass.prepass``; qtris/tidx: the arm's triangles
     per child in runs (``chunk_runs``; frames of their FK links). Scratch, kept by the
     caller between calls: stamp (sum T,) int64, tick (1,) int64.
@@ -529,7 +576,8 @@ def _resolve_states(rows, first, stride, poses, need, hit, margin, nb, fixed_pai
                         ckey[nc] = lb - cr[j]
                         nc += 1
                 if _any_child_hits(ckid, ckey, nc, rel, qtris, tidx, chunks, coff_chunk, gtris, gbox, gmeta, ggeo,
-                                   gstart, gcells, gemask, gcmask, fixed_grid[g], stamp, tick, ptri, counts, gap):
+                                   gstart, gcells, gemask, gcmask, fixed_grid[g], stamp, tick, ptri, counts, gap,
+                                   fixed_data, fixed_meta, fixed_geo, fixed_pad, adata, ameta, ageo, rel, 1, g):
                     hit[s] = True
                 else:
                     need[s, col] = False
@@ -542,6 +590,7 @@ def _resolve_states(rows, first, stride, poses, need, hit, margin, nb, fixed_pai
                 b = self_pairs[q, 1]
                 g = link_grid[a]
                 gap = TOUCH + margin[mrow, a] + margin[mrow, b]
+                arm_kind = 2 if a < ameta.shape[0] else 0  # a's distance grid, when the checker has them
                 _rigid_inverse(poses[s, a], inv)
                 _matmul(inv, poses[s, sl[boff[b]]], rel)  # b's spheres' frame -> a's frame (a's spheres' own)
                 # children of b that overlap a child of a, deepest overlap first
@@ -582,7 +631,9 @@ def _resolve_states(rows, first, stride, poses, need, hit, margin, nb, fixed_pai
                         ckey[nc] = best
                         nc += 1
                 if _any_child_hits(ckid, ckey, nc, rel, qtris, tidx, chunks, coff_chunk, gtris, gbox, gmeta, ggeo,
-                                   gstart, gcells, gemask, gcmask, g, stamp, tick, ptri, counts, gap):
+                                   gstart, gcells, gemask, gcmask, g, stamp, tick, ptri, counts, gap,
+                                   fixed_data, fixed_meta, fixed_geo, fixed_pad, adata, ameta, ageo, gframe[a],
+                                   arm_kind, a):
                     hit[s] = True
                 else:
                     need[s, col] = False

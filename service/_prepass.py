@@ -473,9 +473,10 @@ def _child_hits_cubes(p, m, b, j, cc, cr, runs, run_off, tris, tidx, occ_sum, oc
                             if not runs_posed:
                                 for u in range(nu):
                                     ru = runs[u0 + u]
-                                    run_w[u, 0] = p[0, 0] * ru[0] + p[0, 1] * ru[1] + p[0, 2] * ru[2] + p[0, 3]
-                                    run_w[u, 1] = p[1, 0] * ru[0] + p[1, 1] * ru[1] + p[1, 2] * ru[2] + p[1, 3]
-                                    run_w[u, 2] = p[2, 0] * ru[0] + p[2, 1] * ru[1] + p[2, 2] * ru[2] + p[2, 3]
+                                    for a_ in range(3):
+                                        run_w[u, a_] = p[a_, 0] * ru[0] + p[a_, 1] * ru[1] + p[a_, 2] * ru[2] + p[a_, 3]
+                                        run_w[u, 3 + a_] = p[a_, 0] * ru[6] + p[a_, 1] * ru[7] + p[a_, 2] * ru[8]
+                                    run_w[u, 6] = run_w[u, 3] * p[0, 3] + run_w[u, 4] * p[1, 3] + run_w[u, 5] * p[2, 3]
                                 runs_posed = True
                             for u in range(nu):
                                 ru = runs[u0 + u]
@@ -484,6 +485,12 @@ def _child_hits_cubes(p, m, b, j, cc, cr, runs, run_off, tris, tidx, occ_sum, oc
                                 ez = max(abs(run_w[u, 2] - sz) - hs, 0.0)
                                 if ex * ex + ey * ey + ez * ez > ru[3] * ru[3]:
                                     continue
+                                # the run's slab (posed: n . y - n . t within [lo, hi]) against the cube's extent
+                                nx_, ny_, nz_ = run_w[u, 3], run_w[u, 4], run_w[u, 5]
+                                mid = nx_ * sx + ny_ * sy + nz_ * sz - run_w[u, 6]
+                                ext = hs * (abs(nx_) + abs(ny_) + abs(nz_))
+                                if mid - ext > ru[10] or mid + ext < ru[9]:
+                                    continue
                                 if _triangles_hit_cube(p, tris, tidx, int(ru[4]), int(ru[5]), sx, sy, sz, hs):
                                     return True
     return False
@@ -491,17 +498,26 @@ def _child_hits_cubes(p, m, b, j, cc, cr, runs, run_off, tris, tidx, occ_sum, oc
 
 @njit(cache=True, fastmath=False, nogil=True)
 def _triangles_hit_cube(p, tris, tidx, t0, t1, cx, cy, cz, h):
-    """True when one of triangles tidx[t0:t1] (posed by p) meets the cube of centre c and half-size h."""
+    """True when one of triangles tidx[t0:t1] (posed by p) meets the cube of centre c and half-size h.
+
+    The triangle is posed one axis at a time, each axis's box test (``_tri_cube``'s first three) made before
+    the next is posed: near a surface most triangles of a run miss the cube along x already (~65%), y or z
+    (~20%), and cost a third or two thirds of the posing."""
+    hb = h + 1e-9  # _tri_cube's slack
     for ti in range(t0, t1):
         t = tidx[ti]
         v0x = p[0, 0] * tris[t, 0, 0] + p[0, 1] * tris[t, 0, 1] + p[0, 2] * tris[t, 0, 2] + p[0, 3] - cx
-        v0y = p[1, 0] * tris[t, 0, 0] + p[1, 1] * tris[t, 0, 1] + p[1, 2] * tris[t, 0, 2] + p[1, 3] - cy
-        v0z = p[2, 0] * tris[t, 0, 0] + p[2, 1] * tris[t, 0, 1] + p[2, 2] * tris[t, 0, 2] + p[2, 3] - cz
         v1x = p[0, 0] * tris[t, 1, 0] + p[0, 1] * tris[t, 1, 1] + p[0, 2] * tris[t, 1, 2] + p[0, 3] - cx
-        v1y = p[1, 0] * tris[t, 1, 0] + p[1, 1] * tris[t, 1, 1] + p[1, 2] * tris[t, 1, 2] + p[1, 3] - cy
-        v1z = p[2, 0] * tris[t, 1, 0] + p[2, 1] * tris[t, 1, 1] + p[2, 2] * tris[t, 1, 2] + p[2, 3] - cz
         v2x = p[0, 0] * tris[t, 2, 0] + p[0, 1] * tris[t, 2, 1] + p[0, 2] * tris[t, 2, 2] + p[0, 3] - cx
+        if min(v0x, v1x, v2x) > hb or max(v0x, v1x, v2x) < -hb:
+            continue
+        v0y = p[1, 0] * tris[t, 0, 0] + p[1, 1] * tris[t, 0, 1] + p[1, 2] * tris[t, 0, 2] + p[1, 3] - cy
+        v1y = p[1, 0] * tris[t, 1, 0] + p[1, 1] * tris[t, 1, 1] + p[1, 2] * tris[t, 1, 2] + p[1, 3] - cy
         v2y = p[1, 0] * tris[t, 2, 0] + p[1, 1] * tris[t, 2, 1] + p[1, 2] * tris[t, 2, 2] + p[1, 3] - cy
+        if min(v0y, v1y, v2y) > hb or max(v0y, v1y, v2y) < -hb:
+            continue
+        v0z = p[2, 0] * tris[t, 0, 0] + p[2, 1] * tris[t, 0, 1] + p[2, 2] * tris[t, 0, 2] + p[2, 3] - cz
+        v1z = p[2, 0] * tris[t, 1, 0] + p[2, 1] * tris[t, 1, 1] + p[2, 2] * tris[t, 1, 2] + p[2, 3] - cz
         v2z = p[2, 0] * tris[t, 2, 0] + p[2, 1] * tris[t, 2, 1] + p[2, 2] * tris[t, 2, 2] + p[2, 3] - cz
         if _tri_cube(v0x, v0y, v0z, v1x, v1y, v1z, v2x, v2y, v2z, h):
             return True
@@ -701,7 +717,7 @@ def _prepass_states(
     max_runs = 1
     for j in range(run_off.shape[0] - 1):
         max_runs = max(max_runs, run_off[j + 1] - run_off[j])
-    run_w = np.empty((max_runs, 3))
+    run_w = np.empty((max_runs, 7))  # a child's runs posed: centre, slab normal, the normal . translation
     deferred = np.empty(ns, np.int64)  # a state's spheres near voxels whose probes found no contact
     frame_ready = np.zeros(nb, np.bool_)
     centres_ready = np.zeros(nb, np.bool_)  # wc holds body b's sphere centres at this state

@@ -32,61 +32,82 @@ SLACK = 1e-4  # m: cube growth for the touch test (round-off only)
 
 
 @functools.lru_cache(maxsize=128)
-def _geometry(robot, key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(hull vertices (H, 3), vertices (V, 3) float64, faces (T, 3) int64) of body mesh ``key`` in its own
-    frame; the convex hull's vertices bound the mesh exactly in every frame (a tenth of its vertices: the
-    box per pose is cheap)."""
+def _geometry(robot, key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(hull vertices (H, 3), vertices (V, 3) float64, faces (T, 3) int64, used (U,) int64: the vertices some
+    face holds) of body mesh ``key`` in its own frame; the convex hull's vertices bound the mesh exactly in
+    every frame (a tenth of its vertices: the box per pose is cheap)."""
     mesh = robot.body_meshes[key]
+    faces = np.ascontiguousarray(mesh.faces, np.int64)
     return (np.asarray(mesh.convex_hull.vertices, np.float64), np.ascontiguousarray(mesh.vertices, np.float64),
-            np.ascontiguousarray(mesh.faces, np.int64))
+            faces, np.unique(faces))
 
 
 @njit(cache=True, nogil=True)
-def _touch(vertices, faces, pose, lo, vs, i0, out, slack):
+def _touch(vertices, used, faces, pose, lo, vs, i0, out, slack):
     """Mark in ``out`` (a sub-grid whose cell (0,0,0) is lattice cell ``i0``) every cell whose cube
     (edge vs, lattice origin lo, grown by slack) meets one of the triangles ``faces`` (T, 3) of ``vertices``
-    (V, 3) posed by ``pose`` (4, 4) (each vertex is posed once: a vertex is shared by ~6 triangles)."""
+    (V, 3) posed by ``pose`` (4, 4) (each vertex is posed once: a vertex is shared by ~6 triangles).
+    ``used`` (U,): the vertices the faces hold; the cells holding one meet its triangles without a test."""
     nx, ny, nz = out.shape
+    flat = out.reshape(-1)
     h = 0.5 * vs + slack
+    inv = 1.0 / vs
+    grow = slack * inv
     nv = vertices.shape[0]
     posed = np.empty((nv, 3))
-    # each vertex's cell range along each axis (the floors of a triangle's box are its vertices' extremes)
-    vlo = np.empty((nv, 3), np.int64)
-    vhi = np.empty((nv, 3), np.int64)
+    # each vertex's cell range along each axis (lows, highs: the floors of a triangle's box are its vertices'
+    # extremes), and the flat index of its cell when the range is that one cell of out (else -1)
+    span = np.empty((nv, 6), np.int64)
+    cell = np.empty(nv, np.int64)
     for v in range(nv):
         x, y, z = vertices[v, 0], vertices[v, 1], vertices[v, 2]
+        one = True
         for c in range(3):
             w_c = pose[c, 0] * x + pose[c, 1] * y + pose[c, 2] * z + pose[c, 3]
             posed[v, c] = w_c
-            vlo[v, c] = int(np.floor((w_c - slack - lo[c]) / vs)) - i0[c]
-            vhi[v, c] = int(np.floor((w_c + slack - lo[c]) / vs)) - i0[c]
+            f = (w_c - lo[c]) * inv - i0[c]
+            a = int(np.floor(f - grow))
+            b = int(np.floor(f + grow))
+            span[v, c] = a
+            span[v, 3 + c] = b
+            one = one and a == b and 0 <= a < out.shape[c]
+        cell[v] = (span[v, 0] * ny + span[v, 1]) * nz + span[v, 2] if one else -1
+    # The cells whose grown cube holds a vertex meet every triangle of it: marked first, they leave most
+    # triangles (a 3 cm cell holds the whole of ~70% of them) with no cell to test.
+    for n in range(used.shape[0]):
+        v = used[n]
+        if cell[v] >= 0:
+            flat[cell[v]] = True
+            continue
+        for i in range(max(span[v, 0], 0), min(span[v, 3], nx - 1) + 1):
+            for j in range(max(span[v, 1], 0), min(span[v, 4], ny - 1) + 1):
+                for k in range(max(span[v, 2], 0), min(span[v, 5], nz - 1) + 1):
+                    out[i, j, k] = True
     w = np.empty((3, 3))
     lo_i = np.empty(3, np.int64)
     hi_i = np.empty(3, np.int64)
     for t in range(faces.shape[0]):
         f0, f1, f2 = faces[t, 0], faces[t, 1], faces[t, 2]
-        single = True
+        if cell[f0] >= 0 and cell[f0] == cell[f1] and cell[f0] == cell[f2]:
+            continue  # the whole triangle lies in one (grown) cube: its vertices' cell, marked already
         for c in range(3):
-            a0 = min(vlo[f0, c], vlo[f1, c], vlo[f2, c])
-            a1 = max(vhi[f0, c], vhi[f1, c], vhi[f2, c])
-            single = single and a0 == a1
-            lo_i[c] = max(a0, 0)
-            hi_i[c] = min(a1, out.shape[c] - 1)
+            lo_i[c] = max(min(span[f0, c], span[f1, c], span[f2, c]), 0)
+            hi_i[c] = min(max(span[f0, 3 + c], span[f1, 3 + c], span[f2, 3 + c]), out.shape[c] - 1)
         if lo_i[0] > hi_i[0] or lo_i[1] > hi_i[1] or lo_i[2] > hi_i[2]:
             continue
-        if single:
-            out[lo_i[0], lo_i[1], lo_i[2]] = True  # the whole triangle lies in that one (grown) cube
-            continue
-        for a in range(3):
-            for c in range(3):
-                w[a, c] = posed[faces[t, a], c]
+        loaded = False  # the posed vertices are loaded for the first cell that needs the test
         for i in range(lo_i[0], hi_i[0] + 1):
-            cx = lo[0] + (i + i0[0] + 0.5) * vs
             for j in range(lo_i[1], hi_i[1] + 1):
-                cy = lo[1] + (j + i0[1] + 0.5) * vs
                 for k in range(lo_i[2], hi_i[2] + 1):
                     if out[i, j, k]:
                         continue
+                    if not loaded:
+                        for a in range(3):
+                            for c in range(3):
+                                w[a, c] = posed[faces[t, a], c]
+                        loaded = True
+                    cx = lo[0] + (i + i0[0] + 0.5) * vs
+                    cy = lo[1] + (j + i0[1] + 0.5) * vs
                     cz = lo[2] + (k + i0[2] + 0.5) * vs
                     if _tri_cube(w[0, 0] - cx, w[0, 1] - cy, w[0, 2] - cz, w[1, 0] - cx, w[1, 1] - cy,
                                  w[1, 2] - cz, w[2, 0] - cx, w[2, 1] - cy, w[2, 2] - cz, h):
@@ -105,9 +126,9 @@ def body_cells(robot, key: str, pose: np.ndarray, lo: np.ndarray, vs: float, dim
     if box is None:
         return None
     i0, i1 = box
-    _, vertices, faces = _geometry(robot, key)
+    _, vertices, faces, used = _geometry(robot, key)
     cells = np.zeros(tuple(i1 - i0), np.bool_)
-    _touch(vertices, faces, np.ascontiguousarray(pose, np.float64), np.asarray(lo, np.float64),
+    _touch(vertices, used, faces, np.ascontiguousarray(pose, np.float64), np.asarray(lo, np.float64),
            float(vs), i0, cells, float(slack))
     _fill_holes(cells)
     return i0, cells

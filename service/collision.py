@@ -596,14 +596,17 @@ class _BodyPieces:
                 c = c @ off[:3, :3].T + off[:3, 3]
                 cc = cc @ off[:3, :3].T + off[:3, 3]
                 t = t @ off[:3, :3].T + off[:3, 3]
-                chunks = np.concatenate([chunks[:, :3] @ off[:3, :3].T + off[:3, 3], chunks[:, 3:]], axis=1)
+                normal = chunks[:, 6:9] @ off[:3, :3].T  # the runs' slabs move with them: n' = R n, n' . t added
+                shift = (normal @ off[:3, 3])[:, None]
+                chunks = np.concatenate([chunks[:, :3] @ off[:3, :3].T + off[:3, 3], chunks[:, 3:6], normal,
+                                         chunks[:, 9:11] + shift], axis=1)
             out.probes.append(pr)
             out.kid_off.append(coff[1:] + out.kid_off[-1][-1])
             out.kid_c.append(cc)
             out.kid_r.append(cr)
             out.tris.append(t)
             chunks = chunks.copy()
-            chunks[:, 4:] += out.n_ref  # positions in the concatenated tidx
+            chunks[:, 4:6] += out.n_ref  # positions in the concatenated tidx
             out.runs.append(chunks)
             out.run_offs.append(chunk_off[1:] + out.n_run)
             out.n_run += len(chunks)
@@ -963,7 +966,8 @@ class CollisionChecker:
         return (len(ARM_BODIES), p["fixed_pairs"], fixed_exact, p["self_pairs"],
                 self_exact, p["sc"], p["sr"], p["sl"], p["boff"], p["cc"], p["cr"], p["coff"], p["tris"],
                 p["tidx"], p["runs"], p["run_off"], p["fixed_data"], p["fixed_meta"], p["fixed_geo"], p["fixed_pad"],
-                p["winv"], tg["tris"], tg["box"], tg["meta"], tg["geo"], tg["start"], tg["cells"], tg["emask"], tg["cmask"],
+                p["winv"], *self._arm_grid_args, tg["tris"], tg["box"], tg["meta"], tg["geo"], tg["start"], tg["cells"],
+                tg["emask"], tg["cmask"],
                 fixed_grid, link_grid, *scratch, self._pair_counts)
 
     def _margin_args(self) -> tuple:

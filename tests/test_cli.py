@@ -412,17 +412,22 @@ def test_bench_runs_the_benchmark_in_a_child_process(tmp_path, monkeypatch, capf
 
 def test_request_bench_on_hard_problems_times_every_stage_with_a_cold_camera(tmp_path):
     """``benchmarks.request --hard``: held-out hard problems, each with its own camera and robot state, through
-    the worker's decode and the pipeline; every stage before planning is timed and written."""
+    the worker's decode and the pipeline; every stage before planning is timed and written, over all runs and
+    on each request's fastest run (``--repeats``)."""
     from benchmarks.request import main
 
-    assert main(["--quick", "--hard", "--frames", "1", "--time", "0.05", "--onnx-runs", "5", "--out", str(tmp_path),
-                 "--no-progress"]) == 0
+    assert main(["--quick", "--hard", "--frames", "1", "--repeats", "2", "--time", "0.05", "--onnx-runs", "5",
+                 "--out", str(tmp_path), "--no-progress"]) == 0
     doc = json.loads((tmp_path / "request-hard-quick.json").read_text())
     assert "hard problems" in doc["results"]["source"]
+    assert doc["results"]["repeats"] == 2
     stages = doc["results"]["stages"]["png16_mm"]
+    best = doc["results"]["stages_best"]["png16_mm"]
     for k in ("decode", "perception", "collision_setup", "planning", "overhead"):
-        assert stages[k]["n"] == 1 and stages[k]["p50"] > 0, k
+        assert stages[k]["n"] == 2 and stages[k]["p50"] > 0, k
+        assert best[k]["n"] == 1 and 0 < best[k]["p50"] <= stages[k]["max"] and best[k]["p50"] == stages[k]["min"], k
     assert stages["overhead"]["p50"] >= stages["perception"]["p50"] + stages["decode"]["p50"]
+    assert "fastest run" in (tmp_path / "request-hard-quick.md").read_text()
 
 
 def test_the_pipelines_overlap_gives_the_same_answer(model_path):

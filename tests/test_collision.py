@@ -266,6 +266,27 @@ def test_fast_path_equals_exact_fcl_against_the_robot_itself():
     assert fast.stats.exact_states < 0.6 * len(qs)
 
 
+def test_each_run_of_triangles_lies_in_its_sphere_and_its_slab():
+    """The kernel skips a run's triangles when a cube misses the run's sphere or its slab (unit normal n,
+    n . x within [lo, hi]): every vertex of every packed run (fingers moved into the wrist frame too) lies
+    in both, and the slabs are thin (a run is a small patch of surface)."""
+    c = CollisionChecker(robot())
+    p = c._packed
+    runs, tris, tidx = p["runs"], p["tris"], p["tidx"]
+    assert runs.shape[1] == 11
+    thickness = []
+    for u in range(len(runs)):
+        v = tris[tidx[int(runs[u, 4]):int(runs[u, 5])]].reshape(-1, 3)
+        assert len(v)
+        assert (np.linalg.norm(v - runs[u, :3], axis=1) <= runs[u, 3] + 1e-12).all()
+        n = runs[u, 6:9]
+        assert abs(np.linalg.norm(n) - 1.0) < 1e-9
+        proj = v @ n
+        assert proj.min() >= runs[u, 9] and proj.max() <= runs[u, 10], u
+        thickness.append(runs[u, 10] - runs[u, 9])
+    assert np.median(thickness) < 0.5 * np.median(2 * runs[:, 3])
+
+
 def test_sphere_groups_partition_each_bodys_spheres_and_hold_them():
     """The pre-pass clears a group of a body's spheres against the robot's other bodies by the group's bounding
     sphere: each body's spheres fall in its groups exactly once, and each group's sphere holds every member."""

@@ -12,8 +12,10 @@ import numpy as np
 import pytest
 from numba import njit
 from scipy import ndimage
+from scipy.spatial.transform import Rotation
 
 from service import carve, edt, trim
+from service._prepass import _tri_cube
 from service.camera import DEFAULT_CAMERA, realsense_d435
 from service.perception import (PerceptionSettings, _carve_volume, depth_to_metres, _inside_volume, _lattice, _pixel_rays, _readings, _robot_bodies,
                                 _volume_pack, clear_render_cache, perceive)
@@ -246,6 +248,51 @@ def test_depth_to_metres_is_the_numpy_conversion():
         got = depth_to_metres(d)
         assert got.dtype == np.float32 and got.shape == d.shape
         np.testing.assert_array_equal(got, ref)
+
+
+@njit(cache=False)
+def _cells_any_triangle_meets(tris, lo, vs, i0, shape, h):
+    """Reference: every cell of the box against every triangle (tris (T, 3, 3) posed), separating axes."""
+    out = np.zeros(shape, np.bool_)
+    for i in range(shape[0]):
+        for j in range(shape[1]):
+            for k in range(shape[2]):
+                cx = lo[0] + (i + i0[0] + 0.5) * vs
+                cy = lo[1] + (j + i0[1] + 0.5) * vs
+                cz = lo[2] + (k + i0[2] + 0.5) * vs
+                for t in range(tris.shape[0]):
+                    w = tris[t]
+                    if _tri_cube(w[0, 0] - cx, w[0, 1] - cy, w[0, 2] - cz, w[1, 0] - cx, w[1, 1] - cy, w[1, 2] - cz,
+                                 w[2, 0] - cx, w[2, 1] - cy, w[2, 2] - cz, h):
+                        out[i, j, k] = True
+                        break
+    return out
+
+
+@pytest.mark.parametrize("key", ["r_gripper_l_finger@envelope", "right_lower_shoulder", "r_gripper_r_finger"])
+def test_body_cells_are_every_cell_a_triangle_meets_and_the_cells_they_enclose(key):
+    """carve.body_cells (vertex cells marked untested, the rest of each triangle's box tested) is the plain
+    rule: every cell of the box tested against every triangle, then SciPy's hole fill, at random poses and
+    at poses where the body crosses the grid's edge."""
+    r = robot()
+    mesh = r.body_meshes[key]
+    rng = np.random.default_rng(len(key))
+    lo, vs = np.array([-1.41, -1.7, -0.95]), 0.03
+    dims = np.array([110, 100, 82])
+    for n in range(4):
+        rot = Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix()
+        pose = np.eye(4)
+        pose[:3, :3] = rot
+        # inside the grid, then straddling its low corner (cells clipped away on two faces)
+        pose[:3, 3] = lo + (rng.uniform(0.3, 2.5, 3) if n < 3 else np.array([0.01, 0.02, 0.5]))
+        got = carve.body_cells(r, key, pose, lo, vs, dims)
+        assert got is not None
+        i0, cells = got
+        tris = (np.asarray(mesh.vertices, np.float64) @ rot.T + pose[:3, 3])[np.asarray(mesh.faces)]
+        ref = _cells_any_triangle_meets(tris, lo, vs, i0, cells.shape, 0.5 * vs + carve.SLACK)
+        ref = ndimage.binary_fill_holes(ref)
+        np.testing.assert_array_equal(cells, ref)
+        assert ref.sum() > 2
 
 
 def test_release_skipping_far_bodies_is_the_full_carve():
