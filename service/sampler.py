@@ -53,8 +53,12 @@ class SamplerSettings:
     goal_bias: float = 0.05
     uniform_tries: int = 20  # SampleFree(U): give up after this many invalid draws and return the last one
     # SampleFree(U) with a batch checker: draws checked per call (handed out in order, as draws one at a time
-    # would be); one compiled call for 8 states costs little more than one for a single state.
+    # would be), doubled at each call up to uniform_batch_max: one compiled call for 8 states costs little more
+    # than one for a single state, and the collision tests share a batch among threads only when it is large
+    # (uniform draws: 28 us a state in batches of 8, 16 in 64, 13 in 512 on two threads); a short plan checks
+    # few draws it never uses.
     uniform_batch: int = 8
+    uniform_batch_max: int = 256
     # service.repair: an exemplar in collision becomes the nearest valid of repair_draws draws around it at
     # each of these sigmas (rad), smallest first; () leaves the generator's rows as they are (the paper).
     repair_sigmas: tuple[float, ...] = (0.02, 0.05, 0.1)
@@ -68,6 +72,8 @@ class SamplerSettings:
             raise SamplerError("samples_per_level must be >= 1")
         if self.uniform_tries < 1 or self.uniform_batch < 1:
             raise SamplerError("uniform_tries and uniform_batch must be >= 1")
+        if self.uniform_batch_max < self.uniform_batch:
+            raise SamplerError("uniform_batch_max must be >= uniform_batch")
         if not (0.0 <= self.goal_bias < 1.0):
             raise SamplerError("goal_bias must be in [0, 1)")
         r = np.asarray(self.repair_sigmas, float)
@@ -176,6 +182,7 @@ class ExemplarSampler:
         self._draws_ahead = np.empty((0, len(self.limits)))
         self._valid_ahead = np.empty(0, bool)
         self._next_draw = 0
+        self._batch = settings.uniform_batch  # the next batch's size
         self.settings = settings
         self.rng = rng
         self.goal = None if goal is None else np.asarray(goal, float)
@@ -212,13 +219,15 @@ class ExemplarSampler:
         return q
 
     def _uniform_batched(self) -> np.ndarray:
-        """_uniform over a stream of draws checked ``uniform_batch`` at a time: the stream's next valid draw, or
-        the ``uniform_tries``-th invalid draw in a row (as one draw after another would give, on the same
-        stream; the draws checked but not yet reached wait for the next sample)."""
+        """_uniform over a stream of draws checked in batches (``uniform_batch`` first, doubled up to
+        ``uniform_batch_max``): the stream's next valid draw, or the ``uniform_tries``-th invalid draw in a row
+        (as one draw after another would give, on the same stream; the draws checked but not yet reached wait
+        for the next sample)."""
         drawn = 0  # the first valid draw, or the uniform_tries-th draw of this sample whatever it is
         while True:
             if self._next_draw >= len(self._draws_ahead):
-                n = self.settings.uniform_batch
+                n = self._batch
+                self._batch = min(2 * n, self.settings.uniform_batch_max)
                 qs = self.rng.uniform(self.limits[:, 0], self.limits[:, 1], size=(n, len(self.limits)))
                 self._draws_ahead, self._valid_ahead = qs, np.asarray(self.check_many(qs), bool)
                 self._next_draw = 0

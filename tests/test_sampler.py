@@ -357,7 +357,8 @@ def test_batched_uniform_gives_up_after_uniform_tries_draws():
         calls.append(len(qs))
         return np.zeros(len(qs), bool)
 
-    s = ExemplarSampler(None, LIMITS, CountingValidity(), SamplerSettings(goal_bias=0.0, uniform_tries=20, uniform_batch=8),
+    s = ExemplarSampler(None, LIMITS, CountingValidity(),
+                        SamplerSettings(goal_bias=0.0, uniform_tries=20, uniform_batch=8, uniform_batch_max=8),
                         np.random.default_rng(0), check_many=check_many)
     q, kind = s.sample()
     assert kind is SampleKind.UNIFORM and q.shape == (7,)
@@ -392,3 +393,22 @@ def test_batched_uniform_hands_out_the_states_draws_one_at_a_time_would():
         np.testing.assert_array_equal(np.array(got), np.array(expected[:300]))
     with pytest.raises(SamplerError):
         SamplerSettings(uniform_batch=0)
+    with pytest.raises(SamplerError):
+        SamplerSettings(uniform_batch=16, uniform_batch_max=8)
+
+
+def test_batched_uniform_batches_double_up_to_the_cap():
+    """Each call checks twice the draws of the one before, up to uniform_batch_max: a short plan checks few draws
+    it never uses, a long one hands the collision tests batches large enough to share among threads."""
+    calls = []
+
+    def check_many(qs):
+        calls.append(len(qs))
+        return np.zeros(len(qs), bool)
+
+    s = ExemplarSampler(None, LIMITS, CountingValidity(),
+                        SamplerSettings(goal_bias=0.0, uniform_tries=1000, uniform_batch=4, uniform_batch_max=32),
+                        np.random.default_rng(0), check_many=check_many)
+    s.sample()  # 1000 invalid draws
+    assert calls[:5] == [4, 8, 16, 32, 32]
+    assert set(calls[3:]) == {32} and sum(calls) >= 1000 > sum(calls[:-1])
