@@ -771,6 +771,7 @@ def _robot_part(robot: Robot, fixed: tuple, compiled_pairs: frozenset | str, vox
 # The most threads one checker shares a batch among: a batch of a motion check is a few dozen states, and more
 # threads than that only add start-up per call.
 MAX_CHECK_THREADS = 8
+GOMP_SPINCOUNT = 10_000  # see threads_available
 
 
 @functools.cache
@@ -782,6 +783,11 @@ def threads_available() -> bool:
 
     import numba
 
+    # GNU OpenMP's idle threads spin for ~300,000 turns (milliseconds) after each parallel kernel before they
+    # sleep: after a plan they held a core through the next request's perception (25 -> 30 ms p50, two cores).
+    # 10,000 turns still bridge the gaps between one plan's kernels (no change in checked states/s). Read when
+    # libgomp loads (the import below); a value the environment sets stays.
+    os.environ.setdefault("GOMP_SPINCOUNT", str(GOMP_SPINCOUNT))
     for layer in ("numba.np.ufunc.omppool", "numba.np.ufunc.tbbpool"):
         try:
             importlib.import_module(layer)
