@@ -826,6 +826,28 @@ def test_threaded_rrt_connect_plans_collision_free_paths():
     assert solved >= 3
 
 
+@pytest.mark.parametrize("preset", [None, "500"])
+def test_openmp_idle_threads_spin_briefly_unless_the_environment_says(preset):
+    """GNU OpenMP reads GOMP_SPINCOUNT when numba's OpenMP layer loads: threads_available() sets the service's
+    short spin (idle checking threads give their core back to the next request's perception within ~0.2 ms)
+    before that, and keeps a value the environment sets."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "GOMP_SPINCOUNT"}
+    if preset is not None:
+        env["GOMP_SPINCOUNT"] = preset
+    code = ("import os; from service.collision import GOMP_SPINCOUNT, threads_available; "
+            "assert 'GOMP_SPINCOUNT' not in os.environ or os.environ['GOMP_SPINCOUNT'] == '500'; "
+            "threads_available(); print(os.environ.get('GOMP_SPINCOUNT'), GOMP_SPINCOUNT)")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120,
+                         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert out.returncode == 0, out.stderr
+    value, default = out.stdout.split()
+    assert value == (preset or default) and int(default) <= 30_000
+
+
 @pytest.mark.parametrize("threads", [0, 9, 1.5, "2", True])
 def test_checker_threads_out_of_range_raise(threads):
     with pytest.raises(ValueError, match="threads"):
