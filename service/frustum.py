@@ -122,14 +122,15 @@ def _behind_reading(depth, k, pose, stride, lo, vs, i, j, l, reach):
 
 
 @njit(cache=True, nogil=True)
-def _fill_down(occupied, depth, k, pose, stride, lo, vs, reach, out):
+def _fill_down(occupied, depth, k, pose, stride, lo, vs, reach, box, out):
     """Mark in ``out`` the cells that are not seen free and lie under an occupied cell through such cells
-    only, scanning each column downwards (only the cells under something occupied are projected)."""
-    nx, ny, nz = occupied.shape
-    for i in range(nx):
-        for j in range(ny):
+    only, scanning each column downwards (only the cells under something occupied are projected). box (2, 3):
+    the cells [box[0], box[1]) hold every occupied one (the columns outside it, and the cells above it, hold
+    nothing to fill down from)."""
+    for i in range(box[0, 0], box[1, 0]):
+        for j in range(box[0, 1], box[1, 1]):
             held = False
-            for l in range(nz - 1, -1, -1):
+            for l in range(box[1, 2] - 1, -1, -1):
                 if occupied[i, j, l]:
                     held = True
                 elif held and _behind_reading(depth, k, pose, stride, lo, vs, i, j, l, reach):
@@ -139,16 +140,23 @@ def _fill_down(occupied, depth, k, pose, stride, lo, vs, reach, out):
 
 
 def hidden_below(occupied: np.ndarray, depth_m: np.ndarray, camera: Camera, stride: int, lo: np.ndarray,
-                 vs: float) -> np.ndarray:
+                 vs: float, box: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """(nx, ny, nz) bool: the space under something seen (``occupied``: the cells to fill down from) that the frame
     does not show to be free, down to the floor or to space it shows free. Things stand on something: a
     person seen from above hides her own body and legs far deeper than any fixed shadow depth, and so does
-    a table's top hide its legs. depth_m: (H, W) metres, the frame's depth (the strided pixels are used)."""
+    a table's top hide its legs. depth_m: (H, W) metres, the frame's depth (the strided pixels are used).
+    box: (lowest (3,), one past the highest (3,)) cell indices holding every occupied cell, when the caller
+    knows them (None: the whole grid is scanned)."""
     out = np.zeros(occupied.shape, np.bool_)
+    bounds = np.zeros((2, 3), np.int64)
+    bounds[1] = occupied.shape
+    if box is not None:
+        bounds[0] = np.maximum(box[0], 0)
+        bounds[1] = np.minimum(box[1], occupied.shape)
     # float32 as given (a float64 copy of the image cost ~0.4 ms; the comparisons are exact either way)
     _fill_down(occupied, np.ascontiguousarray(depth_m[::stride, ::stride], np.float32),
                np.ascontiguousarray(camera.k, np.float64), np.ascontiguousarray(camera.pose, np.float64),
-               float(stride), np.asarray(lo, np.float64), float(vs), float(vs) * np.sqrt(3.0) / 2.0, out)
+               float(stride), np.asarray(lo, np.float64), float(vs), float(vs) * np.sqrt(3.0) / 2.0, bounds, out)
     return out
 
 

@@ -255,6 +255,8 @@ class PerceptionSettings:
             raise ValueError("arm_thickness must be within (0, 1] m")
         if not (0.0 <= self.image_filter_mesh_cell <= 0.02):
             raise ValueError("image_filter_mesh_cell must be within [0, 0.02] m")
+        if not (isinstance(self.min_points, (int, np.integer)) and 1 <= self.min_points <= 1000):
+            raise ValueError("min_points must be an integer within [1, 1000]")
         if not (0.0 <= self.tall_shadow_reach <= 3.0):
             raise ValueError("tall_shadow_reach must be within [0, 3] m")
 
@@ -375,36 +377,36 @@ def back_project(depth_m: np.ndarray, camera: Camera, stride: int = 1) -> tuple[
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _readings(z_all, rays, eye, lo, hi, min_range, max_range, floor_z, floor_band, sigmas, noise_coeff):
-    """The finite readings of one frame in the base frame, in one pass: (pix (N,) their pixels' flat indices,
-    z (N,) their depths, pts (N, 3), keep (N,) within [min_range, max_range], inside the workspace box [lo, hi)
-    and above the floor's noise band (floor_z NaN: no floor), n_valid: how many are within range).
-    z_all: (P,) depths along the optical axis (NaN: none); rays: (P, 3) as ``_pixel_rays`` makes them."""
-    n = 0
-    for p in range(z_all.shape[0]):
-        if np.isfinite(z_all[p]):
-            n += 1
-    pix, z, pts = _reading_arrays(n)
-    keep = np.empty(n, np.bool_)
+    """The kept readings of one frame in the base frame, in one pass: (pix (N,) their pixels' flat indices,
+    z (N,) their depths, pts (N, 3), n_valid: how many finite readings are within range). Kept: finite, within
+    [min_range, max_range], inside the workspace box [lo, hi) and above the floor's noise band (floor_z NaN: no
+    floor). z_all: (P,) depths along the optical axis (NaN: none); rays: (P, 3) as ``_pixel_rays`` makes them.
+    (Only kept readings are written: most of a frame is floor or beyond the workspace.)"""
+    pix, z, pts = _reading_arrays(z_all.shape[0])
     n_valid = 0
     i = 0
+    check_floor = np.isfinite(floor_z)
     for p in range(z_all.shape[0]):
         zp = np.float64(z_all[p])
         if not np.isfinite(zp):
             continue
+        if not (min_range <= zp <= max_range):
+            continue
+        n_valid += 1
+        x = rays[p, 0] * zp + eye[0]
+        y = rays[p, 1] * zp + eye[1]
+        h = rays[p, 2] * zp + eye[2]
+        if not (lo[0] <= x < hi[0] and lo[1] <= y < hi[1] and lo[2] <= h < hi[2]):
+            continue
+        if check_floor and not h > floor_z + (floor_band + sigmas * (noise_coeff * (zp * zp))):
+            continue
         pix[i] = p
         z[i] = zp
-        inside = True
-        for a in range(3):
-            v = rays[p, a] * zp + eye[a]
-            pts[i, a] = v
-            inside = inside and lo[a] <= v < hi[a]
-        ok = min_range <= zp <= max_range
-        n_valid += ok
-        if np.isfinite(floor_z):
-            inside = inside and pts[i, 2] > floor_z + (floor_band + sigmas * (noise_coeff * (zp * zp)))
-        keep[i] = ok and inside
+        pts[i, 0] = x
+        pts[i, 1] = y
+        pts[i, 2] = h
         i += 1
-    return pix, z, pts, keep, n_valid
+    return pix[:i], z[:i], pts[:i], n_valid
 
 
 @njit(cache=True, nogil=True)
@@ -414,23 +416,15 @@ def _reading_arrays(n):
 
 
 @njit(cache=True, nogil=True)
-def _kept_readings(pix, z, pts, keep, is_robot, lo, vs, dims):
-    """The kept readings that are not the robot's, in one pass: (their pixels (M,), depths (M,), points (M, 3),
-    voxels' flat indices (M,) (lattice origin lo, edge vs, dims cells; clipped to the last cell each way),
-    how many kept readings the self-filter took). is_robot: (P,) per pixel."""
-    m = 0
-    n_self = 0
-    for i in range(pix.shape[0]):
-        if keep[i]:
-            if is_robot[pix[i]]:
-                n_self += 1
-            else:
-                m += 1
-    out_pix, out_z, out_pts = _reading_arrays(m)
-    key = np.empty(m, np.int64)
+def _kept_readings(pix, z, pts, is_robot, lo, vs, dims):
+    """The kept readings (``_readings``') that are not the robot's, in one pass: (their pixels (M,), depths (M,),
+    points (M, 3), voxels' flat indices (M,) (lattice origin lo, edge vs, dims cells; clipped to the last cell
+    each way), how many kept readings the self-filter took). is_robot: (P,) per pixel."""
+    out_pix, out_z, out_pts = _reading_arrays(pix.shape[0])
+    key = np.empty(pix.shape[0], np.int64)
     j = 0
     for i in range(pix.shape[0]):
-        if not keep[i] or is_robot[pix[i]]:
+        if is_robot[pix[i]]:
             continue
         out_pix[j] = pix[i]
         out_z[j] = z[i]
@@ -440,7 +434,7 @@ def _kept_readings(pix, z, pts, keep, is_robot, lo, vs, dims):
             f = f * dims[a] + min(int(np.floor((pts[i, a] - lo[a]) / vs)), dims[a] - 1)
         key[j] = f
         j += 1
-    return out_pix, out_z, out_pts, key, n_self
+    return out_pix[:j], out_z[:j], out_pts[:j], key[:j], pix.shape[0] - j
 
 
 def _check_size(depth_m: np.ndarray, camera: Camera) -> None:
@@ -843,7 +837,7 @@ def perceive(
     z_all = z_grid.reshape(-1)  # float32: the kernels widen each reading (a float64 copy cost ~0.4 ms)
     total = len(z_all)
     floor_z = np.nan if settings.floor_z is None else float(settings.floor_z)
-    pix, z, pts, keep, n_valid = _readings(z_all, rays, eye, lo, hi, settings.min_range, settings.max_range, floor_z,
+    pix, z, pts, n_valid = _readings(z_all, rays, eye, lo, hi, settings.min_range, settings.max_range, floor_z,
                                            settings.floor_band, settings.self_filter_sigmas, settings.depth_noise_coeff)
     if n_valid == 0:
         raise BadFrame("the depth image has no valid reading within range")
@@ -860,19 +854,17 @@ def perceive(
         stats["pixels_silhouette"] = int(np.count_nonzero(own))
         # the static bodies' nearest depth at each strided pixel (shadows behind them; where the arm is in front)
         zstatic = _static_depth(img, camera, stride, settings.image_filter_scale)
-        kept_pix, z, pts, key, n_self = _kept_readings(pix, z, pts, keep, is_robot, lo, float(vs), dims)
+        kept_pix, z, pts, key, n_self = _kept_readings(pix, z, pts, is_robot, lo, float(vs), dims)
         border_key = key
     else:
-        kept_pix = pix[keep]
-        pts, z = pts[keep], z[keep]
+        kept_pix = pix
         idx = np.minimum(np.floor((pts - lo) / vs).astype(np.int64), dims - 1)
         key = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
         border_key = key  # before the filter: a robot reading at the border only adds reach (conservative)
         key, n_self = _radius_filter(bodies, pts, z, key, lo, dims, camera, settings)
 
     kept_row, kept_col = np.divmod(kept_pix, -(-camera.width // stride))  # in the strided pixel grid
-    counts = np.bincount(key, minlength=int(np.prod(dims))).reshape(tuple(dims))
-    surface = counts >= settings.min_points
+    surface = _surface(key, settings.min_points, dims)
     seen_idx = _lattice(surface)
     clusters = _clusters(surface, seen_idx, lo, vs, settings)
     person_shadow = None
@@ -908,7 +900,7 @@ def perceive(
     below = cut_reach = None
     if settings.support and n_surface:
         # Rule 5b: hidden space under what is seen is occupied down to the floor (module doc).
-        below = frustum.hidden_below(surface, depth_m, camera, stride, lo, vs) & ~surface
+        below = frustum.hidden_below(surface, depth_m, camera, stride, lo, vs, (clusters.b0, clusters.b1)) & ~surface
     if settings.out_of_view == "occupied":
         outside = frustum.outside_view(camera, settings.min_range, settings.max_range, lo, vs, dims)
         if settings.border_reach > 0 and n_surface:
@@ -1267,7 +1259,16 @@ def _arm_pixels(is_robot: np.ndarray, z: np.ndarray, zsurf: np.ndarray, zstatic:
     dropouts (``z`` NaN inside its dilated silhouette, where ``zsurf`` is finite: a sensor loses the edges of
     what it sees, and a missing reading there is the arm's, not a hole), where it is nearer than the static
     bodies (``zstatic``). All flat over the pixels."""
-    return (is_robot | (np.isnan(z) & np.isfinite(zsurf))) & (zsurf < zstatic)
+    out = np.empty(len(is_robot), np.bool_)
+    _arm_pixels_of(is_robot, z, zsurf, zstatic, out)  # one pass (numpy's six took ~1.5 ms for 640 x 480)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _arm_pixels_of(is_robot, z, zsurf, zstatic, out):
+    for p in range(out.shape[0]):
+        # bitwise, not short-circuit: no branch per pixel
+        out[p] = (is_robot[p] | (np.isnan(z[p]) & np.isfinite(zsurf[p]))) & (zsurf[p] < zstatic[p])
 
 
 def _trim(seen_idx: np.ndarray, pts: np.ndarray, key: np.ndarray, dims: np.ndarray, depth_m: np.ndarray,
@@ -1320,6 +1321,28 @@ def _within_reach(seen: np.ndarray, cells: np.ndarray, reach: float, vs: float) 
         return out
     out[box] = cells[box] & edt.within(seen[box], reach, vs)
     return out
+
+
+def _surface(key: np.ndarray, min_points: int, dims: np.ndarray) -> np.ndarray:
+    """(nx, ny, nz) bool: the cells that hold at least ``min_points`` of the readings (key (M,): their cells'
+    flat indices) (np.bincount's int64 counts over the grid and their test took ~1 ms)."""
+    shape = tuple(int(d) for d in dims)
+    out = np.zeros(shape, np.bool_)
+    _count_cells(key, int(min_points), np.zeros(out.size, np.uint16), out.reshape(-1))
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _count_cells(key, min_points, counts, out):
+    """out[c] = True once ``min_points`` keys fall in cell c; counts (C,) scratch stops there (no overflow)."""
+    for m in range(key.shape[0]):
+        c = key[m]
+        n = counts[c]
+        if n < min_points:
+            n += 1
+            counts[c] = n
+            if n == min_points:
+                out[c] = True
 
 
 def _lattice(mask: np.ndarray) -> np.ndarray:

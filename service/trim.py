@@ -181,44 +181,25 @@ def trim_normalised(x: np.ndarray, y: np.ndarray, z: np.ndarray, voxel_of: np.nd
     per = _moments(x, y, z, ox, oy, oz, np.ascontiguousarray(voxel_of, np.int64), k)  # (S, 10)
     nb = _neighbours(np.ascontiguousarray(lattice, np.int64), _ABC)  # (S, 27): row of each neighbour, -1: none
     agg = _neighbour_sums(per, nb)  # (S, 10)
-    n, sx, sy, sz, sxx, sxy, syy, sxz, syz, szz = agg.T
-    safe = np.maximum(n, 1.0)
-    mx, my, mz = sx / safe, sy / safe, sz / safe
-    cxx, cxy, cyy = sxx - sx * mx, sxy - sx * my, syy - sy * my
-    cxz, cyz, czz = sxz - sx * mz, syz - sy * mz, szz - sz * mz
-    det = cxx * cyy - cxy * cxy
     # the readings must span a patch, not a line: both principal spreads of (xn, yn) above min_spread_px pixels
     spread = (settings.min_spread_px / fx) ** 2
-    ok = (n >= settings.min_points) & (det > (spread * safe) ** 2)
-    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-    b = (cyy * cxz - cxy * cyz) * inv
-    c = (cxx * cyz - cxy * cxz) * inv
-    rms = np.sqrt(np.maximum(czz - b * cxz - c * cyz, 0.0) / safe)
-    depth = mz + oz
-    sigma = noise_coeff * depth * depth
-    ok &= rms <= settings.rms_factor * sigma + settings.rms_slack
-    idx = np.nonzero(ok)[0]
+    idx, mx, my, mz, b, c, pad = _plane_fits(agg, ox, oy, oz, spread, float(settings.min_points),
+                                              settings.rms_factor, settings.rms_slack, noise_coeff, settings.base,
+                                              settings.sigmas, settings.extrapolation)
     if len(idx) == 0:
         return cells
-    # what the noise model does not explain is taken as the surface's own departure from the plane
-    unexplained = np.sqrt(np.maximum(rms[idx] ** 2 - sigma[idx] ** 2, 0.0))
-    pad = (settings.base + settings.sigmas * rms[idx] / np.sqrt(n[idx]) * settings.extrapolation
-           + settings.sigmas * unexplained)
     centres = lo + (lattice[idx] + 0.5) * voxel_size
-    mx, my, mz = mx[idx] + ox, my[idx] + oy, mz[idx] + oz
-    b, c = b[idx], c[idx]
     s = voxel_size / 3.0
     rot, eye = camera_pose[:3, :3], camera_pose[:3, 3]
     # the 4 x 4 x 4 corners of the 27 sub-cells against each voxel's plane, in the camera frame
     free, gaps = _in_front(centres, s, np.ascontiguousarray(eye), np.ascontiguousarray(rot), mx, my, mz, b, c, pad,
-                           _CORNERS, _SUB_CORNERS)
+                           _SUB_CORNERS)
     jj, aa = np.nonzero(free)
     if len(jj):  # and the camera saw through it: nothing hides it, nothing was measured in it
         lows = centres[jj] - 1.5 * s + _ABC[aa] * s
         free[jj, aa] = observed_free(lows, s, depth_m, k_matrix, camera_pose, ranges[0], ranges[1], noise_coeff,
                                      settings, arm)
-    bits = np.uint32(1) << np.arange(27, dtype=np.uint32)
-    mask = np.where(free, np.uint32(0), bits[None]).sum(axis=1, dtype=np.uint64).astype(np.uint32)
+    mask = _kept_bits(free)
     whole = mask == 0  # every sub-cell in front of the plane: only readings in front of the surface are in it
     if whole.any():
         sel = np.nonzero(whole)[0]
@@ -238,6 +219,59 @@ def trim_normalised(x: np.ndarray, y: np.ndarray, z: np.ndarray, voxel_of: np.nd
         mask[sel[~stray]] = FULL_CELL
     cells[idx] = mask
     return cells
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _plane_fits(agg, ox, oy, oz, spread, min_points, rms_factor, rms_slack, coeff, base, sigmas, extrapolation):
+    """Each voxel's plane depth = mz + b (x - mx) + c (y - my) fitted by least squares to its neighbourhood's
+    sums ``agg`` (S, 10) (``_moments``' columns, about the origin o), and which voxels may be trimmed: at least
+    ``min_points`` readings over a patch (both principal spreads of (x, y) squared above ``spread``), planar at
+    the expected noise (rms <= rms_factor * sigma(z) + rms_slack). Returns (idx (K,) those voxels, then for
+    each mx, my, mz (the plane's centre, o added back), b, c and pad (the release margin, module doc), each
+    (K,)); one pass (numpy's ~60 array operations took ~1.5 ms for 2,000 voxels)."""
+    s_count = agg.shape[0]
+    idx = np.empty(s_count, np.int64)
+    out = np.empty((6, s_count))
+    k = 0
+    for i in range(s_count):
+        n, sx, sy, sz = agg[i, 0], agg[i, 1], agg[i, 2], agg[i, 3]
+        sxx, sxy, syy, sxz, syz, szz = agg[i, 4], agg[i, 5], agg[i, 6], agg[i, 7], agg[i, 8], agg[i, 9]
+        safe = max(n, 1.0)
+        mx, my, mz = sx / safe, sy / safe, sz / safe
+        cxx, cxy, cyy = sxx - sx * mx, sxy - sx * my, syy - sy * my
+        cxz, cyz, czz = sxz - sx * mz, syz - sy * mz, szz - sz * mz
+        det = cxx * cyy - cxy * cxy
+        if not (n >= min_points and det > (spread * safe) ** 2):
+            continue
+        inv = 1.0 / det
+        b = (cyy * cxz - cxy * cyz) * inv
+        c = (cxx * cyz - cxy * cxz) * inv
+        rms = np.sqrt(max(czz - b * cxz - c * cyz, 0.0) / safe)
+        depth = mz + oz
+        sigma = coeff * depth * depth
+        if not (rms <= rms_factor * sigma + rms_slack):
+            continue
+        # what the noise model does not explain is taken as the surface's own departure from the plane
+        unexplained = np.sqrt(max(rms ** 2 - sigma ** 2, 0.0))
+        idx[k] = i
+        out[0, k], out[1, k], out[2, k] = mx + ox, my + oy, mz + oz
+        out[3, k], out[4, k] = b, c
+        out[5, k] = base + sigmas * rms / np.sqrt(n) * extrapolation + sigmas * unexplained
+        k += 1
+    return idx[:k], out[0, :k], out[1, :k], out[2, :k], out[3, :k], out[4, :k], out[5, :k]
+
+
+@njit(cache=True, nogil=True)
+def _kept_bits(free):
+    """(J,) uint32: per voxel, the bits of its sub-cells that are not ``free`` (J, 27)."""
+    out = np.zeros(free.shape[0], np.uint32)
+    for j in range(free.shape[0]):
+        m = np.uint32(0)
+        for a in range(27):
+            if not free[j, a]:
+                m |= np.uint32(1) << np.uint32(a)
+        out[j] = m
+    return out
 
 
 @njit(cache=True, nogil=True)
@@ -302,29 +336,44 @@ def _seen_readings(points, key, seen_flat, pose, rows):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _in_front(centres, s, eye, rot, mx, my, mz, b, c, pad, corners, sub_corners):
+def _in_front(centres, s, eye, rot, mx, my, mz, b, c, pad, sub_corners):
     """(free (J, 27) bool, gap (J,)): which of the 27 sub-cells (edge s) of the voxels centred at ``centres``
     (J, 3) lie wholly in front of their voxel's plane depth = mz + b (x - mx) + c (y - my) (x, y normalised
     image coordinates) by more than ``pad`` (J,) (all 8 corners do, in front of the camera too), and the depth
     of each voxel's corner nearest the plane in front of it (min over its 64 corners of plane - depth).
-    eye, rot: the camera's position and rotation in the base frame; corners (64, 3), sub_corners (27, 8):
-    the module's corner lattice."""
+    eye, rot: the camera's position and rotation in the base frame; sub_corners (27, 8): the module's corner
+    lattice (corners numbered as in _CORNERS)."""
     nj = centres.shape[0]
     free = np.empty((nj, 27), np.bool_)
     gap = np.empty(nj)
     front = np.empty(64, np.bool_)
+    # the corners' camera coordinates are affine in their lattice index: the lowest corner's, plus s * rot's
+    # rows (a base-frame step along x, y, z seen from the camera) per step
+    sx0, sx1, sx2 = s * rot[0, 0], s * rot[0, 1], s * rot[0, 2]
+    sy0, sy1, sy2 = s * rot[1, 0], s * rot[1, 1], s * rot[1, 2]
+    sz0, sz1, sz2 = s * rot[2, 0], s * rot[2, 1], s * rot[2, 2]
     for j in range(nj):
         g = np.inf
-        for q in range(64):
-            d0 = centres[j, 0] - 1.5 * s + corners[q, 0] * s - eye[0]
-            d1 = centres[j, 1] - 1.5 * s + corners[q, 1] * s - eye[1]
-            d2 = centres[j, 2] - 1.5 * s + corners[q, 2] * s - eye[2]
-            cx = d0 * rot[0, 0] + d1 * rot[1, 0] + d2 * rot[2, 0]
-            cy = d0 * rot[0, 1] + d1 * rot[1, 1] + d2 * rot[2, 1]
-            cz = d0 * rot[0, 2] + d1 * rot[1, 2] + d2 * rot[2, 2]
-            plane = mz[j] + b[j] * (cx / cz - mx[j]) + c[j] * (cy / cz - my[j])
-            front[q] = cz > 0 and cz < plane - pad[j]
-            g = min(g, plane - cz)
+        d0 = centres[j, 0] - 1.5 * s - eye[0]
+        d1 = centres[j, 1] - 1.5 * s - eye[1]
+        d2 = centres[j, 2] - 1.5 * s - eye[2]
+        ax = d0 * rot[0, 0] + d1 * rot[1, 0] + d2 * rot[2, 0]
+        ay = d0 * rot[0, 1] + d1 * rot[1, 1] + d2 * rot[2, 1]
+        az = d0 * rot[0, 2] + d1 * rot[1, 2] + d2 * rot[2, 2]
+        q = 0
+        for ia in range(4):  # corners in _CORNERS' order: (a * 4 + b) * 4 + c
+            for ib in range(4):
+                cx = ax + ia * sx0 + ib * sy0
+                cy = ay + ia * sx1 + ib * sy1
+                cz = az + ia * sx2 + ib * sy2
+                for ic in range(4):
+                    plane = mz[j] + b[j] * (cx / cz - mx[j]) + c[j] * (cy / cz - my[j])
+                    front[q] = cz > 0 and cz < plane - pad[j]
+                    g = min(g, plane - cz)
+                    q += 1
+                    cx += sz0
+                    cy += sz1
+                    cz += sz2
         gap[j] = g
         for a in range(27):
             ok = True

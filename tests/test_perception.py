@@ -754,7 +754,7 @@ def test_bad_start_state_raises_typed_error():
     [dict(voxel_size=0.0), dict(voxel_size=1.0), dict(min_range=2.0, max_range=1.0), dict(pixel_stride=0),
      dict(self_filter="mask"), dict(robot_shadow="yes"), dict(image_filter_dilate_px=-1),
      dict(image_filter_dilate_px=1.5), dict(image_filter_scale=0), dict(image_filter_base=-0.01),
-     dict(image_filter_mesh_cell=0.5)],
+     dict(image_filter_mesh_cell=0.5), dict(min_points=0), dict(min_points=2.5), dict(min_points=5000)],
 )
 def test_bad_settings_raise(kwargs):
     with pytest.raises(ValueError):

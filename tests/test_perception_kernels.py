@@ -14,11 +14,11 @@ from numba import njit
 from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
-from service import carve, edt, trim
+from service import carve, edt, frustum, trim
 from service._prepass import _tri_cube
 from service.camera import DEFAULT_CAMERA, realsense_d435
-from service.perception import (PerceptionSettings, _carve_volume, depth_to_metres, _inside_volume, _lattice, _pixel_rays, _readings, _robot_bodies,
-                                _volume_pack, clear_render_cache, perceive)
+from service.perception import (PerceptionSettings, _arm_pixels, _carve_volume, depth_to_metres, _inside_volume, _lattice,
+                                _pixel_rays, _readings, _robot_bodies, _surface, _volume_pack, clear_render_cache, perceive)
 from trainer.render import render_depth_only
 from trainer.worlds import World
 
@@ -52,7 +52,7 @@ def test_readings_are_the_numpy_back_projection_and_crop(floor_z):
     rays = _pixel_rays(cam.width, cam.height, cam.k.tobytes(), cam.pose.tobytes(), 1)
     eye = cam.pose[:3, 3]
     lo, hi = np.array([-1.41, -1.7, -0.95]), np.array([1.9, 1.3, 1.5])
-    pix, zz, pts, keep, n_valid = _readings(z, rays, eye, lo, hi, 0.2, 5.5, floor_z, 0.04, 2.5, 0.0022)
+    pix, zz, pts, n_valid = _readings(z, rays, eye, lo, hi, 0.2, 5.5, floor_z, 0.04, 2.5, 0.0022)
     ref_pix = np.flatnonzero(np.isfinite(z))
     ref_z = z[ref_pix]
     ref_pts = rays[ref_pix] * ref_z[:, None] + eye
@@ -60,12 +60,53 @@ def test_readings_are_the_numpy_back_projection_and_crop(floor_z):
     ref_keep = in_range & np.all((ref_pts >= lo) & (ref_pts < hi), axis=1)
     if np.isfinite(floor_z):
         ref_keep &= ref_pts[:, 2] > floor_z + (0.04 + 2.5 * 0.0022 * np.square(ref_z))
-    np.testing.assert_array_equal(pix, ref_pix)
-    np.testing.assert_array_equal(zz, ref_z)
-    np.testing.assert_array_equal(pts, ref_pts)
-    np.testing.assert_array_equal(keep, ref_keep)
+    np.testing.assert_array_equal(pix, ref_pix[ref_keep])  # only the kept readings, in pixel order
+    np.testing.assert_array_equal(zz, ref_z[ref_keep])
+    np.testing.assert_array_equal(pts, ref_pts[ref_keep])
     assert n_valid == int(in_range.sum())
     assert 0 < ref_keep.sum() < len(ref_keep)  # the crop and range both bite
+
+
+@pytest.mark.parametrize("min_points", [1, 2, 5])
+def test_surface_is_the_bincount_threshold(min_points):
+    """The cells holding at least min_points readings: np.bincount's counts over the grid, thresholded."""
+    rng = np.random.default_rng(min_points)
+    dims = np.array([9, 7, 5])
+    key = rng.integers(0, int(np.prod(dims)), 600) // 3 * 3  # repeats: counts from 0 to over min_points
+    ref = np.bincount(key, minlength=int(np.prod(dims))).reshape(tuple(dims)) >= min_points
+    got = _surface(key, min_points, dims)
+    np.testing.assert_array_equal(got, ref)
+    assert 0 < ref.sum() < ref.size
+    assert not _surface(np.zeros(0, np.int64), min_points, dims).any()
+
+
+def test_arm_pixels_is_the_numpy_expression():
+    rng = np.random.default_rng(8)
+    n = 5000
+    is_robot = rng.random(n) < 0.2
+    z = rng.uniform(0.5, 3.0, n).astype(np.float32)
+    z[rng.random(n) < 0.3] = np.nan
+    zsurf = np.where(rng.random(n) < 0.5, rng.uniform(0.5, 3.0, n), np.inf).astype(np.float32)
+    zstatic = np.where(rng.random(n) < 0.5, rng.uniform(0.5, 3.0, n), np.inf).astype(np.float32)
+    ref = (is_robot | (np.isnan(z) & np.isfinite(zsurf))) & (zsurf < zstatic)
+    np.testing.assert_array_equal(_arm_pixels(is_robot, z, zsurf, zstatic), ref)
+    assert 0 < ref.sum() < n
+
+
+def test_hidden_below_within_a_box_is_the_whole_grid_scan():
+    """hidden_below told the box of the occupied cells fills the same cells as the scan of every column."""
+    rng = np.random.default_rng(9)
+    cam = SMALL
+    lo, vs = np.array([-1.41, -1.7, -0.95]), 0.03
+    occupied = np.zeros((110, 100, 82), bool)
+    occupied[60:70, 30:45, 40:50] = rng.random((10, 15, 10)) < 0.3  # things in front of the camera
+    depth = rng.uniform(1.5, 4.0, (cam.height, cam.width)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.1] = np.nan
+    ref = frustum.hidden_below(occupied, depth, cam, 1, lo, vs)
+    idx = np.argwhere(occupied)
+    got = frustum.hidden_below(occupied, depth, cam, 1, lo, vs, (idx.min(0), idx.max(0) + 1))
+    np.testing.assert_array_equal(got, ref)
+    assert ref.any()
 
 
 def test_lattice_is_argwhere():
@@ -99,6 +140,45 @@ def test_neighbours_and_their_sums_are_the_sorted_search_over_the_27_neighbourho
     np.testing.assert_allclose(trim._neighbour_sums(per, nb), ref, rtol=1e-12, atol=1e-12)
 
 
+def test_plane_fits_are_the_numpy_least_squares():
+    """trim._plane_fits (one pass) against the array formulation it replaced: which voxels are fitted and
+    their plane, centre and release margin."""
+    rng = np.random.default_rng(11)
+    ts = trim.TrimSettings()
+    rows = []
+    for v in range(300):  # neighbourhoods of readings: planes at 1-4 m with noise, some lines, some few points
+        n = int(rng.integers(3, 80))
+        x, y = rng.normal(scale=0.01, size=n), rng.normal(scale=0.01 if v % 7 else 1e-5, size=n)
+        z0 = rng.uniform(1.0, 4.0)
+        z = z0 + rng.normal(scale=0.3) * x + rng.normal(scale=0.3) * y + rng.normal(scale=0.0022 * z0 ** 2 * (1 + v % 3), size=n)
+        rows.append([n, x.sum(), y.sum(), z.sum(), (x * x).sum(), (x * y).sum(), (y * y).sum(), (x * z).sum(),
+                     (y * z).sum(), (z * z).sum()])
+    agg = np.array(rows)
+    fx = 615.0
+    spread = (ts.min_spread_px / fx) ** 2
+    idx, mx, my, mz, b, c, pad = trim._plane_fits(agg, 0.0, 0.0, 0.0, spread, float(ts.min_points), ts.rms_factor,
+                                                  ts.rms_slack, 0.0022, ts.base, ts.sigmas, ts.extrapolation)
+    n, sx, sy, sz, sxx, sxy, syy, sxz, syz, szz = agg.T
+    safe = np.maximum(n, 1.0)
+    rmx, rmy, rmz = sx / safe, sy / safe, sz / safe
+    cxx, cxy, cyy = sxx - sx * rmx, sxy - sx * rmy, syy - sy * rmy
+    cxz, cyz, czz = sxz - sx * rmz, syz - sy * rmz, szz - sz * rmz
+    det = cxx * cyy - cxy * cxy
+    ok = (n >= ts.min_points) & (det > (spread * safe) ** 2)
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    rb, rc = (cyy * cxz - cxy * cyz) * inv, (cxx * cyz - cxy * cxz) * inv
+    rms = np.sqrt(np.maximum(czz - rb * cxz - rc * cyz, 0.0) / safe)
+    sigma = 0.0022 * rmz * rmz
+    ok &= rms <= ts.rms_factor * sigma + ts.rms_slack
+    ref = np.nonzero(ok)[0]
+    np.testing.assert_array_equal(idx, ref)
+    assert 0 < len(ref) < len(agg)  # both the fits and the refusals (lines, few points, rough) occur
+    unexplained = np.sqrt(np.maximum(rms[ref] ** 2 - sigma[ref] ** 2, 0.0))
+    ref_pad = ts.base + ts.sigmas * rms[ref] / np.sqrt(n[ref]) * ts.extrapolation + ts.sigmas * unexplained
+    for got, want in ((mx, rmx[ref]), (my, rmy[ref]), (mz, rmz[ref]), (b, rb[ref]), (c, rc[ref]), (pad, ref_pad)):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+
+
 def test_in_front_is_the_corner_plane_test():
     rng = np.random.default_rng(6)
     n = 400
@@ -109,8 +189,7 @@ def test_in_front_is_the_corner_plane_test():
     mx, my = rng.normal(scale=0.2, size=n), rng.normal(scale=0.2, size=n)
     mz = ((centres - eye) @ rot)[:, 2] + rng.normal(scale=0.03, size=n)
     b, c, pad = rng.normal(scale=0.3, size=n), rng.normal(scale=0.3, size=n), rng.uniform(0, 0.02, n)
-    free, gap = trim._in_front(centres, s, eye.copy(), rot.copy(), mx, my, mz, b, c, pad, trim._CORNERS,
-                               trim._SUB_CORNERS)
+    free, gap = trim._in_front(centres, s, eye.copy(), rot.copy(), mx, my, mz, b, c, pad, trim._SUB_CORNERS)
     corners = centres[:, None, :] - 1.5 * s + trim._CORNERS[None] * s
     cam = (corners - eye) @ rot
     cz = cam[..., 2]
