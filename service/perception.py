@@ -867,14 +867,15 @@ def perceive(
     surface = _surface(key, settings.min_points, dims)
     seen_idx = _lattice(surface)
     clusters = _clusters(surface, seen_idx, lo, vs, settings)
-    person_shadow = None
+    person_rays = None
     if clusters is not None and clusters.is_tall.any():
         # A person's deep shadow needs only what is seen (its pixel rays from every second pixel each way, as
         # pixel rays closer than a voxel; pts, border_key and kept_pix are the kept readings in both
-        # self-filter branches): on the pool first, it is wanted before the trim
+        # self-filter branches): its pixel rays on the pool first, they are wanted before the trim; her voxels'
+        # rays and the cut to her reach on this thread (below), which would otherwise wait for them
         every = (kept_col % 2 == 0) & (kept_row % 2 == 0) if stride == 1 else np.ones(len(kept_pix), bool)
-        person_shadow = beside(pool, _person_shadow, clusters, surface.shape, lo, vs, eye, settings, pts[every],
-                               border_key[every])
+        person_rays = beside(pool, _person_rays, clusters, surface.shape, lo, vs, eye, settings, pts[every],
+                             border_key[every])
     trimmed = None
     if settings.trim.enabled and settings.self_filter == "image" and len(seen_idx):
         # Rule 8 needs only the readings and the robot's pixels: started now, on the pool when there is one
@@ -913,6 +914,11 @@ def perceive(
     # Hidden space comes in two kinds (module doc, rule 7): behind something seen (an obstacle's shadow, an
     # obstacle continued behind the arm) and with nothing seen near it (behind the static bodies, out of view).
     if n_surface or (robot_seen is not None and robot_seen.any()):
+        person_shadow = None
+        if person_rays is not None:  # the deep shadow along her voxels' rays and her pixels', cut to her reach
+            deep = _person_march(clusters, surface.shape, lo, vs, eye, settings)
+            deep |= person_rays.result()
+            person_shadow = _person_reach(clusters, deep, vs, settings)
         behind_seen = _shadow(surface, clusters, robot_seen, lo, vs, eye, settings, person_shadow)
     else:
         behind_seen = np.zeros_like(surface)
@@ -1444,20 +1450,27 @@ def _march_from(clusters: _Clusters, which: np.ndarray, length: float, lo: np.nd
     _march(centres, ray, np.full(len(centres), float(length)), vs * 0.5, lo, float(vs), np.asarray(out.shape), out)
 
 
-def _person_shadow(clusters: _Clusters, shape: tuple[int, ...], lo: np.ndarray, vs: float, eye: np.ndarray,
-                   settings: PerceptionSettings, rays_from: np.ndarray | None = None,
-                   rays_key: np.ndarray | None = None) -> np.ndarray:
-    """(nx, ny, nz) bool: the deep shadow behind the person-sized clusters, cut to the body model's reach.
+def _person_march(clusters: _Clusters, shape: tuple[int, ...], lo: np.ndarray, vs: float, eye: np.ndarray,
+                  settings: PerceptionSettings) -> np.ndarray:
+    """(nx, ny, nz) bool: the deep shadow behind the person-sized clusters along the rays through their voxels'
+    centres (tall_shadow_depth behind each), before the cut to her reach (``_person_reach``)."""
+    deep = np.zeros(shape, np.bool_)
+    _march_from(clusters, clusters.tall_voxels, settings.tall_shadow_depth, lo, vs, eye, deep)
+    return deep
 
-    Rays from voxel centres fan out: a shadow a metre deep behind a head 2 m from the camera has holes
-    between them. So person-sized clusters also cast their shadow along pixel rays: from readings
-    ``rays_from`` (R, 3) (base frame; rays_key (R,): their voxels' flat indices), every voxel each ray passes
-    within the cluster's depth (the readings should be dense enough that rays lie closer than a voxel at
+
+def _person_rays(clusters: _Clusters, shape: tuple[int, ...], lo: np.ndarray, vs: float, eye: np.ndarray,
+                 settings: PerceptionSettings, rays_from: np.ndarray, rays_key: np.ndarray) -> np.ndarray:
+    """(nx, ny, nz) bool: the deep shadow behind the person-sized clusters along pixel rays, before the cut to
+    her reach (``_person_reach``).
+
+    Rays from voxel centres (``_person_march``) fan out: a shadow a metre deep behind a head 2 m from the
+    camera has holes between them. So person-sized clusters also cast their shadow along pixel rays: from
+    readings ``rays_from`` (R, 3) (base frame; rays_key (R,): their voxels' flat indices), every voxel each ray
+    passes within the cluster's depth (the readings should be dense enough that rays lie closer than a voxel at
     that depth: every second pixel each way). Needs only the clusters: it runs beside the rest of the shadows."""
     deep = np.zeros(shape, np.bool_)
-    tall_vox = clusters.tall_voxels
-    _march_from(clusters, tall_vox, settings.tall_shadow_depth, lo, vs, eye, deep)
-    if rays_from is not None and len(rays_from) and settings.tall_shadow_depth > settings.shadow_depth:
+    if len(rays_from) and settings.tall_shadow_depth > settings.shadow_depth:
         b0, b1 = clusters.b0, clusters.b1
         vox = np.stack(np.unravel_index(rays_key, shape), axis=1)
         inside = np.all((vox >= b0) & (vox < b1), axis=1)
@@ -1471,9 +1484,14 @@ def _person_shadow(clusters: _Clusters, shape: tuple[int, ...], lo: np.ndarray, 
             unit /= np.linalg.norm(unit, axis=1, keepdims=True)
             _mark_segments(start, np.ascontiguousarray(start + unit * settings.tall_shadow_depth), lo, float(vs),
                            np.asarray(shape), deep)
-    # the body model: a person's arms reach tall_shadow_reach from what is seen of her
-    person = np.zeros(shape, np.bool_)
-    person[tuple(clusters.idx[tall_vox].T)] = True
+    return deep
+
+
+def _person_reach(clusters: _Clusters, deep: np.ndarray, vs: float, settings: PerceptionSettings) -> np.ndarray:
+    """(nx, ny, nz) bool: the cells of a person's deep shadow ``deep`` (``_person_march | _person_rays``) within the body model's
+    reach of what is seen of her: her arms reach tall_shadow_reach from it."""
+    person = np.zeros(deep.shape, np.bool_)
+    person[tuple(clusters.idx[clusters.tall_voxels].T)] = True
     return _within_reach(person, deep, settings.tall_shadow_reach + vs * np.sqrt(3.0) / 2.0, vs)
 
 
@@ -1482,13 +1500,13 @@ def _shadow(surface: np.ndarray, clusters: _Clusters | None, robot_hidden: np.nd
     """Voxels behind each surface voxel (seen from ``eye``) up to its cluster's shadow depth, joined with
     ``robot_hidden`` (a grid of the voxels hidden by the robot itself, or None), gaps closed; surface voxels
     that lie in such a shadow are included (they are partly hidden). ``clusters``: ``_clusters(surface)``;
-    ``person_shadow``: the person-sized clusters' ``_person_shadow`` (its ``.result()``, as ``beside`` gives it),
-    None when none is tall. Every step only adds marks, so the parts may be worked out in any order."""
+    ``person_shadow``: the person-sized clusters' deep shadow cut to her reach (``_person_reach``), None when none
+    is tall. Every step only adds marks, so the parts may be worked out in any order."""
     out = robot_hidden.copy() if robot_hidden is not None else np.zeros_like(surface)
     if clusters is not None:
         _march_from(clusters, ~clusters.tall_voxels, settings.shadow_depth, lo, vs, eye, out)
         if person_shadow is not None:
-            out |= person_shadow.result()
+            out |= person_shadow
     # Rays from voxel centres leave isolated gaps between them: close voxels that
     # have at least 4 of their 6 neighbours in the hidden volume.
     occ = out | surface
