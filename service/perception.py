@@ -917,8 +917,10 @@ def perceive(
         person_shadow = None
         if person_rays is not None:  # the deep shadow along her voxels' rays and her pixels', cut to her reach
             deep = _person_march(clusters, surface.shape, lo, vs, eye, settings)
-            deep |= person_rays.result()
-            person_shadow = _person_reach(clusters, deep, vs, settings)
+            rays, box, near = person_rays.result()
+            deep |= rays
+            person_shadow = np.zeros_like(deep)
+            person_shadow[box] = deep[box] & near
         behind_seen = _shadow(surface, clusters, robot_seen, lo, vs, eye, settings, person_shadow)
     else:
         behind_seen = np.zeros_like(surface)
@@ -1318,17 +1320,6 @@ def _radius_filter(bodies, pts, z, key, lo, dims, camera, settings) -> tuple[np.
     return key[~is_self], int(np.count_nonzero(is_self))
 
 
-def _within_reach(seen: np.ndarray, cells: np.ndarray, reach: float, vs: float) -> np.ndarray:
-    """(nx, ny, nz) bool: the ``cells`` whose centres lie within ``reach`` metres of a ``seen`` cell's centre
-    (an exact distance transform over the box that holds both)."""
-    out = np.zeros_like(cells)
-    box = _bounding_box(seen | cells)
-    if box is None or not seen.any():
-        return out
-    out[box] = cells[box] & edt.within(seen[box], reach, vs)
-    return out
-
-
 def _surface(key: np.ndarray, min_points: int, dims: np.ndarray) -> np.ndarray:
     """(nx, ny, nz) bool: the cells that hold at least ``min_points`` of the readings (key (M,): their cells'
     flat indices) (np.bincount's int64 counts over the grid and their test took ~1 ms)."""
@@ -1453,16 +1444,21 @@ def _march_from(clusters: _Clusters, which: np.ndarray, length: float, lo: np.nd
 def _person_march(clusters: _Clusters, shape: tuple[int, ...], lo: np.ndarray, vs: float, eye: np.ndarray,
                   settings: PerceptionSettings) -> np.ndarray:
     """(nx, ny, nz) bool: the deep shadow behind the person-sized clusters along the rays through their voxels'
-    centres (tall_shadow_depth behind each), before the cut to her reach (``_person_reach``)."""
+    centres (tall_shadow_depth behind each), before the cut to her reach (``_person_rays``' near)."""
     deep = np.zeros(shape, np.bool_)
     _march_from(clusters, clusters.tall_voxels, settings.tall_shadow_depth, lo, vs, eye, deep)
     return deep
 
 
 def _person_rays(clusters: _Clusters, shape: tuple[int, ...], lo: np.ndarray, vs: float, eye: np.ndarray,
-                 settings: PerceptionSettings, rays_from: np.ndarray, rays_key: np.ndarray) -> np.ndarray:
-    """(nx, ny, nz) bool: the deep shadow behind the person-sized clusters along pixel rays, before the cut to
-    her reach (``_person_reach``).
+                 settings: PerceptionSettings, rays_from: np.ndarray, rays_key: np.ndarray
+                 ) -> tuple[np.ndarray, tuple[slice, slice, slice], np.ndarray]:
+    """A person's deep shadow along pixel rays, and her reach: (rays (nx, ny, nz) bool, box, near (box's shape)
+    bool). ``rays``: the cells behind the person-sized clusters along pixel rays, before the cut to her reach.
+    ``box``: cells holding her voxels and every cell her deep shadow can mark (along these rays and along her
+    voxels', ``_person_march``); ``near``: the box's cells within tall_shadow_reach of her voxels (the body
+    model: her arms reach that far from what is seen of her). Her shadow is ``(march | rays) & near`` over the
+    box, exactly as over any box holding both (the distances are to her voxels, all in the box).
 
     Rays from voxel centres (``_person_march``) fan out: a shadow a metre deep behind a head 2 m from the
     camera has holes between them. So person-sized clusters also cast their shadow along pixel rays: from
@@ -1470,6 +1466,11 @@ def _person_rays(clusters: _Clusters, shape: tuple[int, ...], lo: np.ndarray, vs
     passes within the cluster's depth (the readings should be dense enough that rays lie closer than a voxel at
     that depth: every second pixel each way). Needs only the clusters: it runs beside the rest of the shadows."""
     deep = np.zeros(shape, np.bool_)
+    tall_vox = clusters.idx[clusters.tall_voxels]
+    centres = lo + (tall_vox + 0.5) * vs
+    unit = centres - eye
+    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+    ends = [centres, centres + unit * settings.tall_shadow_depth]  # her voxels' rays (_march_from's samples)
     if len(rays_from) and settings.tall_shadow_depth > settings.shadow_depth:
         b0, b1 = clusters.b0, clusters.b1
         vox = np.stack(np.unravel_index(rays_key, shape), axis=1)
@@ -1482,17 +1483,19 @@ def _person_rays(clusters: _Clusters, shape: tuple[int, ...], lo: np.ndarray, vs
             start = np.ascontiguousarray(start[tall])
             unit = start - eye
             unit /= np.linalg.norm(unit, axis=1, keepdims=True)
-            _mark_segments(start, np.ascontiguousarray(start + unit * settings.tall_shadow_depth), lo, float(vs),
-                           np.asarray(shape), deep)
-    return deep
-
-
-def _person_reach(clusters: _Clusters, deep: np.ndarray, vs: float, settings: PerceptionSettings) -> np.ndarray:
-    """(nx, ny, nz) bool: the cells of a person's deep shadow ``deep`` (``_person_march | _person_rays``) within the body model's
-    reach of what is seen of her: her arms reach tall_shadow_reach from it."""
-    person = np.zeros(deep.shape, np.bool_)
-    person[tuple(clusters.idx[clusters.tall_voxels].T)] = True
-    return _within_reach(person, deep, settings.tall_shadow_reach + vs * np.sqrt(3.0) / 2.0, vs)
+            stop = np.ascontiguousarray(start + unit * settings.tall_shadow_depth)
+            _mark_segments(start, stop, lo, float(vs), np.asarray(shape), deep)
+            ends += [start, stop]
+    # every marked cell lies on a segment between two of these points: in their box, a cell to spare each way
+    pts = np.concatenate(ends)
+    dims = np.asarray(shape)
+    i0 = np.minimum(np.clip(np.floor((pts.min(0) - lo) / vs).astype(np.int64) - 1, 0, dims), tall_vox.min(0))
+    i1 = np.maximum(np.clip(np.floor((pts.max(0) - lo) / vs).astype(np.int64) + 2, 0, dims), tall_vox.max(0) + 1)
+    box = tuple(slice(int(a), int(b)) for a, b in zip(i0, i1))
+    person = np.zeros(tuple(int(d) for d in i1 - i0), np.bool_)
+    person[tuple((tall_vox - i0).T)] = True
+    near = edt.within(person, settings.tall_shadow_reach + vs * np.sqrt(3.0) / 2.0, vs)
+    return deep, box, near
 
 
 def _shadow(surface: np.ndarray, clusters: _Clusters | None, robot_hidden: np.ndarray | None, lo: np.ndarray,
@@ -1500,7 +1503,7 @@ def _shadow(surface: np.ndarray, clusters: _Clusters | None, robot_hidden: np.nd
     """Voxels behind each surface voxel (seen from ``eye``) up to its cluster's shadow depth, joined with
     ``robot_hidden`` (a grid of the voxels hidden by the robot itself, or None), gaps closed; surface voxels
     that lie in such a shadow are included (they are partly hidden). ``clusters``: ``_clusters(surface)``;
-    ``person_shadow``: the person-sized clusters' deep shadow cut to her reach (``_person_reach``), None when none
+    ``person_shadow``: the person-sized clusters' deep shadow cut to her reach (``_person_rays``), None when none
     is tall. Every step only adds marks, so the parts may be worked out in any order."""
     out = robot_hidden.copy() if robot_hidden is not None else np.zeros_like(surface)
     if clusters is not None:

@@ -17,8 +17,9 @@ from scipy.spatial.transform import Rotation
 from service import carve, edt, frustum, trim
 from service._prepass import _tri_cube
 from service.camera import DEFAULT_CAMERA, realsense_d435
-from service.perception import (PerceptionSettings, _arm_pixels, _carve_volume, depth_to_metres, _inside_volume, _lattice,
-                                _pixel_rays, _readings, _robot_bodies, _surface, _volume_pack, clear_render_cache, perceive)
+from service.perception import (PerceptionSettings, _arm_pixels, _carve_volume, _clusters, depth_to_metres, _inside_volume,
+                                _lattice, _person_march, _person_rays, _pixel_rays, _readings, _robot_bodies, _surface,
+                                _volume_pack, clear_render_cache, perceive)
 from trainer.render import render_depth_only
 from trainer.worlds import World
 
@@ -107,6 +108,35 @@ def test_hidden_below_within_a_box_is_the_whole_grid_scan():
     got = frustum.hidden_below(occupied, depth, cam, 1, lo, vs, (idx.min(0), idx.max(0) + 1))
     np.testing.assert_array_equal(got, ref)
     assert ref.any()
+
+
+def test_person_shadow_cut_in_its_box_is_the_whole_grid_distance_cut():
+    """A person's deep shadow (her voxels' rays | her pixels' rays) cut to her reach over _person_rays' box is
+    the cut by SciPy's distance transform over the whole grid: no marked cell lies outside the box."""
+    rng = np.random.default_rng(10)
+    st = PerceptionSettings()
+    lo, vs = np.asarray(st.workspace[0]), st.voxel_size
+    dims = np.ceil((np.asarray(st.workspace[1]) - lo) / vs).astype(np.int64)
+    eye = DEFAULT_CAMERA.pose[:3, 3]
+    surface = np.zeros(tuple(dims), bool)
+    i, j = np.floor((np.array([0.9, -0.4]) - lo[:2]) / vs).astype(int)
+    surface[i:i + 3, j:j + 8, 5:62] = rng.random((3, 8, 57)) < 0.6  # a person-sized cluster, 1.7 m tall
+    surface[i + 20, j, 30] = True  # and something small
+    clusters = _clusters(surface, _lattice(surface), lo, vs, st)
+    assert clusters.is_tall.any() and not clusters.is_tall.all()
+    cells = np.argwhere(surface)
+    readings = lo + (cells + rng.uniform(0.05, 0.95, cells.shape)) * vs  # one reading in each seen voxel
+    key = np.ravel_multi_index(cells.T, tuple(dims))
+    rays, box, near = _person_rays(clusters, tuple(dims), lo, vs, eye, st, readings, key)
+    deep = _person_march(clusters, tuple(dims), lo, vs, eye, st) | rays
+    got = np.zeros_like(deep)
+    got[box] = deep[box] & near
+    person = np.zeros_like(surface)
+    person[tuple(clusters.idx[clusters.tall_voxels].T)] = True
+    reach = st.tall_shadow_reach + vs * np.sqrt(3.0) / 2.0
+    ref = deep & (ndimage.distance_transform_edt(~person) * vs <= reach)
+    np.testing.assert_array_equal(got, ref)
+    assert ref.sum() > 1000 and (deep & ~ref).any()  # a deep shadow, and the reach cuts it
 
 
 def test_lattice_is_argwhere():
