@@ -168,25 +168,30 @@ def within(occupied: np.ndarray, reach: float, vs: float, block: int = 4) -> np.
     shape = np.asarray(occupied.shape)
     nb = -(-shape // block)
     coarse = np.zeros(tuple(nb), np.bool_)
-    _blocks(np.ascontiguousarray(occupied, np.bool_), block, coarse, False)
-    if not coarse.any():
+    # the blocks holding an occupied cell, from the cells' indices (sparse: a scan of every cell cost ~1 ms)
+    flat = np.flatnonzero(occupied)
+    if len(flat) == 0:
         return np.zeros(occupied.shape, np.bool_)
+    rest, k = np.divmod(flat, occupied.shape[2])
+    i, j = np.divmod(rest, occupied.shape[1])
+    coarse[i // block, j // block, k // block] = True
     cell = block * vs
     near = np.sqrt(squared_distance(coarse)) * cell <= reach + cell * np.sqrt(3.0)
     out = np.empty(occupied.shape, np.bool_)
-    _blocks(out, block, near, True)
+    _spread(near, block, out)
     return out
 
 
 @njit(cache=True, nogil=True)
-def _blocks(fine, block, coarse, spread):
-    """spread False: coarse[a, b, c] = some cell of block (a, b, c) (``block`` cells a side) of ``fine`` is
-    True; spread True: fine[i, j, k] = coarse[i // block, j // block, k // block]."""
+def _spread(coarse, block, fine):
+    """fine[i, j, k] = coarse[i // block, j // block, k // block]: each block row's cells worked out once and
+    copied to the block's block x block rows (no division per cell)."""
     nx, ny, nz = fine.shape
-    for i in range(nx):
-        for j in range(ny):
+    row = np.empty(nz, np.bool_)
+    for a in range(coarse.shape[0]):
+        for b in range(coarse.shape[1]):
             for k in range(nz):
-                if spread:
-                    fine[i, j, k] = coarse[i // block, j // block, k // block]
-                elif fine[i, j, k]:
-                    coarse[i // block, j // block, k // block] = True
+                row[k] = coarse[a, b, k // block]
+            for i in range(a * block, min((a + 1) * block, nx)):
+                for j in range(b * block, min((b + 1) * block, ny)):
+                    fine[i, j, :] = row

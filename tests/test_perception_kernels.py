@@ -139,6 +139,25 @@ def test_person_shadow_cut_in_its_box_is_the_whole_grid_distance_cut():
     assert ref.sum() > 1000 and (deep & ~ref).any()  # a deep shadow, and the reach cuts it
 
 
+@pytest.mark.parametrize("shape", [(111, 100, 82), (9, 6, 13), (4, 4, 4), (1, 7, 2)])
+def test_within_blocks_is_the_padded_block_formulation(shape):
+    """frustum.within: blocks of 4 cells holding an occupied cell, their distance transform, each block's
+    verdict spread to its cells: numpy's reshape-and-repeat of the same rule (grids that are no multiple of 4)."""
+    rng = np.random.default_rng(sum(shape))
+    grid = rng.random(shape) < (0.0005 if shape[0] > 100 else 0.05)
+    grid.reshape(-1)[0] = True
+    b, vs, reach = 4, 0.03, 0.2
+    nb = -(-np.asarray(shape) // b)
+    padded = np.zeros(tuple(nb * b), bool)
+    padded[: shape[0], : shape[1], : shape[2]] = grid
+    coarse = padded.reshape(nb[0], b, nb[1], b, nb[2], b).any(axis=(1, 3, 5))
+    near = ndimage.distance_transform_edt(~coarse) * (b * vs) <= reach + b * vs * np.sqrt(3.0)
+    ref = near.repeat(b, 0).repeat(b, 1).repeat(b, 2)[: shape[0], : shape[1], : shape[2]]
+    got = frustum.within(grid, reach, vs)
+    np.testing.assert_array_equal(got, ref)
+    assert not frustum.within(np.zeros(shape, bool), reach, vs).any()
+
+
 def test_lattice_is_argwhere():
     rng = np.random.default_rng(4)
     for shape in [(7, 5, 3), (1, 1, 1), (20, 1, 4)]:
