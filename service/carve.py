@@ -207,24 +207,28 @@ def _fill_holes(cells):
 
 
 def robot_cells(bodies, lo: np.ndarray, vs: float, dims: np.ndarray, wanted: np.ndarray | None = None,
-                pool=None) -> np.ndarray:
+                pool=None, ready: dict | None = None) -> np.ndarray:
     """(nx, ny, nz) bool: the lattice cells any of ``bodies`` fills (each with .robot, .key, .pose and
     .moving; a body that does not move with the planned arm is cached by its pose). ``wanted`` (nx, ny, nz)
     bool: only these cells are asked about; a moving body whose box holds none of them is skipped (its
     cells are left False). ``pool``: an executor that may take some of the moving bodies: each is offered
     to it, and this thread works out, from the last, every one it has not started (so an idle pool shares
-    the work and a busy one costs nothing but the offers)."""
+    the work and a busy one costs nothing but the offers). ``ready``: {position in bodies: ``body_cells``'
+    result} of moving bodies worked out already (``early_cells``), marked as they are."""
     out = np.zeros(tuple(int(d) for d in dims), np.bool_)
     lo = np.asarray(lo, np.float64)
     work = []  # (body, pose, box) of the moving bodies to work out
-    for b in bodies:
+    for n, b in enumerate(bodies):
         pose = np.ascontiguousarray(b.pose, np.float64)
         if b.moving:
             box = _body_box(b.robot, b.key, pose, lo, vs, dims)
             if box is None or (wanted is not None
                                and not wanted[tuple(slice(int(a), int(c)) for a, c in zip(*box))].any()):
                 continue
-            work.append((b, pose, box))
+            if ready is not None and n in ready:
+                _mark(out, ready[n])
+            else:
+                work.append((b, pose, box))
         else:
             _mark(out, _static_cells(b.robot, b.key, pose.tobytes(), lo.tobytes(), float(vs),
                                      tuple(int(d) for d in dims)))
@@ -238,6 +242,21 @@ def robot_cells(bodies, lo: np.ndarray, vs: float, dims: np.ndarray, wanted: np.
     for n in range(len(work)):
         _mark(out, got[n] if here[n] else offered[n].result())
     return out
+
+
+def early_cells(bodies, lo: np.ndarray, vs: float, dims: np.ndarray, busy) -> dict:
+    """``body_cells`` of the moving ``bodies``, from the last, for as long as ``busy()`` (a thread waiting for
+    another's result works out part of what it needs later): {position in bodies: result}, for
+    ``robot_cells(..., ready=)``."""
+    done: dict = {}
+    lo = np.asarray(lo, np.float64)
+    for n in range(len(bodies) - 1, -1, -1):
+        if not busy():
+            break
+        b = bodies[n]
+        if b.moving:
+            done[n] = body_cells(b.robot, b.key, np.ascontiguousarray(b.pose, np.float64), lo, vs, dims)
+    return done
 
 
 def _mark(out: np.ndarray, got: tuple[np.ndarray, np.ndarray] | None) -> None:

@@ -843,6 +843,10 @@ def perceive(
         raise BadFrame("the depth image has no valid reading within range")
 
     stats: dict = {"self_filter": settings.self_filter}
+    early: list[dict] = [{} for _ in free_bodies]  # the goal's carve cells worked out while the render runs
+    if rendering is not None:
+        for fb, got in zip(free_bodies, early):
+            got.update(carve.early_cells(fb, lo, vs, dims, lambda: not rendering.done()))
     if image_filter:
         t = time.perf_counter()
         img = rendering.result() if rendering is not None else _render_bodies(robot, bodies, camera, settings)
@@ -950,9 +954,9 @@ def perceive(
             start_filled &= behind_seen
             n_carved = int(np.count_nonzero(start_filled))
             behind_seen &= ~start_filled
-        for fb in free_bodies:  # what the start's carve left hidden (carve_state on the result)
+        for fb, got in zip(free_bodies, early):  # what the start's carve left hidden (carve_state on the result)
             if behind_seen.any():
-                filled = carve.robot_cells(fb, lo, vs, dims, behind_seen, pool)  # the pool may have finished
+                filled = carve.robot_cells(fb, lo, vs, dims, behind_seen, pool, got)  # the pool may have finished
                 filled &= behind_seen
                 n_free_carved += int(np.count_nonzero(filled))
                 behind_seen &= ~filled

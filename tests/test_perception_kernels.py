@@ -479,6 +479,24 @@ def test_robot_cells_shared_with_an_idle_pool_are_the_cells_worked_out_alone(mon
     assert alone.any() and alone_wanted.any() and alone_wanted.sum() < alone.sum()
 
 
+def test_robot_cells_with_bodies_worked_out_early_are_the_cells_worked_out_at_once():
+    """carve.early_cells works out the moving bodies from the last while ``busy()``; robot_cells(..., ready=)
+    marks those as they are and works out the rest: the same cells, with and without ``wanted``."""
+    r = robot()
+    _, bodies = _robot_bodies(r, REACHING)
+    moving = [b for b in bodies if b.moving]
+    lo, vs = np.array([-1.41, -1.7, -0.95]), 0.03
+    dims = np.ceil((np.array([1.9, 1.3, 1.5]) - lo) / vs).astype(np.int64)
+    wanted = carve.robot_cells(moving[-1:], lo, vs, dims)
+    for mask in (None, wanted):
+        at_once = carve.robot_cells(moving, lo, vs, dims, mask)
+        for budget in (0, 3, len(moving) + 1):
+            calls = iter(range(budget + 1))
+            ready = carve.early_cells(moving, lo, vs, dims, lambda: next(calls) < budget)
+            assert sorted(ready) == list(range(len(moving)))[len(moving) - min(budget, len(moving)):]
+            np.testing.assert_array_equal(carve.robot_cells(moving, lo, vs, dims, mask, ready=ready), at_once)
+
+
 def test_the_static_bodies_shadow_kept_with_their_image_is_the_shadow_drawn_afresh():
     world = World(seed=3)
     r = robot()
