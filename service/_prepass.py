@@ -1045,9 +1045,11 @@ def occupancy_table(centers: np.ndarray, voxel_size: float, cells: np.ndarray | 
     occupied sub-cells (``cells`` (N,) per centre; None: all full).
     """
     c = np.ascontiguousarray(np.asarray(centers, float).reshape(-1, 3))
-    lo = np.array([c[:, a].min() for a in range(3)]) - voxel_size / 2.0  # column by column: 5x faster than min(0)
+    if len(c) == 0:
+        raise ValueError("occupancy_table needs at least one voxel")
+    lo = np.empty(3)
     idx = np.empty(c.shape, np.int64)
-    shape = _lattice_indices(c, lo, float(voxel_size), idx) + 1
+    shape = _lattice_indices(c, float(voxel_size), lo, idx) + 1
     grid = np.zeros(shape, np.uint32)
     occ = np.zeros(shape, np.uint8)  # a voxel with an empty sub-cell mask still counts: the table only prunes
     near = np.zeros((NEAR_CAP + 1, shape[0], shape[1], (shape[2] + 63) // 64), np.uint64)
@@ -1060,8 +1062,15 @@ def occupancy_table(centers: np.ndarray, voxel_size: float, cells: np.ndarray | 
 
 
 @njit(cache=True, nogil=True)
-def _lattice_indices(c, lo, vs, idx):
-    """idx[n] = floor((c[n] - lo) / vs + 1e-6) for centres c (N, 3); returns the largest index per axis (3,)."""
+def _lattice_indices(c, vs, lo, idx):
+    """lo = the centres' least coordinate per axis less vs / 2, idx[n] = floor((c[n] - lo) / vs + 1e-6) for
+    centres c (N, 3), N > 0, in one call (numpy's minimum per column took as long as the indices); returns the
+    largest index per axis (3,)."""
+    for a in range(3):
+        m = c[0, a]
+        for n in range(1, c.shape[0]):
+            m = min(m, c[n, a])
+        lo[a] = m - vs / 2.0
     top = np.zeros(3, np.int64)
     for n in range(c.shape[0]):
         for a in range(3):
