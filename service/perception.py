@@ -905,7 +905,8 @@ def perceive(
     below = cut_reach = None
     if settings.support and n_surface:
         # Rule 5b: hidden space under what is seen is occupied down to the floor (module doc).
-        below = frustum.hidden_below(surface, depth_m, camera, stride, lo, vs, (clusters.b0, clusters.b1)) & ~surface
+        below = frustum.hidden_below(surface, depth_m, camera, stride, lo, vs, (clusters.b0, clusters.b1))
+        below &= ~surface
     if settings.out_of_view == "occupied":
         outside = frustum.outside_view(camera, settings.min_range, settings.max_range, lo, vs, dims)
         if settings.border_reach > 0 and n_surface:

@@ -17,9 +17,9 @@ from scipy.spatial.transform import Rotation
 from service import carve, edt, frustum, trim
 from service._prepass import _tri_cube
 from service.camera import DEFAULT_CAMERA, realsense_d435
-from service.perception import (PerceptionSettings, _arm_pixels, _carve_volume, _clusters, depth_to_metres, _inside_volume,
-                                _lattice, _person_march, _person_rays, _pixel_rays, _readings, _robot_bodies, _surface,
-                                _volume_pack, clear_render_cache, perceive)
+from service.perception import (PerceptionSettings, _arm_pixels, _carve_volume, _clusters, depth_to_metres,
+                                _inside_volume, _lattice, _person_march, _person_rays, _pixel_rays, _readings,
+                                _robot_bodies, _surface, _volume_pack, clear_render_cache, perceive)
 from trainer.render import render_depth_only
 from trainer.worlds import World
 
@@ -199,7 +199,8 @@ def test_plane_fits_are_the_numpy_least_squares():
         n = int(rng.integers(3, 80))
         x, y = rng.normal(scale=0.01, size=n), rng.normal(scale=0.01 if v % 7 else 1e-5, size=n)
         z0 = rng.uniform(1.0, 4.0)
-        z = z0 + rng.normal(scale=0.3) * x + rng.normal(scale=0.3) * y + rng.normal(scale=0.0022 * z0 ** 2 * (1 + v % 3), size=n)
+        noise = rng.normal(scale=0.0022 * z0 ** 2 * (1 + v % 3), size=n)
+        z = z0 + rng.normal(scale=0.3) * x + rng.normal(scale=0.3) * y + noise
         rows.append([n, x.sum(), y.sum(), z.sum(), (x * x).sum(), (x * y).sum(), (y * y).sum(), (x * z).sum(),
                      (y * z).sum(), (z * z).sum()])
     agg = np.array(rows)
