@@ -291,12 +291,15 @@ def _classify(znear, zfar, scale, radius, z, stride, rows, cols, base, sigmas, c
     # horizontal pass: per rendered row, nearest/farthest over the window around each strided column's block
     hmin = np.full((rmax - rmin + 1, cols), np.inf)
     hmax = np.full((rmax - rmin + 1, cols), -np.inf)
+    jlo, jhi = cols, -1  # the strided columns whose window meets the silhouette's box (a run of them)
     for j in range(cols):
         bu = (j * stride) // scale
         c0 = max(bu - radius, cmin)
         c1 = min(bu + radius, cmax)
         if c0 > c1:
             continue
+        jlo = min(jlo, j)
+        jhi = j
         for rr in range(rmin, rmax + 1):
             lo = np.inf
             hi = -np.inf
@@ -313,7 +316,7 @@ def _classify(znear, zfar, scale, radius, z, stride, rows, cols, base, sigmas, c
         r1 = min(bv + radius, rmax)
         if r0 > r1:
             continue
-        for j in range(cols):
+        for j in range(jlo, jhi + 1):  # elsewhere the window holds no robot: nothing to mark
             zmin = np.inf
             zmax = -np.inf
             for rr in range(r0 - rmin, r1 - rmin + 1):

@@ -14,7 +14,7 @@ from numba import njit
 from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
-from service import carve, edt, frustum, trim
+from service import carve, edt, frustum, selfmask, trim
 from service._prepass import _tri_cube
 from service.camera import DEFAULT_CAMERA, realsense_d435
 from service.perception import (PerceptionSettings, _arm_pixels, _carve_volume, _clusters, depth_to_metres,
@@ -156,6 +156,47 @@ def test_within_blocks_is_the_padded_block_formulation(shape):
     got = frustum.within(grid, reach, vs)
     np.testing.assert_array_equal(got, ref)
     assert not frustum.within(np.zeros(shape, bool), reach, vs).any()
+
+
+@pytest.mark.parametrize("stride,scale,radius", [(1, 1, 2), (2, 1, 1), (1, 2, 2), (2, 2, 0)])
+def test_classify_is_the_window_rule_pixel_by_pixel(stride, scale, radius):
+    """selfmask.classify against the rule written out per strided pixel: the window of rendered blocks within
+    ``radius`` of its block; robot = a reading within the band of the window's nearest and farthest robot
+    surface; own = its block holds robot; zsurf = that block's depth, else the window's nearest. A silhouette
+    in one corner: the columns away from it must stay empty."""
+    rng = np.random.default_rng(stride * 10 + scale + radius)
+    hb, wb = 24 // scale, 32 // scale
+    near = np.full((hb, wb), np.inf, np.float32)
+    far = np.full((hb, wb), np.inf, np.float32)
+    blob = rng.random((hb // 3, wb // 4)) < 0.7
+    near[1:1 + hb // 3, 2:2 + wb // 4] = np.where(blob, rng.uniform(1.0, 1.2, blob.shape), np.inf)
+    far[np.isfinite(near)] = near[np.isfinite(near)] + 0.1
+    rows, cols = -(-24 // stride), -(-32 // stride)
+    z = rng.uniform(0.9, 1.4, (rows, cols)).astype(np.float32)
+    z[rng.random(z.shape) < 0.1] = np.nan
+    base, sigmas, coeff = 0.01, 2.5, 0.0022
+    got = selfmask.classify(near, far, scale, radius * scale, z, stride, base, sigmas, coeff)
+    ref_robot, ref_own = np.zeros(rows * cols, bool), np.zeros(rows * cols, bool)
+    ref_zsurf = np.full(rows * cols, np.inf, np.float32)
+    blocks = selfmask.dilation_blocks(radius * scale, scale)
+    for i in range(rows):
+        for j in range(cols):
+            bv, bu = i * stride // scale, j * stride // scale
+            win = (slice(max(bv - blocks, 0), bv + blocks + 1), slice(max(bu - blocks, 0), bu + blocks + 1))
+            robot_here = np.isfinite(near[win])
+            if not robot_here.any():
+                continue
+            zmin, zmax = near[win][robot_here].min(), far[win][robot_here].max()
+            n = i * cols + j
+            ref_own[n] = np.isfinite(near[bv, bu])
+            ref_zsurf[n] = near[bv, bu] if ref_own[n] else zmin
+            if np.isfinite(z[i, j]):
+                m = base + sigmas * coeff * float(z[i, j]) ** 2
+                ref_robot[n] = zmin - m <= z[i, j] <= zmax + m
+    np.testing.assert_array_equal(got[0], ref_robot)
+    np.testing.assert_array_equal(got[1], ref_own)
+    np.testing.assert_array_equal(got[2], ref_zsurf)
+    assert ref_robot.any() and not ref_robot.all() and ref_own.any()
 
 
 def test_lattice_is_argwhere():

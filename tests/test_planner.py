@@ -576,9 +576,12 @@ def big_box():
 
 @pytest.fixture(scope="module")
 def big_box_detour(big_box):
-    """The true detour: 16 states along an RRT* path of this problem (what a perfect generator outputs)."""
-    res = _plan(big_box, "rrtstar", "uniform", time_limit=4.0)
+    """A short detour (what a good generator outputs): 16 states along a shortcut RRT-Connect path of this
+    problem, 1.8 rad long. Not RRT*'s: it stops on the clock, and on a slow hour its 4 s path was longer than
+    uniform RRT-Connect's first on seed 0 (4.07 against 3.64), on a fast one shorter (3.17)."""
+    res = _plan(big_box, "rrtconnect", "uniform", seed=3, simplify=True)
     assert res.ok, res.status.name
+    assert res.path_length < 2.0
     return _densify(res.path, 16)
 
 
