@@ -869,7 +869,7 @@ def perceive(
 
     kept_row, kept_col = np.divmod(kept_pix, -(-camera.width // stride))  # in the strided pixel grid
     surface = _surface(key, settings.min_points, dims)
-    seen_idx = _lattice(surface)
+    seen_idx = frustum.lattice(surface)
     clusters = _clusters(surface, seen_idx, lo, vs, settings)
     person_rays = None
     if clusters is not None and clusters.is_tall.any():
@@ -1347,19 +1347,9 @@ def _count_cells(key, min_points, counts, out):
                 out[c] = True
 
 
-def _lattice(mask: np.ndarray) -> np.ndarray:
-    """(N, 3) int64: the indices of the True cells of ``mask`` (nx, ny, nz), in C order: np.argwhere's
-    result, three times faster on perception's grids."""
-    flat = np.flatnonzero(mask)
-    out = np.empty((len(flat), 3), np.int64)
-    rest, out[:, 2] = np.divmod(flat, mask.shape[2])
-    out[:, 0], out[:, 1] = np.divmod(rest, mask.shape[1])
-    return out
-
-
 def _centres(mask: np.ndarray, lo: np.ndarray, vs: float) -> np.ndarray:
     """(N, 3) float64: the centres lo + (i + 0.5) vs of the True cells of ``mask`` (nx, ny, nz), in C order
-    (``_lattice``'s cells, the same floats, without its intermediate arrays)."""
+    (``frustum.lattice``'s cells, the same floats, without its intermediate arrays)."""
     flat = np.flatnonzero(mask)
     out = np.empty((len(flat), 3))
     _fill_centres(flat, mask.shape[1], mask.shape[2], np.asarray(lo, np.float64), vs, out)
@@ -1406,7 +1396,7 @@ class _Clusters:
 
 def _clusters(surface: np.ndarray, occ_idx: np.ndarray, lo: np.ndarray, vs: float,
               settings: PerceptionSettings) -> _Clusters | None:
-    """The clusters of ``surface`` (nx, ny, nz) (occ_idx: ``_lattice(surface)``) and which are person-sized
+    """The clusters of ``surface`` (nx, ny, nz) (occ_idx: ``frustum.lattice(surface)``) and which are person-sized
     (None: nothing seen)."""
     if not len(occ_idx):
         return None
@@ -1440,10 +1430,16 @@ def _march_from(clusters: _Clusters, which: np.ndarray, length: float, lo: np.nd
                 out: np.ndarray) -> None:
     """Mark in ``out`` the voxels up to ``length`` behind each of the clusters' voxels where ``which`` (N,) (seen
     from ``eye``: along the ray through its centre, every half voxel)."""
-    centres = lo + (clusters.idx[which] + 0.5) * vs
+    centres, ray = _voxel_rays(clusters.idx[which], lo, vs, eye)
+    _march(centres, ray, np.full(len(centres), float(length)), vs * 0.5, lo, float(vs), np.asarray(out.shape), out)
+
+
+def _voxel_rays(idx: np.ndarray, lo: np.ndarray, vs: float, eye: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(centres (N, 3), unit rays from ``eye`` through them (N, 3)) of the lattice cells idx (N, 3)."""
+    centres = lo + (idx + 0.5) * vs
     ray = centres - eye
     ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-    _march(centres, ray, np.full(len(centres), float(length)), vs * 0.5, lo, float(vs), np.asarray(out.shape), out)
+    return centres, ray
 
 
 def _person_march(clusters: _Clusters, shape: tuple[int, ...], lo: np.ndarray, vs: float, eye: np.ndarray,
@@ -1472,9 +1468,7 @@ def _person_rays(clusters: _Clusters, shape: tuple[int, ...], lo: np.ndarray, vs
     that depth: every second pixel each way). Needs only the clusters: it runs beside the rest of the shadows."""
     deep = np.zeros(shape, np.bool_)
     tall_vox = clusters.idx[clusters.tall_voxels]
-    centres = lo + (tall_vox + 0.5) * vs
-    unit = centres - eye
-    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+    centres, unit = _voxel_rays(tall_vox, lo, vs, eye)
     ends = [centres, centres + unit * settings.tall_shadow_depth]  # her voxels' rays (_march_from's samples)
     if len(rays_from) and settings.tall_shadow_depth > settings.shadow_depth:
         b0, b1 = clusters.b0, clusters.b1
