@@ -18,7 +18,7 @@ from service import carve, edt, frustum, selfmask, trim
 from service._prepass import _tri_cube
 from service.camera import DEFAULT_CAMERA, realsense_d435
 from service.perception import (PerceptionSettings, _arm_pixels, _carve_volume, _clusters, depth_to_metres,
-                                _inside_volume, _lattice, _person_march, _person_rays, _pixel_rays, _readings,
+                                _inside_volume, _person_march, _person_rays, _pixel_rays, _readings,
                                 _robot_bodies, _surface, _volume_pack, clear_render_cache, perceive)
 from trainer.render import render_depth_only
 from trainer.worlds import World
@@ -117,18 +117,21 @@ def test_person_shadow_cut_in_its_box_is_the_whole_grid_distance_cut():
     st = PerceptionSettings()
     lo, vs = np.asarray(st.workspace[0]), st.voxel_size
     dims = np.ceil((np.asarray(st.workspace[1]) - lo) / vs).astype(np.int64)
-    eye = DEFAULT_CAMERA.pose[:3, 3]
+    eye = np.array([1.35, -0.28, 0.3])  # half a metre away: pixel rays part from their voxels' rays by cells
     surface = np.zeros(tuple(dims), bool)
     i, j = np.floor((np.array([0.9, -0.4]) - lo[:2]) / vs).astype(int)
     surface[i:i + 3, j:j + 8, 5:62] = rng.random((3, 8, 57)) < 0.6  # a person-sized cluster, 1.7 m tall
     surface[i + 20, j, 30] = True  # and something small
-    clusters = _clusters(surface, _lattice(surface), lo, vs, st)
+    clusters = _clusters(surface, frustum.lattice(surface), lo, vs, st)
     assert clusters.is_tall.any() and not clusters.is_tall.all()
     cells = np.argwhere(surface)
     readings = lo + (cells + rng.uniform(0.05, 0.95, cells.shape)) * vs  # one reading in each seen voxel
     key = np.ravel_multi_index(cells.T, tuple(dims))
     rays, box, near = _person_rays(clusters, tuple(dims), lo, vs, eye, st, readings, key)
     deep = _person_march(clusters, tuple(dims), lo, vs, eye, st) | rays
+    beyond = deep.copy()
+    beyond[box] = False
+    assert not beyond.any()  # the box holds every cell her shadow marks
     got = np.zeros_like(deep)
     got[box] = deep[box] & near
     person = np.zeros_like(surface)
@@ -203,8 +206,8 @@ def test_lattice_is_argwhere():
     rng = np.random.default_rng(4)
     for shape in [(7, 5, 3), (1, 1, 1), (20, 1, 4)]:
         g = rng.random(shape) < 0.3
-        np.testing.assert_array_equal(_lattice(g), np.argwhere(g))
-    assert _lattice(np.zeros((4, 4, 4), bool)).shape == (0, 3)
+        np.testing.assert_array_equal(frustum.lattice(g), np.argwhere(g))
+    assert frustum.lattice(np.zeros((4, 4, 4), bool)).shape == (0, 3)
 
 
 def test_neighbours_and_their_sums_are_the_sorted_search_over_the_27_neighbourhood():

@@ -350,16 +350,21 @@ def test_batched_uniform_hands_out_only_states_the_batch_checker_called_valid():
     np.testing.assert_array_equal(np.array(out), np.array([again.sample()[0] for _ in range(200)]))
 
 
-def test_batched_uniform_gives_up_after_uniform_tries_draws():
-    calls = []
+def _sampler_in_blocked_space(settings: SamplerSettings) -> tuple[ExemplarSampler, list[int]]:
+    """A uniform sampler whose every draw is invalid, and the sizes of the batches it checks (filled as it runs)."""
+    calls: list[int] = []
 
     def check_many(qs):
         calls.append(len(qs))
         return np.zeros(len(qs), bool)
 
-    s = ExemplarSampler(None, LIMITS, CountingValidity(),
-                        SamplerSettings(goal_bias=0.0, uniform_tries=20, uniform_batch=8, uniform_batch_max=8),
-                        np.random.default_rng(0), check_many=check_many)
+    return ExemplarSampler(None, LIMITS, CountingValidity(), settings, np.random.default_rng(0),
+                           check_many=check_many), calls
+
+
+def test_batched_uniform_gives_up_after_uniform_tries_draws():
+    s, calls = _sampler_in_blocked_space(
+        SamplerSettings(goal_bias=0.0, uniform_tries=20, uniform_batch=8, uniform_batch_max=8))
     q, kind = s.sample()
     assert kind is SampleKind.UNIFORM and q.shape == (7,)
     assert calls == [8, 8, 8]  # 20 draws, then the last one is returned for the planner to reject
@@ -400,15 +405,8 @@ def test_batched_uniform_hands_out_the_states_draws_one_at_a_time_would():
 def test_batched_uniform_batches_double_up_to_the_cap():
     """Each call checks twice the draws of the one before, up to uniform_batch_max: a short plan checks few draws
     it never uses, a long one hands the collision tests batches large enough to share among threads."""
-    calls = []
-
-    def check_many(qs):
-        calls.append(len(qs))
-        return np.zeros(len(qs), bool)
-
-    s = ExemplarSampler(None, LIMITS, CountingValidity(),
-                        SamplerSettings(goal_bias=0.0, uniform_tries=1000, uniform_batch=4, uniform_batch_max=32),
-                        np.random.default_rng(0), check_many=check_many)
+    s, calls = _sampler_in_blocked_space(
+        SamplerSettings(goal_bias=0.0, uniform_tries=1000, uniform_batch=4, uniform_batch_max=32))
     s.sample()  # 1000 invalid draws
     assert calls[:5] == [4, 8, 16, 32, 32]
     assert set(calls[3:]) == {32} and sum(calls) >= 1000 > sum(calls[:-1])
